@@ -1,0 +1,37 @@
+"""dan_jax: online learning of danger avoidance for tendon-driven robots, in JAX.
+
+Pure-function cores of Kawaharazuka et al., "Online Learning of Danger Avoidance
+for Complex Structures of Musculoskeletal Humanoids and Its Applications":
+
+* :mod:`dan_jax.safety`   — the safety mechanism (relax above a tension threshold)
+* :mod:`dan_jax.labels`   — danger labels (the paper's, tension, your own)
+* :mod:`dan_jax.network`  — the Danger Avoidance Network (Flax, BatchNorm MLP)
+* :mod:`dan_jax.pretrain` — initial training on the geometric model
+* :mod:`dan_jax.online`   — online learning with a fixed-shape ring buffer
+* :mod:`dan_jax.modify`   — muscle-length modification by line-search descent
+* :mod:`dan_jax.commands` — the paper's random-motion protocol
+* :mod:`dan_jax.metrics`  — agreement, balanced accuracy, precision, recall
+* :mod:`dan_jax.plant`    — the plant / geometric-model contract
+
+Every hyperparameter lives in :mod:`dan_jax.params` with the paper's default.
+"""
+
+from dan_jax import commands, labels, metrics, modify, network, online, params, plant, pretrain, safety
+from dan_jax.params import (
+    CommandParams,
+    DANConfig,
+    ModifyParams,
+    OnlineParams,
+    PretrainParams,
+    SafetyParams,
+    stack,
+)
+from dan_jax.plant import GeometricModel, Measurement, Plant
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "commands", "labels", "metrics", "modify", "network", "online", "params", "plant", "pretrain", "safety",
+    "CommandParams", "DANConfig", "ModifyParams", "OnlineParams", "PretrainParams", "SafetyParams", "stack",
+    "GeometricModel", "Measurement", "Plant",
+]

@@ -1,0 +1,98 @@
+"""Muscle-length modification: steer a command around predicted danger (paper Sec. III-E).
+
+If ``h(l_ref) > p_threshold``, find ``l_safe`` minimising::
+
+    L(l_safe) = h(l_safe) + C_loss * ||l_ref - l_safe||_2          (lengths in length_unit)
+
+starting from the command currently sent, ``l_ref_current``. Each of ``n_iter``
+iterations computes ``g = dL/dl_safe``, tries the ``n_batch`` steps
+``l_safe - gamma_k g`` with ``gamma_k = gamma_max k / n_batch`` (each move clipped
+to ``max_step`` mm [ours]) and keeps the candidate with the smallest ``L`` — or
+stays put if none is lower [ours], so ``L`` never increases. Hence ``l_safe``
+walks from ``l_ref_current`` toward ``l_ref`` while that is safe and stops where
+the danger term would grow. Otherwise ``l_ref`` is returned unchanged.
+
+NaN-safe: non-finite candidates are never chosen, a non-finite gradient means
+"stay", and non-finite inputs return the last finite command available.
+
+Example::
+
+    >>> import jax, jax.numpy as jnp
+    >>> from dan_jax import modify, ModifyParams
+    >>> h = lambda l: jax.nn.sigmoid((l[0] - 110.0) / 2.0)   # danger above 110 mm
+    >>> l_safe, info = modify.modify(h, jnp.array([120.0]), jnp.array([80.0]), ModifyParams())
+    >>> bool(80.0 < l_safe[0] < 110.0), bool(info.p_safe < 0.1)
+    (True, True)
+"""
+
+from __future__ import annotations
+
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from dan_jax.params import ModifyParams
+
+
+class ModifyInfo(NamedTuple):
+    p_ref: jax.Array  # () h(l_ref)
+    p_safe: jax.Array  # () h(l_out)
+    modified: jax.Array  # () bool, the line search ran (h(l_ref) > p_threshold)
+    loss: jax.Array  # () L at the returned command
+
+
+def loss(h: Callable, l_safe, l_ref, params: ModifyParams) -> jax.Array:
+    """``h(l_safe) + C_loss * ||l_ref - l_safe|| / length_unit``; smooth at l_safe = l_ref."""
+    dist = optax.safe_norm((l_ref - l_safe) / params.length_unit, 1e-12)
+    return jnp.abs(h(l_safe)) + params.c_loss * dist
+
+
+def line_search(h: Callable, l_ref, l_start, params: ModifyParams) -> jax.Array:
+    """``n_iter`` iterations of best-of-``n_batch`` gradient steps from ``l_start``."""
+    gammas = params.gamma_max * jnp.arange(1, params.n_batch + 1) / params.n_batch
+    value_and_grad = jax.value_and_grad(lambda x: loss(h, x, l_ref, params))
+
+    def body(l, _):
+        L0, g = value_and_grad(l)
+        g = jnp.where(jnp.all(jnp.isfinite(g)), g, 0.0)
+        # Gradient is per length_unit; a step of gamma in those units is gamma * unit mm.
+        moves = -gammas[:, None] * g[None, :] * params.length_unit**2
+        norms = jnp.linalg.norm(moves, axis=-1, keepdims=True)
+        moves = moves * jnp.minimum(1.0, params.max_step / jnp.maximum(norms, 1e-12))
+        cands = l[None, :] + moves
+        Ls = jax.vmap(lambda c: loss(h, c, l_ref, params))(cands)
+        Ls = jnp.where(jnp.isfinite(Ls), Ls, jnp.inf)
+        best = jnp.argmin(Ls)
+        better = Ls[best] < jnp.where(jnp.isfinite(L0), L0, jnp.inf)
+        return jnp.where(better, cands[best], l), None
+
+    l, _ = jax.lax.scan(body, l_start, None, length=params.n_iter)
+    return l
+
+
+def modify(h: Callable, l_ref, l_current, params: ModifyParams = ModifyParams()):
+    """The command to send instead of ``l_ref`` [mm], and a :class:`ModifyInfo`.
+
+    Args:
+      h: ``l[m] -> p`` danger probability (e.g. a closure over DAN variables).
+      l_ref: (m,) [mm] desired command.
+      l_current: (m,) [mm] command currently sent (start of the search).
+      params: modification parameters.
+    """
+    l_ref = jnp.asarray(l_ref, jnp.float32)
+    l_current = jnp.asarray(l_current, jnp.float32)
+    if l_ref.ndim != 1 or l_ref.shape != l_current.shape:
+        raise ValueError(f"l_ref and l_current must be equal (m,) vectors, got {l_ref.shape}, {l_current.shape}")
+    ref_ok = jnp.all(jnp.isfinite(l_ref))
+    cur_ok = jnp.all(jnp.isfinite(l_current))
+    # Search from the current command; fall back to the other if one is poisoned.
+    start = jnp.where(cur_ok, l_current, l_ref)
+    target = jnp.where(ref_ok, l_ref, start)
+    p_ref = h(target)
+    run = (~(p_ref <= params.p_threshold)) & (ref_ok | cur_ok)
+    searched = line_search(h, target, start, params)
+    out = jnp.where(run, searched, target)
+    out = jnp.where(jnp.all(jnp.isfinite(out)), out, start)
+    return out, ModifyInfo(p_ref=p_ref, p_safe=h(out), modified=run, loss=loss(h, out, target, params))

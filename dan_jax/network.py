@@ -1,0 +1,142 @@
+"""Danger Avoidance Network ``p = h(l_ref)`` (paper Sec. III-A).
+
+Fully connected ``m -> 64 -> 64 -> 1``; BatchNorm after every layer but the last,
+ReLU in the middle, Sigmoid out. Inputs are target muscle lengths [mm], first
+shifted and scaled by fixed constants (collection ``"norm"``, set from the
+geometric model's range) so the same learning rates work for any robot [ours].
+
+Variables are a plain dict ``{"params", "batch_stats", "norm"}``:
+
+* :func:`predict` runs in eval mode (BatchNorm running statistics);
+* :func:`loss_fn` / :func:`train_step` run in train mode (batch statistics, and the
+  running averages are updated).
+
+Example::
+
+    >>> import jax, jax.numpy as jnp
+    >>> from dan_jax import network
+    >>> v = network.init(jax.random.key(0), n_muscles=10)
+    >>> p = network.predict(v, jnp.zeros((4, 10)))
+    >>> p.shape
+    (4,)
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import optax
+
+from dan_jax.params import DANConfig
+
+Variables = dict[str, Any]
+
+
+class DAN(nn.Module):
+    """The network; returns the danger *logit* (``sigmoid`` of it is ``p``)."""
+
+    n_muscles: int
+    config: DANConfig = DANConfig()
+
+    @nn.compact
+    def __call__(self, l: jax.Array, train: bool = False) -> jax.Array:
+        mean = self.variable("norm", "mean", jnp.zeros, (self.n_muscles,))
+        scale = self.variable("norm", "scale", jnp.ones, (self.n_muscles,))
+        x = (l - mean.value) / scale.value
+        for width in self.config.hidden:
+            x = nn.Dense(width)(x)
+            x = nn.BatchNorm(
+                use_running_average=not train,
+                momentum=self.config.bn_momentum,
+                epsilon=self.config.bn_epsilon,
+            )(x)
+            x = nn.relu(x)
+        return nn.Dense(1)(x)[..., 0]
+
+
+def init(
+    key: jax.Array,
+    n_muscles: int,
+    config: DANConfig = DANConfig(),
+    l_mean: jax.Array | None = None,
+    l_scale: jax.Array | None = None,
+) -> Variables:
+    """Fresh DAN variables; ``l_mean``/``l_scale`` [mm] normalise the input."""
+    if not isinstance(n_muscles, int) or n_muscles < 1:
+        raise ValueError(f"n_muscles must be a positive int, got {n_muscles!r}")
+    variables = dict(DAN(n_muscles, config).init(key, jnp.zeros((1, n_muscles)), train=False))
+    norm = dict(variables["norm"])
+    if l_mean is not None:
+        norm["mean"] = _vector(l_mean, n_muscles, "l_mean")
+    if l_scale is not None:
+        s = _vector(l_scale, n_muscles, "l_scale")
+        norm["scale"] = jnp.where(s > 1e-6, s, 1.0)
+    variables["norm"] = norm
+    return variables
+
+
+def _vector(x, n: int, name: str) -> jax.Array:
+    x = jnp.asarray(x, jnp.float32)
+    if x.shape != (n,):
+        raise ValueError(f"{name} must have shape ({n},), got {x.shape}")
+    if not isinstance(x, jax.core.Tracer) and not bool(jnp.all(jnp.isfinite(x))):
+        raise ValueError(f"{name} must be finite")
+    return x
+
+
+def module_of(variables: Variables, config: DANConfig = DANConfig()) -> DAN:
+    """The module matching ``variables`` (its input size is read from them)."""
+    return DAN(int(variables["norm"]["mean"].shape[-1]), config)
+
+
+def logit(variables: Variables, l: jax.Array, config: DANConfig = DANConfig()) -> jax.Array:
+    """Danger logit in eval mode for ``l`` of shape (..., m) [mm]."""
+    return module_of(variables, config).apply(variables, l, train=False)
+
+
+def predict(variables: Variables, l: jax.Array, config: DANConfig = DANConfig()) -> jax.Array:
+    """Danger probability ``p = h(l)`` in [0, 1], eval mode, for ``l`` (..., m) [mm]."""
+    return jax.nn.sigmoid(logit(variables, l, config))
+
+
+def loss_fn(
+    params,
+    variables: Variables,
+    l: jax.Array,
+    p: jax.Array,
+    weight: jax.Array | None = None,
+    config: DANConfig = DANConfig(),
+):
+    """Binary cross-entropy in train mode; returns ``(loss, new_batch_stats)``.
+
+    ``weight`` (B,) masks samples out of the loss (their rows still pass through
+    BatchNorm, so callers fill masked rows with real samples).
+    """
+    v = {**variables, "params": params}
+    z, updates = module_of(variables, config).apply(v, l, train=True, mutable=["batch_stats"])
+    bce = optax.sigmoid_binary_cross_entropy(z, p)
+    if weight is None:
+        loss = jnp.mean(bce)
+    else:
+        loss = jnp.sum(bce * weight) / jnp.maximum(jnp.sum(weight), 1.0)
+    return loss, updates["batch_stats"]
+
+
+def train_step(
+    variables: Variables,
+    opt_state,
+    l: jax.Array,
+    p: jax.Array,
+    tx: optax.GradientTransformation,
+    config: DANConfig = DANConfig(),
+):
+    """One optimizer step on a batch; returns ``(variables, opt_state, loss)``."""
+    (loss, batch_stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(
+        variables["params"], variables, l, p, None, config
+    )
+    updates, opt_state = tx.update(grads, opt_state, variables["params"])
+    params = optax.apply_updates(variables["params"], updates)
+    return {**variables, "params": params, "batch_stats": batch_stats}, opt_state, loss

@@ -1,0 +1,200 @@
+"""Online learning of DAN from the robot's own danger labels (paper Sec. III-D).
+
+Each control step, with the command ``l`` currently sent (before the safety
+mechanism's relaxation), ``p_pred = h(l)`` and the measured label ``p``:
+
+* keep ``(l, p)`` if ``(p = 1 and p_pred < p_high)`` or ``(p = 0 and p_pred > p_low)``
+  — a wrong or ambiguous prediction — and only if ``||l - l_prev_kept||_2 > c_diff``;
+* the buffer holds at most ``n_max`` rows, oldest dropped first (a ring buffer
+  with a count, so shapes are fixed);
+* once it holds more than ``n_thre`` rows, every kept datum triggers an update on
+  the whole buffer: ``epochs`` passes in shuffled mini-batches of ``batch_size``
+  with momentum SGD (optax).
+
+Fixed shapes and no Python branching: :func:`step` runs under ``jax.vmap`` over
+arms (each arm its own state) and over stacked :class:`OnlineParams` (sweeps).
+Every update is computed and masked in, so its cost is paid every step.
+
+Fail-safe: a non-finite command or label is never buffered, and an update whose
+loss or weights come out non-finite is discarded (the previous network is kept).
+
+Example::
+
+    >>> import jax, jax.numpy as jnp
+    >>> from dan_jax import network, online, OnlineParams
+    >>> v = network.init(jax.random.key(0), 3)
+    >>> s = online.init(jax.random.key(1), v, OnlineParams())
+    >>> s, info = online.step(jnp.full(3, 100.0), 1.0, s, OnlineParams())
+    >>> bool(info.added), int(s.count)
+    (True, 1)
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from dan_jax import network
+from dan_jax.params import DANConfig, OnlineParams
+
+
+class OnlineState(NamedTuple):
+    variables: Any  # DAN {"params", "batch_stats", "norm"}
+    opt_state: Any  # momentum-SGD state
+    buffer_l: jax.Array  # (n_max, m) [mm]
+    buffer_p: jax.Array  # (n_max,)
+    count: jax.Array  # () int32, valid rows (<= n_max)
+    head: jax.Array  # () int32, next row to write
+    last_l: jax.Array  # (m,) [mm] last kept command
+    has_last: jax.Array  # () bool
+    key: jax.Array  # PRNG key for shuffling and noise
+    n_updates: jax.Array  # () int32
+
+
+class OnlineInfo(NamedTuple):
+    p_pred: jax.Array  # () prediction for the command, before this step's update
+    added: jax.Array  # () bool
+    updated: jax.Array  # () bool, an update was applied (and accepted)
+    rejected: jax.Array  # () bool, an update ran but came out non-finite
+    loss: jax.Array  # () mean training loss of the update (nan if none)
+
+
+def optimizer(params: OnlineParams) -> optax.GradientTransformation:
+    """Momentum SGD; built from (possibly traced) params inside the step."""
+    return optax.sgd(params.learning_rate, momentum=params.momentum)
+
+
+def init(key: jax.Array, variables, params: OnlineParams = OnlineParams()) -> OnlineState:
+    """Empty buffer around the given (e.g. initially trained) DAN variables."""
+    m = int(variables["norm"]["mean"].shape[-1])
+    return OnlineState(
+        variables=variables,
+        opt_state=optimizer(params).init(variables["params"]),
+        buffer_l=jnp.zeros((params.n_max, m), jnp.float32),
+        buffer_p=jnp.zeros((params.n_max,), jnp.float32),
+        count=jnp.zeros((), jnp.int32),
+        head=jnp.zeros((), jnp.int32),
+        last_l=jnp.zeros((m,), jnp.float32),
+        has_last=jnp.zeros((), bool),
+        key=key,
+        n_updates=jnp.zeros((), jnp.int32),
+    )
+
+
+def should_keep(l, p, p_pred, state: OnlineState, params: OnlineParams) -> jax.Array:
+    """The paper's accumulation rule (both mismatch conditions and ``c_diff``)."""
+    danger = p > 0.5
+    mismatch = (danger & (p_pred < params.p_high)) | (~danger & (p_pred > params.p_low))
+    moved = ~state.has_last | (jnp.linalg.norm(l - state.last_l) > params.c_diff)
+    finite = jnp.all(jnp.isfinite(l)) & jnp.isfinite(p) & jnp.isfinite(p_pred)
+    return mismatch & moved & finite
+
+
+def push(l, p, state: OnlineState, params: OnlineParams) -> OnlineState:
+    """Append one row, dropping the oldest when full (FIFO)."""
+    return state._replace(
+        buffer_l=state.buffer_l.at[state.head].set(l),
+        buffer_p=state.buffer_p.at[state.head].set(p),
+        head=(state.head + 1) % params.n_max,
+        count=jnp.minimum(state.count + 1, params.n_max),
+        last_l=l,
+        has_last=jnp.ones((), bool),
+    )
+
+
+def update(key, state: OnlineState, params: OnlineParams, config: DANConfig = DANConfig()):
+    """``epochs`` shuffled passes of mini-batch momentum SGD over the valid rows.
+
+    Shapes are fixed at ``ceil(n_max / batch_size)`` batches per epoch; only the
+    first ``ceil(count / batch_size)`` are applied. The last, partial batch is
+    filled by wrapping around the shuffled valid rows, so BatchNorm never sees an
+    empty slot.
+
+    Returns ``(variables, opt_state, mean_loss)``.
+    """
+    n_max, bs = params.n_max, params.batch_size
+    n_slots = -(-n_max // bs)
+    count = jnp.maximum(state.count, 1)
+    n_live = (count + bs - 1) // bs
+    valid = jnp.arange(n_max) < state.count
+    tx = optimizer(params)
+
+    def epoch(carry, k):
+        k_perm, k_noise = jax.random.split(k)
+        # Valid rows first, in random order.
+        order = jnp.argsort(jnp.where(valid, jax.random.uniform(k_perm, (n_max,)), 2.0))
+        slots = order[jnp.arange(n_slots * bs) % count].reshape(n_slots, bs)
+        noise = params.noise_std * jax.random.normal(k_noise, (n_slots, bs, state.buffer_l.shape[-1]))
+
+        def batch(carry, xs):
+            variables, opt_state, loss_sum = carry
+            j, idx, eps = xs
+            new_v, new_o, loss = network.train_step(
+                variables, opt_state, state.buffer_l[idx] + eps, state.buffer_p[idx], tx, config
+            )
+            live = j < n_live
+            pick = lambda a, b: jax.tree.map(lambda x, y: jnp.where(live, x, y), a, b)  # noqa: E731
+            return (pick(new_v, variables), pick(new_o, opt_state), loss_sum + jnp.where(live, loss, 0.0)), None
+
+        carry, _ = jax.lax.scan(batch, carry, (jnp.arange(n_slots), slots, noise))
+        return carry, None
+
+    init = (state.variables, state.opt_state, jnp.zeros((), jnp.float32))
+    (variables, opt_state, loss_sum), _ = jax.lax.scan(epoch, init, jax.random.split(key, params.epochs))
+    return variables, opt_state, loss_sum / (n_live * params.epochs)
+
+
+def _all_finite(tree) -> jax.Array:
+    leaves = jax.tree.leaves(tree)
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
+
+
+def step(
+    l: jax.Array,
+    p: jax.Array,
+    state: OnlineState,
+    params: OnlineParams = OnlineParams(),
+    config: DANConfig = DANConfig(),
+    p_pred: jax.Array | None = None,
+) -> tuple[OnlineState, OnlineInfo]:
+    """One online-learning step for one arm.
+
+    Args:
+      l: (m,) [mm] command currently sent (before safety relaxation).
+      p: () measured danger label in [0, 1].
+      state: learner state.
+      params: thresholds and optimizer settings (traced, so vmappable).
+      p_pred: the prediction for ``l`` if the caller already computed it with
+        ``state.variables`` (saves a forward pass); computed here otherwise.
+    """
+    l = jnp.asarray(l, jnp.float32)
+    p = jnp.asarray(p, jnp.float32)
+    if l.shape != state.last_l.shape:
+        raise ValueError(f"l must have shape {state.last_l.shape}, got {l.shape}")
+    if p.shape != ():
+        raise ValueError(f"p must be a scalar label, got shape {p.shape}")
+    if p_pred is None:
+        p_pred = network.predict(state.variables, l, config)
+    keep = should_keep(l, p, p_pred, state, params)
+    pushed = push(l, p, state, params)
+    state = jax.tree.map(lambda a, b: jnp.where(keep, a, b), pushed, state)
+
+    key, k_upd = jax.random.split(state.key)
+    wants = keep & (state.count > params.n_thre)
+    variables, opt_state, loss = update(k_upd, state, params, config)
+    ok = jnp.isfinite(loss) & _all_finite(variables)
+    apply = wants & ok
+    pick = lambda a, b: jax.tree.map(lambda x, y: jnp.where(apply, x, y), a, b)  # noqa: E731
+    state = state._replace(
+        variables=pick(variables, state.variables),
+        opt_state=pick(opt_state, state.opt_state),
+        key=key,
+        n_updates=state.n_updates + apply.astype(jnp.int32),
+    )
+    info = OnlineInfo(
+        p_pred=p_pred, added=keep, updated=apply, rejected=wants & ~ok, loss=jnp.where(wants, loss, jnp.nan)
+    )
+    return state, info

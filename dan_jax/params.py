@@ -1,0 +1,260 @@
+"""Every hyperparameter of the paper, with its default, in one place.
+
+Each class is a ``flax.struct.dataclass``. Numbers someone may sweep are traced
+leaves, so a stacked params pytree under ``jax.vmap`` is a sweep in one compiled
+program; sizes that fix array shapes are ``static`` (``pytree_node=False``) and
+recompile when changed.
+
+Construction validates concrete values and raises ``ValueError`` naming the field::
+
+    >>> SafetyParams(f_thre=-1.0)
+    Traceback (most recent call last):
+    ...
+    ValueError: SafetyParams.f_thre must be > 0, got -1.0
+
+Stack configs for a sweep with :func:`stack`::
+
+    >>> grid = stack([OnlineParams(c_diff=c) for c in (10.0, 20.0)])
+    >>> grid.c_diff.shape
+    (2,)
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+static = lambda default: struct.field(pytree_node=False, default=default)  # noqa: E731
+
+
+def _concrete(value: Any):
+    """The value as a NumPy array, or None if it is traced (inside jit/vmap)."""
+    if isinstance(value, jax.core.Tracer):
+        return None
+    try:
+        return np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        return None
+
+
+def _check(obj, field: str, ok, what: str) -> None:
+    value = _concrete(getattr(obj, field))
+    if value is None:
+        return
+    if not np.all(np.isfinite(value)) or not np.all(ok(value)):
+        shown = value.item() if value.ndim == 0 else value
+        raise ValueError(f"{type(obj).__name__}.{field} must be {what}, got {shown}")
+
+
+def _positive(obj, *fields):
+    for f in fields:
+        _check(obj, f, lambda v: v > 0, "> 0")
+
+
+def _nonnegative(obj, *fields):
+    for f in fields:
+        _check(obj, f, lambda v: v >= 0, ">= 0")
+
+
+def _probability(obj, *fields):
+    for f in fields:
+        _check(obj, f, lambda v: (v >= 0) & (v <= 1), "in [0, 1]")
+
+
+def _static_int(obj, field: str, minimum: int = 1):
+    value = getattr(obj, field)
+    if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < minimum:
+        raise ValueError(f"{type(obj).__name__}.{field} must be an int >= {minimum}, got {value!r}")
+
+
+@struct.dataclass
+class SafetyParams:
+    """Safety mechanism (paper Sec. III-B). Per muscle, every control period.
+
+    Attributes:
+      f_thre: [N] tension above which the muscle is relaxed (200; 100 in the
+        single-muscle demo, 150 in the IK experiment).
+      c_minus: [mm/N] per-step bound on tightening, times ``d = |f - f_thre|``.
+      c_plus: [mm/N] per-step bound on relaxing, times ``d``.
+      c_gain: [mm/N] maximum relaxation is ``c_gain * d``.
+      f_fault: [N] tension assumed when the reading is non-finite [ours]; must
+        exceed ``f_thre`` so a broken sensor relaxes the muscle.
+    """
+
+    f_thre: Any = 200.0
+    c_minus: Any = 0.001
+    c_plus: Any = 0.003
+    c_gain: Any = 2.0
+    f_fault: Any = 400.0
+
+    def __post_init__(self):
+        _positive(self, "f_thre", "c_minus", "c_plus", "c_gain")
+        ft, ff = _concrete(self.f_thre), _concrete(self.f_fault)
+        if ft is not None and ff is not None and not np.all(np.isfinite(ff) & (ff > ft)):
+            raise ValueError(f"SafetyParams.f_fault must be finite and > f_thre, got {ff} (f_thre={ft})")
+
+
+@struct.dataclass
+class DANConfig:
+    """Danger Avoidance Network shape (paper Sec. III-A): ``m -> 64 -> 64 -> 1``.
+
+    Attributes:
+      hidden: widths of the hidden layers, each followed by BatchNorm and ReLU.
+      bn_momentum: BatchNorm running-average momentum (Flax convention).
+      bn_epsilon: BatchNorm variance floor; keeps identical samples finite.
+    """
+
+    hidden: Sequence[int] = static((64, 64))
+    bn_momentum: float = static(0.9)
+    bn_epsilon: float = static(1e-5)
+
+    def __post_init__(self):
+        if len(self.hidden) < 1 or any(not isinstance(w, int) or w < 1 for w in self.hidden):
+            raise ValueError(f"DANConfig.hidden must be positive ints, got {self.hidden!r}")
+        if not 0.0 <= self.bn_momentum < 1.0:
+            raise ValueError(f"DANConfig.bn_momentum must be in [0, 1), got {self.bn_momentum}")
+
+
+@struct.dataclass
+class PretrainParams:
+    """Initial training on the geometric model (paper Sec. III-C).
+
+    Attributes:
+      widen: [rad] joint limits widened by this much on each side (10 deg).
+      noise_std: [mm] Gaussian noise ``C_st`` added to ``l_ref`` at every use.
+      f_target: [N] target tension of the joint -> muscle mapping (10 N).
+      learning_rate: Adam step size [ours: the paper gives none].
+      n_samples, batch_size, epochs: 12000, 100, 100 (static).
+    """
+
+    widen: Any = math.radians(10.0)
+    noise_std: Any = 3.0
+    f_target: Any = 10.0
+    learning_rate: Any = 1e-3
+    n_samples: int = static(12000)
+    batch_size: int = static(100)
+    epochs: int = static(100)
+
+    def __post_init__(self):
+        _nonnegative(self, "widen", "noise_std", "f_target")
+        _positive(self, "learning_rate")
+        for f in ("n_samples", "batch_size", "epochs"):
+            _static_int(self, f)
+        if self.batch_size > self.n_samples:
+            raise ValueError("PretrainParams.batch_size must be <= n_samples")
+
+
+@struct.dataclass
+class OnlineParams:
+    """Online learning of DAN (paper Sec. III-D).
+
+    Attributes:
+      c_diff: [mm] keep a datum only if ``||l - l_prev_kept||_2 > c_diff``.
+      p_high: keep a dangerous datum if ``p_pred < p_high`` (0.9).
+      p_low: keep a safe datum if ``p_pred > p_low`` (0.1).
+      learning_rate: momentum-SGD step size [ours: the paper gives none].
+      momentum: momentum-SGD coefficient [ours].
+      noise_std: [mm] noise added to buffered samples at every update [ours; 0].
+      n_max: buffer capacity (100, static).
+      n_thre: update only once the buffer holds more than this (30, static).
+      batch_size, epochs: 10 and 3 (static).
+    """
+
+    c_diff: Any = 20.0
+    p_high: Any = 0.9
+    p_low: Any = 0.1
+    learning_rate: Any = 0.01
+    momentum: Any = 0.9
+    noise_std: Any = 0.0
+    n_max: int = static(100)
+    n_thre: int = static(30)
+    batch_size: int = static(10)
+    epochs: int = static(3)
+
+    def __post_init__(self):
+        _nonnegative(self, "c_diff", "noise_std")
+        _probability(self, "p_high", "p_low", "momentum")
+        _positive(self, "learning_rate")
+        for f in ("n_max", "batch_size", "epochs"):
+            _static_int(self, f)
+        _static_int(self, "n_thre", minimum=0)
+        if self.batch_size > self.n_max:
+            raise ValueError("OnlineParams.batch_size must be <= n_max")
+
+
+@struct.dataclass
+class ModifyParams:
+    """Muscle-length modification (paper Sec. III-E, first application).
+
+    Minimises ``L(l) = h(l) + c_loss * ||l_ref - l||_2 / length_unit`` by
+    ``n_iter`` line-search steps from ``l_ref_current``.
+
+    Attributes:
+      c_loss: weight of the distance term (0.01).
+      gamma_max: largest step size (0.1); ``n_batch`` sizes
+        ``gamma_max * k / n_batch``, ``k = 1..n_batch``, are tried each iteration.
+      p_threshold: modify only when ``h(l_ref) > p_threshold`` (0.1).
+      length_unit: [mm] the unit lengths are measured in inside ``L`` [ours]. The
+        paper's constants only move the command by millimetres per control step if
+        the loss is written in metres (1000 mm): then one iteration moves at most
+        ``gamma_max * c_loss`` m = 1 mm toward ``l_ref`` where ``h`` is flat.
+      max_step: [mm] trust region on one iteration's move [ours]; keeps a steep
+        ``h`` from throwing the command far away from both ``l_ref`` and the
+        current command.
+      n_batch, n_iter: 10 and 30 (static).
+    """
+
+    c_loss: Any = 0.01
+    gamma_max: Any = 0.1
+    p_threshold: Any = 0.1
+    length_unit: Any = 1000.0
+    max_step: Any = 5.0
+    n_batch: int = static(10)
+    n_iter: int = static(30)
+
+    def __post_init__(self):
+        _nonnegative(self, "c_loss")
+        _positive(self, "gamma_max", "length_unit", "max_step")
+        _probability(self, "p_threshold")
+        _static_int(self, "n_batch")
+        _static_int(self, "n_iter", minimum=0)
+
+
+@struct.dataclass
+class CommandParams:
+    """The paper's random-motion protocol (Sec. IV-B) [ours where the paper is silent].
+
+    A new random joint target, uniform within the geometric model's limits (shrunk
+    by ``margin``), every ``period`` seconds; the joint target moves there from the
+    previous one along a minimum-jerk profile; the target tension is drawn per
+    muscle, uniform in ``[f_low, f_high]``, and interpolated the same way.
+
+    Attributes:
+      period: [s] time from one random target to the next.
+      margin: [rad] distance kept from the geometric model's joint limits.
+      f_low, f_high: [N] range of the random target tension.
+    """
+
+    period: Any = 2.0
+    margin: Any = 0.0
+    f_low: Any = 10.0
+    f_high: Any = 40.0
+
+    def __post_init__(self):
+        _positive(self, "period")
+        _nonnegative(self, "margin", "f_low", "f_high")
+        lo, hi = _concrete(self.f_low), _concrete(self.f_high)
+        if lo is not None and hi is not None and not np.all(lo <= hi):
+            raise ValueError(f"CommandParams.f_low must be <= f_high, got {lo} > {hi}")
+
+
+def stack(configs: Sequence[Any]):
+    """Stack same-structure params into one pytree with a leading sweep axis."""
+    if len(configs) == 0:
+        raise ValueError("stack() needs at least one config")
+    return jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x, jnp.float32) for x in xs]), *configs)

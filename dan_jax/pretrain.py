@@ -1,0 +1,101 @@
+"""Initial training of DAN on the geometric model, no robot needed (paper Sec. III-C).
+
+1. Sample joint angles uniformly over the geometric model's limits widened by
+   ``widen`` (10 deg) on each side.
+2. Label ``p = 1`` if any joint is outside its limits, else 0.
+3. Map angles to target muscle lengths with the joint -> muscle mapping at target
+   tension ``f_target`` (10 N).
+4. Train with Adam: ``n_samples`` (12000), ``batch_size`` (100), ``epochs`` (100),
+   Gaussian noise of std ``noise_std`` (3 mm) added to ``l_ref`` at every use.
+
+Everything is one jittable function of ``(key, params)``; ``jax.vmap`` over keys
+gives every arm its own initial network.
+
+Example::
+
+    >>> import jax, jax.numpy as jnp
+    >>> from dan_jax import pretrain, PretrainParams
+    >>> from dan_jax.plant import GeometricModel
+    >>> geo = GeometricModel(jnp.full(2, -1.0), jnp.full(2, 1.0),
+    ...                      lambda th, f: 300.0 + 20.0 * jnp.concatenate([th, -th]), 4, 2)
+    >>> v, info = pretrain.pretrain(jax.random.key(0), geo, PretrainParams(n_samples=1000, epochs=5))
+    >>> info.loss.shape
+    (5,)
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from dan_jax import network
+from dan_jax.params import DANConfig, PretrainParams
+from dan_jax.plant import GeometricModel
+
+
+class Dataset(NamedTuple):
+    theta: jax.Array  # (N, n) [rad]
+    l: jax.Array  # (N, m) [mm], noise-free
+    p: jax.Array  # (N,) {0, 1}
+
+
+class PretrainInfo(NamedTuple):
+    loss: jax.Array  # (epochs,) mean training loss per epoch
+    accuracy: jax.Array  # () accuracy of p > 0.5 on the noise-free training set
+
+
+def make_dataset(key: jax.Array, geometric: GeometricModel, params: PretrainParams, n: int | None = None) -> Dataset:
+    """Joint-limit-labelled samples mapped to muscle space."""
+    n = params.n_samples if n is None else n
+    lo = jnp.asarray(geometric.joint_lower, jnp.float32)
+    hi = jnp.asarray(geometric.joint_upper, jnp.float32)
+    u = jax.random.uniform(key, (n, geometric.n_joints))
+    theta = (lo - params.widen) + u * (hi - lo + 2.0 * params.widen)
+    p = jnp.any((theta < lo) | (theta > hi), axis=-1).astype(jnp.float32)
+    f = jnp.full((geometric.n_muscles,), params.f_target, jnp.float32)
+    l = jax.vmap(lambda th: geometric.muscle_length(th, f))(theta)
+    return Dataset(theta=theta, l=l, p=p)
+
+
+def pretrain(
+    key: jax.Array,
+    geometric: GeometricModel,
+    params: PretrainParams = PretrainParams(),
+    config: DANConfig = DANConfig(),
+) -> tuple[network.Variables, PretrainInfo]:
+    """Initial DAN variables trained on ``geometric``; pure and jittable."""
+    k_data, k_init, k_train = jax.random.split(key, 3)
+    data = make_dataset(k_data, geometric, params)
+    variables = network.init(
+        k_init, geometric.n_muscles, config, l_mean=jnp.mean(data.l, 0), l_scale=jnp.std(data.l, 0)
+    )
+    tx = optax.adam(params.learning_rate)
+    opt_state = tx.init(variables["params"])
+    n_batches = params.n_samples // params.batch_size
+
+    def epoch(carry, k):
+        variables, opt_state = carry
+        k_perm, k_noise = jax.random.split(k)
+        idx = jax.random.permutation(k_perm, params.n_samples)[: n_batches * params.batch_size]
+        idx = idx.reshape(n_batches, params.batch_size)
+        noise = params.noise_std * jax.random.normal(k_noise, (n_batches, params.batch_size, geometric.n_muscles))
+
+        def batch(carry, xs):
+            variables, opt_state = carry
+            i, eps = xs
+            variables, opt_state, loss = network.train_step(
+                variables, opt_state, data.l[i] + eps, data.p[i], tx, config
+            )
+            return (variables, opt_state), loss
+
+        (variables, opt_state), losses = jax.lax.scan(batch, (variables, opt_state), (idx, noise))
+        return (variables, opt_state), jnp.mean(losses)
+
+    (variables, _), losses = jax.lax.scan(
+        epoch, (variables, opt_state), jax.random.split(k_train, params.epochs)
+    )
+    acc = jnp.mean((network.predict(variables, data.l, config) > 0.5) == (data.p > 0.5))
+    return variables, PretrainInfo(loss=losses, accuracy=acc)
