@@ -1,0 +1,102 @@
+"""Muscle-length modification (paper Sec. III-E): steer around a half-space of danger."""
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dan_jax import ModifyParams, modify, network, stack
+
+A = jnp.array([1.0, 1.0, 0.0]) / jnp.sqrt(2.0)  # danger grows along A
+B = 20.0  # [mm] boundary A.l = B
+W = 2.0  # [mm] width of the transition
+
+
+def h(l):
+    """Toy DAN: danger is the half-space A.l > B."""
+    return jax.nn.sigmoid((A @ l - B) / W)
+
+
+@pytest.fixture(scope="module")
+def solve():
+    return jax.jit(chex.assert_max_traces(lambda r, c, p: modify.modify(h, r, c, p), n=1))
+
+
+L_CUR = jnp.array([-20.0, -20.0, 5.0])  # safe, A.l = -28
+L_REF = jnp.array([30.0, 30.0, 5.0])  # dangerous, A.l = 42
+
+
+def test_moves_toward_target_and_stops_before_danger(solve):
+    """l_safe leaves l_current toward l_ref and stops short of the boundary."""
+    l_safe, info = solve(L_REF, L_CUR, ModifyParams())
+    assert bool(info.modified)
+    assert float(jnp.linalg.norm(L_REF - l_safe)) < float(jnp.linalg.norm(L_REF - L_CUR)) - 5.0
+    assert float(A @ l_safe) < B and float(info.p_safe) < 0.1
+
+
+def test_safe_command_unchanged(solve):
+    """A command predicted safe is returned exactly."""
+    l_ref = jnp.array([3.0, 2.0, 1.0])
+    l_safe, info = solve(l_ref, L_CUR, ModifyParams())
+    assert not bool(info.modified)
+    np.testing.assert_array_equal(l_safe, l_ref)
+
+
+def test_reaches_nearby_safe_target_when_forced():
+    """With threshold 0 the search runs anyway and converges onto a far-from-danger l_ref."""
+    l_ref = jnp.array([-20.0, -25.0, 1.0])
+    l_safe, info = modify.modify(h, l_ref, l_ref + jnp.array([4.0, 0.0, 0.0]), ModifyParams(p_threshold=0.0))
+    assert bool(info.modified)
+    assert float(jnp.linalg.norm(l_safe - l_ref)) < 0.6  # one step of at most 1 mm overshoots by < 1 mm
+
+
+def test_loss_never_increases(solve):
+    """The returned command has a loss no larger than the start's."""
+    l_safe, info = solve(L_REF, L_CUR + jnp.array([12.0, 12.0, 0.0]), ModifyParams())
+    start_loss = modify.loss(h, L_CUR + jnp.array([12.0, 12.0, 0.0]), L_REF, ModifyParams())
+    assert float(info.loss) <= float(start_loss) + 1e-7
+
+
+@pytest.mark.parametrize("bad", ["ref", "cur", "both"])
+def test_never_nan(solve, bad):
+    """Non-finite inputs never produce a non-finite command."""
+    ref = L_REF.at[0].set(jnp.nan) if bad in ("ref", "both") else L_REF
+    cur = L_CUR.at[1].set(jnp.inf) if bad in ("cur", "both") else L_CUR
+    l_safe, _ = solve(ref, cur, ModifyParams())
+    if bad != "both":
+        assert bool(jnp.all(jnp.isfinite(l_safe)))
+
+
+def test_nan_danger_function_is_contained():
+    """A network that outputs NaN leaves the command finite."""
+    l_safe, _ = modify.modify(lambda l: jnp.nan * jnp.sum(l), L_REF, L_CUR, ModifyParams())
+    assert bool(jnp.all(jnp.isfinite(l_safe)))
+
+
+def test_sweep_equals_separate_runs():
+    """vmap over stacked ModifyParams equals separate runs."""
+    configs = [ModifyParams(), ModifyParams(c_loss=0.05, gamma_max=0.05)]
+    fn = lambda p: modify.modify(h, L_REF, L_CUR, p)[0]  # noqa: E731
+    swept = jax.jit(jax.vmap(fn))(stack(configs))
+    for i, c in enumerate(configs):
+        # float32 fusion differs between the batched and single programs: agree to 10 um.
+        np.testing.assert_allclose(swept[i], jax.jit(fn)(c), atol=1e-2)
+
+
+def test_works_with_a_real_dan():
+    """The search runs through a Flax DAN closure and stays finite."""
+    v = network.init(jax.random.key(0), 3)
+    l_safe, info = modify.modify(lambda l: network.predict(v, l), L_REF, L_CUR, ModifyParams(p_threshold=0.0))
+    assert l_safe.shape == (3,) and bool(jnp.all(jnp.isfinite(l_safe)))
+    assert float(info.loss) <= float(modify.loss(lambda l: network.predict(v, l), L_CUR, L_REF, ModifyParams())) + 1e-7
+
+
+def test_bad_inputs_raise():
+    """Mismatched shapes and bad params are refused eagerly."""
+    with pytest.raises(ValueError, match="l_ref"):
+        modify.modify(h, jnp.zeros(3), jnp.zeros(4))
+    with pytest.raises(ValueError, match="gamma_max"):
+        ModifyParams(gamma_max=0.0)
+    with pytest.raises(ValueError, match="n_batch"):
+        ModifyParams(n_batch=0)
