@@ -1,0 +1,133 @@
+"""Save and restore run state with orbax-checkpoint (impure: file I/O, never under jit).
+
+A checkpoint is a folder ``<dir>/step_<N>`` written by orbax (which writes to a
+temporary folder and renames it when complete, so a crash never leaves a partial
+checkpoint under the final name) plus a ``dan_jax.json`` fingerprint of every
+leaf's shape and dtype. Restoring checks the fingerprint against the state you
+expect and refuses a mismatch (other muscle count, other buffer size, other arm
+count) with a clear ``ValueError``; existing checkpoints are never overwritten.
+
+PRNG keys are stored as their raw key data and re-wrapped on restore, so a resumed
+run continues bit-exactly.
+
+Example::
+
+    >>> import tempfile, jax.numpy as jnp
+    >>> from dan_jax import checkpoint
+    >>> d = tempfile.mkdtemp()
+    >>> path = checkpoint.save(d, 3, {"w": jnp.ones(2)})
+    >>> checkpoint.restore(d, {"w": jnp.zeros(2)})[1]["w"].tolist()
+    [1.0, 1.0]
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import orbax.checkpoint as ocp
+
+_META = "dan_jax.json"
+_STEP = re.compile(r"^step_(\d+)$")
+
+
+def _is_key(x) -> bool:
+    return hasattr(x, "dtype") and jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
+
+
+def _to_saveable(tree):
+    return jax.tree.map(lambda x: jax.random.key_data(x) if _is_key(x) else x, tree)
+
+
+def _fingerprint(tree) -> list[list]:
+    leaves = jax.tree.leaves(_to_saveable(tree))
+    return [[list(np.shape(x)), str(np.asarray(x).dtype if not hasattr(x, "dtype") else x.dtype)] for x in leaves]
+
+
+def steps(directory) -> list[int]:
+    """Complete checkpoints in ``directory``, oldest first."""
+    d = Path(directory)
+    if not d.is_dir():
+        return []
+    found = []
+    for p in d.iterdir():
+        m = _STEP.match(p.name)
+        if m and (p / _META).is_file():
+            found.append(int(m.group(1)))
+    return sorted(found)
+
+
+def save(directory, step: int, tree: Any, metadata: dict | None = None) -> Path:
+    """Write ``tree`` as ``<directory>/step_<step>``; refuses to overwrite."""
+    directory = Path(directory).absolute()
+    directory.mkdir(parents=True, exist_ok=True)
+    path = directory / f"step_{int(step)}"
+    if path.exists():
+        raise FileExistsError(f"checkpoint {path} exists; refusing to overwrite it")
+    ckpt = ocp.StandardCheckpointer()
+    ckpt.save(path, _to_saveable(tree))
+    ckpt.wait_until_finished()
+    ckpt.close()
+    meta = {"step": int(step), "leaves": _fingerprint(tree), "user": metadata or {}}
+    tmp = path / (_META + ".tmp")
+    tmp.write_text(json.dumps(meta))
+    os.replace(tmp, path / _META)  # the fingerprint marks the checkpoint complete
+    return path
+
+
+def restore(directory, like: Any, step: int | None = None) -> tuple[int, Any]:
+    """Restore the latest (or given) step into the structure of ``like``.
+
+    Raises:
+      FileNotFoundError: no complete checkpoint.
+      ValueError: the checkpoint's leaves differ from ``like``'s, or it is corrupt.
+    """
+    available = steps(directory)
+    if not available:
+        raise FileNotFoundError(f"no complete checkpoint in {directory}")
+    step = available[-1] if step is None else int(step)
+    if step not in available:
+        raise FileNotFoundError(f"no checkpoint step_{step} in {directory} (have {available})")
+    path = Path(directory).absolute() / f"step_{step}"
+    try:
+        meta = json.loads((path / _META).read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise ValueError(f"checkpoint {path} has an unreadable {_META}: {e}") from e
+    want = _fingerprint(like)
+    if meta.get("leaves") != want:
+        have = meta.get("leaves", [])
+        diff = next((i for i, (a, b) in enumerate(zip(have, want)) if a != b), min(len(have), len(want)))
+        raise ValueError(
+            f"checkpoint {path} does not match the expected state: {len(have)} leaves vs {len(want)}, "
+            f"first difference at leaf {diff}: saved {have[diff] if diff < len(have) else None}, "
+            f"expected {want[diff] if diff < len(want) else None}"
+        )
+    target = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), x.dtype), _to_saveable(like))
+    ckpt = ocp.StandardCheckpointer()
+    try:
+        raw = ckpt.restore(path, target)
+    except Exception as e:  # orbax raises many types for damaged files
+        raise ValueError(f"checkpoint {path} could not be read: {e}") from e
+    finally:
+        ckpt.close()
+    restored = jax.tree.map(
+        lambda r, x: jax.random.wrap_key_data(jnp.asarray(r), impl=jax.random.key_impl(x)) if _is_key(x) else jnp.asarray(r),
+        raw,
+        like,
+    )
+    return step, restored
+
+
+def metadata(directory, step: int | None = None) -> dict:
+    """The user metadata saved with a checkpoint."""
+    available = steps(directory)
+    if not available:
+        raise FileNotFoundError(f"no complete checkpoint in {directory}")
+    step = available[-1] if step is None else step
+    return json.loads((Path(directory) / f"step_{step}" / _META).read_text())["user"]

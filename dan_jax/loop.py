@@ -1,0 +1,221 @@
+"""The closed loop: one 8 ms control step of the paper's whole system, as a pure function.
+
+One step, top to bottom (:func:`make_step`):
+
+1. **command** — the random-motion generator gives ``l_ref`` (and the joint target
+   it came from, for evaluation only);
+2. **modify** — if enabled and ``h(l_ref) > 0.1``, search ``l_target`` from the
+   previous command (:mod:`dan_jax.modify`); else ``l_target = l_ref``;
+3. **safety** — send ``l_target + dl`` with the relaxation computed from the last
+   measured tension;
+4. **physics** — the plant advances one control period (all substeps);
+5. **label** — the safety mechanism reacts to the new tension; ``p`` is the danger
+   label (the paper's: ``dl > 0`` anywhere; any :mod:`dan_jax.labels` function);
+6. **learn** — if enabled, the online learner sees ``(l_target, p)``
+   (:mod:`dan_jax.online`);
+7. **metrics** — a small :class:`StepRecord` per step.
+
+:func:`make_rollout` wraps the step in ``lax.scan``; the caller vmaps it over arms
+(and over stacked :class:`LoopParams` for a sweep) and jits it once::
+
+    rollout = make_rollout(plant, geometric, LoopConfig())
+    fn = jax.jit(jax.vmap(rollout, in_axes=(0, model_axes, None)), static_argnums=3)
+    state, records = fn(state, batched_model, params, n_steps)
+
+The host side (:func:`run`, impure: progress bar, checkpoints) calls that compiled
+function in chunks.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from dan_jax import commands, labels, modify, network, online, safety
+from dan_jax.params import CommandParams, DANConfig, ModifyParams, OnlineParams, SafetyParams
+from dan_jax.plant import GeometricModel, Plant
+
+
+@struct.dataclass
+class LoopParams:
+    """Every sweepable number of the loop (traced leaves; static sizes inside)."""
+
+    safety: SafetyParams = SafetyParams()
+    online: OnlineParams = OnlineParams()
+    modify: ModifyParams = ModifyParams()
+    commands: CommandParams = CommandParams()
+
+
+@dataclasses.dataclass(frozen=True)
+class LoopConfig:
+    """Static switches of the loop (changing one recompiles).
+
+    Attributes:
+      learn: run the online learner (False: evaluate a fixed network).
+      modify: run muscle-length modification before sending commands.
+      label: ``(safety_info, measurement) -> p`` danger label.
+      dan_input: ``"length"`` (the paper: DAN sees ``l_ref``) or ``"joint"``
+        (ablation: DAN sees the joint target instead).
+      dan: network shape.
+      record_vectors: also record per-step vectors (``l_ref``, ``l_target``,
+        joint targets/angles, tensions) for figures; off for long runs.
+    """
+
+    learn: bool = True
+    modify: bool = False
+    label: Callable = labels.safety_active
+    dan_input: str = "length"
+    dan: DANConfig = DANConfig()
+    record_vectors: bool = False
+
+    def __post_init__(self):
+        if self.dan_input not in ("length", "joint"):
+            raise ValueError(f"LoopConfig.dan_input must be 'length' or 'joint', got {self.dan_input!r}")
+        if self.modify and self.dan_input != "length":
+            raise ValueError("LoopConfig.modify needs dan_input='length' (it edits muscle lengths)")
+
+
+class LoopState(NamedTuple):
+    plant: Any
+    safety: safety.SafetyState
+    learner: online.OnlineState
+    command: commands.CommandState
+    l_sent: jax.Array  # (m,) [mm] previous target command (l_ref_current)
+    key: jax.Array
+    t: jax.Array  # () int32 control steps taken
+
+
+class StepRecord(NamedTuple):
+    label: jax.Array  # () measured danger label p
+    p_pred: jax.Array  # () DAN's prediction for the command sent, before this step's update
+    p_ref: jax.Array  # () DAN's prediction for the unmodified l_ref
+    modified: jax.Array  # () bool, modification ran
+    mod_dist: jax.Array  # () [mm] ||l_target - l_ref||
+    added: jax.Array  # () bool, the learner kept this datum
+    updated: jax.Array  # () bool, the learner updated the network
+    loss: jax.Array  # () update loss (nan when none)
+    tension_max: jax.Array  # () [N] largest measured tension
+    dl_max: jax.Array  # () [mm] largest relaxation
+    finite: jax.Array  # () bool, the plant reported finite physics
+    vectors: Any = ()  # dict of (m,)/(n,) arrays when LoopConfig.record_vectors
+
+
+def _dan_x(config: LoopConfig, l, theta):
+    return l if config.dan_input == "length" else theta
+
+
+def init(
+    key: jax.Array,
+    plant: Plant,
+    geometric: GeometricModel,
+    variables,
+    model,
+    params: LoopParams = LoopParams(),
+) -> LoopState:
+    """Initial state of one arm: plant at rest, no relaxation, empty buffer."""
+    k_plant, k_cmd, k_learn, k_loop = jax.random.split(key, 4)
+    cmd = commands.init(k_cmd, geometric, params.commands)
+    l0 = geometric.muscle_length(cmd.theta_from, cmd.f_from)
+    return LoopState(
+        plant=plant.init(k_plant, model),
+        safety=safety.init(geometric.n_muscles),
+        learner=online.init(k_learn, variables, params.online),
+        command=cmd,
+        l_sent=jnp.asarray(l0, jnp.float32),
+        key=k_loop,
+        t=jnp.zeros((), jnp.int32),
+    )
+
+
+def make_step(plant: Plant, geometric: GeometricModel, config: LoopConfig = LoopConfig()):
+    """``step(state, model, params) -> (state, StepRecord)`` for one arm."""
+
+    def step(state: LoopState, model, params: LoopParams):
+        key, k_cmd, k_plant = jax.random.split(state.key, 3)
+        dan = lambda x: network.predict(state.learner.variables, x, config.dan)  # noqa: E731
+
+        # 1. command
+        cmd_state, cmd = commands.step(k_cmd, state.command, geometric, params.commands, plant.dt)
+        l_ref = cmd.l_ref
+
+        # 2. modify
+        if config.modify:
+            l_target, minfo = modify.modify(dan, l_ref, state.l_sent, params.modify)
+            p_ref, p_pred, modified = minfo.p_ref, minfo.p_safe, minfo.modified
+        else:
+            l_target = l_ref
+            p_ref = p_pred = dan(_dan_x(config, l_ref, cmd.theta))
+            modified = jnp.zeros((), bool)
+
+        # 3. safety: relaxation from the last tension, 4. physics
+        sent = safety.command(l_target, state.safety)
+        plant_state, meas = plant.step(k_plant, sent, state.plant, model)
+
+        # 5. label: the safety mechanism reacts to the new tension
+        safety_state, sinfo = safety.step(state.safety, meas.tension, params.safety)
+        p = jnp.asarray(config.label(sinfo, meas), jnp.float32)
+
+        # 6. learn
+        learner = state.learner
+        if config.learn:
+            learner, linfo = online.step(
+                _dan_x(config, l_target, cmd.theta), p, learner, params.online, config.dan, p_pred=p_pred
+            )
+            added, updated, loss = linfo.added, linfo.updated, linfo.loss
+        else:
+            added = updated = jnp.zeros((), bool)
+            loss = jnp.full((), jnp.nan)
+
+        # 7. metrics
+        vectors = ()
+        if config.record_vectors:
+            vectors = dict(l_ref=l_ref, l_target=l_target, sent=sent, tension=meas.tension,
+                           theta_ref=cmd.theta, theta=meas.theta, dl=safety_state.dl)
+        record = StepRecord(
+            label=p,
+            p_pred=p_pred,
+            p_ref=p_ref,
+            modified=modified,
+            mod_dist=jnp.linalg.norm(l_target - l_ref),
+            added=added,
+            updated=updated,
+            loss=loss,
+            tension_max=jnp.max(sinfo.tension),
+            dl_max=jnp.max(safety_state.dl),
+            finite=jnp.asarray(getattr(meas.extras, "finite", True), bool),
+            vectors=vectors,
+        )
+        new = LoopState(
+            plant=plant_state, safety=safety_state, learner=learner, command=cmd_state,
+            l_sent=l_target, key=key, t=state.t + 1,
+        )
+        return new, record
+
+    return step
+
+
+def make_rollout(plant: Plant, geometric: GeometricModel, config: LoopConfig = LoopConfig()):
+    """``rollout(state, model, params, n_steps) -> (state, records)`` via ``lax.scan``.
+
+    ``n_steps`` is static. Records have a leading time axis.
+    """
+    step = make_step(plant, geometric, config)
+
+    def rollout(state: LoopState, model, params: LoopParams, n_steps: int):
+        return jax.lax.scan(lambda s, _: step(s, model, params), state, None, length=n_steps)
+
+    return rollout
+
+
+def batched(rollout, model_axes=0, params_axes=None):
+    """``jit(vmap(rollout))`` over arms, compiled once per ``n_steps``."""
+    return jax.jit(jax.vmap(rollout, in_axes=(0, model_axes, params_axes, None)), static_argnums=3)
+
+
+def set_variables(state: LoopState, variables) -> LoopState:
+    """Swap the network (e.g. a saved checkpoint) into a state, keeping the buffer."""
+    return state._replace(learner=state.learner._replace(variables=variables))

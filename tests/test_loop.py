@@ -1,0 +1,131 @@
+"""The closed loop on a toy pure-JAX plant: compiles once, batches exactly, resumes bit-exactly, learns."""
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import toy_plant as tp
+from dan_jax import CommandParams, OnlineParams, PretrainParams, labels, loop, metrics, pretrain, runner, stack
+from dan_jax.loop import LoopConfig, LoopParams
+
+GEO = tp.GEOMETRIC
+PARAMS = LoopParams(online=OnlineParams(c_diff=5.0, n_thre=10), commands=CommandParams(period=0.4))
+CHUNK = 50
+
+
+@pytest.fixture(scope="module")
+def dan():
+    return jax.jit(lambda k: pretrain.pretrain(k, GEO, PretrainParams(n_samples=2000, epochs=20))[0])(jax.random.key(0))
+
+
+@pytest.fixture(scope="module")
+def models():
+    m = tp.models(jax.random.key(1), 4)
+    m["limit"] = jnp.tile(jnp.array([0.75, 1.3]), (4, 1))  # joint 0 narrower, joint 1 wider than the model
+    return m
+
+
+def init_states(dan, models, seed, params=PARAMS):
+    keys = jax.random.split(jax.random.key(seed), models["offset"].shape[0])
+    return jax.vmap(lambda k, m: loop.init(k, tp.PLANT, GEO, dan, m, params))(keys, models)
+
+
+@pytest.fixture(scope="module")
+def learn_fn():
+    rollout = chex.assert_max_traces(loop.make_rollout(tp.PLANT, GEO, LoopConfig()), n=1)
+    return loop.batched(rollout)
+
+
+@pytest.fixture(scope="module")
+def eval_fn():
+    return loop.batched(loop.make_rollout(tp.PLANT, GEO, LoopConfig(learn=False)))
+
+
+def take(tree, i):
+    return jax.tree.map(lambda x: x[i], tree)
+
+
+def test_compiles_once(learn_fn, dan, models):
+    """Repeated chunks with new states reuse one compiled program."""
+    s = init_states(dan, models, 2)
+    for _ in range(3):
+        s, rec = learn_fn(s, models, PARAMS, CHUNK)
+    assert rec.label.shape == (4, CHUNK)
+    assert bool(jnp.all(rec.finite))
+
+
+def test_batched_arms_equal_single_arms(learn_fn, dan, models):
+    """vmapped arms give the same records as each arm run alone."""
+    s = init_states(dan, models, 3)
+    _, rec = learn_fn(s, models, PARAMS, CHUNK)
+    single = jax.jit(loop.make_rollout(tp.PLANT, GEO, LoopConfig()), static_argnums=3)
+    for i in (0, 2):
+        _, r = single(take(s, i), take(models, i), PARAMS, CHUNK)
+        np.testing.assert_allclose(r.tension_max, rec.tension_max[i], rtol=1e-4, atol=1e-3)
+        np.testing.assert_array_equal(r.label, rec.label[i])
+
+
+def test_resume_is_bit_exact(learn_fn, dan, models, tmp_path):
+    """A run checkpointed, stopped and resumed ends in exactly the uninterrupted state."""
+    s0 = init_states(dan, models, 4)
+    full, _ = runner.run(learn_fn, s0, models, PARAMS, 4 * CHUNK, chunk=CHUNK, progress=False)
+    runner.run(learn_fn, s0, models, PARAMS, 2 * CHUNK, chunk=CHUNK, checkpoint_dir=tmp_path, progress=False)
+    resumed, kept = runner.run(learn_fn, s0, models, PARAMS, 4 * CHUNK, chunk=CHUNK, checkpoint_dir=tmp_path, progress=False)
+    assert len(kept) == 2  # only the missing chunks ran
+    for a, b in zip(jax.tree.leaves(jax.random.key_data(full.key)), jax.tree.leaves(jax.random.key_data(resumed.key))):
+        np.testing.assert_array_equal(a, b)
+    for a, b in zip(jax.tree.leaves(full.learner.variables), jax.tree.leaves(resumed.learner.variables)):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(full.plant, resumed.plant)
+
+
+def test_sweep_equals_separate_runs(dan, models):
+    """vmap over stacked LoopParams equals running each config separately."""
+    configs = [PARAMS, PARAMS.replace(online=PARAMS.online.replace(c_diff=40.0))]
+    rollout = loop.make_rollout(tp.PLANT, GEO, LoopConfig())
+    s = take(init_states(dan, models, 5), 0)
+    m = take(models, 0)
+    swept = jax.jit(jax.vmap(lambda p: rollout(s, m, p, CHUNK)[1].added))(stack(configs))
+    for i, c in enumerate(configs):
+        np.testing.assert_array_equal(jax.jit(lambda p: rollout(s, m, p, CHUNK)[1].added)(c), swept[i])
+
+
+def test_learning_improves_agreement(learn_fn, eval_fn, dan, models):
+    """After online learning, DAN agrees with the danger label more often on new motions."""
+    learned, _ = runner.run(learn_fn, init_states(dan, models, 6), models, PARAMS, 30 * CHUNK, chunk=CHUNK, progress=False)
+    agree = {}
+    for name, variables in (("initial", None), ("learned", learned.learner.variables)):
+        s = init_states(dan, models, 7)
+        if variables is not None:
+            s = loop.set_variables(s, variables)
+        _, kept = runner.run(eval_fn, s, models, PARAMS, 15 * CHUNK, chunk=CHUNK, progress=False)
+        rec = runner.concat(kept)
+        agree[name] = float(np.mean(metrics.scores(rec.p_pred, rec.label).agreement))
+    assert agree["learned"] > agree["initial"] + 0.02, agree
+
+
+def test_modification_runs_in_loop(dan, models):
+    """With modification on, commands stay finite and are only changed when DAN predicts danger."""
+    fn = loop.batched(loop.make_rollout(tp.PLANT, GEO, LoopConfig(modify=True, learn=False, record_vectors=True)))
+    _, rec = fn(init_states(dan, models, 8), models, PARAMS, CHUNK)
+    assert bool(jnp.all(jnp.isfinite(rec.vectors["sent"])))
+    unmodified = ~rec.modified
+    np.testing.assert_array_equal(np.asarray(rec.mod_dist)[np.asarray(unmodified)], 0.0)
+
+
+def test_custom_label(dan, models):
+    """A user label function replaces the paper's."""
+    cfg = LoopConfig(learn=False, label=labels.tension_over(1e-3))
+    fn = loop.batched(loop.make_rollout(tp.PLANT, GEO, cfg))
+    _, rec = fn(init_states(dan, models, 9), models, PARAMS, 10)
+    assert float(rec.label.mean()) > 0.9  # any tension at all counts as danger here
+
+
+def test_bad_config_raises():
+    """Invalid static switches are refused."""
+    with pytest.raises(ValueError, match="dan_input"):
+        LoopConfig(dan_input="angles")
+    with pytest.raises(ValueError, match="modify"):
+        LoopConfig(modify=True, dan_input="joint")
