@@ -211,9 +211,41 @@ def make_rollout(plant: Plant, geometric: GeometricModel, config: LoopConfig = L
     return rollout
 
 
-def batched(rollout, model_axes=0, params_axes=None):
-    """``jit(vmap(rollout))`` over arms, compiled once per ``n_steps``."""
-    return jax.jit(jax.vmap(rollout, in_axes=(0, model_axes, params_axes, None)), static_argnums=3)
+class Batched:
+    """``jit(vmap(rollout))`` over arms, compiled ahead of time once per input signature.
+
+    Plain ``jax.jit`` may compile a second time when a state produced outside the
+    compiled function (e.g. by ``loop.init``) is replaced by one it produced
+    itself, although shapes and dtypes agree; for a closed loop that costs a
+    minute of compile. This wrapper lowers and compiles once per
+    ``(n_steps, tree structure, shapes, dtypes)`` and then calls the executable.
+    """
+
+    def __init__(self, rollout, model_axes=0, params_axes=None):
+        self._jit = jax.jit(jax.vmap(rollout, in_axes=(0, model_axes, params_axes, None)), static_argnums=3)
+        self._compiled = {}
+
+    @staticmethod
+    def _signature(tree):
+        leaves, treedef = jax.tree.flatten(tree)
+        return treedef, tuple((jnp.shape(x), jnp.result_type(x)) for x in leaves)
+
+    def __call__(self, state, model, params, n_steps: int):
+        key = (int(n_steps), self._signature((state, model, params)))
+        exe = self._compiled.get(key)
+        if exe is None:
+            exe = self._compiled[key] = self._jit.lower(state, model, params, int(n_steps)).compile()
+        return exe(state, model, params)
+
+    @property
+    def n_compiled(self) -> int:
+        """How many programs were compiled (one per distinct signature)."""
+        return len(self._compiled)
+
+
+def batched(rollout, model_axes=0, params_axes=None) -> Batched:
+    """``jit(vmap(rollout))`` over arms (and configs if ``params_axes=0``), compiled once."""
+    return Batched(rollout, model_axes, params_axes)
 
 
 def set_variables(state: LoopState, variables) -> LoopState:

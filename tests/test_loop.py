@@ -54,6 +54,7 @@ def test_compiles_once(learn_fn, dan, models):
         s, rec = learn_fn(s, models, PARAMS, CHUNK)
     assert rec.label.shape == (4, CHUNK)
     assert bool(jnp.all(rec.finite))
+    assert learn_fn.n_compiled == 1
 
 
 def test_batched_arms_equal_single_arms(learn_fn, dan, models):

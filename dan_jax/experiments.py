@@ -1,0 +1,160 @@
+"""The paper's experiments as reusable host-side functions (impure: they drive compiled rollouts).
+
+* :func:`learn` — online learning with snapshots of every arm's DAN at chosen times
+  (the paper: 0/100/200/300 s);
+* :func:`evaluate` — run fixed networks on *other* random motions and score them
+  (agreement of ``p_pred > 0.1`` with the label, balanced accuracy, ...);
+* :func:`summarize` — mean and spread over arms, JSON-ready.
+
+Per-step records are reduced on the host chunk by chunk (:class:`Tally`), so memory
+stays bounded however long the run; the full per-step record of the first arm is
+kept for timelines.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dan_jax import loop, metrics, runner
+
+
+class Tally(NamedTuple):
+    """Per-arm sums over steps (NumPy, on the host)."""
+
+    steps: np.ndarray
+    danger: np.ndarray
+    tp: np.ndarray
+    fp: np.ndarray
+    tn: np.ndarray
+    fn: np.ndarray
+    added: np.ndarray
+    updated: np.ndarray
+    modified: np.ndarray
+    episodes: np.ndarray  # rising edges of the label
+    peak_tension: np.ndarray  # [N]
+    nonfinite_steps: np.ndarray
+    mod_dist_safe: np.ndarray  # [mm] sum of ||l_target - l_ref|| on unmodified steps
+    mod_dist_mod: np.ndarray  # [mm] sum on modified steps
+    mod_dist_max: np.ndarray  # [mm]
+
+    @staticmethod
+    def zeros(n_arms: int) -> "Tally":
+        z = np.zeros(n_arms)
+        return Tally(*([z.copy() for _ in range(len(Tally._fields))]))
+
+    def add(self, rec, prev_label: np.ndarray) -> tuple["Tally", np.ndarray]:
+        label = np.asarray(rec.label) > 0.5
+        c = metrics.counts(rec.p_pred, rec.label)
+        prev = np.concatenate([prev_label[:, None], label[:, :-1]], axis=1)
+        mod = np.asarray(rec.modified)
+        dist = np.nan_to_num(np.asarray(rec.mod_dist))
+        new = Tally(
+            steps=self.steps + label.shape[1],
+            danger=self.danger + label.sum(1),
+            tp=self.tp + np.asarray(c.tp), fp=self.fp + np.asarray(c.fp),
+            tn=self.tn + np.asarray(c.tn), fn=self.fn + np.asarray(c.fn),
+            added=self.added + np.asarray(rec.added).sum(1),
+            updated=self.updated + np.asarray(rec.updated).sum(1),
+            modified=self.modified + mod.sum(1),
+            episodes=self.episodes + (label & ~prev).sum(1),
+            peak_tension=np.maximum(self.peak_tension, np.nan_to_num(np.asarray(rec.tension_max), nan=np.inf).max(1)),
+            nonfinite_steps=self.nonfinite_steps + (~np.asarray(rec.finite)).sum(1),
+            mod_dist_safe=self.mod_dist_safe + (dist * ~mod).sum(1),
+            mod_dist_mod=self.mod_dist_mod + (dist * mod).sum(1),
+            mod_dist_max=np.maximum(self.mod_dist_max, dist.max(1)),
+        )
+        return new, label[:, -1]
+
+    def scores(self) -> metrics.Scores:
+        return metrics.from_counts(metrics.Counts(tp=self.tp, fp=self.fp, tn=self.tn, fn=self.fn))
+
+
+class Tallier:
+    """A ``reduce`` for :func:`dan_jax.runner.run` that accumulates a :class:`Tally`
+    and keeps the first ``keep_arms`` arms' full records."""
+
+    def __init__(self, n_arms: int, keep_arms: int = 1):
+        self.tally = Tally.zeros(n_arms)
+        self.prev = np.zeros(n_arms, bool)
+        self.keep_arms = keep_arms
+        self.kept = []
+
+    def __call__(self, rec):
+        rec = runner.to_host(rec)
+        self.tally, self.prev = self.tally.add(rec, self.prev)
+        if self.keep_arms:
+            self.kept.append(jax.tree.map(lambda x: x[: self.keep_arms], rec))
+        return None
+
+    def timeline(self):
+        return runner.concat(self.kept) if self.kept else None
+
+
+def learn(fn, state, model, params, seconds: float, snapshot_times, dt: float, chunk: int,
+          checkpoint_dir=None, progress=True):
+    """Online learning; returns ``(state, snapshots, tally, timeline)``.
+
+    ``snapshots[t]`` holds every arm's DAN variables after ``t`` seconds (host
+    copies). Snapshot times must fall on chunk boundaries.
+    """
+    n_total = int(round(seconds / dt))
+    marks = sorted({int(round(t / dt)) for t in snapshot_times})
+    for m in marks:
+        if m % chunk or m > n_total:
+            raise ValueError(f"snapshot at step {m} is not a multiple of chunk={chunk} within {n_total} steps")
+    n_arms = jax.tree.leaves(state.t)[0].shape[0]
+    tallier = Tallier(n_arms)
+    snapshots = {}
+    done = 0
+    for m in marks + [n_total]:
+        if m > done:
+            sub = None if checkpoint_dir is None else f"{checkpoint_dir}/until_{m}"
+            state, _ = runner.run(fn, state, model, params, m - done, chunk=chunk, reduce=tallier,
+                                  checkpoint_dir=sub, progress=progress, desc=f"learn {done * dt:.0f}-{m * dt:.0f} s")
+            done = m
+        if m in marks:
+            snapshots[m * dt] = runner.to_host(state.learner.variables)
+    return state, snapshots, tallier.tally, tallier.timeline()
+
+
+def evaluate(fn, state0, model, params, variables, seconds: float, dt: float, chunk: int, progress=True):
+    """Run fixed ``variables`` (per arm) from ``state0``; returns ``(tally, timeline)``."""
+    n = int(round(seconds / dt))
+    state = loop.set_variables(state0, jax.tree.map(jnp.asarray, variables))
+    n_arms = jax.tree.leaves(state.t)[0].shape[0]
+    tallier = Tallier(n_arms)
+    runner.run(fn, state, model, params, n, chunk=chunk, reduce=tallier, progress=progress, desc="evaluate")
+    return tallier.tally, tallier.timeline()
+
+
+def spread(x) -> dict:
+    """Mean and spread over arms, ignoring NaN (e.g. precision of an arm that never alarmed)."""
+    x = np.asarray(x, np.float64)
+    ok = x[np.isfinite(x)]
+    if ok.size == 0:
+        return {"mean": None, "median": None, "p10": None, "p90": None, "min": None, "max": None, "n": 0}
+    q = np.percentile(ok, [10, 50, 90])
+    return {"mean": float(ok.mean()), "median": float(q[1]), "p10": float(q[0]), "p90": float(q[2]),
+            "min": float(ok.min()), "max": float(ok.max()), "n": int(ok.size)}
+
+
+def summarize(tally: Tally, seconds: float) -> dict[str, Any]:
+    """Per-arm scores reduced to mean/spread, plus the never-danger baseline."""
+    s = tally.scores()
+    base = metrics.from_counts(metrics.Counts(tp=0 * tally.tp, fp=0 * tally.fp, tn=tally.tn + tally.fp, fn=tally.fn + tally.tp))
+    return {
+        "agreement": spread(s.agreement),
+        "balanced_accuracy": spread(s.balanced_accuracy),
+        "precision": spread(s.precision),
+        "recall": spread(s.recall),
+        "predicted_fraction": spread(s.predicted_fraction),
+        "danger_fraction": spread(tally.danger / np.maximum(tally.steps, 1)),
+        "episodes_per_300s": spread(tally.episodes * 300.0 / seconds),
+        "peak_tension": spread(tally.peak_tension),
+        "nonfinite_steps": int(tally.nonfinite_steps.sum()),
+        "never_danger": {"agreement": spread(base.agreement), "balanced_accuracy": spread(base.balanced_accuracy)},
+    }

@@ -1,0 +1,109 @@
+"""Shared setup of the example scripts: arms, initial DAN, device facts, JSON output.
+
+Impure helpers (argument parsing, files, printing) live here, outside every jitted
+function.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def parser(description: str, arms: int, seconds: float) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=description, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--arms", type=int, default=arms, help="randomized arms run in parallel")
+    p.add_argument("--seconds", type=float, default=seconds, help="robot time of the learning run [s]")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--model", type=str, default=None, help="MJCF of a tendon-driven arm (default: built-in Musashi-like arm)")
+    p.add_argument("--out", type=str, required=False, default=None, help="output folder (default: out/<script>)")
+    p.add_argument("--chunk", type=int, default=250, help="control steps per compiled call")
+    p.add_argument("--no-progress", action="store_true", help="hide progress bars")
+    return p
+
+
+def out_dir(args, name: str) -> Path:
+    d = Path(args.out or f"out/{name}")
+    d.mkdir(parents=True, exist_ok=True)
+    return d
+
+
+def device_facts() -> dict:
+    import mujoco
+
+    dev = jax.devices()[0]
+    return {
+        "device": f"{dev.platform}:{getattr(dev, 'device_kind', dev.platform)}",
+        "n_devices": jax.device_count(),
+        "jax": jax.__version__,
+        "mujoco": mujoco.__version__,
+        "python": platform.python_version(),
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "command": " ".join([os.path.basename(sys.executable)] + sys.argv),
+    }
+
+
+def make_arms(args, randomize_params=None):
+    """The arm type, its randomized population and the matching ``in_axes``."""
+    from sims import arm as arm_lib
+    from sims import randomize as rnd
+
+    arm = arm_lib.make_arm(args.model)
+    keys = jax.random.split(jax.random.key(args.seed), args.arms)
+    params = rnd.RandomizeParams() if randomize_params is None else randomize_params
+    models, axes = rnd.randomize(arm.nominal, keys, params)
+    return arm, models, axes
+
+
+def initial_dan(arm, seed: int, n_arms: int | None = None, joint: bool = False):
+    """Initial training on the geometric model (one network, or one per arm)."""
+    from dan_jax import pretrain
+    from dan_jax.plant import GeometricModel
+
+    geo = arm.geometric
+    if joint:  # ablation: the DAN sees joint angles, so "muscle length" is the identity
+        geo = GeometricModel(geo.joint_lower, geo.joint_upper, lambda th, f: th, geo.n_joints, geo.n_joints)
+    fn = jax.jit(lambda k: pretrain.pretrain(k, geo)[0])
+    t = time.perf_counter()
+    if n_arms is None:
+        v = fn(jax.random.key(seed + 1000))
+    else:
+        v = jax.jit(jax.vmap(lambda k: pretrain.pretrain(k, geo)[0]))(jax.random.split(jax.random.key(seed + 1000), n_arms))
+    jax.block_until_ready(v)
+    return v, time.perf_counter() - t
+
+
+def broadcast(tree, n: int):
+    return jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), tree)
+
+
+def init_states(arm, variables, models, axes, params, seed: int, n: int, per_arm: bool):
+    from dan_jax import loop
+
+    keys = jax.random.split(jax.random.key(seed), n)
+    v_axes = 0 if per_arm else None
+    fn = jax.jit(jax.vmap(lambda k, v, m: loop.init(k, arm.plant, arm.geometric, v, m, params), in_axes=(0, v_axes, axes)))
+    return fn(keys, variables, models)
+
+
+def write_json(path: Path, obj) -> None:
+    def default(o):
+        if isinstance(o, (np.floating, np.integer)):
+            return o.item()
+        if isinstance(o, np.ndarray):
+            return o.tolist()
+        return str(o)
+
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=2, default=default))
+    os.replace(tmp, path)

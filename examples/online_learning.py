@@ -1,0 +1,159 @@
+"""The paper's online-learning experiment (Sec. IV-B) on a population of randomized arms.
+
+Every arm starts from the DAN trained on the geometric model, moves randomly for
+``--seconds`` of robot time with the safety mechanism and online learning on, and
+its DAN is saved at 0, 1/3, 2/3 and 3/3 of the run (the paper: 0/100/200/300 s).
+Each saved network is then evaluated, without learning, on *other* random motions
+of the same arm for ``--eval-seconds``: how often ``p_pred > 0.1`` agrees with the
+danger label (the paper's 72 % at 300 s), balanced accuracy, precision, recall, and
+the never-danger baseline.
+
+    python examples/online_learning.py                       # CPU default, a few minutes
+    python examples/online_learning.py --arms 256 --seconds 300   # the paper's protocol, GPU
+
+Writes ``OUT/metrics.json``, ``OUT/timeline.png``, ``OUT/accuracy.png`` and the
+learned networks (``OUT/dan/step_*``, orbax).
+"""
+
+from __future__ import annotations
+
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import common
+from dan_jax import CommandParams, OnlineParams, SafetyParams, checkpoint, experiments, loop
+from dan_jax.loop import LoopConfig, LoopParams
+
+
+def main():
+    p = common.parser(__doc__.splitlines()[0], arms=8, seconds=120.0)
+    p.add_argument("--eval-seconds", type=float, default=None, help="evaluation run per snapshot [s] (default: --seconds / 2)")
+    p.add_argument("--no-online", action="store_true", help="ablation: no online learning (initial training only)")
+    p.add_argument("--dan-input", choices=["length", "joint"], default="length", help="ablation: DAN on joint targets")
+    p.add_argument("--own-dan", action="store_true", help="each arm pretrains its own initial DAN")
+    p.add_argument("--learning-rate", type=float, default=OnlineParams().learning_rate)
+    p.add_argument("--c-diff", type=float, default=OnlineParams().c_diff)
+    p.add_argument("--n-max", type=int, default=OnlineParams().n_max)
+    p.add_argument("--f-thre", type=float, default=SafetyParams().f_thre)
+    args = p.parse_args()
+    out = common.out_dir(args, "online_learning")
+    eval_s = args.eval_seconds or args.seconds / 2
+    facts = common.device_facts()
+    print(f"device {facts['device']}, {args.arms} arms, learn {args.seconds:.0f} s, evaluate {eval_s:.0f} s per snapshot")
+
+    arm, models, axes = common.make_arms(args)
+    dt = arm.plant.dt
+    variables, t_pre = common.initial_dan(arm, args.seed, args.arms if args.own_dan else None, joint=args.dan_input == "joint")
+    print(f"initial training: {t_pre:.1f} s")
+    if not args.own_dan:
+        variables = common.broadcast(variables, args.arms)
+    params = LoopParams(
+        safety=SafetyParams(f_thre=args.f_thre, f_fault=max(400.0, 2 * args.f_thre)),
+        online=OnlineParams(learning_rate=args.learning_rate, c_diff=args.c_diff, n_max=args.n_max),
+        commands=CommandParams(),
+    )
+    cfg = LoopConfig(learn=not args.no_online, dan_input=args.dan_input)
+    learn_fn = loop.batched(loop.make_rollout(arm.plant, arm.geometric, cfg), model_axes=axes)
+    eval_fn = loop.batched(loop.make_rollout(arm.plant, arm.geometric, LoopConfig(learn=False, dan_input=args.dan_input)), model_axes=axes)
+
+    state = common.init_states(arm, variables, models, axes, params, args.seed + 1, args.arms, per_arm=True)
+    t0 = time.perf_counter()
+    snaps = [0.0, args.seconds / 3, 2 * args.seconds / 3, args.seconds]
+    state, snapshots, tally, timeline = experiments.learn(
+        learn_fn, state, models, params, args.seconds, snaps, dt, args.chunk, progress=not args.no_progress)
+    t_learn = time.perf_counter() - t0
+    steps = args.arms * args.seconds / dt
+    print(f"learning: {t_learn:.1f} s wall, {steps / t_learn:,.0f} arm-steps/s (incl. compile)")
+    learn_summary = experiments.summarize(tally, args.seconds)
+
+    # Evaluate every snapshot on the same *other* random motions (other command keys).
+    eval_state = common.init_states(arm, variables, models, axes, params, args.seed + 2, args.arms, per_arm=True)
+    results, eval_timelines = {}, {}
+    for t_snap, v in snapshots.items():
+        tly, tl = experiments.evaluate(eval_fn, eval_state, models, params, v, eval_s, dt, args.chunk,
+                                       progress=not args.no_progress)
+        results[t_snap] = experiments.summarize(tly, eval_s)
+        eval_timelines[t_snap] = tl
+        r = results[t_snap]
+        print(f"  after {t_snap:5.0f} s: agreement {r['agreement']['mean']:.3f}  balanced {r['balanced_accuracy']['mean']:.3f}"
+              f"  never-danger {r['never_danger']['agreement']['mean']:.3f}  danger {r['danger_fraction']['mean']:.3f}")
+
+    ckpt_dir = out / "dan"
+    for t_snap, v in snapshots.items():
+        step = int(round(t_snap / dt))
+        if step not in checkpoint.steps(ckpt_dir):
+            checkpoint.save(ckpt_dir, step, v, {"seconds": t_snap, "arms": args.arms, "seed": args.seed})
+
+    key = lambda t: f"{t:g}"  # noqa: E731
+    metrics = {
+        "agreement": {key(t): r["agreement"] for t, r in results.items()},
+        "balanced_accuracy": {key(t): r["balanced_accuracy"] for t, r in results.items()},
+        "precision": {key(t): r["precision"] for t, r in results.items()},
+        "recall": {key(t): r["recall"] for t, r in results.items()},
+        "never_danger": {key(t): r["never_danger"] for t, r in results.items()},
+        "eval_danger_fraction": {key(t): r["danger_fraction"] for t, r in results.items()},
+        "danger_fraction": learn_summary["danger_fraction"],
+        "episodes_per_300s": learn_summary["episodes_per_300s"],
+        "data_kept": experiments.spread(tally.added),
+        "updates": experiments.spread(tally.updated),
+        "peak_tension": learn_summary["peak_tension"],
+        "nonfinite_steps": learn_summary["nonfinite_steps"],
+        "config": {"arms": args.arms, "seconds": args.seconds, "eval_seconds": eval_s, "seed": args.seed,
+                   "online": not args.no_online, "dan_input": args.dan_input, "own_dan": args.own_dan,
+                   "learning_rate": args.learning_rate, "c_diff": args.c_diff, "n_max": args.n_max, "f_thre": args.f_thre,
+                   "model": args.model or "built-in"},
+        "timing": {"pretrain_s": t_pre, "learn_wall_s": t_learn, "arm_steps_per_s": steps / t_learn},
+        **facts,
+    }
+    common.write_json(out / "metrics.json", metrics)
+    figures(out, timeline, results, dt)
+    print(f"wrote {out / 'metrics.json'}")
+
+
+def figures(out, timeline, results, dt):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = np.arange(timeline.label.shape[1]) * dt
+    fig, ax = plt.subplots(3, 1, figsize=(9, 5.5), sharex=True)
+    ax[0].fill_between(t, 0, timeline.label[0], step="post", color="tab:red", alpha=0.6, lw=0)
+    ax[0].set_ylabel("danger state")
+    kept = np.flatnonzero(timeline.added[0])
+    ax[1].vlines(t[kept], 0, 1, color="tab:blue", lw=0.8)
+    ax[1].set_ylabel("data kept")
+    ax[2].plot(t, timeline.p_pred[0], lw=0.6, color="k")
+    ax[2].axhline(0.1, ls="--", color="gray", lw=0.8)
+    ax[2].set_ylabel("p_pred")
+    ax[2].set_xlabel("time [s]")
+    fig.suptitle("Online learning, arm 0: danger state, data accumulation and prediction")
+    fig.tight_layout()
+    fig.savefig(out / "timeline.png", dpi=120)
+    plt.close(fig)
+
+    ts = sorted(results)
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for name, color in (("agreement", "tab:blue"), ("balanced_accuracy", "tab:orange")):
+        m = [results[x][name]["mean"] for x in ts]
+        lo = [results[x][name]["p10"] for x in ts]
+        hi = [results[x][name]["p90"] for x in ts]
+        ax.plot(ts, m, "o-", color=color, label=name.replace("_", " "))
+        ax.fill_between(ts, lo, hi, color=color, alpha=0.2)
+    ax.plot(ts, [results[x]["never_danger"]["agreement"]["mean"] for x in ts], "k:", label="never-danger agreement")
+    ax.axhline(0.72, color="gray", ls="--", lw=0.8, label="paper, 300 s (72 %)")
+    ax.set_xlabel("online learning time [s]")
+    ax.set_ylabel("score on other random motions")
+    ax.set_ylim(0, 1.02)
+    ax.legend(fontsize=8)
+    ax.set_title("Prediction accuracy vs learning time (mean, p10-p90 over arms)")
+    fig.tight_layout()
+    fig.savefig(out / "accuracy.png", dpi=120)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    main()
