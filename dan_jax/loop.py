@@ -63,6 +63,10 @@ class LoopConfig:
       dan: network shape.
       record_vectors: also record per-step vectors (``l_ref``, ``l_target``,
         joint targets/angles, tensions) for figures; off for long runs.
+      update_every: run the learner's pending update once every this many steps
+        [ours]. 1 is the paper (the update follows the datum in the same step);
+        larger values amortise the update's cost over a block of steps, as an
+        asynchronous learner on a real robot would, delaying it by < 8 ms x this.
     """
 
     learn: bool = True
@@ -71,8 +75,11 @@ class LoopConfig:
     dan_input: str = "length"
     dan: DANConfig = DANConfig()
     record_vectors: bool = False
+    update_every: int = 1
 
     def __post_init__(self):
+        if not isinstance(self.update_every, int) or self.update_every < 1:
+            raise ValueError(f"LoopConfig.update_every must be an int >= 1, got {self.update_every!r}")
         if self.dan_input not in ("length", "joint"):
             raise ValueError(f"LoopConfig.dan_input must be 'length' or 'joint', got {self.dan_input!r}")
         if self.modify and self.dan_input != "length":
@@ -161,11 +168,15 @@ def make_step(plant: Plant, geometric: GeometricModel, config: LoopConfig = Loop
 
         # 6. learn
         learner = state.learner
-        if config.learn:
+        if config.learn and config.update_every == 1:
             learner, linfo = online.step(
                 _dan_x(config, l_target, cmd.theta), p, learner, params.online, config.dan, p_pred=p_pred
             )
             added, updated, loss = linfo.added, linfo.updated, linfo.loss
+        elif config.learn:  # the update runs at the end of the block (make_rollout)
+            learner, added = online.accumulate(_dan_x(config, l_target, cmd.theta), p, learner, params.online, p_pred)
+            updated = jnp.zeros((), bool)
+            loss = jnp.full((), jnp.nan)
         else:
             added = updated = jnp.zeros((), bool)
             loss = jnp.full((), jnp.nan)
@@ -201,12 +212,27 @@ def make_step(plant: Plant, geometric: GeometricModel, config: LoopConfig = Loop
 def make_rollout(plant: Plant, geometric: GeometricModel, config: LoopConfig = LoopConfig()):
     """``rollout(state, model, params, n_steps) -> (state, records)`` via ``lax.scan``.
 
-    ``n_steps`` is static. Records have a leading time axis.
+    ``n_steps`` is static (a multiple of ``config.update_every``). Records have a
+    leading time axis.
     """
     step = make_step(plant, geometric, config)
+    U = config.update_every
 
     def rollout(state: LoopState, model, params: LoopParams, n_steps: int):
-        return jax.lax.scan(lambda s, _: step(s, model, params), state, None, length=n_steps)
+        body = lambda s, _: step(s, model, params)  # noqa: E731
+        if U == 1 or not config.learn:
+            return jax.lax.scan(body, state, None, length=n_steps)
+        if n_steps % U:
+            raise ValueError(f"n_steps ({n_steps}) must be a multiple of update_every ({U})")
+
+        def block(s, _):
+            s, rec = jax.lax.scan(body, s, None, length=U)
+            learner, updated, _, loss = online.update_pending(s.learner, params.online, config.dan)
+            rec = rec._replace(updated=rec.updated.at[-1].set(updated), loss=rec.loss.at[-1].set(loss))
+            return s._replace(learner=learner), rec
+
+        state, rec = jax.lax.scan(block, state, None, length=n_steps // U)
+        return state, jax.tree.map(lambda x: x.reshape((n_steps,) + x.shape[2:]), rec)
 
     return rollout
 

@@ -13,7 +13,9 @@ mechanism's relaxation), ``p_pred = h(l)`` and the measured label ``p``:
 
 Fixed shapes and no Python branching: :func:`step` runs under ``jax.vmap`` over
 arms (each arm its own state) and over stacked :class:`OnlineParams` (sweeps).
-Every update is computed and masked in, so its cost is paid every step.
+Every update is computed and masked in, so its cost is paid every step; the
+closed loop can instead run :func:`update_pending` once every few steps
+(``LoopConfig.update_every``), as an asynchronous learner on a real robot would.
 
 Fail-safe: a non-finite command or label is never buffered, and an update whose
 loss or weights come out non-finite is discarded (the previous network is kept).
@@ -52,6 +54,7 @@ class OnlineState(NamedTuple):
     has_last: jax.Array  # () bool
     key: jax.Array  # PRNG key for shuffling and noise
     n_updates: jax.Array  # () int32
+    pending: jax.Array  # () bool, a datum was kept past n_thre and no update has run since
 
 
 class OnlineInfo(NamedTuple):
@@ -81,6 +84,7 @@ def init(key: jax.Array, variables, params: OnlineParams = OnlineParams()) -> On
         has_last=jnp.zeros((), bool),
         key=key,
         n_updates=jnp.zeros((), jnp.int32),
+        pending=jnp.zeros((), bool),
     )
 
 
@@ -152,38 +156,26 @@ def _all_finite(tree) -> jax.Array:
     return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
 
 
-def step(
-    l: jax.Array,
-    p: jax.Array,
-    state: OnlineState,
-    params: OnlineParams = OnlineParams(),
-    config: DANConfig = DANConfig(),
-    p_pred: jax.Array | None = None,
-) -> tuple[OnlineState, OnlineInfo]:
-    """One online-learning step for one arm.
+def accumulate(l, p, state: OnlineState, params: OnlineParams, p_pred) -> tuple[OnlineState, jax.Array]:
+    """The cheap half of a step: buffer ``(l, p)`` if the rule says so.
 
-    Args:
-      l: (m,) [mm] command currently sent (before safety relaxation).
-      p: () measured danger label in [0, 1].
-      state: learner state.
-      params: thresholds and optimizer settings (traced, so vmappable).
-      p_pred: the prediction for ``l`` if the caller already computed it with
-        ``state.variables`` (saves a forward pass); computed here otherwise.
+    Marks the state ``pending`` when the kept datum should trigger an update
+    (buffer above ``n_thre``); returns ``(state, added)``.
     """
-    l = jnp.asarray(l, jnp.float32)
-    p = jnp.asarray(p, jnp.float32)
-    if l.shape != state.last_l.shape:
-        raise ValueError(f"l must have shape {state.last_l.shape}, got {l.shape}")
-    if p.shape != ():
-        raise ValueError(f"p must be a scalar label, got shape {p.shape}")
-    if p_pred is None:
-        p_pred = network.predict(state.variables, l, config)
     keep = should_keep(l, p, p_pred, state, params)
     pushed = push(l, p, state, params)
     state = jax.tree.map(lambda a, b: jnp.where(keep, a, b), pushed, state)
+    return state._replace(pending=state.pending | (keep & (state.count > params.n_thre))), keep
 
+
+def update_pending(state: OnlineState, params: OnlineParams, config: DANConfig = DANConfig()):
+    """The expensive half: one update on the whole buffer if ``pending``.
+
+    Returns ``(state, updated, rejected, loss)``; an update whose loss or weights
+    are non-finite is rejected and the previous network kept.
+    """
     key, k_upd = jax.random.split(state.key)
-    wants = keep & (state.count > params.n_thre)
+    wants = state.pending
     variables, opt_state, loss = update(k_upd, state, params, config)
     ok = jnp.isfinite(loss) & _all_finite(variables)
     apply = wants & ok
@@ -193,8 +185,42 @@ def step(
         opt_state=pick(opt_state, state.opt_state),
         key=key,
         n_updates=state.n_updates + apply.astype(jnp.int32),
+        pending=jnp.zeros((), bool),
     )
-    info = OnlineInfo(
-        p_pred=p_pred, added=keep, updated=apply, rejected=wants & ~ok, loss=jnp.where(wants, loss, jnp.nan)
-    )
-    return state, info
+    return state, apply, wants & ~ok, jnp.where(wants, loss, jnp.nan)
+
+
+def _check(l, p, state):
+    l = jnp.asarray(l, jnp.float32)
+    p = jnp.asarray(p, jnp.float32)
+    if l.shape != state.last_l.shape:
+        raise ValueError(f"l must have shape {state.last_l.shape}, got {l.shape}")
+    if p.shape != ():
+        raise ValueError(f"p must be a scalar label, got shape {p.shape}")
+    return l, p
+
+
+def step(
+    l: jax.Array,
+    p: jax.Array,
+    state: OnlineState,
+    params: OnlineParams = OnlineParams(),
+    config: DANConfig = DANConfig(),
+    p_pred: jax.Array | None = None,
+) -> tuple[OnlineState, OnlineInfo]:
+    """One online-learning step for one arm: :func:`accumulate` then :func:`update_pending`.
+
+    Args:
+      l: (m,) [mm] command currently sent (before safety relaxation).
+      p: () measured danger label in [0, 1].
+      state: learner state.
+      params: thresholds and optimizer settings (traced, so vmappable).
+      p_pred: the prediction for ``l`` if the caller already computed it with
+        ``state.variables`` (saves a forward pass); computed here otherwise.
+    """
+    l, p = _check(l, p, state)
+    if p_pred is None:
+        p_pred = network.predict(state.variables, l, config)
+    state, added = accumulate(l, p, state, params, p_pred)
+    state, updated, rejected, loss = update_pending(state, params, config)
+    return state, OnlineInfo(p_pred=p_pred, added=added, updated=updated, rejected=rejected, loss=loss)

@@ -130,3 +130,18 @@ def test_bad_config_raises():
         LoopConfig(dan_input="angles")
     with pytest.raises(ValueError, match="modify"):
         LoopConfig(modify=True, dan_input="joint")
+
+
+def test_update_every_amortises_updates(dan, models):
+    """With update_every=5 the learner keeps the same data and updates at block ends only."""
+    params = PARAMS.replace(online=PARAMS.online.replace(n_thre=2))
+    s = init_states(dan, models, 10, params)
+    fn5 = loop.batched(loop.make_rollout(tp.PLANT, GEO, LoopConfig(update_every=5)))
+    s5, r5 = runner.run(fn5, s, models, params, 8 * CHUNK, chunk=CHUNK, progress=False)
+    r5 = runner.concat(r5)
+    assert int(s5.learner.n_updates.sum()) > 0
+    steps = np.nonzero(np.asarray(r5.updated))[1]
+    assert np.all(steps % 5 == 4)  # only at the last step of a block
+    added = np.asarray(r5.added).reshape(4, -1, 5).any(-1)
+    updated = np.asarray(r5.updated).reshape(4, -1, 5).any(-1)
+    assert not np.any(updated & ~added)  # every update follows a datum kept in its block
