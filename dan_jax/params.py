@@ -160,8 +160,9 @@ class OnlineParams:
       learning_rate: momentum-SGD step size [ours: the paper gives none].
       momentum: momentum-SGD coefficient [ours].
       noise_std: [mm] noise added to buffered samples at every update [ours; 0].
+      n_thre: update only once the buffer holds more than this (30; traced, so
+        it can be swept).
       n_max: buffer capacity (100, static).
-      n_thre: update only once the buffer holds more than this (30, static).
       batch_size, epochs: 10 and 3 (static).
     """
 
@@ -171,18 +172,17 @@ class OnlineParams:
     learning_rate: Any = 0.01
     momentum: Any = 0.9
     noise_std: Any = 0.0
+    n_thre: Any = 30
     n_max: int = static(100)
-    n_thre: int = static(30)
     batch_size: int = static(10)
     epochs: int = static(3)
 
     def __post_init__(self):
-        _nonnegative(self, "c_diff", "noise_std")
+        _nonnegative(self, "c_diff", "noise_std", "n_thre")
         _probability(self, "p_high", "p_low", "momentum")
         _positive(self, "learning_rate")
         for f in ("n_max", "batch_size", "epochs"):
             _static_int(self, f)
-        _static_int(self, "n_thre", minimum=0)
         if self.batch_size > self.n_max:
             raise ValueError("OnlineParams.batch_size must be <= n_max")
 

@@ -1,0 +1,133 @@
+"""The paper's muscle-length modification experiment (Sec. IV-C) on randomized arms.
+
+Each arm's DAN after online learning (loaded from ``--dan`` — the ``dan/`` folder
+that ``online_learning.py`` writes — or learned here first for ``--seconds``) runs
+the *same* random motion twice, without and with modification, networks frozen.
+Reports how often the arm is in danger in each case (the paper: 15 % -> 3 %) and
+what modification costs: ``|l_safe - l_ref|`` on steps that were safe anyway, and
+on the steps it changed.
+
+    python examples/muscle_modification.py --dan out/online_learning/dan
+
+Writes ``OUT/metrics.json`` and ``OUT/modification.png``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import jax
+import numpy as np
+
+import common
+from dan_jax import OnlineParams, SafetyParams, checkpoint, experiments, loop
+from dan_jax.loop import LoopConfig, LoopParams
+
+
+def main():
+    p = common.parser(__doc__.splitlines()[0], arms=8, seconds=120.0)
+    p.add_argument("--dan", type=str, default=None, help="checkpoint folder of learned DANs (latest step is used)")
+    p.add_argument("--eval-seconds", type=float, default=None, help="length of the compared motion [s] (default: --seconds / 2)")
+    p.add_argument("--c-loss", type=float, default=None, help="override ModifyParams.c_loss")
+    p.add_argument("--f-thre", type=float, default=SafetyParams().f_thre)
+    args = p.parse_args()
+    out = common.out_dir(args, "muscle_modification")
+    eval_s = args.eval_seconds or args.seconds / 2
+    facts = common.device_facts()
+    arm, models, axes = common.make_arms(args)
+    dt = arm.plant.dt
+    params = LoopParams(safety=SafetyParams(f_thre=args.f_thre, f_fault=max(400.0, 2 * args.f_thre)))
+    if args.c_loss is not None:
+        params = params.replace(modify=params.modify.replace(c_loss=args.c_loss))
+
+    v0, _ = common.initial_dan(arm, args.seed)
+    v0 = common.broadcast(v0, args.arms)
+    if args.dan and checkpoint.steps(args.dan):
+        step, variables = checkpoint.restore(args.dan, v0)
+        source = f"{args.dan} step {step}"
+    else:
+        learn_fn = loop.batched(loop.make_rollout(arm.plant, arm.geometric, LoopConfig()), model_axes=axes)
+        state = common.init_states(arm, v0, models, axes, params, args.seed + 1, args.arms, per_arm=True)
+        state, snaps, _, _ = experiments.learn(learn_fn, state, models, params, args.seconds, [args.seconds], dt,
+                                                args.chunk, progress=not args.no_progress)
+        variables = snaps[args.seconds]
+        source = f"learned here for {args.seconds:g} s"
+    print(f"device {facts['device']}; DAN: {source}")
+
+    state0 = common.init_states(arm, v0, models, axes, params, args.seed + 3, args.arms, per_arm=True)
+    runs = {}
+    for name, modify in (("without", False), ("with", True)):
+        fn = loop.batched(loop.make_rollout(arm.plant, arm.geometric, LoopConfig(learn=False, modify=modify, record_vectors=True)),
+                          model_axes=axes)
+        tallier = experiments.Tallier(args.arms, keep_arms=args.arms)
+        s = loop.set_variables(state0, jax.tree.map(jax.numpy.asarray, variables))
+        from dan_jax import runner
+        runner.run(fn, s, models, params, int(round(eval_s / dt)), chunk=args.chunk, reduce=tallier,
+                   progress=not args.no_progress, desc=f"{name} modification")
+        runs[name] = (tallier.tally, tallier.timeline())
+
+    t_wo, rec_wo = runs["without"]
+    t_w, rec_w = runs["with"]
+    safe_steps = np.asarray(rec_wo.label) < 0.5  # steps that were safe without modification
+    dist = np.asarray(rec_w.mod_dist)
+    mod = np.asarray(rec_w.modified)
+    per_arm = lambda x, m: np.array([x[i][m[i]].mean() if m[i].any() else np.nan for i in range(x.shape[0])])  # noqa: E731
+    frac_wo = t_wo.danger / t_wo.steps
+    frac_w = t_w.danger / t_w.steps
+    metrics = {
+        "danger_fraction_without": experiments.spread(frac_wo),
+        "danger_fraction_with": experiments.spread(frac_w),
+        "danger_fraction_pooled": {"without": float(t_wo.danger.sum() / t_wo.steps.sum()),
+                                   "with": float(t_w.danger.sum() / t_w.steps.sum())},
+        "reduction_pooled": float(t_wo.danger.sum() / max(t_w.danger.sum(), 1.0)),
+        "episodes_per_300s_without": experiments.spread(t_wo.episodes * 300 / eval_s),
+        "episodes_per_300s_with": experiments.spread(t_w.episodes * 300 / eval_s),
+        "modified_fraction": experiments.spread(t_w.modified / t_w.steps),
+        "mod_dist_safe_steps_mean": experiments.spread(per_arm(dist, safe_steps)),
+        "mod_dist_safe_steps_max": float(dist[safe_steps].max()) if safe_steps.any() else None,
+        "mod_dist_modified_steps_mean": experiments.spread(per_arm(dist, mod)),
+        "mod_dist_modified_steps_max": float(dist[mod].max()) if mod.any() else None,
+        "peak_tension_without": experiments.spread(t_wo.peak_tension),
+        "peak_tension_with": experiments.spread(t_w.peak_tension),
+        "config": {"arms": args.arms, "seconds": args.seconds, "eval_seconds": eval_s, "seed": args.seed,
+                   "dan": source, "c_loss": float(params.modify.c_loss), "f_thre": args.f_thre,
+                   "model": args.model or "built-in"},
+        **facts,
+    }
+    common.write_json(out / "metrics.json", metrics)
+    print(f"danger fraction without {metrics['danger_fraction_pooled']['without']:.3f} -> with "
+          f"{metrics['danger_fraction_pooled']['with']:.3f}; mean |l_safe - l_ref| on safe steps "
+          f"{metrics['mod_dist_safe_steps_mean']['mean']}")
+    figure(out, rec_wo, rec_w, dt, arm.muscle_names)
+    print(f"wrote {out / 'metrics.json'}")
+
+
+def figure(out: Path, rec_wo, rec_w, dt, names):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    arm_i = int(np.argmax(np.asarray(rec_wo.label).mean(1)))  # the arm with most danger
+    t = np.arange(rec_w.label.shape[1]) * dt
+    l_ref = rec_w.vectors["l_ref"][arm_i]
+    l_safe = rec_w.vectors["l_target"][arm_i]
+    k = int(np.argmax(np.abs(l_safe - l_ref).max(0)))  # the muscle modification moved most
+    fig, ax = plt.subplots(2, 1, figsize=(9, 5), sharex=True)
+    ax[0].plot(t, l_ref[:, k], lw=0.8, label="l_ref")
+    ax[0].plot(t, l_safe[:, k], lw=0.8, label="l_safe (sent)")
+    ax[0].set_ylabel(f"{names[k]} [mm]")
+    ax[0].legend(fontsize=8)
+    ax[1].fill_between(t, 0, rec_wo.label[arm_i], step="post", color="tab:red", alpha=0.5, lw=0, label="without")
+    ax[1].fill_between(t, 0, -rec_w.label[arm_i], step="post", color="tab:green", alpha=0.5, lw=0, label="with")
+    ax[1].set_yticks([-1, 0, 1], ["danger (with)", "", "danger (without)"])
+    ax[1].set_xlabel("time [s]")
+    ax[1].legend(fontsize=8)
+    fig.suptitle(f"Muscle-length modification, arm {arm_i}")
+    fig.tight_layout()
+    fig.savefig(out / "modification.png", dpi=120)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    main()
