@@ -1,0 +1,277 @@
+"""Prioritized IK (dan_jax.ik) on an analytic 5-DOF spatial chain, CPU, float32.
+
+Each jitted program is compiled once per module (module-scoped fixtures, fixed
+batch sizes), so the module runs in well under a minute.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dan_jax import ik
+from dan_jax.plant import GeometricModel
+
+# Tests compile several nested-loop programs; cheaper XLA codegen halves that time
+# and changes nothing the tests check.
+_jit = functools.partial(
+    jax.jit, compiler_options={"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+)
+
+N_JOINTS, N_MUSCLES, B = 5, 10, 16
+LOWER = jnp.array([-1.5, -0.5, -1.5, 0.0, -1.5])
+UPPER = jnp.array([1.5, 2.0, 1.5, 2.3, 1.5])
+REACH = 0.3 + 0.25 + 0.05  # [m] upper arm + forearm + hand
+PARAMS = ik.IKParams()
+THETA0 = jnp.array([0.1, 0.3, 0.0, 0.5, 0.0])
+
+
+def _rot(axis: int, q, v):
+    """Rotate the vector v by q [rad] about coordinate axis 0 (x), 1 (y) or 2 (z)."""
+    i, j = [(1, 2), (2, 0), (0, 1)][axis]
+    c, s = jnp.cos(q), jnp.sin(q)
+    out = [v[0], v[1], v[2]]
+    out[i], out[j] = c * v[i] - s * v[j], s * v[i] + c * v[j]
+    return jnp.stack(out)
+
+
+def fk(q):
+    """Shoulder yaw/pitch, upper arm 0.3 m, roll, elbow, forearm 0.25 m, roll, hand 0.05 m.
+
+    Hanging arm, theta [rad] -> x [m]; written inside-out on vectors (a tiny program).
+    """
+    v = _rot(2, q[4], jnp.array([0.0, 0.0, -0.05])) + jnp.array([0.0, 0.0, -0.25])
+    v = _rot(0, q[2], _rot(1, q[3], v)) + jnp.array([0.0, 0.0, -0.3])
+    return _rot(2, q[0], _rot(1, q[1], v))
+
+
+# Toy joint -> muscle mapping: l = 250 mm + moment arms [mm/rad] @ theta.
+MOMENT = jnp.asarray(np.random.default_rng(1).uniform(-20.0, 20.0, (N_MUSCLES, N_JOINTS)), jnp.float32)
+F_TARGET = jnp.full(N_MUSCLES, 10.0)
+
+
+def muscle_length(theta, f_target):
+    return 250.0 + MOMENT @ theta - 0.01 * f_target
+
+
+GEO = GeometricModel(LOWER, UPPER, muscle_length, N_MUSCLES, N_JOINTS, fk)
+
+
+def reachable_targets(seed: int, batch: int = B):
+    q = np.random.default_rng(seed).uniform(np.asarray(LOWER) * 0.8, np.asarray(UPPER) * 0.8, (batch, N_JOINTS))
+    return jax.vmap(fk)(jnp.asarray(q, jnp.float32))
+
+
+# --------------------------------------------------------------------- compiled once
+
+
+@pytest.fixture(scope="module")
+def solve_batch():
+    """solve() vmapped over (theta0, x_ref, avoid, avoid_mask); limits shared (traced)."""
+
+    def one(q0, x, lo, hi, avoid, mask):
+        return ik.solve(q0, x, fk, lo, hi, avoid, mask, PARAMS)
+
+    return _jit(jax.vmap(one, in_axes=(0, 0, None, None, 0, 0)))
+
+
+@pytest.fixture(scope="module")
+def plain(solve_batch):
+    """First solutions (no avoidance posture) for B reachable targets."""
+    x = reachable_targets(0)
+    avoid = jnp.zeros((B, PARAMS.max_tries, N_JOINTS))
+    mask = jnp.zeros((B, PARAMS.max_tries), bool)
+    theta, info = solve_batch(jnp.tile(THETA0, (B, 1)), x, LOWER, UPPER, avoid, mask)
+    return x, theta, info
+
+
+@pytest.fixture(scope="module")
+def avoided(solve_batch, plain):
+    """Re-solves with each first solution stored as the avoidance posture."""
+    x, theta1, _ = plain
+    avoid = jnp.zeros((B, PARAMS.max_tries, N_JOINTS)).at[:, 0].set(theta1)
+    mask = jnp.zeros((B, PARAMS.max_tries), bool).at[:, 0].set(True)
+    theta, info = solve_batch(jnp.tile(THETA0, (B, 1)), x, LOWER, UPPER, avoid, mask)
+    return theta, info, avoid
+
+
+def _ball_danger(l_center, radius=4.0):
+    """p = sigmoid of (radius - |l - l_center|) [mm]: dangerous near one posture."""
+    return lambda l: jax.nn.sigmoid((radius - jnp.linalg.norm(l - l_center)) * 2.0)
+
+
+@pytest.fixture(scope="module")
+def dan_loop(plain):
+    """solve_avoiding vmapped over targets; each target's first solution is dangerous."""
+    x, theta1, _ = plain
+    centers = jax.vmap(muscle_length, in_axes=(0, None))(theta1, F_TARGET)
+
+    def one(x, c):
+        return ik.solve_avoiding(THETA0, x, GEO, _ball_danger(c), F_TARGET, PARAMS)
+
+    theta, info = _jit(jax.vmap(one))(x, centers)
+    return theta, info, centers
+
+
+def _halfspace_danger():
+    """p = sigmoid((c . l - b) / s): a half-space in l that is ``w . theta > -0.2 rad``."""
+    w = jnp.array([0.0, 0.0, 1.0, 0.0, 1.0]) / jnp.sqrt(2.0)  # shoulder roll + forearm roll
+    c = MOMENT @ jnp.linalg.solve(MOMENT.T @ MOMENT, w)  # c . (M theta) = w . theta
+    l_zero = muscle_length(jnp.zeros(N_JOINTS), F_TARGET)
+    return lambda l: jax.nn.sigmoid((jnp.dot(c, l - l_zero) + 0.2) / 0.1)
+
+
+# ------------------------------------------------------------------------------ tests
+
+
+def _range_task(A, lower, upper, mask):
+    return ik.LinearTask(jnp.asarray(A, jnp.float32), jnp.asarray(lower, jnp.float32),
+                         jnp.asarray(upper, jnp.float32), jnp.asarray(mask, bool), "range")
+
+
+@pytest.fixture(scope="module")
+def hierarchy2():
+    """solve_hierarchy for two 'range' levels (3 and 4 rows, 6 variables), box +-1."""
+    return _jit(lambda t1, t2: ik.solve_hierarchy([t1, t2], jnp.full(6, -1.0), jnp.full(6, 1.0)))
+
+
+def test_lower_level_never_degrades_higher_linear(hierarchy2):
+    """solve_hierarchy: a conflicting level 2 leaves level 1's (least-squares) residual unchanged."""
+    rng = np.random.default_rng(3)
+    A1, b1 = rng.normal(size=(3, 6)), rng.normal(size=3) * 5.0  # not reachable inside the box
+    A2 = rng.normal(size=(4, 6))
+    t1 = _range_task(A1, b1, b1, np.ones(3))  # equalities
+    on = _range_task(A2, np.full(4, 3.0), np.full(4, np.inf), np.ones(4))  # A2 dx >= 3
+    off = on.replace(mask=jnp.zeros(4, bool))
+    dx1, _ = hierarchy2(t1, off)
+    dx12, info = hierarchy2(t1, on)
+    r1 = np.linalg.norm(A1 @ np.asarray(dx1) - b1)
+    r12 = np.linalg.norm(A1 @ np.asarray(dx12) - b1)
+    assert r12 <= r1 + 1e-4
+    assert float(jnp.max(jnp.abs(info.residuals[1]))) > 0.1  # level 2 really conflicted
+    assert not np.allclose(dx1, dx12, atol=1e-3)  # and it did move within level 1's optima
+
+
+def test_inequality_at_level_one_caps_equality_at_level_two(hierarchy2):
+    """Mixed levels: an inequality at level 1 caps a level-2 equality that asks for more."""
+    A1 = np.zeros((3, 6)); A1[0, 0] = 1.0  # x0 <= 0.3
+    t1 = _range_task(A1, np.full(3, -np.inf), np.array([0.3, 1.0, 1.0]), [True, False, False])
+    A2 = np.zeros((4, 6)); A2[0, 0] = A2[1, 1] = 1.0  # x0 = 0.8, x1 = 0.8
+    b2 = np.array([0.8, 0.8, 0.0, 0.0])
+    t2 = _range_task(A2, b2, b2, [True, True, False, False])
+    dx, info = hierarchy2(t1, t2)
+    assert float(dx[0]) <= 0.3 + 1e-5
+    np.testing.assert_allclose(dx[1], 0.8, atol=1e-3)
+    np.testing.assert_allclose(info.residuals[1][0], 0.3 - 0.8, atol=1e-3)  # level 2's reported violation
+
+
+def test_strict_priority_keeps_reachable_target(plain, avoided):
+    """Level 2 (avoidance) never moves the end effector off a reachable target beyond tolerance."""
+    _, _, info1 = plain
+    _, info2, _ = avoided
+    reached = np.asarray(info1.ee_error) <= PARAMS.tolerance
+    assert reached.mean() >= 0.9
+    assert np.all(np.asarray(info2.ee_error)[reached] <= PARAMS.tolerance)
+
+
+def test_avoidance_inequality_holds_when_feasible(avoided):
+    """Re-solved postures keep |theta - theta_avoid| >= d (up to avoid_tol) when converged."""
+    theta, info, avoid = avoided
+    ok = np.asarray(info.status) == ik.Status.CONVERGED
+    assert ok.mean() >= 0.9
+    dist = np.linalg.norm(np.asarray(theta) - np.asarray(avoid[:, 0]), axis=-1)
+    assert np.all(dist[ok] >= PARAMS.d - PARAMS.avoid_tol)
+
+
+def test_infeasible_target_returns_best_level1(solve_batch):
+    """Out-of-reach targets: least-squares posture, LEVEL1_INFEASIBLE status, no NaN."""
+    direction = jnp.asarray(np.random.default_rng(4).normal(size=(B, 3)), jnp.float32)
+    direction = direction.at[:, 2].set(-jnp.abs(direction[:, 2]))  # below the shoulder: inside the limits
+    direction = direction / jnp.linalg.norm(direction, axis=-1, keepdims=True)
+    x = 1.5 * direction  # 1.5 m away, reach is 0.6 m
+    avoid = jnp.tile(THETA0, (B, PARAMS.max_tries, 1))
+    mask = jnp.zeros((B, PARAMS.max_tries), bool).at[:, 0].set(True)  # also a (degenerate) avoid posture
+    theta, info = solve_batch(jnp.tile(THETA0, (B, 1)), x, LOWER, UPPER, avoid, mask)
+    assert np.all(np.isfinite(np.asarray(theta)))
+    assert np.all(np.asarray(info.status) == ik.Status.LEVEL1_INFEASIBLE)
+    # The best a 0.6 m arm can do is point at the target: error 1.5 - 0.6 m.
+    best = np.asarray(info.ee_error)
+    assert np.median(best) <= 1.5 - REACH + 1e-3
+    assert np.all(best < np.linalg.norm(np.asarray(x) - np.asarray(fk(THETA0)), axis=-1))
+
+
+def test_vmap_over_targets_equals_one_by_one(solve_batch, plain):
+    """The vmapped solve gives the same postures as solving each target alone."""
+    x, theta_b, info_b = plain
+    avoid = jnp.zeros((PARAMS.max_tries, N_JOINTS))
+    mask = jnp.zeros(PARAMS.max_tries, bool)
+    one = _jit(lambda x: ik.solve(THETA0, x, fk, LOWER, UPPER, avoid, mask, PARAMS))
+    for i in range(3):
+        theta_i, info_i = one(x[i])
+        # Same answer: same status and end-effector error; the posture agrees up to
+        # float32 path noise along the null space, which no task pins down.
+        assert int(info_i.status) == int(info_b.status[i])
+        np.testing.assert_allclose(info_i.ee_error, info_b.ee_error[i], atol=1e-5)
+        np.testing.assert_allclose(theta_i, theta_b[i], atol=1e-2)
+
+
+def test_joint_limits_never_violated(solve_batch):
+    """With tight limits, starts outside them and avoidance pushing outward, theta stays inside."""
+    lo = jnp.array([-0.3, 0.0, -0.2, 0.2, -0.1])
+    hi = jnp.array([0.3, 0.5, 0.2, 0.9, 0.1])
+    rng = np.random.default_rng(5)
+    q0 = jnp.asarray(rng.uniform(-3.0, 3.0, (B, N_JOINTS)), jnp.float32)
+    x = reachable_targets(6)
+    avoid = jnp.asarray(rng.uniform(np.asarray(lo), np.asarray(hi), (B, PARAMS.max_tries, N_JOINTS)), jnp.float32)
+    mask = jnp.ones((B, PARAMS.max_tries), bool)
+    theta, _ = solve_batch(q0, x, lo, hi, avoid, mask)
+    theta = np.asarray(theta)
+    assert np.all(np.isfinite(theta))
+    assert np.all(theta >= np.asarray(lo)) and np.all(theta <= np.asarray(hi))
+
+
+def test_dan_loop_turns_dangerous_into_safe(dan_loop):
+    """solve_avoiding: a dangerous first solution is re-solved into a safe one, re-solves reported."""
+    theta, info, _ = dan_loop
+    p_first = np.asarray(info.p_history[:, 0])
+    assert np.all(p_first > PARAMS.p_threshold)  # every first solution was dangerous
+    safe = np.asarray(info.status) == ik.AvoidStatus.SAFE
+    assert safe.mean() >= 0.9
+    assert np.all(np.asarray(info.n_resolves)[safe] >= 1)
+    assert np.all(np.asarray(info.p_pred)[safe] <= PARAMS.p_threshold)
+    assert np.all(np.asarray(info.ee_error)[safe] <= PARAMS.tolerance)
+    # The returned posture is the recorded one and its p is what the danger says.
+    np.testing.assert_allclose(theta, info.thetas[np.arange(B), info.chosen])
+
+
+def test_gradient_variant_reduces_p(plain):
+    """level2='gradient' descends the danger through theta -> l -> p without leaving the target."""
+    x, theta1, _ = plain
+    danger_l = _halfspace_danger()
+    danger = lambda q: danger_l(muscle_length(q, F_TARGET))  # noqa: E731
+    p1 = np.asarray(jax.vmap(danger)(theta1))
+    params = PARAMS.replace(level2="gradient")
+    no_avoid = (jnp.zeros((0, N_JOINTS)), jnp.zeros(0, bool))
+    solve_g = _jit(jax.vmap(lambda x: ik.solve(THETA0, x, fk, LOWER, UPPER, *no_avoid, params, danger)))
+    theta_g, info_g = solve_g(x)
+    p_g = np.asarray(jax.vmap(danger)(theta_g))
+    dangerous = p1 > PARAMS.p_threshold
+    assert dangerous.sum() >= 3
+    assert np.all(p_g[dangerous] < p1[dangerous])
+    assert np.all(p_g[dangerous] <= PARAMS.p_threshold)
+    assert np.all(np.asarray(info_g.ee_error) <= PARAMS.tolerance)
+
+
+def test_bad_shapes_raise_value_error():
+    """Wrong shapes fail eagerly with a ValueError naming the argument."""
+    avoid, mask = jnp.zeros((2, N_JOINTS)), jnp.zeros(2, bool)
+    with pytest.raises(ValueError, match="x_ref"):
+        ik.solve(THETA0, jnp.zeros(2), fk, LOWER, UPPER, avoid, mask)
+    with pytest.raises(ValueError, match="avoid_mask"):
+        ik.solve(THETA0, jnp.zeros(3), fk, LOWER, UPPER, avoid, jnp.zeros(3, bool))
+    with pytest.raises(ValueError, match="level2"):
+        ik.IKParams(level2="nope")
