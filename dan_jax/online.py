@@ -176,7 +176,12 @@ def update_pending(state: OnlineState, params: OnlineParams, config: DANConfig =
     """
     key, k_upd = jax.random.split(state.key)
     wants = state.pending
-    variables, opt_state, loss = update(k_upd, state, params, config)
+    # cond skips the update on a single arm; under vmap it becomes a select (both run).
+    variables, opt_state, loss = jax.lax.cond(
+        wants,
+        lambda: update(k_upd, state, params, config),
+        lambda: (state.variables, state.opt_state, jnp.full((), jnp.nan, jnp.float32)),
+    )
     ok = jnp.isfinite(loss) & _all_finite(variables)
     apply = wants & ok
     pick = lambda a, b: jax.tree.map(lambda x, y: jnp.where(apply, x, y), a, b)  # noqa: E731

@@ -1,0 +1,123 @@
+"""Closed-loop throughput against the physics floor, and sweep efficiency.
+
+For each arm count, in one process and with the same arms and steps:
+
+* ``physics``: the plant alone (MJX substeps + muscle law), fixed command;
+* ``loop_nolearn``: + command generator, safety mechanism, DAN prediction, label;
+* ``loop_learn``: + online learner, update every step (the paper);
+* ``loop_full``: + muscle-length modification, update every step;
+* ``loop_full_u8``: full loop with the learner's update amortised over 8 steps.
+
+Throughput is arm-control-steps per second (each step = 8 ms of robot time);
+``overhead = physics time / loop time`` ratio is reported as loop/physics cost
+(goal <= 1.25). ``--sweep`` also times 64 configs x (N/64) arms against N arms of
+one config (goal >= 0.9). Compile times are recorded per variant.
+
+    python benchmarks/throughput.py --quick                    # CPU, a few minutes
+    python benchmarks/throughput.py --arms 256 1024 4096 --sweep --out benchmarks/results
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import jax
+import jax.numpy as jnp
+
+import _common
+from dan_jax import loop, pretrain, stack
+from dan_jax.loop import LoopConfig, LoopParams
+
+VARIANTS = {
+    "loop_nolearn": LoopConfig(learn=False),
+    "loop_learn": LoopConfig(learn=True),
+    "loop_full": LoopConfig(learn=True, modify=True),
+    "loop_full_u8": LoopConfig(learn=True, modify=True, update_every=8),
+}
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--arms", type=int, nargs="+", default=[1, 8, 32])
+    p.add_argument("--steps", type=int, default=200, help="control steps per timed call")
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--variants", nargs="+", default=list(VARIANTS))
+    p.add_argument("--sweep", action="store_true", help="also time configs x arms against arms of one config")
+    p.add_argument("--quick", action="store_true", help="small CPU run (arms 1 4, 80 steps)")
+    p.add_argument("--out", default=None)
+    args = p.parse_args()
+    if args.quick:
+        args.arms, args.steps, args.repeats = [1, 4], 80, 2
+    from sims import arm as arm_lib
+    from sims import randomize
+
+    info = _common.facts()
+    arm = arm_lib.make_arm()
+    variables = jax.jit(lambda k: pretrain.pretrain(k, arm.geometric)[0])(jax.random.key(0))
+    params = LoopParams()
+    rows = []
+    print(f"device {info['device']}  steps/call {args.steps}")
+    print(f"{'arms':>6} {'variant':>14} {'compile s':>10} {'arm-steps/s':>13} {'x physics time':>15}")
+    for n in args.arms:
+        models, axes = randomize.randomize(arm.nominal, jax.random.split(jax.random.key(1), n))
+        keys = jax.random.split(jax.random.key(2), n)
+        # physics floor
+        pstate = jax.vmap(arm.plant.init, in_axes=(0, axes))(keys, models)
+        cmd = jnp.broadcast_to(arm.wire0, (n, arm.plant.n_muscles))
+
+        def physics(s, m, c, nsteps):
+            def body(s, k):
+                s, meas = arm.plant.step(k, c, s, m)
+                return s, meas.tension
+            return jax.lax.scan(body, s, jax.random.split(jax.random.key(3), nsteps))
+
+        pf = jax.jit(jax.vmap(physics, in_axes=(0, axes, 0, None)), static_argnums=3)
+        t = time.perf_counter()
+        pc = pf.lower(pstate, models, cmd, args.steps).compile()
+        t_comp = time.perf_counter() - t
+        t_phys, _ = _common.timed(lambda: pc(pstate, models, cmd), repeats=args.repeats)
+        rows.append(dict(arms=n, variant="physics", compile_s=t_comp, seconds=t_phys,
+                         arm_steps_per_s=n * args.steps / t_phys, ratio=1.0))
+        print(f"{n:>6} {'physics':>14} {t_comp:>10.1f} {n * args.steps / t_phys:>13,.0f} {1.0:>15.2f}", flush=True)
+        v = jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), variables)
+        state = jax.jit(jax.vmap(lambda k, v, m: loop.init(k, arm.plant, arm.geometric, v, m, params),
+                                 in_axes=(0, 0, axes)))(keys, v, models)
+        for name in args.variants:
+            fn = loop.batched(loop.make_rollout(arm.plant, arm.geometric, VARIANTS[name]), model_axes=axes)
+            t = time.perf_counter()
+            jax.block_until_ready(fn(state, models, params, args.steps))
+            t_comp = time.perf_counter() - t
+            t_loop, _ = _common.timed(lambda: fn(state, models, params, args.steps), repeats=args.repeats)
+            rows.append(dict(arms=n, variant=name, compile_s=t_comp, seconds=t_loop,
+                             arm_steps_per_s=n * args.steps / t_loop, ratio=t_loop / t_phys))
+            print(f"{n:>6} {name:>14} {t_comp:>10.1f} {n * args.steps / t_loop:>13,.0f} {t_loop / t_phys:>15.2f}", flush=True)
+        rows[-1]["peak_memory_bytes"] = _common.peak_memory_bytes()
+
+    sweep = None
+    if args.sweep:
+        n = max(args.arms)
+        c = 64 if n >= 64 else max(1, n // 2)
+        models, axes = randomize.randomize(arm.nominal, jax.random.split(jax.random.key(1), n))
+        keys = jax.random.split(jax.random.key(2), n)
+        v = jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), variables)
+        state = jax.jit(jax.vmap(lambda k, v, m: loop.init(k, arm.plant, arm.geometric, v, m, params),
+                                 in_axes=(0, 0, axes)))(keys, v, models)
+        grid = stack([params.replace(online=params.online.replace(c_diff=5.0 + i, learning_rate=0.001 * (1 + i % 8)))
+                      for i in range(c)])
+        grid = jax.tree.map(lambda x: jnp.repeat(x, n // c, axis=0), grid)
+        cfg = VARIANTS["loop_full_u8"]
+        one = loop.batched(loop.make_rollout(arm.plant, arm.geometric, cfg), model_axes=axes)
+        many = loop.batched(loop.make_rollout(arm.plant, arm.geometric, cfg), model_axes=axes, params_axes=0)
+        t_one, _ = _common.timed(lambda: one(state, models, params, args.steps), repeats=args.repeats)
+        t_many, _ = _common.timed(lambda: many(state, models, grid, args.steps), repeats=args.repeats)
+        sweep = dict(arms=n, configs=c, arms_per_config=n // c, one_config_s=t_one, sweep_s=t_many,
+                     efficiency=t_one / t_many)
+        print(f"sweep: {c} configs x {n // c} arms vs {n} arms of one config: efficiency {t_one / t_many:.2f}")
+    path = _common.write(args.out, "throughput.json", {"rows": rows, "sweep": sweep, "steps_per_call": args.steps, **info})
+    if path:
+        print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()
