@@ -254,7 +254,7 @@ class Batched:
     @staticmethod
     def _signature(tree):
         leaves, treedef = jax.tree.flatten(tree)
-        return treedef, tuple((jnp.shape(x), jnp.result_type(x)) for x in leaves)
+        return treedef, tuple((jnp.shape(x), jnp.result_type(x), getattr(x, "sharding", None)) for x in leaves)
 
     def __call__(self, state, model, params, n_steps: int):
         key = (int(n_steps), self._signature((state, model, params)))

@@ -30,7 +30,7 @@ from dan_jax.loop import LoopConfig, LoopParams
 
 def main():
     p = common.parser(__doc__.splitlines()[0], arms=8, seconds=120.0)
-    p.add_argument("--eval-seconds", type=float, default=None, help="evaluation run per snapshot [s] (default: --seconds / 2)")
+    p.add_argument("--eval-seconds", type=float, default=None, help="evaluation run per snapshot [s] (default: --seconds / 4)")
     p.add_argument("--no-online", action="store_true", help="ablation: no online learning (initial training only)")
     p.add_argument("--dan-input", choices=["length", "joint"], default="length", help="ablation: DAN on joint targets")
     p.add_argument("--own-dan", action="store_true", help="each arm pretrains its own initial DAN")
@@ -40,7 +40,7 @@ def main():
     p.add_argument("--f-thre", type=float, default=SafetyParams().f_thre)
     args = p.parse_args()
     out = common.out_dir(args, "online_learning")
-    eval_s = args.eval_seconds or args.seconds / 2
+    eval_s = args.eval_seconds or args.seconds / 4
     facts = common.device_facts()
     print(f"device {facts['device']}, {args.arms} arms, learn {args.seconds:.0f} s, evaluate {eval_s:.0f} s per snapshot")
 

@@ -1,0 +1,426 @@
+"""Prioritized IK that avoids postures the DAN predicts dangerous (paper Sec. III-E, Fig. IK).
+
+Every arm gets a DAN that has learned danger online (``--dan DIR``: the networks
+saved by ``online_learning.py``; else a short online-learning run here, with the
+IK experiment's ``f_thre = 150 N``). Then, for ``--targets`` random reachable
+targets per arm (``x_ref = FK(theta)`` of random joint angles within the
+geometric model's limits, random start postures), :func:`dan_jax.ik.solve_avoiding`
+runs with both level-2 variants:
+
+* ``posture`` (the paper): a posture predicted dangerous (``p_pred > 0.1``) becomes
+  an avoidance posture (``|theta - theta_a| > d``, one level below the target) and
+  the target is solved again;
+* ``gradient`` [ours]: level 2 also bounds the DAN's danger itself, linearised
+  through ``theta -> l -> logit p``.
+
+Each posture is checked by *executing* it: from the arm's rest state the command
+moves linearly in muscle length to ``l = g(theta, f_target)`` over ``--ramp``
+seconds and holds it until ``--hold`` seconds, through the randomized arm's plant
+and the safety mechanism (``f_thre``); danger happened when the safety mechanism
+relaxed some muscle (``dl > 0``, the paper's label) during the hold.
+
+The baseline "first solution" is plain prioritized IK without avoidance (the
+``posture`` variant's first solve: no avoidance postures yet), the same for both
+variants. Among first solutions that are dangerous when executed, we report the
+fraction whose final posture is safe when executed, the re-solves used, the
+end-effector error of the final posture and the predicted danger.
+
+    python examples/prioritized_ik.py --dan out/online_learning/dan      # CPU: a few minutes
+    python examples/prioritized_ik.py --arms 64 --targets 64 --seconds 300   # GPU
+
+Writes ``OUT/metrics.json`` and ``OUT/ik.png`` (the paper's case: p / p_pred
+timeline of the first and the re-solved posture, executed, and the two postures).
+"""
+
+from __future__ import annotations
+
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import common
+from dan_jax import CommandParams, OnlineParams, SafetyParams, checkpoint, experiments, ik, labels, loop, network, safety
+from dan_jax.loop import LoopConfig, LoopParams
+
+
+# --------------------------------------------------------------------------- DAN per arm
+
+
+def get_dan(args, arm, models, axes, safety_params):
+    """Per-arm DAN variables (leading arm axis) and where they came from."""
+    m = arm.geometric.n_muscles
+    if args.dan:
+        like = common.broadcast(network.init(jax.random.key(0), m), args.arms)
+        step, v = checkpoint.restore(args.dan, like)
+        return v, {"source": str(args.dan), "step": step, **checkpoint.metadata(args.dan, step)}
+    variables, t_pre = common.initial_dan(arm, args.seed)
+    print(f"initial training: {t_pre:.1f} s")
+    variables = common.broadcast(variables, args.arms)
+    params = LoopParams(safety=safety_params, online=OnlineParams(), commands=CommandParams())
+    learn_fn = loop.batched(loop.make_rollout(arm.plant, arm.geometric, LoopConfig(learn=True)), model_axes=axes)
+    state = common.init_states(arm, variables, models, axes, params, args.seed + 1, args.arms, per_arm=True)
+    dt = arm.plant.dt
+    n = max(args.chunk, int(round(args.seconds / dt)) // args.chunk * args.chunk)  # whole chunks
+    t0 = time.perf_counter()
+    _, snaps, tally, _ = experiments.learn(learn_fn, state, models, params, n * dt, [n * dt], dt, args.chunk,
+                                           progress=not args.no_progress)
+    t_learn = time.perf_counter() - t0
+    summary = experiments.summarize(tally, n * dt)
+    print(f"online learning {n * dt:.0f} s x {args.arms} arms: {t_learn:.1f} s wall, "
+          f"danger fraction {summary['danger_fraction']['mean']:.3f}")
+    v = jax.tree.map(jnp.asarray, snaps[n * dt])
+    return v, {"source": "learned here", "seconds": n * dt, "pretrain_s": t_pre, "learn_wall_s": t_learn,
+               "danger_fraction": summary["danger_fraction"]}
+
+
+# --------------------------------------------------------------------------- IK and execution
+
+
+def make_solver(geo, f_target, ikp: ik.IKParams):
+    """``jit(vmap_arms(vmap_targets(solve_avoiding)))`` for one level-2 variant."""
+
+    def one(v, theta0, x_ref):
+        danger = lambda l: network.predict(v, l)  # noqa: E731
+        logit = (lambda l: network.logit(v, l)) if ikp.level2 == "gradient" else None  # noqa: E731
+        return ik.solve_avoiding(theta0, x_ref, geo, danger, f_target, ikp, logit_fn=logit)
+
+    return jax.jit(jax.vmap(jax.vmap(one, in_axes=(None, 0, 0)), in_axes=(0, 0, 0)))
+
+
+def make_executor(arm, axes, f_target, safety_params, n_ramp: int, n_steps: int, n_hold_from: int):
+    """``jit(vmap_arms(vmap_postures(execute)))``: hold each posture on the actual arm.
+
+    Returns per posture: the label and p_pred timelines (T,), danger during the
+    hold and over the whole run, peak tension [N], and the reached hand position
+    (nominal FK of the measured joint angles) [m].
+    """
+    plant, geo = arm.plant, arm.geometric
+    l_rest = jnp.asarray(arm.wire0, jnp.float32)
+
+    def execute(model, v, theta, key):
+        l_goal = geo.muscle_length(theta, f_target)
+        ps = plant.init(key, model)
+        ss = safety.init(geo.n_muscles)
+
+        def body(c, t):
+            ps, ss = c
+            u = jnp.clip((t + 1.0) / n_ramp, 0.0, 1.0)
+            l_cmd = l_rest + u * (l_goal - l_rest)
+            sent = safety.command(l_cmd, ss)  # relaxation from the last tension
+            ps, meas = plant.step(jax.random.fold_in(key, t), sent, ps, model)
+            ss, sinfo = safety.step(ss, meas.tension, safety_params)
+            p = labels.safety_active(sinfo, meas)
+            rec = (p, network.predict(v, l_cmd).reshape(()), jnp.max(sinfo.tension),
+                   jnp.asarray(meas.extras.finite, bool))
+            return (ps, ss), (rec, meas.theta)
+
+        (_, _), ((p, p_pred, ten, finite), thetas) = jax.lax.scan(body, (ps, ss), jnp.arange(n_steps))
+        hold = jnp.arange(n_steps) >= n_hold_from
+        return dict(
+            label=p, p_pred=p_pred,
+            danger_hold=jnp.any((p > 0.5) & hold), danger_any=jnp.any(p > 0.5),
+            peak_tension=jnp.max(ten), finite=jnp.all(finite),
+            hand=geo.forward_kinematics(thetas[-1]), theta_end=thetas[-1],
+        )
+
+    inner = jax.vmap(execute, in_axes=(None, None, 0, 0))
+    return jax.jit(jax.vmap(inner, in_axes=(axes, 0, 0, 0)))
+
+
+# --------------------------------------------------------------------------- metrics
+
+
+def variant_metrics(info, ex_first, ex_final, p_thre: float, max_tries: int) -> dict:
+    """Metrics of one variant over (arm, target) pairs (NumPy inputs)."""
+    dang_first = ex_first["danger_hold"]
+    dang_final = ex_final["danger_hold"]
+    nres = info.n_resolves
+    ee = info.ee_error
+    p_first = info.p_history[..., 0]
+    pred_first = p_first > p_thre
+    D = dang_first
+    nD = int(D.sum())
+
+    def mean(x, mask):
+        return float(np.mean(x[mask])) if mask.any() else None
+
+    def mx(x, mask):
+        return float(np.max(x[mask])) if mask.any() else None
+
+    safe_final = ~dang_final
+    status = {s.name: int((info.status == s.value).sum()) for s in ik.AvoidStatus}
+    return {
+        "pairs": int(D.size),
+        "dangerous_first": nD,
+        "dangerous_first_fraction": float(D.mean()),
+        "made_safe_fraction": mean(safe_final, D),
+        "made_safe_within_3": mean(safe_final & (nres <= 3), D),
+        "resolves_mean": mean(nres, D),
+        "resolves_within_3_fraction": mean(nres <= 3, D),
+        "resolves_max": int(nres[D].max()) if nD else None,
+        "ee_error_mean_m": mean(ee, D),
+        "ee_error_max_m": mx(ee, D),
+        "ee_error_within_1cm_fraction": mean(ee <= 0.01, D),
+        "p_pred_first_mean": mean(p_first, D),
+        "p_pred_final_mean": mean(info.p_pred, D),
+        "predicted_safe_final_fraction": mean(info.p_pred <= p_thre, D),
+        "executed_danger_any_final_fraction": mean(ex_final["danger_any"], D),
+        "all_pairs": {
+            "executed_dangerous_final_fraction": float(dang_final.mean()),
+            "newly_dangerous": int((~dang_first & dang_final).sum()),
+            "predicted_dangerous_first": int(pred_first.sum()),
+            "resolves_mean": float(nres.mean()),
+            "ee_error_mean_m": float(ee.mean()),
+            "ee_error_max_m": float(ee.max()),
+            "ee_error_p95_m": float(np.percentile(ee, 95)),
+            "p_pred_first_mean": float(p_first.mean()),
+            "p_pred_final_mean": float(info.p_pred.mean()),
+            "status": status,
+            "executed_hand_error_mean_m": None,  # filled by the caller
+            "max_tries": max_tries,
+        },
+    }
+
+
+def prediction_quality(p_first, dang_first, p_thre) -> dict:
+    pred = p_first > p_thre
+    tp, fp = int((pred & dang_first).sum()), int((pred & ~dang_first).sum())
+    fn, tn = int((~pred & dang_first).sum()), int((~pred & ~dang_first).sum())
+    return {"tp": tp, "fp": fp, "fn": fn, "tn": tn, "agreement": (tp + tn) / max(tp + fp + fn + tn, 1)}
+
+
+def pick_paper_case(info, dang_first, dang_final, p_thre):
+    """(arm, target, tier): highest first p_pred among the best tier of cases."""
+    p_first = info.p_history[..., 0]
+    pred = p_first > p_thre
+    tiers = [
+        ("predicted+executed dangerous first, re-solved safe (predicted and executed)",
+         pred & dang_first & ~dang_final & (info.p_pred <= p_thre) & (info.n_resolves >= 1)),
+        ("predicted+executed dangerous first, re-solved", pred & dang_first & (info.n_resolves >= 1)),
+        ("predicted dangerous first, re-solved", pred & (info.n_resolves >= 1)),
+        ("highest first p_pred (no predicted-dangerous first solution)", np.ones_like(pred)),
+    ]
+    for name, mask in tiers:
+        if mask.any():
+            score = np.where(mask, p_first, -np.inf)
+            a, t = np.unravel_index(np.argmax(score), score.shape)
+            return int(a), int(t), name
+    raise AssertionError
+
+
+# --------------------------------------------------------------------------- main
+
+
+def main():
+    p = common.parser(__doc__.splitlines()[0], arms=4, seconds=60.0)
+    p.add_argument("--dan", type=str, default=None, help="orbax folder of per-arm DANs (online_learning.py's OUT/dan)")
+    p.add_argument("--targets", type=int, default=16, help="random reachable targets per arm")
+    p.add_argument("--f-thre", type=float, default=150.0, help="safety threshold [N] (the paper's IK experiment: 150)")
+    p.add_argument("--f-target", type=float, default=20.0, help="target tension of the joint -> muscle mapping [N]")
+    p.add_argument("--max-tries", type=int, default=6, help="solves per target (1 + re-solves)")
+    p.add_argument("--ramp", type=float, default=0.5, help="execution: linear move in muscle length [s]")
+    p.add_argument("--hold", type=float, default=1.5, help="execution: total time incl. the ramp [s]")
+    p.add_argument("--render", action="store_true", help="also render the two postures offscreen (MuJoCo)")
+    args = p.parse_args()
+    out = common.out_dir(args, "prioritized_ik")
+    facts = common.device_facts()
+    if args.dan:  # the DANs belong to the arms they learned on: same count and seed
+        meta = checkpoint.metadata(args.dan)
+        for k in ("arms", "seed"):
+            if k in meta and meta[k] != getattr(args, k):
+                print(f"--dan was learned with {k}={meta[k]}: using it (not {getattr(args, k)})")
+                setattr(args, k, int(meta[k]))
+    print(f"device {facts['device']}, {args.arms} arms x {args.targets} targets, f_thre {args.f_thre:g} N")
+
+    arm, models, axes = common.make_arms(args)
+    geo = arm.geometric
+    dt = arm.plant.dt
+    sp = SafetyParams(f_thre=args.f_thre, f_fault=max(400.0, 2 * args.f_thre))
+    timing = {}
+    t0 = time.perf_counter()
+    variables, dan_info = get_dan(args, arm, models, axes, sp)
+    timing["dan_s"] = time.perf_counter() - t0
+
+    # Random reachable targets and random starts (the search for the paper's case too).
+    A, T, n = args.arms, args.targets, geo.n_joints
+    lo, hi = jnp.asarray(geo.joint_lower), jnp.asarray(geo.joint_upper)
+    k_goal, k_start, k_exec = jax.random.split(jax.random.key(args.seed + 7), 3)
+    theta_goal = lo + jax.random.uniform(k_goal, (A, T, n)) * (hi - lo)
+    theta0 = lo + jax.random.uniform(k_start, (A, T, n)) * (hi - lo)
+    x_ref = jax.jit(jax.vmap(jax.vmap(geo.forward_kinematics)))(theta_goal)
+    f_t = jnp.full((geo.n_muscles,), args.f_target, jnp.float32)
+
+    infos = {}
+    for variant in ("posture", "gradient"):
+        ikp = ik.IKParams(level2=variant, max_tries=args.max_tries)
+        solver = make_solver(geo, f_t, ikp)
+        t0 = time.perf_counter()
+        _, info = solver(variables, theta0, x_ref)
+        info = jax.tree.map(np.asarray, jax.block_until_ready(info))
+        timing[f"solve_{variant}_s"] = time.perf_counter() - t0  # incl. compile
+        infos[variant] = info
+        print(f"{variant:9s}: solve {timing[f'solve_{variant}_s']:.1f} s (incl. compile), "
+              f"first p_pred > 0.1: {(info.p_history[..., 0] > 0.1).mean():.2f}, "
+              f"re-solves mean {info.n_resolves.mean():.2f}, ee max {info.ee_error.max() * 1e3:.2f} mm")
+
+    # Execute: plain first solution, both variants' final postures (one compiled call).
+    first = infos["posture"].thetas[:, :, 0]
+    final = {v: infos[v].thetas[np.arange(A)[:, None], np.arange(T)[None, :], infos[v].chosen] for v in infos}
+    postures = jnp.asarray(np.concatenate([first, final["posture"], final["gradient"]], axis=1))  # (A, 3T, n)
+    n_steps = int(round(args.hold / dt))
+    n_ramp = max(1, int(round(args.ramp / dt)))
+    executor = make_executor(arm, axes, f_t, sp, n_ramp, n_steps, n_ramp)
+    keys = jax.random.split(k_exec, A * 3 * T).reshape(A, 3 * T)
+    t0 = time.perf_counter()
+    ex = executor(models, variables, postures, keys)
+    ex = jax.tree.map(np.asarray, jax.block_until_ready(ex))
+    timing["execute_s"] = time.perf_counter() - t0
+    print(f"execution: {A * 3 * T} postures x {n_steps} steps, {timing['execute_s']:.1f} s (incl. compile)")
+    part = lambda k: {f: x[:, k * T:(k + 1) * T] for f, x in ex.items()}  # noqa: E731
+    ex_first, ex_final = part(0), {"posture": part(1), "gradient": part(2)}
+
+    metrics = {}
+    for v in infos:
+        m = variant_metrics(infos[v], ex_first, ex_final[v], 0.1, args.max_tries)
+        hand_err = np.linalg.norm(ex_final[v]["hand"] - np.asarray(x_ref), axis=-1)
+        m["all_pairs"]["executed_hand_error_mean_m"] = float(hand_err.mean())
+        m["all_pairs"]["first_solve_p_pred_mean"] = float(infos[v].p_history[..., 0].mean())
+        metrics[v] = m
+        print(f"{v:9s}: dangerous first {m['dangerous_first']}/{m['pairs']}, made safe {m['made_safe_fraction']}, "
+              f"within 3 {m['made_safe_within_3']}, re-solves {m['resolves_mean']}, ee max {m['ee_error_max_m']}")
+    dang_first = ex_first["danger_hold"]
+    p_first = infos["posture"].p_history[..., 0]
+    metrics["first_solution"] = {
+        "executed_dangerous": int(dang_first.sum()),
+        "executed_dangerous_any_phase": int(ex_first["danger_any"].sum()),
+        "predicted_dangerous": int((p_first > 0.1).sum()),
+        "prediction_vs_execution": prediction_quality(p_first, dang_first, 0.1),
+        "peak_tension_mean_N": float(ex_first["peak_tension"].mean()),
+        "nonfinite_executions": int((~ex["finite"]).sum()),
+    }
+
+    # The paper's case.
+    info = infos["posture"]
+    a, t, tier = pick_paper_case(info, dang_first, ex_final["posture"]["danger_hold"], 0.1)
+    c = int(info.chosen[a, t])
+    case = {
+        "arm": a, "target": t, "criteria": tier,
+        "x_ref_m": np.asarray(x_ref[a, t]).tolist(),
+        "p_first": float(info.p_history[a, t, 0]), "p_second": float(info.p_history[a, t, c]),
+        "p_history": info.p_history[a, t].tolist(), "n_resolves": int(info.n_resolves[a, t]),
+        "ee_error_first_m": float(info.ee_history[a, t, 0]), "ee_error_second_m": float(info.ee_error[a, t]),
+        "danger_first_executed": bool(dang_first[a, t]),
+        "danger_second_executed": bool(ex_final["posture"]["danger_hold"][a, t]),
+        "peak_tension_first_N": float(ex_first["peak_tension"][a, t]),
+        "peak_tension_second_N": float(ex_final["posture"]["peak_tension"][a, t]),
+        "theta_first_rad": first[a, t].tolist(), "theta_second_rad": final["posture"][a, t].tolist(),
+        "gradient_variant": {"p_final": float(infos["gradient"].p_pred[a, t]),
+                             "n_resolves": int(infos["gradient"].n_resolves[a, t]),
+                             "danger_executed": bool(ex_final["gradient"]["danger_hold"][a, t])},
+    }
+    metrics["paper_case"] = case
+    print(f"paper case (arm {a}, target {t}; {tier}): p {case['p_first']:.2f} -> {case['p_second']:.2f}, "
+          f"executed danger {case['danger_first_executed']} -> {case['danger_second_executed']}")
+    metrics["config"] = {"arms": A, "targets": T, "seed": args.seed, "seconds": args.seconds, "f_thre": args.f_thre,
+                         "f_target": args.f_target, "max_tries": args.max_tries, "ramp_s": args.ramp, "hold_s": args.hold,
+                         "danger_label": "safety dl > 0 during the hold (after the ramp)",
+                         "ik_params": {k: getattr(ik.IKParams(), k) for k in ("tolerance", "d", "p_threshold", "p_target",
+                                                                              "max_step", "iterations")},
+                         "dan": dan_info, "model": args.model or "built-in"}
+    metrics["timing"] = timing
+    metrics.update(facts)
+    common.write_json(out / "metrics.json", metrics)
+    figure(out, arm, case, ex_first, ex_final["posture"], a, t, dt, n_ramp, args)
+    print(f"wrote {out / 'metrics.json'} and {out / 'ik.png'}")
+
+
+# --------------------------------------------------------------------------- figure
+
+
+def skeleton(arm, theta):
+    """World positions [m] of the body chain root -> end effector for joint angles ``theta``."""
+    import mujoco
+
+    m = arm.mj_model
+    d = mujoco.MjData(m)
+    d.qpos[np.asarray(arm.info.qpos_adr)] = np.asarray(theta)
+    mujoco.mj_kinematics(m, d)
+    b = arm.info.ee_body
+    chain = []
+    while b > 0:
+        chain.append(d.xpos[b].copy())
+        b = m.body_parentid[b]
+    pts = np.array(chain[::-1])
+    if arm.info.ee_site >= 0:
+        pts = np.vstack([pts, d.site_xpos[arm.info.ee_site]])
+    return pts
+
+
+def figure(out, arm, case, ex_first, ex_second, a, t, dt, n_ramp, args):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig = plt.figure(figsize=(11, 6.5))
+    time_ax = np.arange(ex_first["label"].shape[-1]) * dt
+    for i, (ex, name, pp) in enumerate(((ex_first, "first solution", case["p_first"]),
+                                        (ex_second, f"re-solved ({case['n_resolves']} re-solve)", case["p_second"]))):
+        ax = fig.add_subplot(2, 3, 1 + 3 * i)
+        ax.fill_between(time_ax, 0, ex["label"][a, t], step="post", color="tab:red", alpha=0.5, lw=0, label="p (danger label)")
+        ax.plot(time_ax, ex["p_pred"][a, t], "k", lw=1.2, label="p_pred (command)")
+        ax.axhline(0.1, ls="--", color="gray", lw=0.8)
+        ax.axvline(n_ramp * dt, ls=":", color="gray", lw=0.8)
+        ax.set_ylim(-0.03, 1.03)
+        ax.set_ylabel("p")
+        ax.set_title(f"{name}: p_pred {pp:.2f}, executed {'DANGER' if ex['danger_hold'][a, t] else 'safe'}", fontsize=9)
+        if i == 1:
+            ax.set_xlabel("time [s] (ramp, then hold)")
+        ax.legend(fontsize=7, loc="center right")
+    th1, th2 = np.asarray(case["theta_first_rad"]), np.asarray(case["theta_second_rad"])
+    s1, s2 = skeleton(arm, th1), skeleton(arm, th2)
+    goal = np.asarray(case["x_ref_m"])
+    for j, (u, w, lab) in enumerate(((0, 2, "x-z (front)"), (1, 2, "y-z (side)"))):
+        ax = fig.add_subplot(2, 3, 2 + j)
+        ax.plot(s1[:, u], s1[:, w], "o-", color="tab:red", label=f"first (p_pred {case['p_first']:.2f})")
+        ax.plot(s2[:, u], s2[:, w], "o-", color="tab:green", label=f"re-solved (p_pred {case['p_second']:.2f})")
+        ax.plot(goal[u], goal[w], "k*", ms=12, label="x_ref")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_title(f"postures, {lab} [m]", fontsize=9)
+        if j == 0:
+            ax.legend(fontsize=7)
+    ax = fig.add_subplot(2, 3, (5, 6))
+    k = np.arange(len(th1))
+    ax.bar(k - 0.2, np.degrees(th1), 0.4, color="tab:red", label="first")
+    ax.bar(k + 0.2, np.degrees(th2), 0.4, color="tab:green", label="re-solved")
+    lo, hi = np.degrees(np.asarray(arm.geometric.joint_lower)), np.degrees(np.asarray(arm.geometric.joint_upper))
+    ax.hlines(lo, k - 0.45, k + 0.45, colors="gray", lw=1)
+    ax.hlines(hi, k - 0.45, k + 0.45, colors="gray", lw=1)
+    ax.set_xticks(k, arm.joint_names, fontsize=8)
+    ax.set_ylabel("joint angle [deg] (gray: limits)")
+    ax.legend(fontsize=7)
+    fig.suptitle(f"Prioritized IK with DAN avoidance (arm {a}, target {t}, f_thre {args.f_thre:g} N): "
+                 f"p_pred {case['p_first']:.2f} -> {case['p_second']:.2f}", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(out / "ik.png", dpi=120)
+    plt.close(fig)
+    if args.render:
+        try:
+            import os
+
+            os.environ.setdefault("MUJOCO_GL", "egl")
+            from sims import render
+
+            for name, th, ex in (("ik_first", th1, ex_first), ("ik_resolved", th2, ex_second)):
+                qpos = arm.mj_model.qpos0.copy()
+                qpos[np.asarray(arm.info.qpos_adr)] = th
+                render.draw(arm.mj_model, qpos, np.zeros(arm.geometric.n_muscles), str(out / f"{name}.png"),
+                            f_thre=args.f_thre)
+        except Exception as e:  # offscreen GL is optional
+            print(f"render skipped: {type(e).__name__}: {e}")
+
+
+if __name__ == "__main__":
+    main()
