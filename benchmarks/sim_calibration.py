@@ -1,0 +1,211 @@
+"""Calibrate the simulated arms against the paper's danger statistics (issue 3).
+
+Protocol (the paper's online-learning motion, Sec. IV-B, with no DAN): random joint targets
+uniform within the geometric model's limits, reached along minimum-jerk profiles
+(`dan_jax.commands`, new target every ``CommandParams.period`` s), converted to target
+muscle lengths by the geometric model with a random target tension; the safety mechanism
+(`dan_jax.safety`, paper defaults, f_thre = 200 N) relaxes the commands; every arm is a
+different randomized actual arm (`sims.randomize`, default spreads).
+
+Danger label: the paper's, ``p = 1`` while the safety mechanism is active on any muscle.
+An episode is a maximal run of consecutive dangerous control steps. Each episode is
+attributed to a cause from the simulator's diagnostics at the steps where some tension
+exceeded f_thre, in this order of precedence: pulley jam (d) > foam sandwich (c) >
+link-body contact (b) > joint limit of the actual arm > none of these, i.e. antagonists
+fighting through model error (a).
+
+Writes ``DIR/calibration.json``: per-arm statistics summarized over arms (mean, p10,
+median, p90, min, max) for ``danger_fraction``, ``episodes_per_300s``, ``peak_tension``
+[N] and ``causes`` (fraction of each arm's episodes per cause), plus versions, device and
+the command line.
+
+Usage::
+
+    python benchmarks/sim_calibration.py --arms 16 --seconds 60 --seed 0 --out runs/calib --quick
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from dan_jax import commands, safety  # noqa: E402
+from dan_jax.params import CommandParams, SafetyParams  # noqa: E402
+from sims.arm import make_arm  # noqa: E402
+from sims.randomize import RandomizeParams, randomize  # noqa: E402
+
+CAUSES = ("pulley_jam", "foam", "torso", "joint_limit", "antagonist")
+
+
+def make_runner(arm, in_axes, chunk: int, cmd_params: CommandParams, safety_params: SafetyParams):
+  """Jitted ``(carry, key) -> (carry, per-step records)`` for ``chunk`` control steps."""
+  plant, geo = arm.plant, arm.geometric
+  dt = plant.dt
+
+  def one_step(carry, key, model):
+    cstate, sstate, pstate, f_meas = carry
+    k_cmd, k_plant = jax.random.split(key)
+    cstate, cmd = commands.step(k_cmd, cstate, geo, cmd_params, dt)
+    sstate, sinfo = safety.step(sstate, f_meas, safety_params)
+    pstate, meas = plant.step(k_plant, safety.command(cmd.l_ref, sstate), pstate, model)
+    e = meas.extras
+    over = jnp.any(meas.tension > safety_params.f_thre)
+    rec = dict(danger=jnp.any(sinfo.active), over=over, jam=e.pulley_jam, foam=e.foam_contact,
+               torso=e.torso_contact, limit=e.joint_limit, finite=e.finite,
+               peak=e.peak_tension, err=jnp.max(jnp.abs(meas.theta - cmd.theta)))
+    return (cstate, sstate, pstate, meas.tension), rec
+
+  def chunk_one(carry, key, model):
+    keys = jax.random.split(key, chunk)
+    return jax.lax.scan(lambda c, k: one_step(c, k, model), carry, keys)
+
+  return jax.jit(jax.vmap(chunk_one, in_axes=(0, 0, in_axes)))
+
+
+def init_carry(arm, keys, models, in_axes, cmd_params):
+  def one(key, model):
+    k1, k2 = jax.random.split(key)
+    cstate = commands.init(k1, arm.geometric, cmd_params, theta0=arm.theta0)
+    return (cstate, safety.init(arm.plant.n_muscles), arm.plant.init(k2, model),
+            jnp.zeros((arm.plant.n_muscles,), jnp.float32))
+  return jax.jit(jax.vmap(one, in_axes=(0, in_axes)))(keys, models)
+
+
+def episodes(danger: np.ndarray) -> list[tuple[int, int]]:
+  """(start, end) of each run of True in a 1-D bool array (end exclusive)."""
+  d = np.concatenate([[False], danger.astype(bool), [False]])
+  edges = np.flatnonzero(d[1:] != d[:-1])
+  return list(zip(edges[0::2], edges[1::2]))
+
+
+def attribute(rec: dict, arm_i: int, start: int, end: int) -> str:
+  sl = slice(start, end)
+  over = rec["over"][arm_i, sl]
+  pick = over if over.any() else np.ones_like(over)
+  for cause, key in (("pulley_jam", "jam"), ("foam", "foam"), ("torso", "torso"),
+                     ("joint_limit", "limit")):
+    if rec[key][arm_i, sl][pick].any():
+      return cause
+  return "antagonist"
+
+
+def summary(x) -> dict:
+  x = np.asarray(x, np.float64)
+  return dict(mean=float(x.mean()), p10=float(np.percentile(x, 10)),
+              median=float(np.median(x)), p90=float(np.percentile(x, 90)),
+              min=float(x.min()), max=float(x.max()))
+
+
+def analyse(rec: dict, dt: float) -> dict:
+  n_arms, n_steps = rec["danger"].shape
+  seconds = n_steps * dt
+  frac, eps, peak = [], [], []
+  cause_frac = {c: [] for c in CAUSES}
+  cause_count = {c: 0 for c in CAUSES}
+  for i in range(n_arms):
+    ep = episodes(rec["danger"][i])
+    frac.append(rec["danger"][i].mean())
+    eps.append(len(ep) * 300.0 / seconds)
+    peak.append(rec["peak"][i].max())
+    labels = [attribute(rec, i, s, e) for s, e in ep]
+    for c in CAUSES:
+      k = labels.count(c)
+      cause_count[c] += k
+      cause_frac[c].append(k / len(labels) if labels else 0.0)
+  total = max(sum(cause_count.values()), 1)
+  return dict(
+      danger_fraction=summary(frac),
+      episodes_per_300s=summary(eps),
+      peak_tension=summary(peak),
+      causes={c: dict(summary(cause_frac[c]), episodes=cause_count[c],
+                      share_of_all_episodes=cause_count[c] / total) for c in CAUSES},
+      tracking_error_deg=summary(np.degrees(np.median(rec["err"], axis=1))),
+      non_finite_arms=[int(i) for i in np.flatnonzero(~rec["finite"].all(axis=1))],
+      arms=n_arms, seconds=seconds, control_dt=dt,
+  )
+
+
+def main(argv=None):
+  ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+  ap.add_argument("--arms", type=int, default=256)
+  ap.add_argument("--seconds", type=float, default=300.0)
+  ap.add_argument("--seed", type=int, default=0)
+  ap.add_argument("--out", default="runs/sim_calibration")
+  ap.add_argument("--quick", action="store_true",
+                  help="small smoke run: at most 8 arms and 20 s")
+  ap.add_argument("--chunk-seconds", type=float, default=5.0)
+  ap.add_argument("--nominal", action="store_true",
+                  help="ablation: every arm is the nominal arm (no model error)")
+  args = ap.parse_args(argv)
+  if args.quick:
+    args.arms, args.seconds = min(args.arms, 8), min(args.seconds, 20.0)
+  if args.arms < 1 or args.seconds <= 0:
+    raise ValueError("--arms must be >= 1 and --seconds > 0")
+
+  t0 = time.time()
+  arm = make_arm()
+  dt = arm.plant.dt
+  chunk = max(1, int(round(args.chunk_seconds / dt)))
+  n_chunks = max(1, int(np.ceil(args.seconds / (chunk * dt))))
+  cmd_params, safety_params = CommandParams(), SafetyParams()
+  key = jax.random.PRNGKey(args.seed)
+  k_arms, k_init, k_run = jax.random.split(key, 3)
+  rparams = RandomizeParams()
+  if args.nominal:
+    rparams = RandomizeParams(site_std=0.0, wire_std=0.0, stiffness_log_std=0.0, foam_lo=1.0,
+                              foam_hi=1.0, body_grow=0.0, jam_shift=0.0, friction_lo=0.05,
+                              friction_hi=0.05, damping_lo=1.0, damping_hi=1.0, payload=0.0)
+  models, in_axes = randomize(arm.nominal, jax.random.split(k_arms, args.arms), rparams)
+  carry = init_carry(arm, jax.random.split(k_init, args.arms), models, in_axes, cmd_params)
+  run = make_runner(arm, in_axes, chunk, cmd_params, safety_params)
+
+  recs = []
+  t_compile = None
+  t1 = time.time()
+  for c in range(n_chunks):
+    carry, rec = run(carry, jax.random.split(jax.random.fold_in(k_run, c), args.arms), models)
+    rec = jax.device_get(rec)
+    if t_compile is None:
+      t_compile = time.time() - t1
+      t1 = time.time()
+    recs.append(rec)
+    print(f"chunk {c + 1}/{n_chunks}: danger {np.mean(rec['danger']):.3f}", flush=True)
+  wall = time.time() - t1
+  rec = {k: np.concatenate([r[k] for r in recs], axis=1) for k in recs[0]}
+  out = analyse(rec, dt)
+  steps = args.arms * (n_chunks - 1) * chunk
+  import mujoco
+  out.update(
+      device=str(jax.devices()[0].device_kind), platform=jax.devices()[0].platform,
+      jax_version=jax.__version__, mujoco_version=mujoco.__version__,
+      python=platform.python_version(), command=" ".join([sys.executable] + sys.argv),
+      seed=args.seed, compile_s=t_compile, wall_s=time.time() - t0,
+      arm_steps_per_s=(steps / wall) if steps and wall > 0 else None,
+      protocol=dict(command=dict(period_s=float(cmd_params.period), f_low=float(cmd_params.f_low),
+                                 f_high=float(cmd_params.f_high)),
+                    safety=dict(f_thre=float(safety_params.f_thre)),
+                    randomize={k: float(v) for k, v in rparams.__dict__.items()}),
+  )
+  os.makedirs(args.out, exist_ok=True)
+  path = os.path.join(args.out, "calibration.json")
+  with open(path, "w") as f:
+    json.dump(out, f, indent=2)
+  print(json.dumps({k: out[k] for k in ("danger_fraction", "episodes_per_300s", "peak_tension")},
+                   indent=1))
+  print({c: round(v["share_of_all_episodes"], 3) for c, v in out["causes"].items()})
+  print("wrote", path)
+  return out
+
+
+if __name__ == "__main__":
+  main()
