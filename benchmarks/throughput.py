@@ -49,6 +49,8 @@ def main():
     args = p.parse_args()
     if args.quick:
         args.arms, args.steps, args.repeats = [1, 4], 80, 2
+    if args.steps % 8:
+        p.error("--steps must be a multiple of 8 (loop_full_u8 updates every 8 steps)")
     from sims import arm as arm_lib
     from sims import randomize
 

@@ -116,7 +116,7 @@ def test_g_matches_nominal_tendon_lengths(arm):
 
 def test_geometric_model_is_differentiable(arm):
     """dg/dtheta is finite (the IK and modification steps differentiate g)."""
-    jac = jax.jacfwd(arm.geometric.muscle_length)(arm.theta0, jnp.float32(20.0))
+    jac = jax.jit(jax.jacfwd(arm.geometric.muscle_length))(arm.theta0, jnp.float32(20.0))
     assert jac.shape == (arm.plant.n_muscles, arm.plant.n_joints) and np.all(np.isfinite(jac))
 
 
