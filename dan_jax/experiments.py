@@ -158,3 +158,30 @@ def summarize(tally: Tally, seconds: float) -> dict[str, Any]:
         "nonfinite_steps": int(tally.nonfinite_steps.sum()),
         "never_danger": {"agreement": spread(base.agreement), "balanced_accuracy": spread(base.balanced_accuracy)},
     }
+
+
+def online_learning_metrics(results: dict, learn_tally: Tally, seconds: float) -> dict[str, Any]:
+    """The keys of the online-learning experiment's ``metrics.json``.
+
+    Args:
+      results: ``{snapshot_time [s]: summarize(eval_tally)}``.
+      learn_tally: the tally of the learning run.
+      seconds: length of the learning run [s].
+    """
+    learn = summarize(learn_tally, seconds)
+    key = lambda t: f"{t:g}"  # noqa: E731
+    per = lambda name: {key(t): r[name] for t, r in results.items()}  # noqa: E731
+    return {
+        "agreement": per("agreement"),
+        "balanced_accuracy": per("balanced_accuracy"),
+        "precision": per("precision"),
+        "recall": per("recall"),
+        "never_danger": per("never_danger"),
+        "eval_danger_fraction": per("danger_fraction"),
+        "danger_fraction": learn["danger_fraction"],
+        "episodes_per_300s": learn["episodes_per_300s"],
+        "data_kept": spread(learn_tally.added),
+        "updates": spread(learn_tally.updated),
+        "peak_tension": learn["peak_tension"],
+        "nonfinite_steps": learn["nonfinite_steps"],
+    }

@@ -67,7 +67,6 @@ def main():
     t_learn = time.perf_counter() - t0
     steps = args.arms * args.seconds / dt
     print(f"learning: {t_learn:.1f} s wall, {steps / t_learn:,.0f} arm-steps/s (incl. compile)")
-    learn_summary = experiments.summarize(tally, args.seconds)
 
     # Evaluate every snapshot on the same *other* random motions (other command keys).
     eval_state = common.init_states(arm, variables, models, axes, params, args.seed + 2, args.arms, per_arm=True)
@@ -87,20 +86,8 @@ def main():
         if step not in checkpoint.steps(ckpt_dir):
             checkpoint.save(ckpt_dir, step, v, {"seconds": t_snap, "arms": args.arms, "seed": args.seed})
 
-    key = lambda t: f"{t:g}"  # noqa: E731
     metrics = {
-        "agreement": {key(t): r["agreement"] for t, r in results.items()},
-        "balanced_accuracy": {key(t): r["balanced_accuracy"] for t, r in results.items()},
-        "precision": {key(t): r["precision"] for t, r in results.items()},
-        "recall": {key(t): r["recall"] for t, r in results.items()},
-        "never_danger": {key(t): r["never_danger"] for t, r in results.items()},
-        "eval_danger_fraction": {key(t): r["danger_fraction"] for t, r in results.items()},
-        "danger_fraction": learn_summary["danger_fraction"],
-        "episodes_per_300s": learn_summary["episodes_per_300s"],
-        "data_kept": experiments.spread(tally.added),
-        "updates": experiments.spread(tally.updated),
-        "peak_tension": learn_summary["peak_tension"],
-        "nonfinite_steps": learn_summary["nonfinite_steps"],
+        **experiments.online_learning_metrics(results, tally, args.seconds),
         "config": {"arms": args.arms, "seconds": args.seconds, "eval_seconds": eval_s, "seed": args.seed,
                    "online": not args.no_online, "dan_input": args.dan_input, "own_dan": args.own_dan,
                    "learning_rate": args.learning_rate, "c_diff": args.c_diff, "n_max": args.n_max, "f_thre": args.f_thre,

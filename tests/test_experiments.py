@@ -1,0 +1,35 @@
+"""The experiment helpers on the toy plant: snapshots, evaluation and the metrics.json keys."""
+
+import jax
+import numpy as np
+
+import toy_plant as tp
+from dan_jax import CommandParams, OnlineParams, experiments, loop, network
+from dan_jax.loop import LoopConfig, LoopParams
+
+PARAMS = LoopParams(online=OnlineParams(c_diff=5.0, n_thre=5), commands=CommandParams(period=0.4))
+KEYS = ["agreement", "balanced_accuracy", "precision", "recall", "never_danger", "danger_fraction", "data_kept"]
+
+
+def test_learn_evaluate_and_metrics_keys():
+    """learn() snapshots at the asked times; metrics carry the online-learning keys per snapshot."""
+    models = tp.models(jax.random.key(1), 2)
+    v = network.init(jax.random.key(0), tp.M)
+    init = jax.vmap(lambda k, m: loop.init(k, tp.PLANT, tp.GEOMETRIC, v, m, PARAMS))
+    state = init(jax.random.split(jax.random.key(2), 2), models)
+    learn_fn = loop.batched(loop.make_rollout(tp.PLANT, tp.GEOMETRIC, LoopConfig()))
+    eval_fn = loop.batched(loop.make_rollout(tp.PLANT, tp.GEOMETRIC, LoopConfig(learn=False)))
+    dt, chunk = tp.PLANT.dt, 25
+    _, snaps, tally, timeline = experiments.learn(learn_fn, state, models, PARAMS, 1.2, [0.0, 0.6, 1.2], dt, chunk, progress=False)
+    assert sorted(snaps) == [0.0, 0.6, 1.2]
+    assert timeline.label.shape == (1, 150) and int(tally.steps[0]) == 150
+    eval_state = init(jax.random.split(jax.random.key(3), 2), models)
+    results = {t: experiments.summarize(experiments.evaluate(eval_fn, eval_state, models, PARAMS, s, 0.4, dt, chunk, progress=False)[0], 0.4)
+               for t, s in snaps.items()}
+    m = experiments.online_learning_metrics(results, tally, 1.2)
+    for k in KEYS:
+        assert k in m, k
+    assert set(m["agreement"]) == {"0", "0.6", "1.2"}
+    assert 0.0 <= m["agreement"]["1.2"]["mean"] <= 1.0
+    np.testing.assert_allclose(  # the baseline agrees exactly on the safe steps
+        m["never_danger"]["0"]["agreement"]["mean"], 1.0 - m["eval_danger_fraction"]["0"]["mean"], rtol=1e-6)
