@@ -2,11 +2,8 @@
 
 from __future__ import annotations
 
-import datetime
 import json
 import os
-import platform
-import sys
 import time
 from pathlib import Path
 
@@ -17,17 +14,9 @@ import numpy as np
 def facts() -> dict:
     import mujoco
 
-    dev = jax.devices()[0]
-    return {
-        "device": f"{dev.platform}:{getattr(dev, 'device_kind', dev.platform)}",
-        "n_devices": jax.device_count(),
-        "jax": jax.__version__,
-        "mujoco": mujoco.__version__,
-        "python": platform.python_version(),
-        "cpu_count": os.cpu_count(),
-        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "command": " ".join(["python"] + sys.argv),
-    }
+    from dan_jax.runner import environment
+
+    return environment(mujoco=mujoco.__version__)
 
 
 def timed(fn, *args, repeats: int = 3):

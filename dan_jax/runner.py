@@ -11,6 +11,10 @@ Nothing here runs under ``jit``.
 
 from __future__ import annotations
 
+import datetime
+import os
+import platform
+import sys
 from typing import Any, Callable
 
 import jax
@@ -18,6 +22,21 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from dan_jax import checkpoint
+
+
+def environment(**extra) -> dict:
+    """Where a figure was measured: device, versions, date and the command line."""
+    dev = jax.devices()[0]
+    return {
+        "device": f"{dev.platform}:{getattr(dev, 'device_kind', dev.platform)}",
+        "n_devices": jax.device_count(),
+        "jax": jax.__version__,
+        "python": platform.python_version(),
+        "cpu_count": os.cpu_count(),
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "command": " ".join(["python"] + sys.argv),
+        **extra,
+    }
 
 
 def to_host(tree):

@@ -7,11 +7,8 @@ function.
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
 import os
-import platform
-import sys
 import time
 from pathlib import Path
 
@@ -41,16 +38,9 @@ def out_dir(args, name: str) -> Path:
 def device_facts() -> dict:
     import mujoco
 
-    dev = jax.devices()[0]
-    return {
-        "device": f"{dev.platform}:{getattr(dev, 'device_kind', dev.platform)}",
-        "n_devices": jax.device_count(),
-        "jax": jax.__version__,
-        "mujoco": mujoco.__version__,
-        "python": platform.python_version(),
-        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "command": " ".join([os.path.basename(sys.executable)] + sys.argv),
-    }
+    from dan_jax.runner import environment
+
+    return environment(mujoco=mujoco.__version__)
 
 
 def make_arms(args, randomize_params=None):

@@ -20,7 +20,7 @@ import jax
 import numpy as np
 
 import common
-from dan_jax import OnlineParams, SafetyParams, checkpoint, experiments, loop
+from dan_jax import SafetyParams, checkpoint, experiments, loop, runner
 from dan_jax.loop import LoopConfig, LoopParams
 
 
@@ -61,7 +61,6 @@ def main():
                           model_axes=axes)
         tallier = experiments.Tallier(args.arms, keep_arms=args.arms)
         s = loop.set_variables(state0, jax.tree.map(jax.numpy.asarray, variables))
-        from dan_jax import runner
         runner.run(fn, s, models, params, int(round(eval_s / dt)), chunk=args.chunk, reduce=tallier,
                    progress=not args.no_progress, desc=f"{name} modification")
         runs[name] = (tallier.tally, tallier.timeline())

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import common
-from dan_jax import OnlineParams, SafetyParams, experiments, loop, runner, stack
+from dan_jax import OnlineParams, SafetyParams, experiments, loop, stack
 from dan_jax.loop import LoopConfig, LoopParams
 
 
