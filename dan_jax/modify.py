@@ -41,6 +41,7 @@ class ModifyInfo(NamedTuple):
     p_safe: jax.Array  # () h(l_out)
     modified: jax.Array  # () bool, the line search ran (h(l_ref) > p_threshold)
     loss: jax.Array  # () L at the returned command
+    finite: jax.Array  # () bool, False only if both inputs were non-finite (nothing safe to send)
 
 
 def loss(h: Callable, l_safe, l_ref, params: ModifyParams) -> jax.Array:
@@ -95,4 +96,8 @@ def modify(h: Callable, l_ref, l_current, params: ModifyParams = ModifyParams())
     # cond skips the search on a single arm; under vmap it becomes a select (both run).
     out = jax.lax.cond(run, lambda: line_search(h, target, start, params), lambda: target)
     out = jnp.where(jnp.all(jnp.isfinite(out)), out, start)
-    return out, ModifyInfo(p_ref=p_ref, p_safe=h(out), modified=run, loss=loss(h, out, target, params))
+    p_safe = h(out)
+    dist = optax.safe_norm((target - out) / params.length_unit, 1e-12)
+    info = ModifyInfo(p_ref=p_ref, p_safe=p_safe, modified=run, loss=jnp.abs(p_safe) + params.c_loss * dist,
+                      finite=jnp.all(jnp.isfinite(out)))
+    return out, info

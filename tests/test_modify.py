@@ -63,9 +63,11 @@ def test_never_nan(solve, bad):
     """Non-finite inputs never produce a non-finite command."""
     ref = L_REF.at[0].set(jnp.nan) if bad in ("ref", "both") else L_REF
     cur = L_CUR.at[1].set(jnp.inf) if bad in ("cur", "both") else L_CUR
-    l_safe, _ = solve(ref, cur, ModifyParams())
-    if bad != "both":
-        assert bool(jnp.all(jnp.isfinite(l_safe)))
+    l_safe, info = solve(ref, cur, ModifyParams())
+    if bad == "both":  # nothing finite to send: flagged, so the caller can hold the last command
+        assert not bool(info.finite)
+    else:
+        assert bool(jnp.all(jnp.isfinite(l_safe))) and bool(info.finite)
 
 
 def test_nan_danger_function_is_contained():
