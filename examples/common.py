@@ -77,12 +77,12 @@ def broadcast(tree, n: int):
     return jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), tree)
 
 
-def init_states(arm, variables, models, axes, params, seed: int, n: int, per_arm: bool):
+def init_states(arm, variables, models, axes, params, seed: int, n: int):
+    """Initial loop states of ``n`` arms; ``variables`` carry a leading arm axis."""
     from dan_jax import loop
 
     keys = jax.random.split(jax.random.key(seed), n)
-    v_axes = 0 if per_arm else None
-    fn = jax.jit(jax.vmap(lambda k, v, m: loop.init(k, arm.plant, arm.geometric, v, m, params), in_axes=(0, v_axes, axes)))
+    fn = jax.jit(jax.vmap(lambda k, v, m: loop.init(k, arm.plant, arm.geometric, v, m, params), in_axes=(0, 0, axes)))
     return fn(keys, variables, models)
 
 

@@ -47,14 +47,14 @@ def main():
         source = f"{args.dan} step {step}"
     else:
         learn_fn = loop.batched(loop.make_rollout(arm.plant, arm.geometric, LoopConfig()), model_axes=axes)
-        state = common.init_states(arm, v0, models, axes, params, args.seed + 1, args.arms, per_arm=True)
+        state = common.init_states(arm, v0, models, axes, params, args.seed + 1, args.arms)
         state, snaps, _, _ = experiments.learn(learn_fn, state, models, params, args.seconds, [args.seconds], dt,
                                                 args.chunk, progress=not args.no_progress)
         variables = snaps[args.seconds]
         source = f"learned here for {args.seconds:g} s"
     print(f"device {facts['device']}; DAN: {source}")
 
-    state0 = common.init_states(arm, v0, models, axes, params, args.seed + 3, args.arms, per_arm=True)
+    state0 = common.init_states(arm, v0, models, axes, params, args.seed + 3, args.arms)
     runs = {}
     for name, modify in (("without", False), ("with", True)):
         fn = loop.batched(loop.make_rollout(arm.plant, arm.geometric, LoopConfig(learn=False, modify=modify, record_vectors=True)),

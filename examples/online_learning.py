@@ -57,7 +57,7 @@ def main():
     learn_fn = loop.batched(loop.make_rollout(arm.plant, arm.geometric, cfg), model_axes=axes)
     eval_fn = loop.batched(loop.make_rollout(arm.plant, arm.geometric, LoopConfig(learn=False, dan_input=args.dan_input)), model_axes=axes)
 
-    state = common.init_states(arm, variables, models, axes, params, args.seed + 1, args.arms, per_arm=True)
+    state = common.init_states(arm, variables, models, axes, params, args.seed + 1, args.arms)
     t0 = time.perf_counter()
     snaps = [0.0, args.seconds / 3, 2 * args.seconds / 3, args.seconds]
     state, snapshots, tally, timeline = experiments.learn(
@@ -67,7 +67,7 @@ def main():
     print(f"learning: {t_learn:.1f} s wall, {steps / t_learn:,.0f} arm-steps/s (incl. compile)")
 
     # Evaluate every snapshot on the same *other* random motions (other command keys).
-    eval_state = common.init_states(arm, variables, models, axes, params, args.seed + 2, args.arms, per_arm=True)
+    eval_state = common.init_states(arm, variables, models, axes, params, args.seed + 2, args.arms)
     results, eval_timelines = {}, {}
     for t_snap, v in snapshots.items():
         tly, tl = experiments.evaluate(eval_fn, eval_state, models, params, v, eval_s, dt, args.chunk,

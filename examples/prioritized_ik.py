@@ -60,7 +60,7 @@ def get_dan(args, arm, models, axes, safety_params):
     variables = common.broadcast(variables, args.arms)
     params = LoopParams(safety=safety_params, online=OnlineParams(), commands=CommandParams())
     learn_fn = loop.batched(loop.make_rollout(arm.plant, arm.geometric, LoopConfig(learn=True)), model_axes=axes)
-    state = common.init_states(arm, variables, models, axes, params, args.seed + 1, args.arms, per_arm=True)
+    state = common.init_states(arm, variables, models, axes, params, args.seed + 1, args.arms)
     dt = arm.plant.dt
     n = max(args.chunk, int(round(args.seconds / dt)) // args.chunk * args.chunk)  # whole chunks
     t0 = time.perf_counter()
