@@ -4,6 +4,7 @@
   (the paper: 0/100/200/300 s);
 * :func:`evaluate` — run fixed networks on *other* random motions and score them
   (agreement of ``p_pred > 0.1`` with the label, balanced accuracy, ...);
+  :func:`evaluate_snapshots` does it for several snapshots in one batch;
 * :func:`summarize` — mean and spread over arms, JSON-ready.
 
 Per-step records are reduced on the host chunk by chunk (:class:`Tally`), so memory
@@ -129,6 +130,47 @@ def evaluate(fn, state0, model, params, variables, seconds: float, dt: float, ch
     tallier = Tallier(n_arms)
     runner.run(fn, state, model, params, n, chunk=chunk, reduce=tallier, progress=progress, desc="evaluate")
     return tallier.tally, tallier.timeline()
+
+
+def _tile(tree, k: int, axes=0):
+    """``k`` copies stacked along the arm axis of the leaves whose ``axes`` entry is 0."""
+    leaves, treedef = jax.tree.flatten(tree, is_leaf=lambda x: x is None)
+    if axes == 0:
+        ax = [0] * len(leaves)
+    else:
+        ax = jax.tree.flatten(axes, is_leaf=lambda x: x is None)[0]
+        if len(ax) != len(leaves):
+            raise ValueError("model_axes must have the structure of model")
+    tiled = [jnp.concatenate([x] * k) if a == 0 else x for x, a in zip(leaves, ax)]
+    return jax.tree.unflatten(treedef, tiled)
+
+
+def _slice_tally(tally: Tally, sl: slice) -> Tally:
+    return Tally(*(np.asarray(f)[sl] for f in tally))
+
+
+def evaluate_snapshots(fn, state0, model, params, snapshots: dict, seconds: float, dt: float, chunk: int,
+                       model_axes=0, progress=True) -> dict:
+    """Evaluate every snapshot in **one** batch; returns ``{t: tally}``.
+
+    The ``K`` snapshots of ``N`` arms run as ``K * N`` arms of one program (arm ``i`` of
+    snapshot ``j`` is arm ``j * N + i``, with arm ``i``'s model and start state), so the
+    evaluation costs one compile and fills an accelerator that ``N`` arms leave idle.
+    Results equal :func:`evaluate` per snapshot (same keys, same models).
+    """
+    ts = list(snapshots)
+    k = len(ts)
+    if k == 0:
+        return {}
+    n_arms = jax.tree.leaves(state0.t)[0].shape[0]
+    state = _tile(state0, k)
+    variables = jax.tree.map(lambda *v: jnp.concatenate([jnp.asarray(x) for x in v]), *[snapshots[t] for t in ts])
+    state = loop.set_variables(state, variables)
+    tiled_model = _tile(model, k, model_axes)
+    tallier = Tallier(n_arms * k, keep_arms=0)
+    runner.run(fn, state, tiled_model, params, int(round(seconds / dt)), chunk=chunk, reduce=tallier,
+               progress=progress, desc=f"evaluate {k} snapshots")
+    return {t: _slice_tally(tallier.tally, slice(j * n_arms, (j + 1) * n_arms)) for j, t in enumerate(ts)}
 
 
 def spread(x) -> dict:

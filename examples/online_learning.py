@@ -66,23 +66,23 @@ def main():
     steps = args.arms * args.seconds / dt
     print(f"learning: {t_learn:.1f} s wall, {steps / t_learn:,.0f} arm-steps/s (incl. compile)")
 
-    # Evaluate every snapshot on the same *other* random motions (other command keys).
-    eval_state = common.init_states(arm, variables, models, axes, params, args.seed + 2, args.arms)
-    results, eval_timelines = {}, {}
-    for t_snap, v in snapshots.items():
-        tly, tl = experiments.evaluate(eval_fn, eval_state, models, params, v, eval_s, dt, args.chunk,
-                                       progress=not args.no_progress)
-        results[t_snap] = experiments.summarize(tly, eval_s)
-        eval_timelines[t_snap] = tl
-        r = results[t_snap]
-        print(f"  after {t_snap:5.0f} s: agreement {r['agreement']['mean']:.3f}  balanced {r['balanced_accuracy']['mean']:.3f}"
-              f"  never-danger {r['never_danger']['agreement']['mean']:.3f}  danger {r['danger_fraction']['mean']:.3f}")
-
     ckpt_dir = out / "dan"
     for t_snap, v in snapshots.items():
         step = int(round(t_snap / dt))
         if step not in checkpoint.steps(ckpt_dir):
             checkpoint.save(ckpt_dir, step, v, {"seconds": t_snap, "arms": args.arms, "seed": args.seed})
+
+    # Evaluate every snapshot on the same *other* random motions (other command keys).
+    eval_state = common.init_states(arm, variables, models, axes, params, args.seed + 2, args.arms)
+    t0 = time.perf_counter()
+    tallies = experiments.evaluate_snapshots(eval_fn, eval_state, models, params, snapshots, eval_s, dt, args.chunk,
+                                             model_axes=axes, progress=not args.no_progress)
+    t_eval = time.perf_counter() - t0
+    results = {}
+    for t_snap, tly in tallies.items():
+        r = results[t_snap] = experiments.summarize(tly, eval_s)
+        print(f"  after {t_snap:5.0f} s: agreement {r['agreement']['mean']:.3f}  balanced {r['balanced_accuracy']['mean']:.3f}"
+              f"  never-danger {r['never_danger']['agreement']['mean']:.3f}  danger {r['danger_fraction']['mean']:.3f}")
 
     metrics = {
         **experiments.online_learning_metrics(results, tally, args.seconds),
@@ -90,7 +90,7 @@ def main():
                    "online": not args.no_online, "dan_input": args.dan_input, "own_dan": args.own_dan,
                    "learning_rate": args.learning_rate, "c_diff": args.c_diff, "n_max": args.n_max, "f_thre": args.f_thre,
                    "model": args.model or "built-in"},
-        "timing": {"pretrain_s": t_pre, "learn_wall_s": t_learn, "arm_steps_per_s": steps / t_learn},
+        "timing": {"pretrain_s": t_pre, "learn_wall_s": t_learn, "arm_steps_per_s": steps / t_learn, "eval_wall_s": t_eval},
         **facts,
     }
     common.write_json(out / "metrics.json", metrics)

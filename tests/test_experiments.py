@@ -33,3 +33,9 @@ def test_learn_evaluate_and_metrics_keys():
     assert 0.0 <= m["agreement"]["1.2"]["mean"] <= 1.0
     np.testing.assert_allclose(  # the baseline agrees exactly on the safe steps
         m["never_danger"]["0"]["agreement"]["mean"], 1.0 - m["eval_danger_fraction"]["0"]["mean"], rtol=1e-6)
+    # one batch of all snapshots scores every snapshot exactly as its own run does
+    batched = experiments.evaluate_snapshots(eval_fn, eval_state, models, PARAMS, snaps, 0.4, dt, chunk, progress=False)
+    for t, s in snaps.items():
+        one = experiments.evaluate(eval_fn, eval_state, models, PARAMS, s, 0.4, dt, chunk, progress=False)[0]
+        for name, a, b in zip(experiments.Tally._fields, one, batched[t]):
+            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6, err_msg=name)
