@@ -1,0 +1,43 @@
+#!/usr/bin/env bash
+# The paper's experiments at GPU scale, run side by side on one GPU (impure: launches processes).
+#
+#   bash benchmarks/gpu_experiments.sh OUT [JOB ...]     # JOBs default to all of them
+#
+# At a few hundred arms one closed loop leaves most of an H100 idle (it is bound by the
+# per-step latency, not by FLOPs), so the experiments share the GPU as separate processes
+# without preallocation. Their wall times are therefore *not* throughput figures: those come
+# from benchmarks/throughput.py, run alone. Each job writes OUT/<job>/ and OUT/<job>.log and
+# is stopped after $JOB_TIMEOUT seconds (default 560) so that the others' results survive.
+set -u
+OUT=${1:?usage: gpu_experiments.sh OUT [JOB ...]}
+shift
+JOBS=${*:-online_learning muscle_modification prioritized_ik sweep calibration}
+T=${JOB_TIMEOUT:-560}
+HERE=$(cd "$(dirname "$0")/.." && pwd)
+export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
+mkdir -p "$OUT"
+nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > "$OUT/gpu.txt" 2>&1 || true
+
+run() {  # name, command...
+  local name=$1
+  shift
+  (cd "$HERE" && start=$SECONDS && timeout "$T" "$@" > "$OUT/$name.log" 2>&1
+   echo "rc=$? wall=$((SECONDS - start))s" >> "$OUT/$name.log") &
+}
+
+for job in $JOBS; do
+  case $job in
+    online_learning) run "$job" python examples/online_learning.py --arms 256 --seconds 300 --eval-seconds 300 \
+                       --chunk 500 --no-progress --out "$OUT/$job" ;;
+    muscle_modification) run "$job" python examples/muscle_modification.py --arms 256 --seconds 300 \
+                       --eval-seconds 150 --chunk 250 --no-progress --out "$OUT/$job" ;;
+    prioritized_ik) run "$job" python examples/prioritized_ik.py --arms 64 --targets 64 --seconds 300 \
+                       --chunk 500 --no-progress --out "$OUT/$job" ;;
+    sweep) run "$job" python examples/sweep.py --arms 16 --seconds 300 --eval-seconds 100 --chunk 500 \
+                       --c-diff 5 10 20 40 --lr 0.003 0.01 0.03 0.1 --n-thre 30 --f-thre 200 --no-progress --out "$OUT/$job" ;;
+    calibration) run "$job" python benchmarks/sim_calibration.py --arms 256 --seconds 300 --seed 0 --out "$OUT/$job" ;;
+    *) echo "unknown job $job" >&2 ;;
+  esac
+done
+wait
+tail -n 3 "$OUT"/*.log
