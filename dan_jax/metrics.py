@@ -42,7 +42,16 @@ class Scores(NamedTuple):
 
 
 def counts(p_pred, label, mask=None, threshold: float = 0.1) -> Counts:
-    """Confusion counts of ``p_pred > threshold`` against ``label > 0.5``."""
+    """Confusion counts of ``p_pred > threshold`` against ``label > 0.5``.
+
+    ``p_pred``, ``label`` and ``mask`` must have one shape (no silent broadcast);
+    a NaN prediction counts as "safe", a NaN label as "not dangerous".
+    """
+    shapes = {"p_pred": jnp.shape(p_pred), "label": jnp.shape(label)}
+    if mask is not None:
+        shapes["mask"] = jnp.shape(mask)
+    if len(set(shapes.values())) > 1:
+        raise ValueError(f"p_pred, label (and mask) must have the same shape, got {shapes}")
     pred = jnp.asarray(p_pred) > threshold
     true = jnp.asarray(label) > 0.5
     w = jnp.ones(pred.shape, jnp.float32) if mask is None else jnp.asarray(mask, jnp.float32)

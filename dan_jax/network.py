@@ -34,6 +34,10 @@ from dan_jax.params import DANConfig
 
 Variables = dict[str, Any]
 
+#: Normalised inputs are clipped to +-X_CLIP (a million normalisation scales: far past
+#: where the piecewise-linear network's prediction has saturated).
+X_CLIP = 1e6
+
 
 class DAN(nn.Module):
     """The network; returns the danger *logit* (``sigmoid`` of it is ``p``)."""
@@ -45,7 +49,9 @@ class DAN(nn.Module):
     def __call__(self, l: jax.Array, train: bool = False) -> jax.Array:
         mean = self.variable("norm", "mean", jnp.zeros, (self.n_muscles,))
         scale = self.variable("norm", "scale", jnp.ones, (self.n_muscles,))
-        x = (l - mean.value) / scale.value
+        # Clip absurd inputs (far beyond anything the body produces) so a finite
+        # input can never overflow to inf - inf = NaN inside the layers [ours].
+        x = jnp.clip((l - mean.value) / scale.value, -X_CLIP, X_CLIP)
         for width in self.config.hidden:
             x = nn.Dense(width)(x)
             x = nn.BatchNorm(
@@ -92,8 +98,18 @@ def module_of(variables: Variables, config: DANConfig = DANConfig()) -> DAN:
     return DAN(int(variables["norm"]["mean"].shape[-1]), config)
 
 
+def _check_input(variables: Variables, l) -> jax.Array:
+    l = jnp.asarray(l)
+    m = int(variables["norm"]["mean"].shape[-1])
+    if l.ndim < 1 or l.shape[-1] != m:
+        # never broadcast a wrong-sized command against the m-muscle normalisation
+        raise ValueError(f"l must have shape (..., {m}) [mm], one length per muscle, got {l.shape}")
+    return l
+
+
 def logit(variables: Variables, l: jax.Array, config: DANConfig = DANConfig()) -> jax.Array:
     """Danger logit in eval mode for ``l`` of shape (..., m) [mm]."""
+    l = _check_input(variables, l)
     return module_of(variables, config).apply(variables, l, train=False)
 
 
@@ -115,6 +131,7 @@ def loss_fn(
     ``weight`` (B,) masks samples out of the loss (their rows still pass through
     BatchNorm, so callers fill masked rows with real samples).
     """
+    l = _check_input(variables, l)
     v = {**variables, "params": params}
     z, updates = module_of(variables, config).apply(v, l, train=True, mutable=["batch_stats"])
     bce = optax.sigmoid_binary_cross_entropy(z, p)

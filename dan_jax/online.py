@@ -17,8 +17,9 @@ Every update is computed and masked in, so its cost is paid every step; the
 closed loop can instead run :func:`update_pending` once every few steps
 (``LoopConfig.update_every``), as an asynchronous learner on a real robot would.
 
-Fail-safe: a non-finite command or label is never buffered, and an update whose
-loss or weights come out non-finite is discarded (the previous network is kept).
+Fail-safe: a non-finite command or label, or a length beyond ``l_max``, is never
+buffered, and an update whose loss or weights come out non-finite is discarded (the
+previous network is kept).
 
 Example::
 
@@ -94,7 +95,8 @@ def should_keep(l, p, p_pred, state: OnlineState, params: OnlineParams) -> jax.A
     mismatch = (danger & (p_pred < params.p_high)) | (~danger & (p_pred > params.p_low))
     moved = ~state.has_last | (jnp.linalg.norm(l - state.last_l) > params.c_diff)
     finite = jnp.all(jnp.isfinite(l)) & jnp.isfinite(p) & jnp.isfinite(p_pred)
-    return mismatch & moved & finite
+    plausible = jnp.all(jnp.abs(l) <= params.l_max)
+    return mismatch & moved & finite & plausible
 
 
 def push(l, p, state: OnlineState, params: OnlineParams) -> OnlineState:
@@ -117,7 +119,8 @@ def update(key, state: OnlineState, params: OnlineParams, config: DANConfig = DA
     filled by wrapping around the shuffled valid rows, so BatchNorm never sees an
     empty slot.
 
-    Returns ``(variables, opt_state, mean_loss)``.
+    Returns ``(variables, opt_state, mean_loss)``; on an empty buffer nothing is
+    trained (the inputs come back unchanged, loss NaN).
     """
     n_max, bs = params.n_max, params.batch_size
     n_slots = -(-n_max // bs)
@@ -139,7 +142,7 @@ def update(key, state: OnlineState, params: OnlineParams, config: DANConfig = DA
             new_v, new_o, loss = network.train_step(
                 variables, opt_state, state.buffer_l[idx] + eps, state.buffer_p[idx], tx, config
             )
-            live = j < n_live
+            live = (j < n_live) & (state.count > 0)  # an empty buffer has no real row to train on
             pick = lambda a, b: jax.tree.map(lambda x, y: jnp.where(live, x, y), a, b)  # noqa: E731
             return (pick(new_v, variables), pick(new_o, opt_state), loss_sum + jnp.where(live, loss, 0.0)), None
 
@@ -148,7 +151,7 @@ def update(key, state: OnlineState, params: OnlineParams, config: DANConfig = DA
 
     init = (state.variables, state.opt_state, jnp.zeros((), jnp.float32))
     (variables, opt_state, loss_sum), _ = jax.lax.scan(epoch, init, jax.random.split(key, params.epochs))
-    return variables, opt_state, loss_sum / (n_live * params.epochs)
+    return variables, opt_state, jnp.where(state.count > 0, loss_sum / (n_live * params.epochs), jnp.nan)
 
 
 def _all_finite(tree) -> jax.Array:

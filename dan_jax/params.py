@@ -33,7 +33,7 @@ static = lambda default: struct.field(pytree_node=False, default=default)  # noq
 
 
 def _concrete(value: Any):
-    """The value as a NumPy array, or None if it is traced (inside jit/vmap)."""
+    """The value as a NumPy array, or None if it is traced (inside jit/vmap) or not numeric."""
     if isinstance(value, jax.core.Tracer):
         return None
     try:
@@ -43,9 +43,12 @@ def _concrete(value: Any):
 
 
 def _check(obj, field: str, ok, what: str) -> None:
-    value = _concrete(getattr(obj, field))
+    raw = getattr(obj, field)
+    value = _concrete(raw)
     if value is None:
-        return
+        if isinstance(raw, (str, bytes)):
+            raise ValueError(f"{type(obj).__name__}.{field} must be a number or numeric array, got {raw!r}")
+        return  # traced (checked where the concrete values were made) or a non-array pytree placeholder
     if not np.all(np.isfinite(value)) or not np.all(ok(value)):
         shown = value.item() if value.ndim == 0 else value
         raise ValueError(f"{type(obj).__name__}.{field} must be {what}, got {shown}")
@@ -84,6 +87,11 @@ class SafetyParams:
       c_gain: [mm/N] maximum relaxation is ``c_gain * d``.
       f_fault: [N] tension assumed when the reading is non-finite [ours]; must
         exceed ``f_thre`` so a broken sensor relaxes the muscle.
+      f_clip: [N] full scale of the tension sensor [ours]: readings are clipped to
+        ``[-f_clip, f_clip]`` before use, so a spike cannot move the command by more
+        than ``c_plus * (f_clip - f_thre)`` in one step and the relaxation stays
+        below ``c_gain * (f_clip - f_thre)``; a reading beyond it is implausible
+        (the closed loop reports it and does not learn from it). Must be >= f_fault.
     """
 
     f_thre: Any = 200.0
@@ -91,12 +99,15 @@ class SafetyParams:
     c_plus: Any = 0.003
     c_gain: Any = 2.0
     f_fault: Any = 400.0
+    f_clip: Any = 5000.0
 
     def __post_init__(self):
-        _positive(self, "f_thre", "c_minus", "c_plus", "c_gain")
-        ft, ff = _concrete(self.f_thre), _concrete(self.f_fault)
+        _positive(self, "f_thre", "c_minus", "c_plus", "c_gain", "f_clip")
+        ft, ff, fc = _concrete(self.f_thre), _concrete(self.f_fault), _concrete(self.f_clip)
         if ft is not None and ff is not None and not np.all(np.isfinite(ff) & (ff > ft)):
             raise ValueError(f"SafetyParams.f_fault must be finite and > f_thre, got {ff} (f_thre={ft})")
+        if ff is not None and fc is not None and not np.all(fc >= ff):
+            raise ValueError(f"SafetyParams.f_clip must be >= f_fault, got {fc} (f_fault={ff})")
 
 
 @struct.dataclass
@@ -114,10 +125,19 @@ class DANConfig:
     bn_epsilon: float = static(1e-5)
 
     def __post_init__(self):
-        if len(self.hidden) < 1 or any(not isinstance(w, int) or w < 1 for w in self.hidden):
+        try:
+            hidden = tuple(self.hidden)
+        except TypeError:
+            raise ValueError(f"DANConfig.hidden must be a sequence of positive ints, got {self.hidden!r}") from None
+        if len(hidden) < 1 or any(not isinstance(w, (int, np.integer)) or isinstance(w, bool) or w < 1 for w in hidden):
             raise ValueError(f"DANConfig.hidden must be positive ints, got {self.hidden!r}")
+        # A static field must be hashable (the config is a jit static argument).
+        object.__setattr__(self, "hidden", tuple(int(w) for w in hidden))
         if not 0.0 <= self.bn_momentum < 1.0:
             raise ValueError(f"DANConfig.bn_momentum must be in [0, 1), got {self.bn_momentum}")
+        if not (isinstance(self.bn_epsilon, (int, float)) and 0.0 < self.bn_epsilon < float("inf")):
+            # epsilon = 0 turns a batch of identical samples (variance 0) into NaN
+            raise ValueError(f"DANConfig.bn_epsilon must be a finite float > 0, got {self.bn_epsilon!r}")
 
 
 @struct.dataclass
@@ -160,8 +180,12 @@ class OnlineParams:
       learning_rate: momentum-SGD step size [ours: the paper gives none].
       momentum: momentum-SGD coefficient [ours].
       noise_std: [mm] noise added to buffered samples at every update [ours; 0].
+      l_max: [mm] keep a datum only if every length is within ``[-l_max, l_max]``
+        [ours]: a command metres away from any body is a fault, not evidence, and
+        one such row would spoil every update until the FIFO drops it.
       n_thre: update only once the buffer holds more than this (30; traced, so
-        it can be swept).
+        it can be swept). ``n_thre >= n_max`` never updates (a valid "collect
+        only" setting).
       n_max: buffer capacity (100, static).
       batch_size, epochs: 10 and 3 (static).
     """
@@ -176,9 +200,11 @@ class OnlineParams:
     n_max: int = static(100)
     batch_size: int = static(10)
     epochs: int = static(3)
+    l_max: Any = 1e4
 
     def __post_init__(self):
         _nonnegative(self, "c_diff", "noise_std", "n_thre")
+        _positive(self, "l_max")
         _probability(self, "p_high", "p_low", "momentum")
         _positive(self, "learning_rate")
         for f in ("n_max", "batch_size", "epochs"):

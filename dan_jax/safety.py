@@ -11,7 +11,11 @@ decays by at most ``C_minus d`` per step back to 0 once it is not. ``dl`` never
 goes negative, so the mechanism only ever lengthens a command.
 
 Fail-safe: a non-finite tension reading is replaced by ``params.f_fault`` (> f_thre),
-so a broken sensor relaxes the muscle; the command is never non-finite.
+so a broken sensor relaxes the muscle, and a finite reading is clipped to the sensor's
+full scale ``[-f_clip, f_clip]``, so one absurd spike cannot throw the command metres
+away (nor a huge negative one drop all relaxation at once). Hence, whatever the
+readings, ``0 <= dl <= c_gain * (f_clip - f_thre)`` [mm] and the command is finite
+whenever ``l_ref`` is.
 
 Example::
 
@@ -27,7 +31,6 @@ from __future__ import annotations
 
 from typing import Callable, NamedTuple
 
-import chex
 import jax
 import jax.numpy as jnp
 
@@ -42,7 +45,7 @@ class SafetyInfo(NamedTuple):
     dl: jax.Array  # (m,) [mm] relaxation after this step
     active: jax.Array  # (m,) bool, dl > 0: the paper's danger condition per muscle
     over: jax.Array  # (m,) bool, tension above f_thre (or non-finite)
-    tension: jax.Array  # (m,) [N] the tension used (after the fail-safe substitution)
+    tension: jax.Array  # (m,) [N] the tension used (after the fail-safe substitution and clip)
 
 
 def init(n_muscles: int, dtype=jnp.float32) -> SafetyState:
@@ -58,9 +61,10 @@ def step(state: SafetyState, tension: jax.Array, params: SafetyParams) -> tuple[
       tension: (m,) [N] measured tension.
       params: thresholds and gains (traced, so vmappable).
     """
-    chex.assert_equal_shape((state.dl, tension))
+    if jnp.shape(tension) != state.dl.shape:
+        raise ValueError(f"tension must have shape {state.dl.shape} [N] (one per muscle), got {jnp.shape(tension)}")
     finite = jnp.isfinite(tension)
-    f = jnp.where(finite, tension, params.f_fault).astype(state.dl.dtype)
+    f = jnp.where(finite, jnp.clip(tension, -params.f_clip, params.f_clip), params.f_fault).astype(state.dl.dtype)
     over = f > params.f_thre
     d = jnp.abs(f - params.f_thre)
     target = jnp.where(over, params.c_gain * d, 0.0)
