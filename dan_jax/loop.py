@@ -15,6 +15,16 @@ One step, top to bottom (:func:`make_step`):
    (:mod:`dan_jax.online`);
 7. **metrics** — a small :class:`StepRecord` per step.
 
+Faults [ours]: a plant may report, in ``Measurement.extras``, ``fault`` (an int32
+bitmask of :mod:`dan_jax.faults` kinds; a real driver's error flags) and
+``sensor_fault`` ((m,) bool, readings it knows to be invalid). Readings flagged
+invalid are given to the safety mechanism as NaN, so it relaxes those muscles
+(``f_fault``); a reading that is non-finite or beyond the sensor's full scale
+(``SafetyParams.f_clip``) adds :data:`dan_jax.faults.READING_INVALID` to the step's
+fault code. On any step with a fault code, or with non-finite physics, the learner
+is given no datum (its label would be poisoned); the code is recorded per arm and
+step in :attr:`StepRecord.fault`.
+
 :func:`make_rollout` wraps the step in ``lax.scan``; the caller vmaps it over arms
 (and over stacked :class:`LoopParams` for a sweep) and jits it once::
 
@@ -35,7 +45,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from dan_jax import commands, labels, modify, network, online, safety
+from dan_jax import commands, faults, labels, modify, network, online, safety
 from dan_jax.params import CommandParams, DANConfig, ModifyParams, OnlineParams, SafetyParams
 from dan_jax.plant import GeometricModel, Plant
 
@@ -63,6 +73,8 @@ class LoopConfig:
       dan: network shape.
       record_vectors: also record per-step vectors (``l_ref``, ``l_target``,
         joint targets/angles, tensions) for figures; off for long runs.
+      record_extras: also record the plant's ``Measurement.extras`` per step
+        (contact flags, true tensions, injected faults, ...).
       update_every: run the learner's pending update once every this many steps
         [ours]. 1 is the paper (the update follows the datum in the same step);
         larger values amortise the update's cost over a block of steps, as an
@@ -76,6 +88,7 @@ class LoopConfig:
     dan: DANConfig = DANConfig()
     record_vectors: bool = False
     update_every: int = 1
+    record_extras: bool = False
 
     def __post_init__(self):
         if not isinstance(self.update_every, int) or self.update_every < 1:
@@ -108,7 +121,9 @@ class StepRecord(NamedTuple):
     tension_max: jax.Array  # () [N] largest measured tension
     dl_max: jax.Array  # () [mm] largest relaxation
     finite: jax.Array  # () bool, the plant reported finite physics
+    fault: jax.Array  # () int32 fault bitmask: the plant's (dan_jax.faults kinds) | READING_INVALID; 0 healthy
     vectors: Any = ()  # dict of (m,)/(n,) arrays when LoopConfig.record_vectors
+    extras: Any = ()  # the plant's Measurement.extras when LoopConfig.record_extras
 
 
 def _dan_x(config: LoopConfig, l, theta):
@@ -162,19 +177,31 @@ def make_step(plant: Plant, geometric: GeometricModel, config: LoopConfig = Loop
         sent = safety.command(l_target, state.safety)
         plant_state, meas = plant.step(k_plant, sent, state.plant, model)
 
-        # 5. label: the safety mechanism reacts to the new tension
-        safety_state, sinfo = safety.step(state.safety, meas.tension, params.safety)
+        # 5. label: the safety mechanism reacts to the new tension; readings the plant
+        # flags as invalid count as non-finite, so the mechanism relaxes those muscles.
+        tension = meas.tension
+        flagged = getattr(meas.extras, "sensor_fault", None)
+        if flagged is not None:
+            tension = jnp.where(flagged, jnp.nan, tension)
+        safety_state, sinfo = safety.step(state.safety, tension, params.safety)
         p = jnp.asarray(config.label(sinfo, meas), jnp.float32)
+        finite = jnp.asarray(getattr(meas.extras, "finite", True), bool)
+        plausible = jnp.all(jnp.abs(meas.tension) <= params.safety.f_clip)  # False for NaN
+        fault = jnp.asarray(getattr(meas.extras, "fault", 0), jnp.int32) | jnp.where(
+            plausible, 0, faults.READING_INVALID).astype(jnp.int32)
+        # A label measured during a fault is not evidence about the arm: give the
+        # learner NaN, which it never buffers.
+        p_learn = jnp.where((fault == 0) & finite, p, jnp.nan)
 
         # 6. learn
         learner = state.learner
         if config.learn and config.update_every == 1:
             learner, linfo = online.step(
-                _dan_x(config, l_target, cmd.theta), p, learner, params.online, config.dan, p_pred=p_pred
+                _dan_x(config, l_target, cmd.theta), p_learn, learner, params.online, config.dan, p_pred=p_pred
             )
             added, updated, loss = linfo.added, linfo.updated, linfo.loss
         elif config.learn:  # the update runs at the end of the block (make_rollout)
-            learner, added = online.accumulate(_dan_x(config, l_target, cmd.theta), p, learner, params.online, p_pred)
+            learner, added = online.accumulate(_dan_x(config, l_target, cmd.theta), p_learn, learner, params.online, p_pred)
             updated = jnp.zeros((), bool)
             loss = jnp.full((), jnp.nan)
         else:
@@ -197,8 +224,10 @@ def make_step(plant: Plant, geometric: GeometricModel, config: LoopConfig = Loop
             loss=loss,
             tension_max=jnp.max(sinfo.tension),
             dl_max=jnp.max(safety_state.dl),
-            finite=jnp.asarray(getattr(meas.extras, "finite", True), bool),
+            finite=finite,
+            fault=fault,
             vectors=vectors,
+            extras=meas.extras if config.record_extras else (),
         )
         new = LoopState(
             plant=plant_state, safety=safety_state, learner=learner, command=cmd_state,

@@ -6,6 +6,8 @@ Muscle path lengths are linear in the joint angles, ``L(theta) = 300 + W theta``
 energy plus a stiff wall at the *actual* joint limits. An actual arm differs from
 the geometric model by per-muscle path offsets (antagonists fight) and narrower
 joint limits (commands past them press the arm into the wall: tension rises).
+An optional ``model["torque"]`` (n,) [N mm] is an external load on the joints (the
+stand-in for a payload in fault-injection tests; see :func:`payload`).
 """
 
 import jax
@@ -36,7 +38,10 @@ GEOMETRIC = GeometricModel(
 def _energy(theta, l, model):
     stretch = jax.nn.relu(nominal_length(theta) + model["offset"] - l)
     wall = jax.nn.relu(jnp.abs(theta) - model["limit"])
-    return 0.5 * K * jnp.sum(stretch**2) + 0.5 * K_WALL * jnp.sum(wall**2)
+    energy = 0.5 * K * jnp.sum(stretch**2) + 0.5 * K_WALL * jnp.sum(wall**2)
+    if "torque" in model:  # external load: potential -tau . theta
+        energy = energy - jnp.sum(model["torque"] * theta)
+    return energy
 
 
 def init(key, model):
@@ -64,3 +69,8 @@ def models(key, n_arms, offset_mm=3.0, limit=0.8, noise=0.0):
         limit=limit + 0.1 * jax.random.uniform(k2, (n_arms, N)),
         noise=jnp.full((n_arms,), noise),
     )
+
+
+def payload(model, load):
+    """``faults.with_faults`` payload hook: ``load`` [N mm] of torque on joint 0."""
+    return {**model, "torque": jnp.zeros((N,)).at[0].set(load)}
