@@ -37,7 +37,7 @@ def tension_over(f_max) -> LabelFn:
 
     def label(safety_info, measurement) -> jax.Array:
         f = _tension_of(measurement)
-        return jnp.any(~(f <= f_max)).astype(jnp.float32)
+        return jnp.any(~(f <= f_max) | ~jnp.isfinite(f)).astype(jnp.float32)  # -inf is a broken sensor too
 
     return label
 

@@ -103,6 +103,7 @@ class SafetyParams:
 
     def __post_init__(self):
         _positive(self, "f_thre", "c_minus", "c_plus", "c_gain", "f_clip")
+        _check(self, "f_fault", lambda v: True, "a finite number")
         ft, ff, fc = _concrete(self.f_thre), _concrete(self.f_fault), _concrete(self.f_clip)
         if ft is not None and ff is not None and not np.all(np.isfinite(ff) & (ff > ft)):
             raise ValueError(f"SafetyParams.f_fault must be finite and > f_thre, got {ff} (f_thre={ft})")
@@ -279,8 +280,31 @@ class CommandParams:
             raise ValueError(f"CommandParams.f_low must be <= f_high, got {lo} > {hi}")
 
 
+def _static_fields(obj, prefix: str = "") -> dict:
+    """``{"path.field": value}`` of every static (shape-fixing) field, recursively."""
+    out = {}
+    for f in getattr(obj, "__dataclass_fields__", {}).values():
+        value = getattr(obj, f.name)
+        if not f.metadata.get("pytree_node", True):
+            out[prefix + f.name] = value
+        else:
+            out.update(_static_fields(value, prefix + f.name + "."))
+    return out
+
+
 def stack(configs: Sequence[Any]):
-    """Stack same-structure params into one pytree with a leading sweep axis."""
+    """Stack same-structure params into one pytree with a leading sweep axis.
+
+    Raises ValueError naming the field if two configs differ in a static field
+    (those fix shapes, so they cannot be swept in one program).
+    """
     if len(configs) == 0:
         raise ValueError("stack() needs at least one config")
+    ref = jax.tree.structure(configs[0])
+    for i, c in enumerate(configs[1:], 1):
+        if jax.tree.structure(c) != ref:
+            a, b = _static_fields(configs[0]), _static_fields(c)
+            diff = {k: (a.get(k), b.get(k)) for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)}
+            raise ValueError(f"stack(): config {i} differs from config 0 in static (shape-fixing) fields "
+                             f"{diff or type(c).__name__}; only traced fields can be swept")
     return jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x, jnp.float32) for x in xs]), *configs)
