@@ -1,11 +1,16 @@
 """Save and restore run state with orbax-checkpoint (impure: file I/O, never under jit).
 
 A checkpoint is a folder ``<dir>/step_<N>`` written by orbax (which writes to a
-temporary folder and renames it when complete, so a crash never leaves a partial
-checkpoint under the final name) plus a ``dan_jax.json`` fingerprint of every
-leaf's shape and dtype. Restoring checks the fingerprint against the state you
-expect and refuses a mismatch (other muscle count, other buffer size, other arm
-count) with a clear ``ValueError``; existing checkpoints are never overwritten.
+temporary folder and renames it when complete) plus a ``dan_jax.json`` fingerprint
+of every leaf's shape and dtype and a SHA-256 digest of the saved bytes, written
+last (temporary file, then rename): only a folder with it counts as a checkpoint,
+so a crash at any point never leaves a partial checkpoint that :func:`steps` lists.
+Restoring checks the fingerprint against the state you expect and refuses a
+mismatch (other muscle count, other buffer size, other arm count) with a clear
+``ValueError``, and refuses data whose digest differs (a truncated or corrupted
+file). Complete checkpoints are never overwritten or deleted; an incomplete folder
+left by a crash under the name being saved is moved aside to
+``step_<N>.incomplete[.k]`` (kept, never deleted) so a resumed run can save again.
 
 PRNG keys are stored as their raw key data and re-wrapped on restore, so a resumed
 run continues bit-exactly.
@@ -22,6 +27,7 @@ Example::
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import re
@@ -50,6 +56,27 @@ def _fingerprint(tree) -> list[list]:
     return [[list(np.shape(x)), str(np.asarray(x).dtype if not hasattr(x, "dtype") else x.dtype)] for x in leaves]
 
 
+def _digest(tree) -> str:
+    """SHA-256 over every leaf's shape, dtype and bytes, in tree order (host copies)."""
+    h = hashlib.sha256()
+    for x in jax.tree.leaves(tree):
+        a = np.ascontiguousarray(np.asarray(x))
+        h.update(f"{a.shape}{a.dtype.str};".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def _move_aside(path: Path) -> None:
+    """Rename an incomplete checkpoint folder out of the way (never delete anything)."""
+    k = 0
+    while True:
+        dest = path.with_name(path.name + (".incomplete" if k == 0 else f".incomplete.{k}"))
+        if not dest.exists():
+            os.replace(path, dest)
+            return
+        k += 1
+
+
 def steps(directory) -> list[int]:
     """Complete checkpoints in ``directory``, oldest first."""
     d = Path(directory)
@@ -64,17 +91,26 @@ def steps(directory) -> list[int]:
 
 
 def save(directory, step: int, tree: Any, metadata: dict | None = None) -> Path:
-    """Write ``tree`` as ``<directory>/step_<step>``; refuses to overwrite."""
+    """Write ``tree`` as ``<directory>/step_<step>``; refuses to overwrite a complete one.
+
+    Raises:
+      FileExistsError: a complete checkpoint of that step exists (left untouched).
+    """
     directory = Path(directory).absolute()
     directory.mkdir(parents=True, exist_ok=True)
     path = directory / f"step_{int(step)}"
     if path.exists():
-        raise FileExistsError(f"checkpoint {path} exists; refusing to overwrite it")
+        if (path / _META).is_file():
+            raise FileExistsError(f"checkpoint {path} exists; refusing to overwrite it")
+        _move_aside(path)  # a crash between the data and the fingerprint left it
+    saveable = jax.device_get(_to_saveable(tree))
     ckpt = ocp.StandardCheckpointer()
-    ckpt.save(path, _to_saveable(tree))
-    ckpt.wait_until_finished()
-    ckpt.close()
-    meta = {"step": int(step), "leaves": _fingerprint(tree), "user": metadata or {}}
+    try:
+        ckpt.save(path, saveable)
+        ckpt.wait_until_finished()
+    finally:
+        ckpt.close()
+    meta = {"step": int(step), "leaves": _fingerprint(tree), "sha256": _digest(saveable), "user": metadata or {}}
     tmp = path / (_META + ".tmp")
     tmp.write_text(json.dumps(meta))
     os.replace(tmp, path / _META)  # the fingerprint marks the checkpoint complete
@@ -113,9 +149,11 @@ def restore(directory, like: Any, step: int | None = None) -> tuple[int, Any]:
     try:
         raw = ckpt.restore(path, target)
     except Exception as e:  # orbax raises many types for damaged files
-        raise ValueError(f"checkpoint {path} could not be read: {e}") from e
+        raise ValueError(f"checkpoint {path} could not be read (truncated or corrupted?): {e}") from e
     finally:
         ckpt.close()
+    if "sha256" in meta and _digest(raw) != meta["sha256"]:
+        raise ValueError(f"checkpoint {path} is corrupted: its data does not match the SHA-256 digest saved with it")
     restored = jax.tree.map(
         lambda r, x: jax.random.wrap_key_data(jnp.asarray(r), impl=jax.random.key_impl(x)) if _is_key(x) else jnp.asarray(r),
         raw,
@@ -130,4 +168,8 @@ def metadata(directory, step: int | None = None) -> dict:
     if not available:
         raise FileNotFoundError(f"no complete checkpoint in {directory}")
     step = available[-1] if step is None else step
-    return json.loads((Path(directory) / f"step_{step}" / _META).read_text())["user"]
+    path = Path(directory) / f"step_{step}" / _META
+    try:
+        return json.loads(path.read_text())["user"]
+    except (OSError, json.JSONDecodeError, KeyError) as e:
+        raise ValueError(f"checkpoint {path.parent} has an unreadable {_META}: {e}") from e

@@ -12,6 +12,7 @@ Nothing here runs under ``jit``.
 from __future__ import annotations
 
 import datetime
+import json
 import os
 import platform
 import sys
@@ -56,6 +57,8 @@ def run(
     checkpoint_every: int = 1,
     progress: bool = True,
     desc: str = "control steps",
+    config: dict | None = None,
+    on_chunk: Callable[[int, Any], None] | None = None,
 ):
     """Run ``n_steps`` control steps in chunks of ``chunk``.
 
@@ -69,6 +72,12 @@ def run(
       checkpoint_dir: if given, resume from its latest checkpoint and save the
         state after every ``checkpoint_every`` chunks (never overwriting).
       progress: show a tqdm progress bar.
+      config: JSON-able description of the run (hyperparameters, seeds, arm
+        set) saved with every checkpoint; resuming from a checkpoint written with
+        another config raises ``ValueError`` naming the differing keys (shapes
+        are checked anyway, this catches same-shape changes such as ``f_thre``).
+      on_chunk: ``(steps_done, state)`` called after every chunk (and its
+        checkpoint), e.g. to log, or to stop a run by raising.
 
     Returns:
       ``(state, kept)`` with ``kept`` the list of ``reduce`` outputs of the chunks
@@ -77,7 +86,15 @@ def run(
     if n_steps % chunk:
         raise ValueError(f"n_steps ({n_steps}) must be a multiple of chunk ({chunk})")
     done = 0
+    meta = None if config is None else {"config": json.loads(json.dumps(config, default=str))}
     if checkpoint_dir is not None and checkpoint.steps(checkpoint_dir):
+        if meta is not None:
+            saved = checkpoint.metadata(checkpoint_dir).get("config")
+            if saved != meta["config"]:
+                keys = sorted(k for k in set(saved or {}) | set(meta["config"])
+                              if (saved or {}).get(k) != meta["config"].get(k))
+                raise ValueError(f"checkpoint in {checkpoint_dir} was written with another config "
+                                 f"(differs in {keys or 'everything'}); refusing to resume from it")
         done, state = checkpoint.restore(checkpoint_dir, state)
         if done > n_steps or done % chunk:
             raise ValueError(f"checkpoint at step {done} does not fit n_steps={n_steps}, chunk={chunk}")
@@ -93,7 +110,9 @@ def run(
         n_chunks_done += 1
         bar.update(chunk)
         if checkpoint_dir is not None and (n_chunks_done % checkpoint_every == 0 or done == n_steps):
-            checkpoint.save(checkpoint_dir, done, state)
+            checkpoint.save(checkpoint_dir, done, state, meta)
+        if on_chunk is not None:
+            on_chunk(done, state)
     bar.close()
     return state, kept
 
