@@ -13,11 +13,12 @@ for Complex Structures of Musculoskeletal Humanoids and Its Applications":
 * :mod:`dan_jax.metrics`  — agreement, balanced accuracy, precision, recall
 * :mod:`dan_jax.ik`       — prioritized inverse kinematics avoiding predicted danger
 * :mod:`dan_jax.plant`    — the plant / geometric-model contract
+* :mod:`dan_jax.faults`   — fault injection around any plant (sensors, motors, wires, payload)
 
 Every hyperparameter lives in :mod:`dan_jax.params` with the paper's default.
 """
 
-from dan_jax import commands, ik, labels, metrics, modify, network, online, params, plant, pretrain, qp, safety
+from dan_jax import commands, faults, ik, labels, metrics, modify, network, online, params, plant, pretrain, qp, safety
 from dan_jax.params import (
     CommandParams,
     DANConfig,
@@ -32,7 +33,7 @@ from dan_jax.plant import GeometricModel, Measurement, Plant
 __version__ = "0.1.0"
 
 __all__ = [
-    "commands", "ik", "qp", "labels", "metrics", "modify", "network", "online", "params", "plant", "pretrain", "safety",
+    "commands", "faults", "ik", "qp", "labels", "metrics", "modify", "network", "online", "params", "plant", "pretrain", "safety",
     "CommandParams", "DANConfig", "ModifyParams", "OnlineParams", "PretrainParams", "SafetyParams", "stack",
     "GeometricModel", "Measurement", "Plant",
 ]

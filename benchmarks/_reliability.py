@@ -1,0 +1,126 @@
+"""Shared setup of the reliability benchmarks (soak.py, long_run.py): arms, faults, DAN, reductions.
+
+Impure helpers (argument parsing, building the population) plus jitted on-device
+reductions of one chunk's records, so only a few numbers per chunk reach the host.
+"""
+
+from __future__ import annotations
+
+import os
+import resource
+import sys
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dan_jax import PretrainParams, faults, loop, pretrain
+
+#: overshoot histogram: 1 N bins from 0 to OVERSHOOT_MAX N (anything above lands in the last bin)
+OVERSHOOT_MAX = 5000
+
+
+class Population(NamedTuple):
+    plant: Any  # dan_jax.plant.Plant (wrapped by faults.with_faults when faults are on)
+    geometric: Any
+    model: Any  # per-arm model pytree (batched leaves)
+    axes: Any  # in_axes of model
+    peak: Any  # batched extras -> (...) [N] true peak tension of each step (for overshoot); None without faults
+    name: str
+
+
+def sims_payload(model, load_kg):
+    """``faults.with_faults`` payload hook for a `sims` arm: add ``load_kg`` [kg] to the
+    end-effector body's mass (``body_mass`` is a traced mjx field)."""
+    mx = model.mjx
+    return model.replace(mjx=mx.tree_replace({"body_mass": mx.body_mass.at[model.info.ee_body].add(load_kg)}))
+
+
+def population(kind: str, n_arms: int, seed: int, fault_params=None) -> Population:
+    """``n_arms`` randomized arms of ``kind`` ("sims": the Musashi-like MJX arm; "toy":
+    the pure-JAX test plant), wrapped with faults if ``fault_params`` (per-arm
+    :class:`dan_jax.faults.FaultParams`, or a callable ``(n_muscles) -> FaultParams``) is given."""
+    keys = jax.random.split(jax.random.key(seed), n_arms)
+    if kind == "sims":
+        from sims import arm as arm_lib
+        from sims import randomize as rnd
+
+        arm = arm_lib.make_arm()
+        plant, geo = arm.plant, arm.geometric
+        model, axes = rnd.randomize(arm.nominal, keys)
+        payload = sims_payload
+        inner_peak = lambda e: e.peak_tension  # noqa: E731  noise-free max over substeps and muscles
+    elif kind == "toy":
+        sys.path.insert(0, str(Path(__file__).parents[1] / "tests"))
+        import toy_plant as tp
+
+        plant, geo = tp.PLANT, tp.GEOMETRIC
+        model, axes = tp.models(jax.random.key(seed), n_arms), 0
+        payload = tp.payload
+        inner_peak = None
+    else:
+        raise ValueError(f"plant must be 'sims' or 'toy', got {kind!r}")
+    if fault_params is None:
+        return Population(plant, geo, model, axes, None, kind)
+    fp = fault_params(plant.n_muscles) if callable(fault_params) else fault_params
+    wrapped = faults.with_faults(plant, payload=payload)
+    peak = (lambda e: jnp.max(e.tension_true, axis=-1)) if inner_peak is None else (lambda e: inner_peak(e.inner))
+    return Population(wrapped, geo, faults.FaultModel(model, fp), faults.FaultModel(axes, 0), peak, kind)
+
+
+def initial_dan(pop: Population, seed: int, quick: bool):
+    """One initially trained DAN (paper's settings; fewer samples and epochs with ``quick``)."""
+    p = PretrainParams(n_samples=3000, epochs=20) if quick else PretrainParams()
+    return jax.jit(lambda k: pretrain.pretrain(k, pop.geometric, p)[0])(jax.random.key(seed + 1000))
+
+
+def init_states(pop: Population, variables, params, seed: int, n_arms: int):
+    fn = jax.jit(jax.vmap(lambda k, m: loop.init(k, pop.plant, pop.geometric, variables, m, params), in_axes=(0, pop.axes)))
+    return fn(jax.random.split(jax.random.key(seed), n_arms), pop.model)
+
+
+def memory_bytes() -> dict:
+    """Device memory in use (JAX memory_stats, GPU) and this process's resident set size [bytes]."""
+    out = {}
+    try:
+        stats = jax.devices()[0].memory_stats() or {}
+    except Exception:  # CPU backends may not report
+        stats = {}
+    if "bytes_in_use" in stats:
+        out["device_bytes_in_use"] = int(stats["bytes_in_use"])
+        out["device_peak_bytes"] = int(stats.get("peak_bytes_in_use", 0))
+    try:
+        with open("/proc/self/statm") as f:
+            out["rss_bytes"] = int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+    except OSError:
+        out["rss_bytes"] = int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024
+    return out
+
+
+def percentiles_from_hist(hist: np.ndarray, top: float, qs=(50, 90, 99, 99.9)) -> dict:
+    """Percentiles [N] of a 1 N-bin histogram (upper bin edge, at most the exact max ``top``; None if empty)."""
+    total = hist.sum()
+    if total == 0:
+        return {f"p{q}": None for q in qs}
+    cum = np.cumsum(hist)
+    return {f"p{q}": min(float(np.searchsorted(cum, q / 100.0 * total) + 1), round(float(top), 1)) for q in qs}
+
+
+def bn_stats(variables) -> dict:
+    """Bounds of the BatchNorm running statistics over all arms and layers."""
+    means = [np.asarray(v["mean"]) for v in variables["batch_stats"].values()]
+    vars_ = [np.asarray(v["var"]) for v in variables["batch_stats"].values()]
+    return {
+        "finite": bool(all(np.all(np.isfinite(x)) for x in means + vars_)),
+        "max_abs_mean": float(max(np.nanmax(np.abs(x)) for x in means)),
+        "max_var": float(max(np.nanmax(x) for x in vars_)),
+        "min_var": float(min(np.nanmin(x) for x in vars_)),
+    }
+
+
+def all_finite(tree) -> np.ndarray:
+    """Per arm (leading axis): every leaf finite."""
+    leaves = [np.asarray(x).reshape(np.shape(x)[0], -1) for x in jax.tree.leaves(tree)]
+    return np.all(np.stack([np.all(np.isfinite(x), axis=1) for x in leaves]), axis=0)

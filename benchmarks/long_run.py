@@ -1,0 +1,161 @@
+"""Long run: one hour of robot time of online learning on >= 64 arms, watched window by window.
+
+The paper's loop (random motion, safety mechanism, online learning) runs for
+``--seconds`` of robot time; after every ``--window`` seconds it records, over all
+arms: the online agreement of ``p_pred > 0.1`` with the label (and balanced
+accuracy), danger fraction, data kept, updates, the mean and largest update loss and
+whether every loss and every learner leaf stayed finite, the BatchNorm running
+statistics' bounds, and memory (JAX device ``memory_stats`` where reported, and the
+process's resident set size). ``long_run.json`` is rewritten after every window.
+
+With ``--checkpoint-dir`` the state is saved after every window (with the history so
+far) and a rerun resumes from the last one; ``--max-wall`` stops cleanly after that
+many seconds of wall time, so an hour of robot time can be run in pieces.
+
+    python benchmarks/long_run.py --quick --out benchmarks/results/long_run_cpu_quick   # CPU, minutes
+    python benchmarks/long_run.py --arms 256 --seconds 3600 --window 60 --update-every 8 \\
+        --checkpoint-dir DIR/ckpt --max-wall 540 --out DIR                              # GPU, rerun to resume
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import _common
+import _reliability as rel
+from dan_jax import CommandParams, OnlineParams, SafetyParams, checkpoint, loop, metrics, runner
+from dan_jax.loop import LoopConfig, LoopParams
+
+
+@jax.jit
+def reduce(rec):
+    """A chunk's records -> a few sums (on device)."""
+    c = metrics.counts(rec.p_pred, rec.label)
+    up = rec.updated
+    loss = jnp.where(up, rec.loss, 0.0)
+    return dict(tp=c.tp.sum(), fp=c.fp.sum(), tn=c.tn.sum(), fn=c.fn.sum(), danger=jnp.sum(rec.label > 0.5),
+                added=jnp.sum(rec.added), updates=jnp.sum(up), loss_sum=jnp.sum(loss),
+                loss_max=jnp.max(jnp.where(up, rec.loss, -jnp.inf)), loss_nonfinite=jnp.sum(up & ~jnp.isfinite(rec.loss)),
+                tension_max=jnp.max(rec.tension_max), nonfinite_physics=jnp.sum(~rec.finite), steps=jnp.asarray(rec.label.size))
+
+
+def window_summary(sums, state, t_robot, wall) -> dict:
+    s = {k: float(sum(np.asarray(x[k], np.float64) for x in sums)) for k in sums[0] if k not in ("loss_max", "tension_max")}
+    s["loss_max"] = float(max(np.asarray(x["loss_max"]) for x in sums))
+    s["tension_max"] = float(max(np.asarray(x["tension_max"]) for x in sums))
+    sc = metrics.from_counts(metrics.Counts(*(np.asarray(s[k]) for k in ("tp", "fp", "tn", "fn"))))
+    learner = state.learner
+    return {
+        "t_robot_s": t_robot, "wall_s": wall,
+        "agreement": float(sc.agreement), "balanced_accuracy": float(sc.balanced_accuracy),
+        "danger_fraction": s["danger"] / s["steps"], "data_kept": int(s["added"]), "updates": int(s["updates"]),
+        "loss_mean": s["loss_sum"] / s["updates"] if s["updates"] else None,
+        "loss_max": s["loss_max"] if s["updates"] else None, "loss_nonfinite": int(s["loss_nonfinite"]),
+        "learner_nonfinite_arms": int((~rel.all_finite((learner.variables, learner.opt_state, learner.buffer_l))).sum()),
+        "bn": rel.bn_stats(learner.variables), "tension_max_N": s["tension_max"],
+        "nonfinite_physics_arm_steps": int(s["nonfinite_physics"]), **rel.memory_bytes(),
+    }
+
+
+def overall(history) -> dict:
+    """The run's verdicts from its windows."""
+    if not history:
+        return {}
+    mem_key = "device_bytes_in_use" if "device_bytes_in_use" in history[0] else "rss_bytes"
+    mem = [h[mem_key] for h in history]
+    agree = [h["agreement"] for h in history]
+    return {
+        "windows": len(history), "t_robot_s": history[-1]["t_robot_s"],
+        "loss_always_finite": all(h["loss_nonfinite"] == 0 for h in history),
+        "learner_always_finite": all(h["learner_nonfinite_arms"] == 0 for h in history),
+        "bn_always_finite": all(h["bn"]["finite"] for h in history),
+        "bn_max_abs_mean": max(h["bn"]["max_abs_mean"] for h in history),
+        "bn_max_var": max(h["bn"]["max_var"] for h in history),
+        "bn_min_var": min(h["bn"]["min_var"] for h in history),
+        "agreement_first": agree[0], "agreement_last": agree[-1], "agreement_min": min(agree),
+        "memory_key": mem_key, "memory_first_bytes": mem[0], "memory_last_bytes": mem[-1], "memory_max_bytes": max(mem),
+        # growth after the first window (which includes compilation and first allocations)
+        "memory_growth_after_first_window_bytes": mem[-1] - mem[0],
+    }
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--plant", choices=["sims", "toy"], default="sims")
+    p.add_argument("--arms", type=int, default=64)
+    p.add_argument("--seconds", type=float, default=3600.0, help="robot time [s]")
+    p.add_argument("--window", type=float, default=60.0, help="[s] robot time per recorded window")
+    p.add_argument("--chunk", type=int, default=250, help="steps per compiled call")
+    p.add_argument("--update-every", type=int, default=1, help="learner update amortised over this many steps (1: paper)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--quick", action="store_true", help="small CPU run: 16 arms, 60 s, 10 s windows, update every 10 steps")
+    p.add_argument("--checkpoint-dir", default=None, help="save after every window; resume from the last")
+    p.add_argument("--max-wall", type=float, default=None, help="[s] stop (cleanly, after a window) past this wall time")
+    p.add_argument("--out", default=None, help="folder for long_run.json")
+    p.add_argument("--no-progress", action="store_true")
+    args = p.parse_args()
+    if args.quick:
+        args.arms, args.seconds, args.window, args.update_every = 16, 60.0, 10.0, 10
+    t_start = time.perf_counter()
+    facts = _common.facts()
+    pop = rel.population(args.plant, args.arms, args.seed)
+    dt = pop.plant.dt
+    w_steps = int(round(args.window / dt))
+    n_windows = int(round(args.seconds / args.window))
+    if w_steps % args.chunk or args.chunk % args.update_every:
+        p.error(f"--window ({w_steps} steps) must be a multiple of --chunk, and --chunk of --update-every")
+    params = LoopParams(safety=SafetyParams(), online=OnlineParams(), commands=CommandParams())
+    cfg = {k: getattr(args, k) for k in ("plant", "arms", "seconds", "window", "chunk", "update_every", "seed")}
+    print(f"device {facts['device']}: {args.arms} {args.plant} arms, {args.seconds:.0f} s robot time in "
+          f"{n_windows} windows of {args.window:.0f} s, update every {args.update_every} step(s)")
+
+    v = rel.initial_dan(pop, args.seed, args.quick)
+    state = rel.init_states(pop, v, params, args.seed + 1, args.arms)
+    history = []
+    if args.checkpoint_dir and checkpoint.steps(args.checkpoint_dir):
+        meta = checkpoint.metadata(args.checkpoint_dir)
+        if meta.get("config") != json.loads(json.dumps(cfg)):
+            raise SystemExit(f"{args.checkpoint_dir} holds a run of another config: {meta.get('config')}")
+        step, state = checkpoint.restore(args.checkpoint_dir, state)
+        state = jax.device_put(state)
+        history = meta["history"]
+        print(f"resumed at step {step} ({step * dt:.0f} s robot time)")
+    fn = loop.batched(loop.make_rollout(pop.plant, pop.geometric, LoopConfig(update_every=args.update_every)),
+                      model_axes=pop.axes)
+
+    def write():
+        out = {"benchmark": "long_run", "config": vars(args), "overall": overall(history), "windows": history, **facts}
+        return _common.write(args.out, "long_run.json", out)
+
+    while len(history) < n_windows:
+        if args.max_wall and time.perf_counter() - t_start > args.max_wall:
+            print(f"stopping after {len(history)} windows (--max-wall); rerun with the same --checkpoint-dir to resume")
+            break
+        t0 = time.perf_counter()
+        state, sums = runner.run(fn, state, pop.model, params, w_steps, chunk=args.chunk,
+                                 reduce=lambda r: jax.device_get(reduce(r)), progress=not args.no_progress,
+                                 desc=f"window {len(history) + 1}/{n_windows}")
+        h = window_summary(sums, state, (len(history) + 1) * args.window, time.perf_counter() - t0)
+        history.append(h)
+        if args.checkpoint_dir:
+            checkpoint.save(args.checkpoint_dir, len(history) * w_steps, state, {"config": cfg, "history": history})
+        write()
+        print(f"  t={h['t_robot_s']:6.0f} s  agreement {h['agreement']:.3f}  balanced {h['balanced_accuracy']:.3f}  "
+              f"updates {h['updates']}  loss {h['loss_mean'] or float('nan'):.3f}  bn |mean|<={h['bn']['max_abs_mean']:.3g} "
+              f"var in [{h['bn']['min_var']:.3g}, {h['bn']['max_var']:.3g}]  rss {h['rss_bytes'] / 2**20:.0f} MiB"
+              + (f"  device {h['device_bytes_in_use'] / 2**20:.0f} MiB" if "device_bytes_in_use" in h else ""))
+    path = write()
+    o = overall(history)
+    print(json.dumps(o, indent=1))
+    if path:
+        print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()
