@@ -51,6 +51,14 @@ def _to_saveable(tree):
     return jax.tree.map(lambda x: jax.random.key_data(x) if _is_key(x) else x, tree)
 
 
+def _payload(tree) -> dict:
+    """The leaves orbax stores: ``{"00007": array}`` by leaf index, zero-size leaves left out
+    (orbax refuses to save them, e.g. ``mjx.Data.act`` of an arm without activations;
+    they carry no data and are rebuilt from the expected state's shapes)."""
+    leaves = jax.tree.leaves(_to_saveable(tree))
+    return {f"{i:05d}": x for i, x in enumerate(leaves) if np.size(x) > 0}
+
+
 def _fingerprint(tree) -> list[list]:
     leaves = jax.tree.leaves(_to_saveable(tree))
     return [[list(np.shape(x)), str(np.asarray(x).dtype if not hasattr(x, "dtype") else x.dtype)] for x in leaves]
@@ -103,14 +111,15 @@ def save(directory, step: int, tree: Any, metadata: dict | None = None) -> Path:
         if (path / _META).is_file():
             raise FileExistsError(f"checkpoint {path} exists; refusing to overwrite it")
         _move_aside(path)  # a crash between the data and the fingerprint left it
-    saveable = jax.device_get(_to_saveable(tree))
+    saveable = jax.device_get(_payload(tree))
     ckpt = ocp.StandardCheckpointer()
     try:
         ckpt.save(path, saveable)
         ckpt.wait_until_finished()
     finally:
         ckpt.close()
-    meta = {"step": int(step), "leaves": _fingerprint(tree), "sha256": _digest(saveable), "user": metadata or {}}
+    meta = {"step": int(step), "format": 2, "leaves": _fingerprint(tree), "sha256": _digest(saveable),
+            "user": metadata or {}}
     tmp = path / (_META + ".tmp")
     tmp.write_text(json.dumps(meta))
     os.replace(tmp, path / _META)  # the fingerprint marks the checkpoint complete
@@ -144,7 +153,9 @@ def restore(directory, like: Any, step: int | None = None) -> tuple[int, Any]:
             f"first difference at leaf {diff}: saved {have[diff] if diff < len(have) else None}, "
             f"expected {want[diff] if diff < len(want) else None}"
         )
-    target = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), x.dtype), _to_saveable(like))
+    flat = meta.get("format", 1) >= 2  # format 1: the tree itself (older checkpoints)
+    spec = lambda x: jax.ShapeDtypeStruct(np.shape(x), x.dtype)  # noqa: E731
+    target = jax.tree.map(spec, _payload(like) if flat else _to_saveable(like))
     ckpt = ocp.StandardCheckpointer()
     try:
         raw = ckpt.restore(path, target)
@@ -154,6 +165,9 @@ def restore(directory, like: Any, step: int | None = None) -> tuple[int, Any]:
         ckpt.close()
     if "sha256" in meta and _digest(raw) != meta["sha256"]:
         raise ValueError(f"checkpoint {path} is corrupted: its data does not match the SHA-256 digest saved with it")
+    if flat:
+        leaves, treedef = jax.tree.flatten(_to_saveable(like))
+        raw = treedef.unflatten([raw.get(f"{i:05d}", np.zeros(np.shape(x), x.dtype)) for i, x in enumerate(leaves)])
     restored = jax.tree.map(
         lambda r, x: jax.random.wrap_key_data(jnp.asarray(r), impl=jax.random.key_impl(x)) if _is_key(x) else jnp.asarray(r),
         raw,

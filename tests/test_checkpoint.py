@@ -55,6 +55,13 @@ def test_roundtrip_is_bit_exact(saved):
     R.assert_trees_equal(s, r)
 
 
+def test_zero_size_leaves_roundtrip(tmp_path):
+    """Leaves with no elements (an MJX arm's empty activation vector) save and restore."""
+    s = {"act": jnp.zeros((4, 0)), "qpos": jnp.arange(3.0), "empty_int": jnp.zeros((0,), jnp.int32)}
+    checkpoint.save(tmp_path, 1, s)
+    R.assert_trees_equal(checkpoint.restore(tmp_path, s)[1], s)
+
+
 @pytest.mark.parametrize("like,what", [(dict(m=M + 1), "muscle count"), (dict(n_max=30), "buffer size")])
 def test_mismatched_state_is_refused_and_untouched(saved, like, what):
     """A checkpoint of another muscle count or buffer size is refused by its fingerprint; files unchanged."""
