@@ -167,6 +167,14 @@ def variant_metrics(info, ex_first, ex_final, p_thre: float, max_tries: int) -> 
         "p_pred_final_mean": mean(info.p_pred, D),
         "predicted_safe_final_fraction": mean(info.p_pred <= p_thre, D),
         "executed_danger_any_final_fraction": mean(ex_final["danger_any"], D),
+        # The avoidance loop can only act on what the DAN flags: split the dangerous first
+        # solutions into those it predicted (p_pred > p_thre) and those it missed.
+        "caught": {
+            "dangerous_first_predicted": int((D & pred_first).sum()),
+            "made_safe_fraction": mean(safe_final, D & pred_first),
+            "made_safe_within_3": mean(safe_final & (nres <= 3), D & pred_first),
+            "missed_made_safe_fraction": mean(safe_final, D & ~pred_first),
+        },
         "all_pairs": {
             "executed_dangerous_final_fraction": float(dang_final.mean()),
             "newly_dangerous": int((~dang_first & dang_final).sum()),
@@ -289,7 +297,8 @@ def main():
         m["all_pairs"]["first_solve_p_pred_mean"] = float(infos[v].p_history[..., 0].mean())
         metrics[v] = m
         print(f"{v:9s}: dangerous first {m['dangerous_first']}/{m['pairs']}, made safe {m['made_safe_fraction']}, "
-              f"within 3 {m['made_safe_within_3']}, re-solves {m['resolves_mean']}, ee max {m['ee_error_max_m']}")
+              f"within 3 {m['made_safe_within_3']}, of those predicted {m['caught']['made_safe_fraction']}, "
+              f"re-solves {m['resolves_mean']}, ee max {m['ee_error_max_m']}")
     dang_first = ex_first["danger_hold"]
     p_first = infos["posture"].p_history[..., 0]
     metrics["first_solution"] = {
