@@ -11,7 +11,7 @@
 set -u
 OUT=${1:?usage: gpu_experiments.sh OUT [JOB ...]}
 shift
-JOBS=${*:-online_learning muscle_modification prioritized_ik sweep calibration}
+JOBS=${*:-online_learning muscle_modification prioritized_ik sweep calibration soak long_run}
 T=${JOB_TIMEOUT:-560}
 HERE=$(cd "$(dirname "$0")/.." && pwd)
 export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
@@ -36,6 +36,9 @@ for job in $JOBS; do
     sweep) run "$job" python examples/sweep.py --arms 16 --seconds 300 --eval-seconds 100 --chunk 500 \
                        --c-diff 5 10 20 40 --lr 0.003 0.01 0.03 0.1 --n-thre 30 --f-thre 200 --no-progress --out "$OUT/$job" ;;
     calibration) run "$job" python benchmarks/sim_calibration.py --arms 256 --seconds 300 --seed 0 --out "$OUT/$job" ;;
+    soak) run "$job" python benchmarks/soak.py --arms 4096 --steps 2500 --no-progress --out "$OUT/$job" ;;
+    long_run) run "$job" python benchmarks/long_run.py --arms 64 --seconds 3600 --max-wall $((T - 60)) \
+                       --checkpoint-dir "$OUT/$job/ckpt" --no-progress --out "$OUT/$job" ;;
     *) echo "unknown job $job" >&2 ;;
   esac
 done
