@@ -13,8 +13,15 @@ Throughput is arm-control-steps per second (each step = 8 ms of robot time);
 (goal <= 1.25). ``--sweep`` also times 64 configs x (N/64) arms against N arms of
 one config (goal >= 0.9). Compile times are recorded per variant.
 
+``--backend jax warp`` times every variant once per physics backend of the plant
+(`sims.config.ArmConfig.impl`: MJX's JAX implementation, MuJoCo Warp), in the same
+process; rows carry the backend and the ratio is against that backend's physics.
+The sweep runs on the first backend named.
+
     python benchmarks/throughput.py --quick                    # CPU, a few minutes
     python benchmarks/throughput.py --arms 256 1024 4096 --sweep --out benchmarks/results
+    python benchmarks/throughput.py --arms 1 256 4096 --steps 64 --backend jax warp \
+        --variants physics loop_full --out benchmarks/results  # needs warp-lang
 """
 
 from __future__ import annotations
@@ -42,7 +49,10 @@ def main():
     p.add_argument("--arms", type=int, nargs="+", default=[1, 8, 32])
     p.add_argument("--steps", type=int, default=200, help="control steps per timed call")
     p.add_argument("--repeats", type=int, default=3)
-    p.add_argument("--variants", nargs="+", default=list(VARIANTS))
+    p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=["physics", *VARIANTS],
+                   help="closed-loop variants to time (the physics floor is always timed)")
+    p.add_argument("--backend", nargs="+", default=["jax"], choices=["jax", "warp"],
+                   help="physics backends of the plant, timed in this order in one process")
     p.add_argument("--sweep", action="store_true", help="also time configs x arms against arms of one config")
     p.add_argument("--quick", action="store_true", help="small CPU run (arms 1 4, 80 steps)")
     p.add_argument("--out", default=None)
@@ -51,50 +61,66 @@ def main():
         args.arms, args.steps, args.repeats = [1, 4], 80, 2
     if args.steps % 8:
         p.error("--steps must be a multiple of 8 (loop_full_u8 updates every 8 steps)")
+    loop_variants = [v for v in args.variants if v != "physics"]
     from sims import arm as arm_lib
     from sims import randomize
+    from sims.config import ArmConfig
 
     info = _common.facts()
-    arm = arm_lib.make_arm()
+    if "warp" in args.backend:
+        try:
+            import warp
+
+            info["warp"] = warp.__version__
+        except ImportError:
+            p.error("--backend warp needs warp-lang (pip install warp-lang)")
+    # one arm per backend; warp's contact buffer is shared by the arms of a batch
+    arms = {b: arm_lib.make_arm(config=ArmConfig(impl=b, warp_max_arms=max(args.arms))) for b in args.backend}
+    arm = arms[args.backend[0]]
     variables = jax.jit(lambda k: pretrain.pretrain(k, arm.geometric)[0])(jax.random.key(0))
     params = LoopParams()
     rows = []
-    print(f"device {info['device']}  steps/call {args.steps}")
-    print(f"{'arms':>6} {'variant':>14} {'compile s':>10} {'arm-steps/s':>13} {'x physics time':>15}")
+    print(f"device {info['device']}  steps/call {args.steps}  backends {' '.join(args.backend)}")
+    print(f"{'arms':>6} {'backend':>7} {'variant':>14} {'compile s':>10} {'arm-steps/s':>13} {'x physics time':>15}")
     for n in args.arms:
-        models, axes = randomize.randomize(arm.nominal, jax.random.split(jax.random.key(1), n))
-        keys = jax.random.split(jax.random.key(2), n)
-        # physics floor
-        pstate = jax.vmap(arm.plant.init, in_axes=(0, axes))(keys, models)
-        cmd = jnp.broadcast_to(arm.wire0, (n, arm.plant.n_muscles))
+        for backend, arm in arms.items():
+            models, axes = randomize.randomize(arm.nominal, jax.random.split(jax.random.key(1), n))
+            keys = jax.random.split(jax.random.key(2), n)
+            # physics floor
+            pstate = jax.vmap(arm.plant.init, in_axes=(0, axes))(keys, models)
+            cmd = jnp.broadcast_to(arm.wire0, (n, arm.plant.n_muscles))
 
-        def physics(s, m, c, nsteps):
-            def body(s, k):
-                s, meas = arm.plant.step(k, c, s, m)
-                return s, meas.tension
-            return jax.lax.scan(body, s, jax.random.split(jax.random.key(3), nsteps))
+            def physics(s, m, c, nsteps, arm=arm):
+                def body(s, k):
+                    s, meas = arm.plant.step(k, c, s, m)
+                    return s, meas.tension
+                return jax.lax.scan(body, s, jax.random.split(jax.random.key(3), nsteps))
 
-        pf = jax.jit(jax.vmap(physics, in_axes=(0, axes, 0, None)), static_argnums=3)
-        t = time.perf_counter()
-        pc = pf.lower(pstate, models, cmd, args.steps).compile()
-        t_comp = time.perf_counter() - t
-        t_phys, _ = _common.timed(lambda: pc(pstate, models, cmd), repeats=args.repeats)
-        rows.append(dict(arms=n, variant="physics", compile_s=t_comp, seconds=t_phys,
-                         arm_steps_per_s=n * args.steps / t_phys, ratio=1.0))
-        print(f"{n:>6} {'physics':>14} {t_comp:>10.1f} {n * args.steps / t_phys:>13,.0f} {1.0:>15.2f}", flush=True)
-        v = jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), variables)
-        state = jax.jit(jax.vmap(lambda k, v, m: loop.init(k, arm.plant, arm.geometric, v, m, params),
-                                 in_axes=(0, 0, axes)))(keys, v, models)
-        for name in args.variants:
-            fn = loop.batched(loop.make_rollout(arm.plant, arm.geometric, VARIANTS[name]), model_axes=axes)
+            pf = jax.jit(jax.vmap(physics, in_axes=(0, axes, 0, None)), static_argnums=3)
             t = time.perf_counter()
-            jax.block_until_ready(fn(state, models, params, args.steps))
+            pc = pf.lower(pstate, models, cmd, args.steps).compile()
             t_comp = time.perf_counter() - t
-            t_loop, _ = _common.timed(lambda: fn(state, models, params, args.steps), repeats=args.repeats)
-            rows.append(dict(arms=n, variant=name, compile_s=t_comp, seconds=t_loop,
-                             arm_steps_per_s=n * args.steps / t_loop, ratio=t_loop / t_phys))
-            print(f"{n:>6} {name:>14} {t_comp:>10.1f} {n * args.steps / t_loop:>13,.0f} {t_loop / t_phys:>15.2f}", flush=True)
-        rows[-1]["peak_memory_bytes"] = _common.peak_memory_bytes()
+            t_phys, _ = _common.timed(lambda: pc(pstate, models, cmd), repeats=args.repeats)
+            rows.append(dict(arms=n, backend=backend, variant="physics", compile_s=t_comp, seconds=t_phys,
+                             arm_steps_per_s=n * args.steps / t_phys, ratio=1.0))
+            print(f"{n:>6} {backend:>7} {'physics':>14} {t_comp:>10.1f} {n * args.steps / t_phys:>13,.0f} "
+                  f"{1.0:>15.2f}", flush=True)
+            v = jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), variables)
+            state = jax.jit(jax.vmap(lambda k, v, m, arm=arm: loop.init(k, arm.plant, arm.geometric, v, m, params),
+                                     in_axes=(0, 0, axes)))(keys, v, models)
+            for name in loop_variants:
+                fn = loop.batched(loop.make_rollout(arm.plant, arm.geometric, VARIANTS[name]), model_axes=axes)
+                t = time.perf_counter()
+                jax.block_until_ready(fn(state, models, params, args.steps))
+                t_comp = time.perf_counter() - t
+                t_loop, _ = _common.timed(lambda: fn(state, models, params, args.steps), repeats=args.repeats)
+                rows.append(dict(arms=n, backend=backend, variant=name, compile_s=t_comp, seconds=t_loop,
+                                 arm_steps_per_s=n * args.steps / t_loop, ratio=t_loop / t_phys))
+                print(f"{n:>6} {backend:>7} {name:>14} {t_comp:>10.1f} {n * args.steps / t_loop:>13,.0f} "
+                      f"{t_loop / t_phys:>15.2f}", flush=True)
+            # process peak so far (covers the backends timed before this one)
+            rows[-1]["peak_memory_bytes"] = _common.peak_memory_bytes()
+    arm = arms[args.backend[0]]
 
     sweep = None
     if args.sweep:
@@ -114,9 +140,10 @@ def main():
         t_one, _ = _common.timed(lambda: one(state, models, params, args.steps), repeats=args.repeats)
         t_many, _ = _common.timed(lambda: many(state, models, grid, args.steps), repeats=args.repeats)
         sweep = dict(arms=n, configs=c, arms_per_config=n // c, one_config_s=t_one, sweep_s=t_many,
-                     efficiency=t_one / t_many)
+                     efficiency=t_one / t_many, backend=args.backend[0])
         print(f"sweep: {c} configs x {n // c} arms vs {n} arms of one config: efficiency {t_one / t_many:.2f}")
-    path = _common.write(args.out, "throughput.json", {"rows": rows, "sweep": sweep, "steps_per_call": args.steps, **info})
+    path = _common.write(args.out, "throughput.json", {"rows": rows, "sweep": sweep, "steps_per_call": args.steps,
+                                                        "backends": args.backend, **info})
     if path:
         print(f"wrote {path}")
 

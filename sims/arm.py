@@ -19,11 +19,22 @@ length [mm] and tension [N].
 Non-finite physics (an exploding arm) is detected per arm: the arm's state is frozen at
 its last finite value and ``extras.finite`` is False from then on, so NaNs never leak into
 other arms of a batch or into averages.
+
+Backends (``ArmConfig.impl``). ``"jax"`` runs the stages above one by one. ``"warp"``
+(MuJoCo Warp) only offers whole pipeline calls, so the muscle force cannot be injected
+between stages; each substep instead calls ``mjx.kinematics``, ``mjx.com_pos`` and
+``mjx.tendon`` at the CURRENT state (tendon lengths and Jacobian, velocities as
+``ten_J @ qvel``), computes the force exactly as above, sets ``ctrl`` and calls
+``mjx.step`` (which recomputes the position stage, collides, solves and integrates with
+implicitfast). No substep of lag is introduced; the cost is the repeated position stage.
+Contact diagnostics come from the constraint rows of that step (``efc_type``,
+``efc_id``, ``efc_force``; geoms and distances from the contact buffer shared by all arms).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any, NamedTuple
 
 import jax
@@ -38,6 +49,11 @@ from sims import geometric as geo
 from sims import muscle as muscle_lib
 from sims.config import ArmConfig
 from sims.mjcf import ArmInfo, prepare
+
+#: Constraint types of contact rows (MuJoCo's ``mjtConstraint``, shared by MuJoCo Warp).
+_CONTACT_EFC_TYPES = (int(mujoco.mjtConstraint.mjCNSTR_CONTACT_FRICTIONLESS),
+                      int(mujoco.mjtConstraint.mjCNSTR_CONTACT_PYRAMIDAL),
+                      int(mujoco.mjtConstraint.mjCNSTR_CONTACT_ELLIPTIC))
 
 Array = jax.Array
 
@@ -81,7 +97,10 @@ class Extras(NamedTuple):
   foam_contact: foam covers touching (any ``foam*`` pair penetrating) [bool].
   pulley_jam: some elastic unit pressed into its pulley (jam force > 1 N) [bool].
   joint_limit: some joint beyond the ACTUAL arm's range (limit constraint active) [bool].
-  finite: physics state finite; False from the first non-finite step on [bool].
+  finite: physics state finite; False from the first non-finite step on [bool]. With
+    ``impl="warp"`` also False once contacts or constraint rows overflowed MuJoCo Warp's
+    buffers (``ArmConfig.warp_max_arms``): dropped contacts never pass silently. The
+    contact buffer is shared, so its overflow flags (and freezes) every arm of the batch.
   tension_true: (m,) [N] noise-free tension at the end of the period.
   peak_tension: [N] max tension over substeps and muscles.
   torso_force, foam_force: [N] max normal force of those contacts over the period.
@@ -106,7 +125,8 @@ class Arm:
 
   Attributes:
     plant: `dan_jax.plant.Plant` (``init(key, model)``, ``step(key, cmd, state, model)``).
-    model: nominal ``mjx.Model``.
+    model: nominal ``mjx.Model`` of the plant's backend (``ArmConfig.impl``; the geometric
+      model always uses a JAX-implementation copy).
     muscle: nominal `MuscleParams`.
     nominal: nominal `ArmModel` (``mjx`` + ``muscle``): the plant's model argument.
     mj_model: the compiled ``mujoco.MjModel`` (muscle motors in place).
@@ -146,6 +166,41 @@ def _contact_diag(info: ArmInfo, d: mjx.Data) -> tuple[Array, Array]:
   return jnp.max(jnp.where(foam, 0.0, force)), jnp.max(jnp.where(foam, force, 0.0))
 
 
+def _contact_diag_warp(info: ArmInfo, d: mjx.Data) -> tuple[Array, Array]:
+  """`_contact_diag` for MuJoCo Warp data (one arm inside ``vmap``).
+
+  The contact buffer (``contact__*``) is shared by all arms of a batch and carries no arm
+  index inside ``vmap``; the constraint rows are per arm. So: this arm's contact rows
+  (``efc_type``, first ``nefc``), their contact ids ``efc_id`` into the shared buffer
+  (geoms, distance), and their force ``efc_force``. Exact for condim-1 contacts (all pairs
+  of the built-in arm); for cones the largest row, like the JAX path's first row.
+  """
+  w = d._impl
+  njmax = w.efc__type.shape[0]
+  if njmax == 0 or w.contact__dist.shape[0] == 0:  # static: no contact rows possible
+    z = jnp.zeros(())
+    return z, z
+  row = jnp.arange(njmax) < w.nefc
+  con = row & functools.reduce(jnp.logical_or, [w.efc__type == t for t in _CONTACT_EFC_TYPES])
+  cid = jnp.clip(w.efc__id, 0, w.contact__dist.shape[0] - 1)
+  geom = w.contact__geom[cid]  # (njmax, 2)
+  touching = con & (w.contact__dist[cid] < 0.0)
+  foam = jnp.zeros((njmax,), bool)
+  for g in info.foam_geoms:  # static, tiny
+    foam = foam | (geom[:, 0] == g) | (geom[:, 1] == g)
+  force = jnp.where(touching, jnp.maximum(jnp.abs(w.efc__force), 1e-3), 0.0)
+  return (jnp.max(jnp.where(foam, 0.0, force), initial=0.0),
+          jnp.max(jnp.where(foam, force, 0.0), initial=0.0))
+
+
+def _sparse_rows(rownnz, rowadr, colind) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+  """(entry, row, column) indices of a MuJoCo row-sparse matrix (static numpy)."""
+  rownnz, rowadr, colind = (np.asarray(a, np.int64) for a in (rownnz, rowadr, colind))
+  k = np.concatenate([np.arange(a, a + n) for a, n in zip(rowadr, rownnz)] + [np.zeros(0, np.int64)])
+  r = np.repeat(np.arange(len(rownnz)), rownnz)
+  return k.astype(np.int32), r.astype(np.int32), colind[k].astype(np.int32)
+
+
 def _specializer(nominal: mjx.Model, traced: tuple[str, ...]):
   """``model.mjx -> mjx.Model`` with only the ``traced`` fields taken from the argument.
 
@@ -173,8 +228,15 @@ def _specializer(nominal: mjx.Model, traced: tuple[str, ...]):
 
 def make_plant(info: ArmInfo, data0: mjx.Data, theta0: Array, wire0: Array,
                jnt_limited: np.ndarray, nominal: mjx.Model,
-               traced: tuple[str, ...]) -> Plant:
-  """Build the plant's pure ``init``/``step`` for arms described by ``info``."""
+               traced: tuple[str, ...], impl: str = "jax") -> Plant:
+  """Build the plant's pure ``init``/``step`` for arms described by ``info``.
+
+  ``impl`` is ``nominal``'s backend (``"jax"`` or ``"warp"``, see the module docstring);
+  ``data0`` must come from the same backend.
+  """
+  if impl not in ("jax", "warp"):
+    raise ValueError(f"impl must be 'jax' or 'warp', got {impl!r}")
+  warp = impl == "warp"
   specialize = _specializer(nominal, traced)
   m_mus = info.n_muscles
   mt = np.asarray(info.muscle_tendon)
@@ -216,21 +278,63 @@ def make_plant(info: ArmInfo, data0: mjx.Data, theta0: Array, wire0: Array,
     diag = (fr.tension, jnp.max(fr.jam, initial=0.0), body_f, foam_f, at_limit)
     return (d, new_wire), diag
 
+  if warp:  # static sparsity of the tendon Jacobian (MuJoCo Warp stores it row-sparse)
+    w = nominal._impl
+    ten_k, ten_r, ten_c = _sparse_rows(w.ten_J_rownnz, w.ten_J_rowadr, w.ten_J_colind)
+    n_ten = int(np.asarray(w.ten_J_rownnz).shape[0])
+    loss_bits = _warp_loss_bits()
+
+  def substep_warp(m: mjx.Model, p: muscle_lib.MuscleParams, cmd: Array, carry, _):
+    d, wire = carry
+    # tendon lengths / Jacobian at the current state: no lag against the JAX path
+    d = mjx.tendon(m, mjx.com_pos(m, mjx.kinematics(m, d)))
+    ten_len = d.ten_length * 1e3  # [mm]
+    ten_vel = jnp.zeros((n_ten,), d.qvel.dtype).at[ten_r].add(
+        d._impl.ten_J[ten_k] * d.qvel[ten_c]) * 1e3  # [mm/s]
+    path, prox = ten_len[mt], ten_len[pt]
+    new_wire = muscle_lib.motor_step(cmd, wire, path, prox, dt_sub, p)
+    fr = muscle_lib.forces(path, ten_vel[mt], prox, ten_vel[pt], new_wire,
+                           (new_wire - wire) / dt_sub, p)
+    ctrl = -jnp.concatenate([fr.elastic, fr.jam[jam_idx]])  # negative pulls
+    q = d.qpos[adr]
+    beyond = (q < m.jnt_range[:, 0]) | (q > m.jnt_range[:, 1])
+    at_limit = jnp.any(beyond & limited)
+    # forward (position stage again, collision, actuation, solve) + implicitfast
+    d = mjx.step(m, d.replace(ctrl=ctrl))
+    body_f, foam_f = _contact_diag_warp(info, d)  # rows of this step's solve
+    overflow = jnp.any((d._impl.overflow & loss_bits) != 0)
+    diag = (fr.tension, jnp.max(fr.jam, initial=0.0), body_f, foam_f, at_limit, overflow)
+    return (d, new_wire), diag
+
   def step(key, command, state: ArmState, model: ArmModel):
     command = jnp.asarray(command)
     if command.shape != (m_mus,):
       raise ValueError(f"command must have shape ({m_mus},) [mm] (one wire length per "
                        f"muscle), got {command.shape}")
     m, p = specialize(model.mjx), model.muscle
-    body = lambda c, x: substep(m, p, command, c, x)
-    (d, wire), (ten, jam, body_f, foam_f, lim) = jax.lax.scan(
-        body, (state.data, state.wire), None, length=info.substeps)
+    if warp:
+      body = lambda c, x: substep_warp(m, p, command, c, x)
+      (d, wire), (ten, jam, body_f, foam_f, lim, overflow) = jax.lax.scan(
+          body, (state.data, state.wire), None, length=info.substeps)
+    else:
+      body = lambda c, x: substep(m, p, command, c, x)
+      (d, wire), (ten, jam, body_f, foam_f, lim) = jax.lax.scan(
+          body, (state.data, state.wire), None, length=info.substeps)
     tension = ten[-1]
     finite = (jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel))
               & jnp.all(jnp.isfinite(wire)) & jnp.all(jnp.isfinite(ten)))
+    if warp:
+      finite = finite & ~jnp.any(overflow)
     ok = state.ok & finite
     new = ArmState(data=d, wire=wire, tension=tension, ok=ok)
-    held = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new, state)
+    if warp:
+      # the contact buffer is shared by all arms: only per-arm fields may be selected
+      # (`mjx.Data.where`), a plain tree_map would give it an arm axis
+      held = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b),
+                                    new.replace(data=()), state.replace(data=()))
+      held = held.replace(data=d.where(~ok, state.data))
+    else:
+      held = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new, state)
     held = held.replace(ok=ok)
     safe = lambda x: jnp.where(ok, x, 0.0)
     extras = Extras(
@@ -278,6 +382,52 @@ def nominal_muscle_params(info: ArmInfo, config: ArmConfig) -> muscle_lib.Muscle
                    tension_noise=f32(config.tension_noise))
 
 
+def _warp_loss_bits() -> int:
+  """MuJoCo Warp overflow bits that mean dropped contacts / constraint rows.
+
+  Not the solver's (line-search) iteration limits: the JAX path stops at them silently.
+  """
+  from mujoco.mjx.third_party.mujoco_warp._src.types import OverflowType as O
+  return int(O.ALL & ~(O.ITERATIONS | O.LS_ITERATIONS | O.CONTACT_MATCH | O.TACTILE))
+
+
+def _put_warp(mj_model: mujoco.MjModel, data_jax: mjx.Data,
+              max_arms: int) -> tuple[mjx.Model, mjx.Data]:
+  """MuJoCo Warp model and data of ``mj_model`` (``ArmConfig.impl == "warp"``).
+
+  Capacity: per arm twice the JAX implementation's contacts (a capsule pair may touch at
+  two points in MuJoCo Warp, at one in MJX-JAX) and constraint rows; the contact buffer
+  serves ``max_arms`` arms. The broadphase keeps the bounding-sphere filter (``geom_rbound``
+  is randomized with ``geom_size``) and drops the oriented-box one, whose ``geom_aabb`` is a
+  constant of the nominal model and would go stale when ``geom_size`` is randomized.
+  Only overflows that drop data are printed (not solver iteration limits, which the JAX
+  path does not report either).
+  """
+  try:
+    import warp  # noqa: F401
+    from mujoco.mjx.third_party import mujoco_warp  # noqa: F401
+    from mujoco.mjx.third_party.mujoco_warp._src import types as mjwp_types
+    import mujoco.mjx.warp as mjxw
+  except (ImportError, RuntimeError) as e:
+    raise ImportError(
+        "ArmConfig(impl='warp') needs NVIDIA Warp and MuJoCo Warp: `pip install warp-lang` "
+        "(MuJoCo Warp ships inside mujoco-mjx as mujoco.mjx.third_party.mujoco_warp); or "
+        f"use impl='jax'. Import failed: {e}") from e
+  if not mjxw.WARP_INSTALLED:
+    raise ImportError("ArmConfig(impl='warp') needs warp-lang (`pip install warp-lang`); "
+                      "mujoco.mjx.warp could not import it")
+  ncon = int(data_jax._impl.contact.dist.shape[0])
+  nefc = int(data_jax._impl.efc_J.shape[0])
+  mx = mjx.put_model(mj_model, impl="warp")
+  bf = mjwp_types.BroadphaseFilter
+  opt_w = mx.opt._impl.replace(broadphase_filter=int(bf.PLANE | bf.SPHERE),
+                               warn_overflow=_warp_loss_bits())
+  mx = mx.replace(opt=mx.opt.replace(_impl=opt_w))
+  data0 = mjx.make_data(mj_model, impl="warp", naconmax=max(1, 2 * ncon * max_arms),
+                        njmax=max(1, 2 * nefc))
+  return mx, data0
+
+
 def make_arm(xml_path_or_spec: Any = None, config: ArmConfig = ArmConfig(),
              theta0=None) -> Arm:
   """Build an `Arm` from an MJCF (None: the built-in Musashi-like arm).
@@ -289,13 +439,16 @@ def make_arm(xml_path_or_spec: Any = None, config: ArmConfig = ArmConfig(),
 
   Raises:
     ValueError: bad model (no tendons, unsupported joints), bad config or posture.
+    ImportError: ``config.impl == "warp"`` but warp-lang / MuJoCo Warp cannot be imported.
   """
   mj_model, info = prepare(xml_path_or_spec, config)
   mx = mjx.put_model(mj_model)
   data0 = jax.device_put(mjx.make_data(mx))
   nominal = nominal_muscle_params(info, config)
   lower, upper = geo.joint_limits(mj_model, config.limit_margin)
-  fns = geo.make_geometric(mx, data0, info, nominal, config)
+  fns = geo.make_geometric(mx, data0, info, nominal, config)  # always JAX: differentiated
+  if config.impl == "warp":
+    mx, data0 = _put_warp(mj_model, data0, config.warp_max_arms)
   if theta0 is None:
     theta0 = default_posture(lower, upper, info.joint_names)
   theta0 = np.asarray(theta0, np.float32)
@@ -307,7 +460,7 @@ def make_arm(xml_path_or_spec: Any = None, config: ArmConfig = ArmConfig(),
     if not isinstance(getattr(mx, f, None), jax.Array):
       raise ValueError(f"ArmConfig.traced_fields: {f!r} is not a jax.Array field of mjx.Model")
   plant = make_plant(info, data0, jnp.asarray(theta0), wire0, mj_model.jnt_limited, mx,
-                     tuple(config.traced_fields))
+                     tuple(config.traced_fields), impl=config.impl)
   return Arm(
       plant=plant, model=mx, muscle=nominal,
       nominal=ArmModel(mjx=mx, muscle=nominal, info=info),

@@ -19,6 +19,9 @@ DEFAULT_XML = "musashi_arm.xml"
 TRACED_MJX_FIELDS = ("site_pos", "geom_size", "geom_rbound", "body_mass",
                      "dof_frictionloss", "dof_damping")
 
+#: Physics backends of `mujoco.mjx` the plant can step with (`ArmConfig.impl`).
+IMPLS = ("jax", "warp")
+
 
 @dataclasses.dataclass(frozen=True)
 class ArmConfig:
@@ -47,6 +50,14 @@ class ArmConfig:
     gravity_comp: the geometric model solves for muscle tensions that hold the posture
       against gravity (min-norm change from the target tension) before inverting the
       elastic law; without it the arm sags and tracking is poor.
+    impl: physics backend: ``"jax"`` (MJX's JAX implementation, differentiable, any
+      device) or ``"warp"`` (MuJoCo Warp through ``mjx.put_model(..., impl="warp")``:
+      float32, no autodiff, CUDA GPU or CPU; needs ``pip install warp-lang``). The
+      geometric model always uses the JAX implementation (it is differentiated).
+    warp_max_arms: (warp only) most arms one batch may hold. MuJoCo Warp allocates
+      contacts for ALL arms of a batch in one buffer; it holds ``warp_max_arms`` x twice
+      the JAX implementation's per-arm contacts. When it overflows, every arm of the batch
+      is frozen and flagged ``finite=False`` (see `sims.arm.Extras`).
   """
 
   timestep: float = 0.002
@@ -71,6 +82,15 @@ class ArmConfig:
   f_min: float = 5.0
   gravity_comp: bool = True
   traced_fields: tuple[str, ...] = TRACED_MJX_FIELDS
+  impl: str = "jax"
+  warp_max_arms: int = 8192
+
+  def __post_init__(self):
+    if self.impl not in IMPLS:
+      raise ValueError(f"ArmConfig.impl must be one of {IMPLS}, got {self.impl!r}")
+    if not isinstance(self.warp_max_arms, int) or self.warp_max_arms < 1:
+      raise ValueError(f"ArmConfig.warp_max_arms must be an int >= 1, got "
+                       f"{self.warp_max_arms!r}")
 
   @property
   def control_dt(self) -> float:
