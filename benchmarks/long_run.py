@@ -130,7 +130,13 @@ def main():
                       model_axes=pop.axes)
 
     def write():
-        out = {"benchmark": "long_run", "config": vars(args), "overall": overall(history), "windows": history, **facts}
+        walls = [h["wall_s"] for h in history]
+        timing = {"wall_s": sum(walls), "arm_steps": len(history) * w_steps * args.arms,
+                  # the first window of a process includes compilation
+                  "arm_steps_per_s_after_first_window": (len(walls) - 1) * w_steps * args.arms / sum(walls[1:])
+                  if len(walls) > 1 else None}
+        out = {"benchmark": "long_run", "config": vars(args), "overall": overall(history), "timing": timing,
+               "windows": history, **facts}
         return _common.write(args.out, "long_run.json", out)
 
     while len(history) < n_windows:

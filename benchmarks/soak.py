@@ -1,8 +1,8 @@
 """Soak: >= 1e7 arm-control-steps of the closed loop with random faults on every arm.
 
-Every arm of a randomized population runs the paper's loop (random motion, safety
-mechanism, online learning, updating once more than ``--n-thre`` data are kept, the
-update amortised over ``--update-every`` steps) while :func:`dan_jax.faults.random`
+Every arm of a randomized population runs the paper's whole loop (random motion,
+muscle-length modification, safety mechanism, online learning, updating once more
+than ``--n-thre`` data are kept, the update amortised over ``--update-every`` steps) while :func:`dan_jax.faults.random`
 injects, per arm and kind, fault episodes of ``--duration`` steps starting with
 probability ``--rate`` per step: tension sensor
 stuck / zero / spike / NaN / inf, stuck or slow motor, slack wire, sudden payload
@@ -85,6 +85,8 @@ def main():
     p.add_argument("--rate", type=float, default=2e-4, help="per kind, per step probability that an episode starts")
     p.add_argument("--duration", type=int, default=100, help="[steps] length of a fault episode")
     p.add_argument("--payload", type=float, default=None, help="payload magnitude (sims: kg, default 2; toy: N mm, default 6000)")
+    p.add_argument("--no-modify", action="store_true", help="leave muscle-length modification off (on by default: "
+                   "every part of the loop runs while faults happen)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--quick", action="store_true", help="small CPU run: 32 arms x 500 steps (toy: 256 x 2000)")
     p.add_argument("--out", default=None, help="folder for soak.json")
@@ -108,7 +110,7 @@ def main():
     t_pre = time.perf_counter() - t
     state = rel.init_states(pop, v, params, args.seed + 1, args.arms)
     fn = loop.batched(loop.make_rollout(pop.plant, pop.geometric,
-                                        LoopConfig(update_every=args.update_every, record_extras=True)), model_axes=pop.axes)
+                                        LoopConfig(modify=not args.no_modify, update_every=args.update_every, record_extras=True)), model_axes=pop.axes)
     reduce = make_reduce(pop, params.safety.f_thre)
     totals, marks = {}, []
 
