@@ -6,7 +6,9 @@ For each arm count, in one process and with the same arms and steps:
 * ``loop_nolearn``: + command generator, safety mechanism, DAN prediction, label;
 * ``loop_learn``: + online learner, update every step (the paper);
 * ``loop_full``: + muscle-length modification, update every step;
-* ``loop_full_u8``: full loop with the learner's update amortised over 8 steps.
+* ``loop_full_u8``: full loop with the learner's update amortised over 8 steps;
+* ``loop_full_s64``: full loop, update every step, but at most 64 updates computed per
+  step across the batch (`LoopConfig.update_slots`; arms beyond wait a step).
 
 Throughput is arm-control-steps per second (each step = 8 ms of robot time);
 ``overhead = physics time / loop time`` ratio is reported as loop/physics cost
@@ -41,6 +43,8 @@ VARIANTS = {
     "loop_learn": LoopConfig(learn=True),
     "loop_full": LoopConfig(learn=True, modify=True),
     "loop_full_u8": LoopConfig(learn=True, modify=True, update_every=8),
+    # [ours] at most 64 learner updates computed per step across the batch (online.update_some)
+    "loop_full_s64": LoopConfig(learn=True, modify=True, update_slots=64),
 }
 
 
@@ -109,7 +113,7 @@ def main():
             state = jax.jit(jax.vmap(lambda k, v, m, arm=arm: loop.init(k, arm.plant, arm.geometric, v, m, params),
                                      in_axes=(0, 0, axes)))(keys, v, models)
             for name in loop_variants:
-                fn = loop.batched(loop.make_rollout(arm.plant, arm.geometric, VARIANTS[name]), model_axes=axes)
+                fn = loop.batched_rollout(arm.plant, arm.geometric, VARIANTS[name], model_axes=axes)
                 t = time.perf_counter()
                 jax.block_until_ready(fn(state, models, params, args.steps))
                 t_comp = time.perf_counter() - t

@@ -79,6 +79,11 @@ class LoopConfig:
         [ours]. 1 is the paper (the update follows the datum in the same step);
         larger values amortise the update's cost over a block of steps, as an
         asynchronous learner on a real robot would, delaying it by < 8 ms x this.
+      update_slots: with :func:`batched_rollout`, compute at most this many learner
+        updates per block across the whole batch [ours] (:func:`dan_jax.online.update_some`):
+        only arms with a pending datum are trained, the rest are not computed and
+        discarded. Pending arms beyond the slots wait for the next block. 0 (default):
+        every arm's update is computed and masked, as ``vmap`` of one arm does.
     """
 
     learn: bool = True
@@ -89,10 +94,13 @@ class LoopConfig:
     record_vectors: bool = False
     update_every: int = 1
     record_extras: bool = False
+    update_slots: int = 0
 
     def __post_init__(self):
         if not isinstance(self.update_every, int) or self.update_every < 1:
             raise ValueError(f"LoopConfig.update_every must be an int >= 1, got {self.update_every!r}")
+        if not isinstance(self.update_slots, int) or self.update_slots < 0:
+            raise ValueError(f"LoopConfig.update_slots must be an int >= 0, got {self.update_slots!r}")
         if self.dan_input not in ("length", "joint"):
             raise ValueError(f"LoopConfig.dan_input must be 'length' or 'joint', got {self.dan_input!r}")
         if self.modify and self.dan_input != "length":
@@ -195,12 +203,12 @@ def make_step(plant: Plant, geometric: GeometricModel, config: LoopConfig = Loop
 
         # 6. learn
         learner = state.learner
-        if config.learn and config.update_every == 1:
+        if config.learn and config.update_every == 1 and not config.update_slots:
             learner, linfo = online.step(
                 _dan_x(config, l_target, cmd.theta), p_learn, learner, params.online, config.dan, p_pred=p_pred
             )
             added, updated, loss = linfo.added, linfo.updated, linfo.loss
-        elif config.learn:  # the update runs at the end of the block (make_rollout)
+        elif config.learn:  # the update runs at the end of the block (make_rollout, batched_rollout)
             learner, added = online.accumulate(_dan_x(config, l_target, cmd.theta), p_learn, learner, params.online, p_pred)
             updated = jnp.zeros((), bool)
             loss = jnp.full((), jnp.nan)
@@ -249,7 +257,7 @@ def make_rollout(plant: Plant, geometric: GeometricModel, config: LoopConfig = L
 
     def rollout(state: LoopState, model, params: LoopParams, n_steps: int):
         body = lambda s, _: step(s, model, params)  # noqa: E731
-        if U == 1 or not config.learn:
+        if (U == 1 and not config.update_slots) or not config.learn:
             return jax.lax.scan(body, state, None, length=n_steps)
         if n_steps % U:
             raise ValueError(f"n_steps ({n_steps}) must be a multiple of update_every ({U})")
@@ -257,11 +265,49 @@ def make_rollout(plant: Plant, geometric: GeometricModel, config: LoopConfig = L
         def block(s, _):
             s, rec = jax.lax.scan(body, s, None, length=U)
             learner, updated, _, loss = online.update_pending(s.learner, params.online, config.dan)
-            rec = rec._replace(updated=rec.updated.at[-1].set(updated), loss=rec.loss.at[-1].set(loss))
-            return s._replace(learner=learner), rec
+            return s._replace(learner=learner), _block_records(rec, updated, loss)
 
         state, rec = jax.lax.scan(block, state, None, length=n_steps // U)
         return state, jax.tree.map(lambda x: x.reshape((n_steps,) + x.shape[2:]), rec)
+
+    return rollout
+
+
+def _block_records(rec, updated, loss):
+    """Mark the block's update on its last step (records have a leading time axis)."""
+    return rec._replace(updated=rec.updated.at[-1].set(updated), loss=rec.loss.at[-1].set(loss))
+
+
+def make_batched_rollout(plant: Plant, geometric: GeometricModel, config: LoopConfig, model_axes=0,
+                         params_axes=None):
+    """``rollout(states, models, params, n_steps)`` over a batch of arms, with the
+    learner's updates compacted into ``config.update_slots`` per block [ours].
+
+    Steps are vmapped over arms inside a ``lax.scan`` over time (the transpose of
+    ``vmap(make_rollout(...))``); after every block of ``update_every`` steps,
+    :func:`dan_jax.online.update_some` trains only arms with a pending datum.
+    Inputs and outputs have the layout of ``vmap(make_rollout(...))``: a leading arm
+    axis, then time for the records.
+    """
+    if not (config.learn and config.update_slots):
+        raise ValueError("make_batched_rollout needs LoopConfig(learn=True, update_slots >= 1)")
+    vstep = jax.vmap(make_step(plant, geometric, config), in_axes=(0, model_axes, params_axes))
+    U, S = config.update_every, config.update_slots
+
+    def rollout(states: LoopState, models, params: LoopParams, n_steps: int):
+        if n_steps % U:
+            raise ValueError(f"n_steps ({n_steps}) must be a multiple of update_every ({U})")
+        n_arms = states.t.shape[0]
+
+        def block(s, _):
+            s, rec = jax.lax.scan(lambda s, _: vstep(s, models, params), s, None, length=U)
+            learner, updated, _, loss = online.update_some(
+                s.learner, params.online, min(S, n_arms), config.dan, params_batched=params_axes is not None)
+            return s._replace(learner=learner), _block_records(rec, updated, loss)
+
+        states, rec = jax.lax.scan(block, states, None, length=n_steps // U)
+        # (blocks, U, arms, ...) -> (arms, n_steps, ...)
+        return states, jax.tree.map(lambda x: jnp.moveaxis(x.reshape((n_steps,) + x.shape[2:]), 0, 1), rec)
 
     return rollout
 
@@ -276,8 +322,9 @@ class Batched:
     ``(n_steps, tree structure, shapes, dtypes)`` and then calls the executable.
     """
 
-    def __init__(self, rollout, model_axes=0, params_axes=None):
-        self._jit = jax.jit(jax.vmap(rollout, in_axes=(0, model_axes, params_axes, None)), static_argnums=3)
+    def __init__(self, rollout, model_axes=0, params_axes=None, prebatched: bool = False):
+        fn = rollout if prebatched else jax.vmap(rollout, in_axes=(0, model_axes, params_axes, None))
+        self._jit = jax.jit(fn, static_argnums=3)
         self._compiled = {}
 
     @staticmethod
@@ -301,6 +348,15 @@ class Batched:
 def batched(rollout, model_axes=0, params_axes=None) -> Batched:
     """``jit(vmap(rollout))`` over arms (and configs if ``params_axes=0``), compiled once."""
     return Batched(rollout, model_axes, params_axes)
+
+
+def batched_rollout(plant: Plant, geometric: GeometricModel, config: LoopConfig = LoopConfig(), model_axes=0,
+                    params_axes=None) -> Batched:
+    """The compiled batched closed loop for ``config``: ``batched(make_rollout(...))``,
+    or, when ``config.update_slots`` is set, :func:`make_batched_rollout`."""
+    if config.learn and config.update_slots:
+        return Batched(make_batched_rollout(plant, geometric, config, model_axes, params_axes), prebatched=True)
+    return Batched(make_rollout(plant, geometric, config), model_axes, params_axes)
 
 
 def set_variables(state: LoopState, variables) -> LoopState:

@@ -198,6 +198,59 @@ def update_pending(state: OnlineState, params: OnlineParams, config: DANConfig =
     return state, apply, wants & ~ok, jnp.where(wants, loss, jnp.nan)
 
 
+def update_some(states: OnlineState, params: OnlineParams, slots: int, config: DANConfig = DANConfig(),
+                params_batched: bool = False):
+    """:func:`update_pending` for a batch of learners, computing at most ``slots`` updates [ours].
+
+    Under ``vmap``, :func:`update_pending` trains *every* arm and discards the result
+    where nothing is pending; since few arms have a pending datum on any one step, most
+    of that work is wasted. This batch-level version gathers up to ``slots`` pending
+    arms (lowest index first), updates only those, and scatters the results back;
+    pending arms beyond ``slots`` stay pending and are served on a later call. With
+    ``slots >=`` the number of pending arms the result equals ``vmap(update_pending)``.
+
+    Args:
+      states: learners with a leading arm axis ``N``.
+      params: online params, shared or (``params_batched``) with a leading axis ``N``.
+      slots: static number of updates computed per call (1 <= slots <= N).
+
+    Returns ``(states, updated, rejected, loss)``, each of the last three of shape ``(N,)``.
+    """
+    n = states.pending.shape[0]
+    if not 1 <= slots <= n:
+        raise ValueError(f"slots must be in [1, {n}] (the number of arms), got {slots}")
+    keys = jax.vmap(jax.random.split)(states.key)  # every arm's key advances, as under vmap
+    key, k_upd = keys[:, 0], keys[:, 1]
+    wants = states.pending
+    idx = jnp.argsort(~wants, stable=True)[:slots]  # pending arms first, in index order
+    chosen = wants[idx]
+    take = lambda tree: jax.tree.map(lambda x: x[idx], tree)  # noqa: E731
+    sub_params = take(params) if params_batched else params
+    p_axes = 0 if params_batched else None
+    variables, opt_state, loss = jax.vmap(
+        lambda k, st, pr: update(k, st, pr, config), in_axes=(0, 0, p_axes))(k_upd[idx], take(states), sub_params)
+    ok = jnp.isfinite(loss) & jax.vmap(_all_finite)(variables)
+    apply = chosen & ok
+
+    def put(new, old):
+        def one(x, y):
+            a = apply.reshape(apply.shape + (1,) * (x.ndim - 1))
+            return y.at[idx].set(jnp.where(a, x, y[idx]))
+        return jax.tree.map(one, new, old)
+
+    served = jnp.zeros((n,), bool).at[idx].set(chosen)
+    applied = jnp.zeros((n,), bool).at[idx].set(apply)
+    losses = jnp.full((n,), jnp.nan, jnp.float32).at[idx].set(jnp.where(chosen, loss, jnp.nan))
+    states = states._replace(
+        variables=put(variables, states.variables),
+        opt_state=put(opt_state, states.opt_state),
+        key=key,
+        n_updates=states.n_updates + applied.astype(jnp.int32),
+        pending=wants & ~served,
+    )
+    return states, applied, served & ~applied, losses
+
+
 def _check(l, p, state):
     l = jnp.asarray(l, jnp.float32)
     p = jnp.asarray(p, jnp.float32)

@@ -145,3 +145,44 @@ def test_update_every_amortises_updates(dan, models):
     added = np.asarray(r5.added).reshape(4, -1, 5).any(-1)
     updated = np.asarray(r5.updated).reshape(4, -1, 5).any(-1)
     assert not np.any(updated & ~added)  # every update follows a datum kept in its block
+
+
+@pytest.fixture(scope="module")
+def compact_case(dan, models):
+    """One learning chunk run masked (vmap of one arm), with as many slots as arms, and with 1 slot."""
+    params = PARAMS.replace(online=PARAMS.online.replace(n_thre=2))
+    s = init_states(dan, models, 11, params)
+    n = 6 * CHUNK
+    runs = {}
+    for name, cfg in (("masked", LoopConfig()), ("slots4", LoopConfig(update_slots=4)),
+                      ("slots1", LoopConfig(update_slots=1))):
+        runs[name] = loop.batched_rollout(tp.PLANT, GEO, cfg)(s, models, params, n)
+    return runs
+
+
+def test_update_slots_covering_all_arms_equals_masked_update(compact_case):
+    """Compacted updates with a slot per arm give the masked (vmap) loop's records and networks."""
+    (s_m, r_m), (s_c, r_c) = compact_case["masked"], compact_case["slots4"]
+    assert int(s_m.learner.n_updates.sum()) > 0
+    np.testing.assert_array_equal(r_m.updated, r_c.updated)
+    np.testing.assert_array_equal(r_m.label, r_c.label)
+    np.testing.assert_allclose(r_m.p_pred, r_c.p_pred, rtol=1e-5, atol=1e-6)
+    chex.assert_trees_all_close(s_m.learner.variables, s_c.learner.variables, rtol=1e-5, atol=1e-6)
+
+
+def test_update_slots_bound_updates_per_step_and_defer_the_rest(compact_case):
+    """With one slot at most one arm trains per step; pending arms are served later, not dropped."""
+    (s_m, _), (s_1, r_1) = compact_case["masked"], compact_case["slots1"]
+    per_step = np.asarray(r_1.updated).sum(0)
+    assert per_step.max() == 1
+    assert int(s_1.learner.n_updates.sum()) > 0
+    # every arm that had data to learn from got updates, though fewer may fit in the same time
+    assert np.all((np.asarray(s_1.learner.n_updates) > 0) == (np.asarray(s_m.learner.n_updates) > 0))
+
+
+def test_update_slots_config_is_checked():
+    """A negative slot count is refused; slots without learning cannot build a compacted rollout."""
+    with pytest.raises(ValueError, match="update_slots"):
+        LoopConfig(update_slots=-1)
+    with pytest.raises(ValueError, match="update_slots"):
+        loop.make_batched_rollout(tp.PLANT, GEO, LoopConfig(learn=False, update_slots=2))
