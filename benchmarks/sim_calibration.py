@@ -146,6 +146,10 @@ def main(argv=None):
   ap.add_argument("--chunk-seconds", type=float, default=5.0)
   ap.add_argument("--nominal", action="store_true",
                   help="ablation: every arm is the nominal arm (no model error)")
+  ap.add_argument("--wire-std", type=float, default=None, help="[mm] override RandomizeParams.wire_std")
+  ap.add_argument("--site-std", type=float, default=None, help="[mm] override RandomizeParams.site_std")
+  ap.add_argument("--stiffness-log-std", type=float, default=None,
+                  help="override RandomizeParams.stiffness_log_std")
   args = ap.parse_args(argv)
   if args.quick:
     args.arms, args.seconds = min(args.arms, 8), min(args.seconds, 20.0)
@@ -165,6 +169,10 @@ def main(argv=None):
     rparams = RandomizeParams(site_std=0.0, wire_std=0.0, stiffness_log_std=0.0, foam_lo=1.0,
                               foam_hi=1.0, body_grow=0.0, jam_shift=0.0, friction_lo=0.05,
                               friction_hi=0.05, damping_lo=1.0, damping_hi=1.0, payload=0.0)
+  overrides = {k: v for k, v in (("wire_std", args.wire_std),
+                                  ("site_std", None if args.site_std is None else args.site_std / 1000.0),
+                                  ("stiffness_log_std", args.stiffness_log_std)) if v is not None}
+  rparams = rparams.replace(**overrides)
   models, in_axes = randomize(arm.nominal, jax.random.split(k_arms, args.arms), rparams)
   carry = init_carry(arm, jax.random.split(k_init, args.arms), models, in_axes, cmd_params)
   run = make_runner(arm, in_axes, chunk, cmd_params, safety_params)
