@@ -21,7 +21,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -96,6 +98,8 @@ def main():
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--quick", action="store_true", help="small CPU run: 16 arms, 60 s, 10 s windows, update every 10 steps")
     p.add_argument("--checkpoint-dir", default=None, help="save after every window; resume from the last")
+    p.add_argument("--keep", type=int, default=2, help="checkpoints kept in --checkpoint-dir (older ones are "
+                   "deleted after a newer one is complete, so the folder stays small enough to carry between machines)")
     p.add_argument("--max-wall", type=float, default=None, help="[s] stop (cleanly, after a window) past this wall time")
     p.add_argument("--out", default=None, help="folder for long_run.json")
     p.add_argument("--no-progress", action="store_true")
@@ -151,6 +155,8 @@ def main():
         history.append(h)
         if args.checkpoint_dir:
             checkpoint.save(args.checkpoint_dir, len(history) * w_steps, state, {"config": cfg, "history": history})
+            for old in checkpoint.steps(args.checkpoint_dir)[:-max(args.keep, 1)]:
+                shutil.rmtree(Path(args.checkpoint_dir) / f"step_{old}")
         write()
         print(f"  t={h['t_robot_s']:6.0f} s  agreement {h['agreement']:.3f}  balanced {h['balanced_accuracy']:.3f}  "
               f"updates {h['updates']}  loss {h['loss_mean'] or float('nan'):.3f}  bn |mean|<={h['bn']['max_abs_mean']:.3g} "

@@ -222,14 +222,16 @@ def test_run_stopped_by_an_exception_resumes_bit_exactly(toy, tmp_path):
     R.assert_trees_equal(full, resumed)
 
 
+# The child naps after each chunk's checkpoint to leave the CPU to the other tests; the
+# kill can still land anywhere: computing, saving, or napping.
 CHILD = """
-import sys
+import sys, time
 sys.path.insert(0, {tests!r})
 import reliability as R
 from dan_jax import runner
 fn, models = R.toy_loop()
 runner.run(fn, R.toy_states(11), models, R.TOY_PARAMS, R.TOY_CHUNK * 100000, chunk=R.TOY_CHUNK,
-           checkpoint_dir={ckpt!r}, config={config!r}, progress=False)
+           checkpoint_dir={ckpt!r}, config={config!r}, progress=False, on_chunk=lambda done, s: time.sleep(0.2))
 """
 
 

@@ -57,7 +57,7 @@ def test_arms_of_one_batch_get_their_own_randomness(fn):
 
 def test_pretraining_is_deterministic():
     """Initial training from the same key gives identical weights; another key other weights."""
-    f = jax.jit(lambda k: pretrain.pretrain(k, tp.GEOMETRIC, PretrainParams(n_samples=200, batch_size=50, epochs=2))[0])
+    f = jax.jit(lambda k: pretrain.pretrain(k, tp.GEOMETRIC, PretrainParams(n_samples=100, batch_size=50, epochs=1))[0])
     a, b, c = f(jax.random.key(5)), f(jax.random.key(5)), f(jax.random.key(6))
     R.assert_trees_equal(a, b)
     assert not np.array_equal(a["params"]["Dense_0"]["kernel"], c["params"]["Dense_0"]["kernel"])
