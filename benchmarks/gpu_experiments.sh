@@ -8,6 +8,7 @@
 # without preallocation. Their wall times are therefore *not* throughput figures: those come
 # from benchmarks/throughput.py, run alone. Each job writes OUT/<job>/ and OUT/<job>.log and
 # is stopped after $JOB_TIMEOUT seconds (default 560) so that the others' results survive.
+# OL_EVAL / MOD_EVAL shorten the evaluation runs [s] (defaults 300 / 150).
 set -u
 OUT=${1:?usage: gpu_experiments.sh OUT [JOB ...]}
 shift
@@ -27,10 +28,10 @@ run() {  # name, command...
 
 for job in $JOBS; do
   case $job in
-    online_learning) run "$job" python examples/online_learning.py --arms 256 --seconds 300 --eval-seconds 300 \
+    online_learning) run "$job" python examples/online_learning.py --arms 256 --seconds 300 --eval-seconds "${OL_EVAL:-300}" \
                        --chunk 500 --no-progress --out "$OUT/$job" ;;
     muscle_modification) run "$job" python examples/muscle_modification.py --arms 256 --seconds 300 \
-                       --eval-seconds 150 --chunk 250 --no-progress --out "$OUT/$job" ;;
+                       --eval-seconds "${MOD_EVAL:-150}" --chunk 250 --no-progress --out "$OUT/$job" ;;
     prioritized_ik) run "$job" python examples/prioritized_ik.py --arms 64 --targets 64 --seconds 300 \
                        --chunk 500 --no-progress --out "$OUT/$job" ;;
     sweep) run "$job" python examples/sweep.py --arms 16 --seconds 300 --eval-seconds 100 --chunk 500 \
