@@ -7,8 +7,9 @@ For each arm count, in one process and with the same arms and steps:
 * ``loop_learn``: + online learner, update every step (the paper);
 * ``loop_full``: + muscle-length modification, update every step;
 * ``loop_full_u8``: full loop with the learner's update amortised over 8 steps;
-* ``loop_full_s64``: full loop, update every step, but at most 64 updates computed per
-  step across the batch (`LoopConfig.update_slots`; arms beyond wait a step).
+* ``loop_full_compact``: full loop, update every step, but at most ``ceil(arms / 64)``
+  updates computed per step across the batch (`LoopConfig.update_slots`; pending arms
+  beyond wait a step; ~0.4 % of arms have a pending datum per step in the paper's motion).
 
 Throughput is arm-control-steps per second (each step = 8 ms of robot time);
 ``overhead = physics time / loop time`` ratio is reported as loop/physics cost
@@ -29,6 +30,7 @@ The sweep runs on the first backend named.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 
 import jax
@@ -43,9 +45,17 @@ VARIANTS = {
     "loop_learn": LoopConfig(learn=True),
     "loop_full": LoopConfig(learn=True, modify=True),
     "loop_full_u8": LoopConfig(learn=True, modify=True, update_every=8),
-    # [ours] at most 64 learner updates computed per step across the batch (online.update_some)
-    "loop_full_s64": LoopConfig(learn=True, modify=True, update_slots=64),
+    # [ours] at most ceil(arms / 64) learner updates computed per step across the batch
+    # (online.update_some); the slot count is set per arm count in `variant`.
+    "loop_full_compact": LoopConfig(learn=True, modify=True, update_slots=1),
 }
+
+
+def variant(name: str, n_arms: int) -> LoopConfig:
+    cfg = VARIANTS[name]
+    if cfg.update_slots:
+        cfg = dataclasses.replace(cfg, update_slots=-(-n_arms // 64))
+    return cfg
 
 
 def main():
@@ -113,7 +123,7 @@ def main():
             state = jax.jit(jax.vmap(lambda k, v, m, arm=arm: loop.init(k, arm.plant, arm.geometric, v, m, params),
                                      in_axes=(0, 0, axes)))(keys, v, models)
             for name in loop_variants:
-                fn = loop.batched_rollout(arm.plant, arm.geometric, VARIANTS[name], model_axes=axes)
+                fn = loop.batched_rollout(arm.plant, arm.geometric, variant(name, n), model_axes=axes)
                 t = time.perf_counter()
                 jax.block_until_ready(fn(state, models, params, args.steps))
                 t_comp = time.perf_counter() - t
