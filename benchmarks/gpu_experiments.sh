@@ -36,7 +36,7 @@ for job in $JOBS; do
                        --chunk 500 --no-progress --out "$OUT/$job" ;;
     sweep) run "$job" python examples/sweep.py --arms 16 --seconds 300 --eval-seconds 100 --chunk 500 \
                        --c-diff 5 10 20 40 --lr 0.003 0.01 0.03 0.1 --n-thre 30 --f-thre 200 --no-progress --out "$OUT/$job" ;;
-    calibration) run "$job" python benchmarks/sim_calibration.py --arms 256 --seconds 300 --seed 0 --out "$OUT/$job" ;;
+    calibration) run "$job" python benchmarks/sim_calibration.py --arms 256 --seconds 300 --seed 0 --max-wall $((T - 30)) --out "$OUT/$job" ;;
     soak) run "$job" python benchmarks/soak.py --arms 4096 --steps 2500 --no-progress --out "$OUT/$job" ;;
     long_run) run "$job" python benchmarks/long_run.py --arms 64 --seconds 3600 --max-wall $((T - 60)) \
                        --checkpoint-dir "$OUT/$job/ckpt" --no-progress --out "$OUT/$job" ;;

@@ -144,6 +144,12 @@ def main(argv=None):
   ap.add_argument("--quick", action="store_true",
                   help="small smoke run: at most 8 arms and 20 s")
   ap.add_argument("--chunk-seconds", type=float, default=5.0)
+  ap.add_argument("--max-wall", type=float, default=None,
+                  help="[s] stop after this much wall time and write what was simulated "
+                       "(the JSON says complete: false)")
+  ap.add_argument("--write-every", type=int, default=6,
+                  help="rewrite calibration.json (complete: false) every this many chunks, so a "
+                       "killed run still leaves its statistics so far")
   ap.add_argument("--nominal", action="store_true",
                   help="ablation: every arm is the nominal arm (no model error)")
   ap.add_argument("--wire-std", type=float, default=None, help="[mm] override RandomizeParams.wire_std")
@@ -177,9 +183,36 @@ def main(argv=None):
   carry = init_carry(arm, jax.random.split(k_init, args.arms), models, in_axes, cmd_params)
   run = make_runner(arm, in_axes, chunk, cmd_params, safety_params)
 
+  os.makedirs(args.out, exist_ok=True)
+  path = os.path.join(args.out, "calibration.json")
+  meta = dict(device=str(jax.devices()[0].device_kind), platform=jax.devices()[0].platform,
+              command=" ".join([sys.executable] + sys.argv), seed=args.seed)
+
+  def report(recs, complete, wall):
+    rec = {k: np.concatenate([r[k] for r in recs], axis=1) for k in recs[0]}
+    out = analyse(rec, dt)
+    steps = args.arms * (len(recs) - 1) * chunk
+    import mujoco
+    out.update(
+        meta, complete=complete, seconds_requested=args.seconds,
+        jax_version=jax.__version__, mujoco_version=mujoco.__version__,
+        python=platform.python_version(), compile_s=t_compile, wall_s=time.time() - t0,
+        arm_steps_per_s=(steps / wall) if steps and wall > 0 else None,
+        protocol=dict(command=dict(period_s=float(cmd_params.period), f_low=float(cmd_params.f_low),
+                                   f_high=float(cmd_params.f_high)),
+                      safety=dict(f_thre=float(safety_params.f_thre)),
+                      randomize={k: float(v) for k, v in rparams.__dict__.items()}),
+    )
+    tmp = path + ".tmp"  # write-then-rename: a kill mid-write never leaves a torn JSON
+    with open(tmp, "w") as f:
+      json.dump(out, f, indent=2)
+    os.replace(tmp, path)
+    return out
+
   recs = []
   t_compile = None
   t1 = time.time()
+  complete = True
   for c in range(n_chunks):
     carry, rec = run(carry, jax.random.split(jax.random.fold_in(k_run, c), args.arms), models)
     rec = jax.device_get(rec)
@@ -188,26 +221,13 @@ def main(argv=None):
       t1 = time.time()
     recs.append(rec)
     print(f"chunk {c + 1}/{n_chunks}: danger {np.mean(rec['danger']):.3f}", flush=True)
-  wall = time.time() - t1
-  rec = {k: np.concatenate([r[k] for r in recs], axis=1) for k in recs[0]}
-  out = analyse(rec, dt)
-  steps = args.arms * (n_chunks - 1) * chunk
-  import mujoco
-  out.update(
-      device=str(jax.devices()[0].device_kind), platform=jax.devices()[0].platform,
-      jax_version=jax.__version__, mujoco_version=mujoco.__version__,
-      python=platform.python_version(), command=" ".join([sys.executable] + sys.argv),
-      seed=args.seed, compile_s=t_compile, wall_s=time.time() - t0,
-      arm_steps_per_s=(steps / wall) if steps and wall > 0 else None,
-      protocol=dict(command=dict(period_s=float(cmd_params.period), f_low=float(cmd_params.f_low),
-                                 f_high=float(cmd_params.f_high)),
-                    safety=dict(f_thre=float(safety_params.f_thre)),
-                    randomize={k: float(v) for k, v in rparams.__dict__.items()}),
-  )
-  os.makedirs(args.out, exist_ok=True)
-  path = os.path.join(args.out, "calibration.json")
-  with open(path, "w") as f:
-    json.dump(out, f, indent=2)
+    if c + 1 < n_chunks and args.max_wall is not None and time.time() - t0 > args.max_wall:
+      complete = False
+      print(f"--max-wall {args.max_wall:.0f} s reached after {c + 1} of {n_chunks} chunks", flush=True)
+      break
+    if args.write_every and (c + 1) % args.write_every == 0 and c + 1 < n_chunks:
+      report(recs, False, time.time() - t1)
+  out = report(recs, complete, time.time() - t1)
   print(json.dumps({k: out[k] for k in ("danger_fraction", "episodes_per_300s", "peak_tension")},
                    indent=1))
   print({c: round(v["share_of_all_episodes"], 3) for c, v in out["causes"].items()})
