@@ -59,7 +59,7 @@ def main():
         s_state, sinfo = safety.step(s_state, tension, sp)
         sent = safety.command(l_target, s_state)
         learner, linfo = online.step(l_target, jnp.any(sinfo.active).astype(jnp.float32), learner, op, p_pred=minfo.p_safe)
-        return sent, l_target, s_state, learner, linfo.updated
+        return sent, l_target, s_state, learner, linfo.updated, minfo.modified
 
     s_state = safety.init(geo.n_muscles)
     learner = online.init(jax.random.key(3), v, op)
@@ -68,19 +68,33 @@ def main():
     out = control(jnp.asarray(l_refs[0]), l_prev, jnp.asarray(tensions[0]), s_state, learner)
     jax.block_until_ready(out)
     compile_s = time.perf_counter() - t0
-    lat, upd = [], []
+    lat, upd, mod = [], [], []
     for i in range(args.steps):  # impure host loop: one call per control period
         t = time.perf_counter()
-        sent, l_prev, s_state, learner, updated = control(l_refs[i], l_prev, tensions[i], s_state, learner)
+        sent, l_prev, s_state, learner, updated, modified = control(l_refs[i], l_prev, tensions[i], s_state, learner)
         sent.block_until_ready()
         lat.append(time.perf_counter() - t)
         upd.append(updated)
+        mod.append(modified)
     lat = np.asarray(lat[50:]) * 1e3  # [ms], first calls excluded as warm-up
-    n_upd = int(np.sum(jax.device_get(upd)))
+    upd = np.asarray(jax.device_get(upd))[50:]
+    mod = np.asarray(jax.device_get(mod))[50:]
+    n_upd = int(np.sum(upd))
+
+    def stats(mask):  # where the time goes: which kind of step makes the tail
+        x = lat[mask]
+        return dict(steps=int(mask.sum()), median_ms=float(np.median(x)) if x.size else None,
+                    p99_ms=float(np.percentile(x, 99)) if x.size else None)
+
     res = dict(median_ms=float(np.median(lat)), p99_ms=float(np.percentile(lat, 99)), max_ms=float(lat.max()),
-               steps=args.steps, updates=n_upd, compile_s=compile_s, **info)
+               steps=args.steps, updates=n_upd, compile_s=compile_s,
+               by_kind=dict(plain=stats(~upd & ~mod), modified=stats(mod & ~upd), updated=stats(upd & ~mod),
+                            both=stats(upd & mod)), **info)
     print(f"device {info['device']}: control step median {res['median_ms']:.3f} ms, p99 {res['p99_ms']:.3f} ms, "
           f"max {res['max_ms']:.2f} ms over {len(lat)} steps ({n_upd} online updates); compile {compile_s:.1f} s")
+    for kind, st in res["by_kind"].items():
+        if st["steps"]:
+            print(f"  {kind:8s} {st['steps']:6d} steps: median {st['median_ms']:.3f} ms, p99 {st['p99_ms']:.3f} ms")
     path = _common.write(args.out, "latency.json", res)
     if path:
         print(f"wrote {path}")

@@ -50,12 +50,20 @@ def loss(h: Callable, l_safe, l_ref, params: ModifyParams) -> jax.Array:
     return jnp.abs(h(l_safe)) + params.c_loss * dist
 
 
-def line_search(h: Callable, l_ref, l_start, params: ModifyParams) -> jax.Array:
-    """``n_iter`` iterations of best-of-``n_batch`` gradient steps from ``l_start``."""
+def line_search(h: Callable, l_ref, l_start, params: ModifyParams, active=True) -> jax.Array:
+    """Up to ``n_iter`` iterations of best-of-``n_batch`` gradient steps from ``l_start``.
+
+    Stops early once an iteration finds no lower ``L``: the next one would compute the
+    same gradient and the same candidates from the same point, so stopping returns
+    exactly what the remaining iterations would [ours, a latency lever]. ``active=False``
+    runs no iteration. Under ``vmap`` the ``while_loop`` runs while *any* arm is still
+    improving, so a batch in which no arm is flagged skips the search altogether.
+    """
     gammas = params.gamma_max * jnp.arange(1, params.n_batch + 1) / params.n_batch
     value_and_grad = jax.value_and_grad(lambda x: loss(h, x, l_ref, params))
 
-    def body(l, _):
+    def body(carry):
+        i, l, _ = carry
         L0, g = value_and_grad(l)
         g = jnp.where(jnp.all(jnp.isfinite(g)), g, 0.0)
         # Gradient is per length_unit; a step of gamma in those units is gamma * unit mm.
@@ -67,9 +75,14 @@ def line_search(h: Callable, l_ref, l_start, params: ModifyParams) -> jax.Array:
         Ls = jnp.where(jnp.isfinite(Ls), Ls, jnp.inf)
         best = jnp.argmin(Ls)
         better = Ls[best] < jnp.where(jnp.isfinite(L0), L0, jnp.inf)
-        return jnp.where(better, cands[best], l), None
+        return i + 1, jnp.where(better, cands[best], l), better
 
-    l, _ = jax.lax.scan(body, l_start, None, length=params.n_iter)
+    def cond(carry):
+        i, _, improving = carry
+        return (i < params.n_iter) & improving
+
+    init = (jnp.zeros((), jnp.int32), jnp.asarray(l_start), jnp.asarray(active, bool))
+    _, l, _ = jax.lax.while_loop(cond, body, init)
     return l
 
 
@@ -93,8 +106,8 @@ def modify(h: Callable, l_ref, l_current, params: ModifyParams = ModifyParams())
     target = jnp.where(ref_ok, l_ref, start)
     p_ref = h(target)
     run = (~(p_ref <= params.p_threshold)) & (ref_ok | cur_ok)
-    # cond skips the search on a single arm; under vmap it becomes a select (both run).
-    out = jax.lax.cond(run, lambda: line_search(h, target, start, params), lambda: target)
+    # The while_loop runs no iteration when not flagged, on one arm and under vmap alike.
+    out = jnp.where(run, line_search(h, target, start, params, active=run), target)
     out = jnp.where(jnp.all(jnp.isfinite(out)), out, start)
     p_safe = h(out)
     dist = optax.safe_norm((target - out) / params.length_unit, 1e-12)

@@ -102,3 +102,37 @@ def test_bad_inputs_raise():
         ModifyParams(gamma_max=0.0)
     with pytest.raises(ValueError, match="n_batch"):
         ModifyParams(n_batch=0)
+
+
+def _fixed_iterations(h_, l_ref, l_start, p):
+    """Reference: all n_iter iterations, no early exit (the paper's loop, written as a scan)."""
+    gammas = p.gamma_max * jnp.arange(1, p.n_batch + 1) / p.n_batch
+    vg = jax.value_and_grad(lambda x: modify.loss(h_, x, l_ref, p))
+
+    def body(l, _):
+        L0, g = vg(l)
+        moves = -gammas[:, None] * g[None, :] * p.length_unit**2
+        norms = jnp.linalg.norm(moves, axis=-1, keepdims=True)
+        cands = l[None, :] + moves * jnp.minimum(1.0, p.max_step / jnp.maximum(norms, 1e-12))
+        Ls = jax.vmap(lambda c: modify.loss(h_, c, l_ref, p))(cands)
+        return jnp.where(Ls.min() < L0, cands[jnp.argmin(Ls)], l), None
+
+    return jax.lax.scan(body, l_start, None, length=p.n_iter)[0]
+
+
+def test_early_exit_equals_all_iterations():
+    """Stopping at the first non-improving iteration returns what all n_iter iterations return."""
+    for start in (L_CUR, L_CUR + jnp.array([30.0, 25.0, 0.0]), jnp.array([10.0, 12.0, -3.0])):
+        p = ModifyParams()
+        got = modify.line_search(h, L_REF, start, p)
+        np.testing.assert_allclose(got, _fixed_iterations(h, L_REF, start, p), atol=1e-5)
+
+
+def test_batched_search_skips_unflagged_arms():
+    """Under vmap, an unflagged arm returns l_ref exactly while a flagged neighbour is modified."""
+    refs = jnp.stack([jnp.array([3.0, 2.0, 1.0]), L_REF])
+    curs = jnp.stack([L_CUR, L_CUR])
+    out, info = jax.vmap(lambda r, c: modify.modify(h, r, c, ModifyParams()))(refs, curs)
+    np.testing.assert_array_equal(out[0], refs[0])
+    assert not bool(info.modified[0]) and bool(info.modified[1])
+    assert float(A @ out[1]) < B
