@@ -48,6 +48,7 @@ VARIANTS = {
     # [ours] at most ceil(arms / 64) learner updates computed per step across the batch
     # (online.update_some); the slot count is set per arm count in `variant`.
     "loop_full_compact": LoopConfig(learn=True, modify=True, update_slots=1),
+    "loop_learn_compact": LoopConfig(learn=True, update_slots=1),
 }
 
 

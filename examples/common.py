@@ -26,7 +26,30 @@ def parser(description: str, arms: int, seconds: float) -> argparse.ArgumentPars
     p.add_argument("--out", type=str, required=False, default=None, help="output folder (default: out/<script>)")
     p.add_argument("--chunk", type=int, default=250, help="control steps per compiled call")
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
+    p.add_argument("--update-slots", type=int, default=-1,
+                   help="learner updates computed per step across the batch: -1 = ceil(arms/64), "
+                        "0 = every arm's masked update (the paper's timing exactly; slower)")
     return p
+
+
+def update_slots(args, n_arms: int | None = None) -> int:
+    """``LoopConfig.update_slots`` from ``--update-slots`` [ours]: only arms with a pending
+    datum are trained, at most this many per step; another pending arm waits a step."""
+    n = args.arms if n_arms is None else n_arms
+    if args.update_slots < -1:
+        raise ValueError(f"--update-slots must be -1 (auto), 0 or a positive count, got {args.update_slots}")
+    return -(-n // 64) if args.update_slots == -1 else args.update_slots
+
+
+def learn_rollout(arm, config, axes, args, params_axes=None, n_arms: int | None = None):
+    """The compiled batched learning loop for ``config`` with the ``--update-slots`` choice."""
+    import dataclasses
+
+    from dan_jax import loop
+
+    if config.learn:
+        config = dataclasses.replace(config, update_slots=update_slots(args, n_arms))
+    return loop.batched_rollout(arm.plant, arm.geometric, config, model_axes=axes, params_axes=params_axes)
 
 
 def out_dir(args, name: str) -> Path:

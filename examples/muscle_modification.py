@@ -46,7 +46,7 @@ def main():
         step, variables = checkpoint.restore(args.dan, v0)
         source = f"{args.dan} step {step}"
     else:
-        learn_fn = loop.batched(loop.make_rollout(arm.plant, arm.geometric, LoopConfig()), model_axes=axes)
+        learn_fn = common.learn_rollout(arm, LoopConfig(), axes, args)
         state = common.init_states(arm, v0, models, axes, params, args.seed + 1, args.arms)
         state, snaps, _, _ = experiments.learn(learn_fn, state, models, params, args.seconds, [args.seconds], dt,
                                                 args.chunk, progress=not args.no_progress)
@@ -89,6 +89,7 @@ def main():
         "peak_tension_without": experiments.spread(t_wo.peak_tension),
         "peak_tension_with": experiments.spread(t_w.peak_tension),
         "config": {"arms": args.arms, "seconds": args.seconds, "eval_seconds": eval_s, "seed": args.seed,
+                   "update_slots": common.update_slots(args),
                    "dan": source, "c_loss": float(params.modify.c_loss), "f_thre": args.f_thre,
                    "model": args.model or "built-in"},
         **facts,

@@ -54,7 +54,7 @@ def main():
         commands=CommandParams(),
     )
     cfg = LoopConfig(learn=not args.no_online, dan_input=args.dan_input)
-    learn_fn = loop.batched(loop.make_rollout(arm.plant, arm.geometric, cfg), model_axes=axes)
+    learn_fn = common.learn_rollout(arm, cfg, axes, args)
     eval_fn = loop.batched(loop.make_rollout(arm.plant, arm.geometric, LoopConfig(learn=False, dan_input=args.dan_input)), model_axes=axes)
 
     state = common.init_states(arm, variables, models, axes, params, args.seed + 1, args.arms)
@@ -87,6 +87,7 @@ def main():
     metrics = {
         **experiments.online_learning_metrics(results, tally, args.seconds),
         "config": {"arms": args.arms, "seconds": args.seconds, "eval_seconds": eval_s, "seed": args.seed,
+                   "update_slots": common.update_slots(args),
                    "online": not args.no_online, "dan_input": args.dan_input, "own_dan": args.own_dan,
                    "learning_rate": args.learning_rate, "c_diff": args.c_diff, "n_max": args.n_max, "f_thre": args.f_thre,
                    "model": args.model or "built-in"},

@@ -41,7 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import common
-from dan_jax import CommandParams, OnlineParams, SafetyParams, checkpoint, experiments, ik, labels, loop, network, safety
+from dan_jax import CommandParams, OnlineParams, SafetyParams, checkpoint, experiments, ik, labels, network, safety
 from dan_jax.loop import LoopConfig, LoopParams
 
 
@@ -59,7 +59,7 @@ def get_dan(args, arm, models, axes, safety_params):
     print(f"initial training: {t_pre:.1f} s")
     variables = common.broadcast(variables, args.arms)
     params = LoopParams(safety=safety_params, online=OnlineParams(), commands=CommandParams())
-    learn_fn = loop.batched(loop.make_rollout(arm.plant, arm.geometric, LoopConfig(learn=True)), model_axes=axes)
+    learn_fn = common.learn_rollout(arm, LoopConfig(learn=True), axes, args)
     state = common.init_states(arm, variables, models, axes, params, args.seed + 1, args.arms)
     dt = arm.plant.dt
     n = max(args.chunk, int(round(args.seconds / dt)) // args.chunk * args.chunk)  # whole chunks

@@ -58,8 +58,8 @@ def main():
     v0 = common.broadcast(v0, C * A)
     state = common.init_states(arm, v0, models, axes, configs[0], args.seed + 1, C * A)
     # Per-config command/plant keys differ only by config, arms see the same motions across configs.
-    learn_fn = loop.batched(loop.make_rollout(arm.plant, arm.geometric, LoopConfig(update_every=args.update_every)),
-                            model_axes=axes, params_axes=0)
+    learn_fn = common.learn_rollout(arm, LoopConfig(update_every=args.update_every), axes, args, params_axes=0,
+                                    n_arms=C * A)
     eval_fn = loop.batched(loop.make_rollout(arm.plant, arm.geometric, LoopConfig(learn=False)), model_axes=axes, params_axes=0)
 
     t0 = time.perf_counter()
