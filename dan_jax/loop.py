@@ -5,7 +5,8 @@ One step, top to bottom (:func:`make_step`):
 1. **command** — the random-motion generator gives ``l_ref`` (and the joint target
    it came from, for evaluation only);
 2. **modify** — if enabled and ``h(l_ref) > 0.1``, search ``l_target`` from the
-   previous command (:mod:`dan_jax.modify`); else ``l_target = l_ref``;
+   previous command (:mod:`dan_jax.modify`; or, ``modify_space="joint"`` [ours], over
+   the posture behind ``l_ref``); else ``l_target = l_ref``;
 3. **safety** — send ``l_target + dl`` with the relaxation computed from the last
    measured tension;
 4. **physics** — the plant advances one control period (all substeps);
@@ -67,6 +68,10 @@ class LoopConfig:
     Attributes:
       learn: run the online learner (False: evaluate a fixed network).
       modify: run muscle-length modification before sending commands.
+      modify_space: ``"length"`` (the paper: search muscle lengths from the command
+        sent last) or ``"joint"`` [ours]: search the posture behind ``l_ref`` and send
+        ``g(theta, f)``, staying on the geometric model's manifold
+        (:func:`dan_jax.modify.modify_joint`).
       label: ``(safety_info, measurement) -> p`` danger label.
       dan_input: ``"length"`` (the paper: DAN sees ``l_ref``) or ``"joint"``
         (ablation: DAN sees the joint target instead).
@@ -95,6 +100,7 @@ class LoopConfig:
     update_every: int = 1
     record_extras: bool = False
     update_slots: int = 0
+    modify_space: str = "length"
 
     def __post_init__(self):
         if not isinstance(self.update_every, int) or self.update_every < 1:
@@ -103,6 +109,8 @@ class LoopConfig:
             raise ValueError(f"LoopConfig.update_slots must be an int >= 0, got {self.update_slots!r}")
         if self.dan_input not in ("length", "joint"):
             raise ValueError(f"LoopConfig.dan_input must be 'length' or 'joint', got {self.dan_input!r}")
+        if self.modify_space not in ("length", "joint"):
+            raise ValueError(f"LoopConfig.modify_space must be 'length' or 'joint', got {self.modify_space!r}")
         if self.modify and self.dan_input != "length":
             raise ValueError("LoopConfig.modify needs dan_input='length' (it edits muscle lengths)")
 
@@ -173,7 +181,11 @@ def make_step(plant: Plant, geometric: GeometricModel, config: LoopConfig = Loop
         l_ref = cmd.l_ref
 
         # 2. modify
-        if config.modify:
+        if config.modify and config.modify_space == "joint":
+            l_target, minfo = modify.modify_joint(dan, geometric.muscle_length, l_ref, cmd.theta, cmd.f_target,
+                                                  geometric.joint_lower, geometric.joint_upper, params.modify)
+            p_ref, p_pred, modified = minfo.p_ref, minfo.p_safe, minfo.modified
+        elif config.modify:
             l_target, minfo = modify.modify(dan, l_ref, state.l_sent, params.modify)
             p_ref, p_pred, modified = minfo.p_ref, minfo.p_safe, minfo.modified
         else:

@@ -50,40 +50,51 @@ def loss(h: Callable, l_safe, l_ref, params: ModifyParams) -> jax.Array:
     return jnp.abs(h(l_safe)) + params.c_loss * dist
 
 
-def line_search(h: Callable, l_ref, l_start, params: ModifyParams, active=True) -> jax.Array:
-    """Up to ``n_iter`` iterations of best-of-``n_batch`` gradient steps from ``l_start``.
+def _descend(objective: Callable, x_start, step_scale, max_step, params: ModifyParams, active=True,
+             project: Callable = lambda x: x) -> jax.Array:
+    """Up to ``n_iter`` best-of-``n_batch`` gradient steps on ``objective`` from ``x_start``.
 
-    Stops early once an iteration finds no lower ``L``: the next one would compute the
-    same gradient and the same candidates from the same point, so stopping returns
-    exactly what the remaining iterations would [ours, a latency lever]. ``active=False``
-    runs no iteration. Under ``vmap`` the ``while_loop`` runs while *any* arm is still
-    improving, so a batch in which no arm is flagged skips the search altogether.
+    Candidates are ``project(x - gamma_k * step_scale * g)``, each move clipped to norm
+    ``max_step``. Stops once an iteration finds no lower objective: the next one would
+    compute the same gradient and the same candidates from the same point, so stopping
+    returns exactly what the remaining iterations would [ours, a latency lever].
+    ``active=False`` runs no iteration. Under ``vmap`` the ``while_loop`` runs while
+    *any* arm is still improving, so a batch with no flagged arm skips the search.
     """
     gammas = params.gamma_max * jnp.arange(1, params.n_batch + 1) / params.n_batch
-    value_and_grad = jax.value_and_grad(lambda x: loss(h, x, l_ref, params))
+    value_and_grad = jax.value_and_grad(objective)
 
     def body(carry):
-        i, l, _ = carry
-        L0, g = value_and_grad(l)
+        i, x, _ = carry
+        L0, g = value_and_grad(x)
         g = jnp.where(jnp.all(jnp.isfinite(g)), g, 0.0)
-        # Gradient is per length_unit; a step of gamma in those units is gamma * unit mm.
-        moves = -gammas[:, None] * g[None, :] * params.length_unit**2
+        moves = -gammas[:, None] * g[None, :] * step_scale
         norms = jnp.linalg.norm(moves, axis=-1, keepdims=True)
-        moves = moves * jnp.minimum(1.0, params.max_step / jnp.maximum(norms, 1e-12))
-        cands = l[None, :] + moves
-        Ls = jax.vmap(lambda c: loss(h, c, l_ref, params))(cands)
+        moves = moves * jnp.minimum(1.0, max_step / jnp.maximum(norms, 1e-12))
+        cands = jax.vmap(project)(x[None, :] + moves)
+        Ls = jax.vmap(objective)(cands)
         Ls = jnp.where(jnp.isfinite(Ls), Ls, jnp.inf)
         best = jnp.argmin(Ls)
         better = Ls[best] < jnp.where(jnp.isfinite(L0), L0, jnp.inf)
-        return i + 1, jnp.where(better, cands[best], l), better
+        return i + 1, jnp.where(better, cands[best], x), better
 
     def cond(carry):
         i, _, improving = carry
         return (i < params.n_iter) & improving
 
-    init = (jnp.zeros((), jnp.int32), jnp.asarray(l_start), jnp.asarray(active, bool))
-    _, l, _ = jax.lax.while_loop(cond, body, init)
-    return l
+    init = (jnp.zeros((), jnp.int32), jnp.asarray(x_start), jnp.asarray(active, bool))
+    _, x, _ = jax.lax.while_loop(cond, body, init)
+    return x
+
+
+def line_search(h: Callable, l_ref, l_start, params: ModifyParams, active=True) -> jax.Array:
+    """The paper's search in muscle-length space from ``l_start`` (see :func:`_descend`).
+
+    The gradient is per ``length_unit``; a step of gamma in those units is
+    ``gamma * length_unit`` mm, hence the ``length_unit**2`` scale.
+    """
+    return _descend(lambda x: loss(h, x, l_ref, params), l_start, params.length_unit**2, params.max_step,
+                    params, active)
 
 
 def modify(h: Callable, l_ref, l_current, params: ModifyParams = ModifyParams()):
@@ -111,6 +122,55 @@ def modify(h: Callable, l_ref, l_current, params: ModifyParams = ModifyParams())
     out = jnp.where(jnp.all(jnp.isfinite(out)), out, start)
     p_safe = h(out)
     dist = optax.safe_norm((target - out) / params.length_unit, 1e-12)
+    info = ModifyInfo(p_ref=p_ref, p_safe=p_safe, modified=run, loss=jnp.abs(p_safe) + params.c_loss * dist,
+                      finite=jnp.all(jnp.isfinite(out)))
+    return out, info
+
+
+def modify_joint(h: Callable, muscle_length: Callable, l_ref, theta_ref, f_target, lower, upper,
+                 params: ModifyParams = ModifyParams()):
+    """Modification on the geometric model's manifold [ours]: search joint angles, not lengths.
+
+    The paper searches ``l_safe`` freely in muscle-length space. A free search can leave
+    the set of lengths ``g(theta, f)`` that any posture gives, where the DAN has never
+    seen data (it extrapolates, often to low danger) and where the arm's antagonists
+    fight each other. Here the same loss and line search run over ``theta``::
+
+        L(theta) = h(g(theta, f)) + C_loss * ||l_ref - g(theta, f)||_2 / length_unit
+
+    from ``theta_ref`` (the posture behind ``l_ref``), with ``f`` the step's target
+    tension held, candidates clipped to the joint limits and each move to
+    ``max_step_joint`` rad. The command sent is ``g(theta_safe, f)``.
+
+    Args:
+      h: ``l[mm] -> p`` danger probability.
+      muscle_length: the geometric model's ``(theta [rad], f [N]) -> l [mm]``.
+      l_ref: (m,) [mm] desired command (``g(theta_ref, f_target)`` for the built-in generator).
+      theta_ref: (n,) [rad] the posture behind ``l_ref``.
+      f_target: (m,) [N] target tension behind ``l_ref``.
+      lower, upper: (n,) [rad] joint limits of the geometric model.
+      params: modification parameters (``max_step_joint`` bounds one move).
+    Returns:
+      ``(l_out, info)`` as :func:`modify`.
+    """
+    l_ref = jnp.asarray(l_ref, jnp.float32)
+    theta_ref = jnp.asarray(theta_ref, jnp.float32)
+    if l_ref.ndim != 1 or theta_ref.ndim != 1:
+        raise ValueError(f"l_ref and theta_ref must be vectors, got {l_ref.shape}, {theta_ref.shape}")
+    lower = jnp.asarray(lower, jnp.float32)
+    upper = jnp.asarray(upper, jnp.float32)
+    ok = jnp.all(jnp.isfinite(l_ref)) & jnp.all(jnp.isfinite(theta_ref)) & jnp.all(jnp.isfinite(f_target))
+    p_ref = h(l_ref)
+    run = (~(p_ref <= params.p_threshold)) & ok
+    length = lambda th: muscle_length(th, f_target)  # noqa: E731
+    objective = lambda th: loss(h, length(th), l_ref, params)  # noqa: E731
+    theta0 = jnp.where(ok, theta_ref, jnp.clip(jnp.zeros_like(theta_ref), lower, upper))
+    theta = _descend(objective, theta0, 1.0, params.max_step_joint, params, active=run,
+                     project=lambda th: jnp.clip(th, lower, upper))
+    l_new = length(theta)
+    out = jnp.where(run & jnp.all(jnp.isfinite(l_new)), l_new, l_ref)
+    p_safe = h(out)
+    dist = optax.safe_norm((l_ref - out) / params.length_unit, 1e-12)
     info = ModifyInfo(p_ref=p_ref, p_safe=p_safe, modified=run, loss=jnp.abs(p_safe) + params.c_loss * dist,
                       finite=jnp.all(jnp.isfinite(out)))
     return out, info

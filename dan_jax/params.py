@@ -233,6 +233,8 @@ class ModifyParams:
       max_step: [mm] trust region on one iteration's move [ours]; keeps a steep
         ``h`` from throwing the command far away from both ``l_ref`` and the
         current command.
+      max_step_joint: [rad] trust region on one iteration's move of
+        :func:`dan_jax.modify.modify_joint` (the joint-space search) [ours].
       n_batch, n_iter: 10 and 30 (static).
     """
 
@@ -241,12 +243,13 @@ class ModifyParams:
     p_threshold: Any = 0.1
     length_unit: Any = 1000.0
     max_step: Any = 5.0
+    max_step_joint: Any = 0.05
     n_batch: int = static(10)
     n_iter: int = static(30)
 
     def __post_init__(self):
         _nonnegative(self, "c_loss")
-        _positive(self, "gamma_max", "length_unit", "max_step")
+        _positive(self, "gamma_max", "length_unit", "max_step", "max_step_joint")
         _probability(self, "p_threshold")
         _static_int(self, "n_batch")
         _static_int(self, "n_iter", minimum=0)

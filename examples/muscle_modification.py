@@ -30,6 +30,8 @@ def main():
     p.add_argument("--eval-seconds", type=float, default=None, help="length of the compared motion [s] (default: --seconds / 2)")
     p.add_argument("--c-loss", type=float, default=None, help="override ModifyParams.c_loss")
     p.add_argument("--f-thre", type=float, default=SafetyParams().f_thre)
+    p.add_argument("--modify-space", choices=["length", "joint"], default="length",
+                   help="search muscle lengths (the paper) or the posture behind l_ref [ours]")
     args = p.parse_args()
     out = common.out_dir(args, "muscle_modification")
     eval_s = args.eval_seconds or args.seconds / 2
@@ -57,7 +59,8 @@ def main():
     state0 = common.init_states(arm, v0, models, axes, params, args.seed + 3, args.arms)
     runs = {}
     for name, modify in (("without", False), ("with", True)):
-        fn = loop.batched(loop.make_rollout(arm.plant, arm.geometric, LoopConfig(learn=False, modify=modify, record_vectors=True)),
+        fn = loop.batched(loop.make_rollout(arm.plant, arm.geometric, LoopConfig(learn=False, modify=modify, record_vectors=True,
+                                                                        modify_space=args.modify_space)),
                           model_axes=axes)
         tallier = experiments.Tallier(args.arms, keep_arms=args.arms)
         s = loop.set_variables(state0, jax.tree.map(jax.numpy.asarray, variables))
@@ -91,6 +94,7 @@ def main():
         "config": {"arms": args.arms, "seconds": args.seconds, "eval_seconds": eval_s, "seed": args.seed,
                    "update_slots": common.update_slots(args),
                    "dan": source, "c_loss": float(params.modify.c_loss), "f_thre": args.f_thre,
+                   "modify_space": args.modify_space,
                    "model": args.model or "built-in"},
         **facts,
     }

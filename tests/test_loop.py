@@ -107,9 +107,11 @@ def test_learning_improves_agreement(learn_fn, eval_fn, dan, models):
     assert agree["learned"] > agree["initial"] + 0.02, agree
 
 
-def test_modification_runs_in_loop(dan, models):
+@pytest.mark.parametrize("space", ["length", "joint"])
+def test_modification_runs_in_loop(dan, models, space):
     """With modification on, commands stay finite and are only changed when DAN predicts danger."""
-    fn = loop.batched(loop.make_rollout(tp.PLANT, GEO, LoopConfig(modify=True, learn=False, record_vectors=True)))
+    cfg = LoopConfig(modify=True, learn=False, record_vectors=True, modify_space=space)
+    fn = loop.batched(loop.make_rollout(tp.PLANT, GEO, cfg))
     _, rec = fn(init_states(dan, models, 8), models, PARAMS, CHUNK)
     assert bool(jnp.all(jnp.isfinite(rec.vectors["sent"])))
     unmodified = ~rec.modified
@@ -130,6 +132,8 @@ def test_bad_config_raises():
         LoopConfig(dan_input="angles")
     with pytest.raises(ValueError, match="modify"):
         LoopConfig(modify=True, dan_input="joint")
+    with pytest.raises(ValueError, match="modify_space"):
+        LoopConfig(modify=True, modify_space="tendon")
 
 
 def test_update_every_amortises_updates(dan, models):

@@ -136,3 +136,40 @@ def test_batched_search_skips_unflagged_arms():
     np.testing.assert_array_equal(out[0], refs[0])
     assert not bool(info.modified[0]) and bool(info.modified[1])
     assert float(A @ out[1]) < B
+
+
+# Joint-space modification [ours]: a linear toy "geometric model" l = G theta + l0.
+G = jnp.array([[1.0, 0.0], [0.0, 1.0], [-1.0, -1.0]]) * 30.0  # [mm/rad]
+L0 = jnp.array([0.0, 0.0, 5.0])  # [mm]
+LIM = jnp.array([-2.0, -2.0]), jnp.array([2.0, 2.0])  # [rad]
+
+
+def g_toy(theta, f):
+    return G @ theta + L0 + 0.0 * jnp.sum(f)
+
+
+def test_joint_modification_stays_on_manifold():
+    """modify_joint sends g(theta, f) for some theta within limits, with lower predicted danger."""
+    theta_ref = jnp.array([1.0, 0.6])  # A.l = 30 * 1.6 / sqrt(2) = 34 > B: dangerous
+    l_ref = g_toy(theta_ref, jnp.zeros(3))
+    out, info = modify.modify_joint(h, g_toy, l_ref, theta_ref, jnp.zeros(3), *LIM, ModifyParams())
+    assert bool(info.modified) and float(info.p_safe) < float(info.p_ref)
+    theta_out, *_ = jnp.linalg.lstsq(G, out - L0)
+    np.testing.assert_allclose(g_toy(theta_out, jnp.zeros(3)), out, atol=1e-3)
+    assert bool(jnp.all((theta_out >= LIM[0] - 1e-5) & (theta_out <= LIM[1] + 1e-5)))
+
+
+def test_joint_modification_leaves_safe_command():
+    """A posture predicted safe is sent exactly as l_ref."""
+    theta_ref = jnp.array([-0.5, 0.1])
+    l_ref = g_toy(theta_ref, jnp.zeros(3))
+    out, info = modify.modify_joint(h, g_toy, l_ref, theta_ref, jnp.zeros(3), *LIM, ModifyParams())
+    assert not bool(info.modified)
+    np.testing.assert_array_equal(out, l_ref)
+
+
+def test_joint_modification_nan_posture_sends_reference():
+    """A non-finite posture never becomes a non-finite command."""
+    l_ref = g_toy(jnp.array([1.0, 0.6]), jnp.zeros(3))
+    out, info = modify.modify_joint(h, g_toy, l_ref, jnp.array([jnp.nan, 0.6]), jnp.zeros(3), *LIM, ModifyParams())
+    assert bool(jnp.all(jnp.isfinite(out))) and not bool(info.modified)
