@@ -12,6 +12,13 @@ stays put if none is lower [ours], so ``L`` never increases. Hence ``l_safe``
 walks from ``l_ref_current`` toward ``l_ref`` while that is safe and stops where
 the danger term would grow. Otherwise ``l_ref`` is returned unchanged.
 
+Options [ours] (``ModifyParams``): ``method="approach"`` walks the segment toward
+``l_ref`` and stops before predicted danger (the paper's prose), ``method="hold"``
+resends the current command while ``l_ref`` is flagged, and ``slew`` bounds how far the
+command sent moves per step. A CPU study (benchmarks/results/modification_study_cpu.md)
+found the default gradient search never lowered danger on our arms, while ``approach``
+or ``hold`` with ``slew = 2`` mm did.
+
 NaN-safe: non-finite candidates are never chosen, a non-finite gradient means
 "stay", and non-finite inputs return the last finite command available.
 
@@ -97,6 +104,23 @@ def line_search(h: Callable, l_ref, l_start, params: ModifyParams, active=True) 
                     params, active)
 
 
+def approach(h: Callable, l_ref, l_start, params: ModifyParams) -> jax.Array:
+    """The paper's prose [ours as an option]: ``l_safe`` approaches ``l_ref`` from ``l_start``
+    and stops when ``p_pred`` would pass ``p_threshold``.
+
+    Walks the segment ``l_start -> l_ref`` in ``n_iter`` equal steps and returns the last
+    point of the safe prefix; if ``l_start`` itself is flagged, the point of the segment
+    with the smallest predicted danger.
+    """
+    s = jnp.arange(params.n_iter + 1) / max(params.n_iter, 1)
+    pts = l_start[None, :] + s[:, None] * (l_ref - l_start)[None, :]
+    hs = jax.vmap(h)(pts)
+    hs = jnp.where(jnp.isfinite(hs), hs, jnp.inf)
+    safe_prefix = jnp.cumprod(hs <= params.p_threshold)
+    k_last = jnp.maximum(jnp.sum(safe_prefix) - 1, 0)
+    return pts[jnp.where(safe_prefix[0] > 0, k_last, jnp.argmin(hs))]
+
+
 def modify(h: Callable, l_ref, l_current, params: ModifyParams = ModifyParams()):
     """The command to send instead of ``l_ref`` [mm], and a :class:`ModifyInfo`.
 
@@ -117,9 +141,19 @@ def modify(h: Callable, l_ref, l_current, params: ModifyParams = ModifyParams())
     target = jnp.where(ref_ok, l_ref, start)
     p_ref = h(target)
     run = (~(p_ref <= params.p_threshold)) & (ref_ok | cur_ok)
-    # The while_loop runs no iteration when not flagged, on one arm and under vmap alike.
-    out = jnp.where(run, line_search(h, target, start, params, active=run), target)
+    if params.method == "approach":
+        searched = approach(h, target, start, params)
+    elif params.method == "hold":
+        searched = start
+    else:  # The while_loop runs no iteration when not flagged, on one arm and under vmap alike.
+        searched = line_search(h, target, start, params, active=run)
+    out = jnp.where(run, searched, target)
     out = jnp.where(jnp.all(jnp.isfinite(out)), out, start)
+    # Slew limit [ours]: on every step, flagged or not, so the return to l_ref after a
+    # flag clears cannot jump either. Applied only where it binds, so inf is exact.
+    d = out - start
+    n = jnp.linalg.norm(d)
+    out = jnp.where(n > params.slew, start + d * (params.slew / jnp.maximum(n, 1e-12)), out)
     p_safe = h(out)
     dist = optax.safe_norm((target - out) / params.length_unit, 1e-12)
     info = ModifyInfo(p_ref=p_ref, p_safe=p_safe, modified=run, loss=jnp.abs(p_safe) + params.c_loss * dist,

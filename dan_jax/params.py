@@ -235,6 +235,15 @@ class ModifyParams:
         current command.
       max_step_joint: [rad] trust region on one iteration's move of
         :func:`dan_jax.modify.modify_joint` (the joint-space search) [ours].
+      slew: [mm per control step] the command sent moves at most this far (norm) from
+        the command sent last, on every step [ours]; ``inf`` (default) is the paper.
+        Without it, the command snaps back to ``l_ref`` in one step when the flag clears
+        (benchmarks/results/modification_study_cpu.md); 2 mm is above the random
+        motion's own speed (< 1.93 mm per step), so unmodified motion is not limited.
+      method: ``"gradient"`` (default: the paper's equation, line search on ``L``),
+        ``"approach"`` (the paper's prose: walk from the current command toward
+        ``l_ref`` in ``n_iter`` equal steps and stop before predicted danger) or
+        ``"hold"`` (send the current command again while ``l_ref`` is flagged) (static).
       n_batch, n_iter: 10 and 30 (static).
     """
 
@@ -244,12 +253,19 @@ class ModifyParams:
     length_unit: Any = 1000.0
     max_step: Any = 5.0
     max_step_joint: Any = 0.05
+    slew: Any = float("inf")
+    method: str = static("gradient")
     n_batch: int = static(10)
     n_iter: int = static(30)
 
     def __post_init__(self):
         _nonnegative(self, "c_loss")
         _positive(self, "gamma_max", "length_unit", "max_step", "max_step_joint")
+        slew = _concrete(self.slew)  # +inf allowed: no limit (the paper)
+        if isinstance(self.slew, (str, bytes)) or slew is not None and (np.any(np.isnan(slew)) or np.any(slew <= 0)):
+            raise ValueError(f"ModifyParams.slew must be > 0 (inf: no limit), got {self.slew!r}")
+        if self.method not in ("gradient", "approach", "hold"):
+            raise ValueError(f"ModifyParams.method must be 'gradient', 'approach' or 'hold', got {self.method!r}")
         _probability(self, "p_threshold")
         _static_int(self, "n_batch")
         _static_int(self, "n_iter", minimum=0)

@@ -20,7 +20,7 @@ import jax
 import numpy as np
 
 import common
-from dan_jax import SafetyParams, checkpoint, experiments, loop, runner
+from dan_jax import ModifyParams, SafetyParams, checkpoint, experiments, loop, runner
 from dan_jax.loop import LoopConfig, LoopParams
 
 
@@ -30,6 +30,10 @@ def main():
     p.add_argument("--eval-seconds", type=float, default=None, help="length of the compared motion [s] (default: --seconds / 2)")
     p.add_argument("--c-loss", type=float, default=None, help="override ModifyParams.c_loss")
     p.add_argument("--f-thre", type=float, default=SafetyParams().f_thre)
+    p.add_argument("--method", choices=["gradient", "approach", "hold"], default="gradient",
+                   help="ModifyParams.method: the paper's line search, or [ours] approach / hold")
+    p.add_argument("--slew", type=float, default=float("inf"),
+                   help="ModifyParams.slew [mm per step]: bound on the sent command's move (inf: the paper)")
     p.add_argument("--modify-space", choices=["length", "joint"], default="length",
                    help="search muscle lengths (the paper) or the posture behind l_ref [ours]")
     args = p.parse_args()
@@ -41,6 +45,7 @@ def main():
     params = LoopParams(safety=SafetyParams(f_thre=args.f_thre, f_fault=max(400.0, 2 * args.f_thre)))
     if args.c_loss is not None:
         params = params.replace(modify=params.modify.replace(c_loss=args.c_loss))
+    params = params.replace(modify=ModifyParams(c_loss=params.modify.c_loss, slew=args.slew, method=args.method))
 
     v0, _ = common.initial_dan(arm, args.seed)
     v0 = common.broadcast(v0, args.arms)
@@ -94,7 +99,8 @@ def main():
         "config": {"arms": args.arms, "seconds": args.seconds, "eval_seconds": eval_s, "seed": args.seed,
                    "update_slots": common.update_slots(args),
                    "dan": source, "c_loss": float(params.modify.c_loss), "f_thre": args.f_thre,
-                   "modify_space": args.modify_space,
+                   "modify_space": args.modify_space, "method": args.method,
+                   "slew_mm_per_step": args.slew if np.isfinite(args.slew) else None,
                    "model": args.model or "built-in"},
         **facts,
     }

@@ -173,3 +173,43 @@ def test_joint_modification_nan_posture_sends_reference():
     l_ref = g_toy(jnp.array([1.0, 0.6]), jnp.zeros(3))
     out, info = modify.modify_joint(h, g_toy, l_ref, jnp.array([jnp.nan, 0.6]), jnp.zeros(3), *LIM, ModifyParams())
     assert bool(jnp.all(jnp.isfinite(out))) and not bool(info.modified)
+
+
+def test_approach_stops_before_predicted_danger(solve):
+    """method='approach' walks from l_current toward l_ref and stops on the safe side of the boundary."""
+    p = ModifyParams(method="approach")
+    l_safe, info = modify.modify(h, L_REF, L_CUR, p)
+    assert bool(info.modified) and float(info.p_safe) <= 0.1
+    along = float(jnp.linalg.norm(l_safe - L_CUR))
+    assert along > 0.5 * float(jnp.linalg.norm(L_REF - L_CUR)) * (B + 28.0) / (42.0 + 28.0) - 3.0
+    # on the segment
+    u = (L_REF - L_CUR) / jnp.linalg.norm(L_REF - L_CUR)
+    np.testing.assert_allclose(l_safe - L_CUR, jnp.dot(l_safe - L_CUR, u) * u, atol=1e-4)
+
+
+def test_hold_resends_current_command():
+    """method='hold' sends l_current again while l_ref is flagged, and l_ref when it is not."""
+    p = ModifyParams(method="hold")
+    l_safe, _ = modify.modify(h, L_REF, L_CUR, p)
+    np.testing.assert_array_equal(l_safe, L_CUR)
+    safe_ref = jnp.array([3.0, 2.0, 1.0])
+    np.testing.assert_array_equal(modify.modify(h, safe_ref, L_CUR, p)[0], safe_ref)
+
+
+def test_slew_bounds_the_move_every_step():
+    """slew caps ||l_sent - l_current|| also when the command is not flagged (no snap-back)."""
+    p = ModifyParams(slew=2.0)
+    safe_ref = jnp.array([3.0, 2.0, 1.0])  # unflagged but 30 mm away from L_CUR
+    out, info = modify.modify(h, safe_ref, L_CUR, p)
+    assert not bool(info.modified)
+    np.testing.assert_allclose(float(jnp.linalg.norm(out - L_CUR)), 2.0, rtol=1e-5)
+    near = L_CUR + jnp.array([0.5, 0.0, 0.0])  # within the limit: exact
+    np.testing.assert_array_equal(modify.modify(h, near, L_CUR, p)[0], near)
+
+
+def test_bad_method_refused():
+    """An unknown method or a non-positive slew is refused at construction."""
+    with pytest.raises(ValueError, match="method"):
+        ModifyParams(method="teleport")
+    with pytest.raises(ValueError, match="slew"):
+        ModifyParams(slew=0.0)
