@@ -12,7 +12,7 @@
 set -u
 OUT=${1:?usage: gpu_experiments.sh OUT [JOB ...]}
 shift
-JOBS=${*:-online_learning muscle_modification prioritized_ik sweep calibration soak long_run}
+JOBS=${*:-online_learning muscle_modification modification_approach prioritized_ik sweep calibration soak long_run}
 T=${JOB_TIMEOUT:-560}
 HERE=$(cd "$(dirname "$0")/.." && pwd)
 export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
@@ -32,6 +32,8 @@ for job in $JOBS; do
                        --chunk 500 --no-progress --out "$OUT/$job" ;;
     muscle_modification) run "$job" python examples/muscle_modification.py --arms 256 --seconds 300 \
                        --eval-seconds "${MOD_EVAL:-150}" --chunk 250 --no-progress --out "$OUT/$job" ;;
+    modification_approach) run "$job" python examples/muscle_modification.py --arms 256 --seconds 300 \
+                       --eval-seconds "${MOD_EVAL:-150}" --chunk 250 --method approach --slew 2 --no-progress --out "$OUT/$job" ;;
     prioritized_ik) run "$job" python examples/prioritized_ik.py --arms 64 --targets 64 --seconds 300 \
                        --chunk 500 --no-progress --out "$OUT/$job" ;;
     sweep) run "$job" python examples/sweep.py --arms 16 --seconds 300 --eval-seconds 100 --chunk 500 \
