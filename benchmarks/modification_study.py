@@ -144,14 +144,8 @@ def _line_search(h, l_ref, l_start, sp):
 
 
 def _approach(h, l_ref, l_start, sp):
-    s = jnp.arange(sp.max_iter + 1) / sp.max_iter
-    pts = l_start[None, :] + s[:, None] * (l_ref - l_start)[None, :]
-    hs = jax.vmap(h)(pts)
-    hs = jnp.where(jnp.isfinite(hs), hs, jnp.inf)
-    safe_prefix = jnp.cumprod(hs <= sp.p_threshold)
-    k_last = jnp.maximum(jnp.sum(safe_prefix) - 1, 0)
-    k = jnp.where(safe_prefix[0] > 0, k_last, jnp.argmin(hs))
-    return pts[k]
+    """The library's ``method="approach"`` walk, with this study's grid size and threshold."""
+    return modify.approach(h, l_ref, l_start, ModifyParams(p_threshold=sp.p_threshold, n_iter=sp.max_iter))
 
 
 def study_modify(h, l_ref, l_current, sp: StudyParams):

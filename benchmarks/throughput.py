@@ -55,7 +55,7 @@ VARIANTS = {
 def variant(name: str, n_arms: int) -> LoopConfig:
     cfg = VARIANTS[name]
     if cfg.update_slots:
-        cfg = dataclasses.replace(cfg, update_slots=-(-n_arms // 64))
+        cfg = dataclasses.replace(cfg, update_slots=loop.auto_update_slots(n_arms))
     return cfg
 
 

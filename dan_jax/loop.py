@@ -362,6 +362,12 @@ def batched(rollout, model_axes=0, params_axes=None) -> Batched:
     return Batched(rollout, model_axes, params_axes)
 
 
+def auto_update_slots(n_arms: int) -> int:
+    """``ceil(n_arms / 64)`` learner-update slots [ours]: in the paper's motion ~0.4 % of
+    arms have a pending datum on a step, so this many rarely make one wait."""
+    return -(-int(n_arms) // 64)
+
+
 def batched_rollout(plant: Plant, geometric: GeometricModel, config: LoopConfig = LoopConfig(), model_axes=0,
                     params_axes=None) -> Batched:
     """The compiled batched closed loop for ``config``: ``batched(make_rollout(...))``,

@@ -142,7 +142,8 @@ def modify(h: Callable, l_ref, l_current, params: ModifyParams = ModifyParams())
     p_ref = h(target)
     run = (~(p_ref <= params.p_threshold)) & (ref_ok | cur_ok)
     if params.method == "approach":
-        searched = approach(h, target, start, params)
+        # cond skips the walk on a single arm; under vmap it becomes a select.
+        searched = jax.lax.cond(run, lambda: approach(h, target, start, params), lambda: target)
     elif params.method == "hold":
         searched = start
     else:  # The while_loop runs no iteration when not flagged, on one arm and under vmap alike.

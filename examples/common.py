@@ -7,6 +7,7 @@ function.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import time
@@ -15,6 +16,8 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from dan_jax import loop
 
 
 def parser(description: str, arms: int, seconds: float) -> argparse.ArgumentParser:
@@ -38,15 +41,11 @@ def update_slots(args, n_arms: int | None = None) -> int:
     n = args.arms if n_arms is None else n_arms
     if args.update_slots < -1:
         raise ValueError(f"--update-slots must be -1 (auto), 0 or a positive count, got {args.update_slots}")
-    return -(-n // 64) if args.update_slots == -1 else args.update_slots
+    return loop.auto_update_slots(n) if args.update_slots == -1 else args.update_slots
 
 
 def learn_rollout(arm, config, axes, args, params_axes=None, n_arms: int | None = None):
     """The compiled batched learning loop for ``config`` with the ``--update-slots`` choice."""
-    import dataclasses
-
-    from dan_jax import loop
-
     if config.learn:
         config = dataclasses.replace(config, update_slots=update_slots(args, n_arms))
     return loop.batched_rollout(arm.plant, arm.geometric, config, model_axes=axes, params_axes=params_axes)

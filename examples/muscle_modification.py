@@ -43,9 +43,8 @@ def main():
     arm, models, axes = common.make_arms(args)
     dt = arm.plant.dt
     params = LoopParams(safety=SafetyParams(f_thre=args.f_thre, f_fault=max(400.0, 2 * args.f_thre)))
-    if args.c_loss is not None:
-        params = params.replace(modify=params.modify.replace(c_loss=args.c_loss))
-    params = params.replace(modify=ModifyParams(c_loss=params.modify.c_loss, slew=args.slew, method=args.method))
+    c_loss = ModifyParams().c_loss if args.c_loss is None else args.c_loss
+    params = params.replace(modify=ModifyParams(c_loss=c_loss, slew=args.slew, method=args.method))
 
     v0, _ = common.initial_dan(arm, args.seed)
     v0 = common.broadcast(v0, args.arms)

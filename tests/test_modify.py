@@ -175,16 +175,13 @@ def test_joint_modification_nan_posture_sends_reference():
     assert bool(jnp.all(jnp.isfinite(out))) and not bool(info.modified)
 
 
-def test_approach_stops_before_predicted_danger(solve):
-    """method='approach' walks from l_current toward l_ref and stops on the safe side of the boundary."""
-    p = ModifyParams(method="approach")
-    l_safe, info = modify.modify(h, L_REF, L_CUR, p)
+def test_approach_stops_before_predicted_danger():
+    """method='approach' stops at the last of its n_iter grid points toward l_ref that is predicted safe."""
+    l_safe, info = modify.modify(h, L_REF, L_CUR, ModifyParams(method="approach"))
     assert bool(info.modified) and float(info.p_safe) <= 0.1
-    along = float(jnp.linalg.norm(l_safe - L_CUR))
-    assert along > 0.5 * float(jnp.linalg.norm(L_REF - L_CUR)) * (B + 28.0) / (42.0 + 28.0) - 3.0
-    # on the segment
-    u = (L_REF - L_CUR) / jnp.linalg.norm(L_REF - L_CUR)
-    np.testing.assert_allclose(l_safe - L_CUR, jnp.dot(l_safe - L_CUR, u) * u, atol=1e-4)
+    # A.l runs from -28 to 42 along the segment; p <= 0.1 needs A.l <= B - W ln 9 = 15.6,
+    # so of the points k/30 the last safe one is k = 18.
+    np.testing.assert_allclose(l_safe, L_CUR + 18 / 30 * (L_REF - L_CUR), atol=1e-4)
 
 
 def test_hold_resends_current_command():
