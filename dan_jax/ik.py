@@ -675,6 +675,8 @@ def solve_avoiding(
     f_target: Array,
     params: IKParams = IKParams(),
     logit_fn: Callable[[Array], Array] | None = None,
+    known_avoid: Array | None = None,
+    known_mask: Array | None = None,
 ) -> tuple[Array, AvoidInfo]:
     """The paper's loop: solve, predict danger, store dangerous postures, re-solve.
 
@@ -683,6 +685,12 @@ def solve_avoiding(
     first safe one or after ``params.max_tries`` solves. The returned posture is
     the safe one, else the least dangerous among those that reach the target, else
     the best level-1 one.
+
+    ``known_avoid`` adds postures already known to be dangerous, whatever the DAN
+    says — e.g. ones that made the safety mechanism relax when executed on the
+    robot [ours]. They are avoidance postures in every try, beside the DAN's.
+    With ``max_tries=1`` this is IK that backs off from executed danger only
+    (``examples/prioritized_ik.py``'s ``executed`` variant).
 
     Args:
       theta0: (n,) [rad] initial angles.
@@ -696,9 +704,13 @@ def solve_avoiding(
       logit_fn: optional ``l (m,) -> logit p`` (e.g. ``network.logit``) for the
         gradient variant, which linearises the logit; without it the logit is taken
         from ``danger_fn``'s p, exact until p rounds to 1 in float32.
+      known_avoid: optional (K0, n) [rad] postures known to be dangerous.
+      known_mask: optional (K0,) bool, which rows of ``known_avoid`` are stored
+        (default: all).
 
     Returns:
-      ``(theta, info)`` with :class:`AvoidInfo`.
+      ``(theta, info)`` with :class:`AvoidInfo` (``thetas`` holds this call's tries
+      only, not ``known_avoid``).
     """
     if geometric.forward_kinematics is None:
         raise ValueError("solve_avoiding: geometric.forward_kinematics is None")
@@ -712,6 +724,17 @@ def solve_avoiding(
     upper = jnp.broadcast_to(jnp.asarray(geometric.joint_upper, dtype), (n,))
     f_target = jnp.asarray(f_target, dtype)
     K = params.max_tries
+    if known_avoid is None:
+        if known_mask is not None:
+            raise ValueError("solve_avoiding: known_mask given without known_avoid")
+        known_avoid = jnp.zeros((0, n), dtype)
+    known_avoid = jnp.asarray(known_avoid, dtype)
+    if known_avoid.ndim != 2 or known_avoid.shape[1] != n:
+        raise ValueError(f"solve_avoiding known_avoid: expected shape (K0, {n}), got {known_avoid.shape}")
+    if known_mask is None:
+        known_mask = jnp.ones(known_avoid.shape[0], bool)
+    _check_shape("solve_avoiding known_mask", known_mask, (known_avoid.shape[0],))
+    known_mask = jnp.asarray(known_mask, bool) & jnp.all(jnp.isfinite(known_avoid), axis=-1)
 
     def danger_theta(theta):
         return jnp.reshape(danger_fn(geometric.muscle_length(theta, f_target)), ()).astype(dtype)
@@ -726,7 +749,9 @@ def solve_avoiding(
         return (c.k < K) & ~c.safe
 
     def body(c):
-        theta, info = solve(theta0, x_ref, fk, lower, upper, c.thetas, c.mask, params, grad_danger, grad_logit)
+        avoid = jnp.concatenate([known_avoid, c.thetas])
+        mask = jnp.concatenate([known_mask, c.mask])
+        theta, info = solve(theta0, x_ref, fk, lower, upper, avoid, mask, params, grad_danger, grad_logit)
         p = danger_theta(theta)
         p = jnp.where(jnp.isfinite(p), p, 1.0)  # an undefined prediction counts as danger
         dangerous = p > params.p_threshold

@@ -5,13 +5,19 @@ saved by ``online_learning.py``; else a short online-learning run here, with the
 IK experiment's ``f_thre = 150 N``). Then, for ``--targets`` random reachable
 targets per arm (``x_ref = FK(theta)`` of random joint angles within the
 geometric model's limits, random start postures), :func:`dan_jax.ik.solve_avoiding`
-runs with both level-2 variants:
+runs with two level-2 variants:
 
 * ``posture`` (the paper): a posture predicted dangerous (``p_pred > 0.1``) becomes
   an avoidance posture (``|theta - theta_a| > d``, one level below the target) and
   the target is solved again;
 * ``gradient`` [ours]: level 2 also bounds the DAN's danger itself, linearised
   through ``theta -> l -> logit p``.
+
+* ``executed`` [ours]: the paper's avoidance postures, but a posture is stored when
+  it was dangerous *when executed* (no DAN): solve, execute, and while danger
+  happened re-solve away from every executed-dangerous posture, at most
+  ``--exec-resolves`` times. It measures the posture mechanism with a perfect
+  danger judge, and is what a real robot can do by trying a posture.
 
 Each posture is checked by *executing* it: from the arm's rest state the command
 moves linearly in muscle length to ``l = g(theta, f_target)`` over ``--ramp``
@@ -87,6 +93,53 @@ def make_solver(geo, f_target, ikp: ik.IKParams):
         return ik.solve_avoiding(theta0, x_ref, geo, danger, f_target, ikp, logit_fn=logit)
 
     return jax.jit(jax.vmap(jax.vmap(one, in_axes=(None, 0, 0)), in_axes=(0, 0, 0)))
+
+
+def make_known_solver(geo, f_target, ikp: ik.IKParams):
+    """Like :func:`make_solver`, plus per-pair known-dangerous postures ``(A, T, K0, n)``."""
+
+    def one(v, theta0, x_ref, known, mask):
+        danger = lambda l: network.predict(v, l)  # noqa: E731
+        return ik.solve_avoiding(theta0, x_ref, geo, danger, f_target, ikp, known_avoid=known, known_mask=mask)
+
+    return jax.jit(jax.vmap(jax.vmap(one, in_axes=(None, 0, 0, 0, 0)), in_axes=(0, 0, 0, 0, 0)))
+
+
+def execution_feedback(solver, executor, models, variables, theta0, x_ref, keys, first, ee_first, ex_first,
+                       rounds: int) -> dict:
+    """[ours] The paper's avoidance postures, judged by executing instead of predicting.
+
+    Round 0 is the plain first solution, already executed (``ex_first``). While a
+    pair's executed posture was dangerous (the safety mechanism relaxed during the
+    hold), it joins that pair's known-dangerous set and the target is solved again
+    (one solve, ``|theta - theta_a| > d`` from every posture in the set) and
+    executed, at most ``rounds`` times. Pairs that are safe stop moving. Each
+    execution uses the pair's key of the first one, so a posture's label does not
+    change with the round. Impure driver (a host loop over compiled calls).
+    """
+    A, T, n = first.shape
+    known = np.full((A, T, rounds, n), np.nan, np.float32)
+    mask = np.zeros((A, T, rounds), bool)
+    theta, ee = first.copy(), ee_first.copy()
+    ex = {f: x.copy() for f, x in ex_first.items()}
+    resolves = np.zeros((A, T), np.int32)
+    for r in range(rounds):
+        dang = ex["danger_hold"]
+        if not dang.any():
+            break
+        known[:, :, r] = np.where(dang[..., None], theta, np.nan)
+        mask[:, :, r] = dang
+        th, info = solver(variables, theta0, x_ref, jnp.asarray(known), jnp.asarray(mask))
+        ex_r = jax.tree.map(np.asarray, executor(models, variables, th, keys))
+        th, info = np.asarray(th), jax.tree.map(np.asarray, info)
+        theta = np.where(dang[..., None], th, theta)
+        ee = np.where(dang, info.ee_error, ee)
+        for f, x in ex_r.items():
+            ex[f] = np.where(dang.reshape(dang.shape + (1,) * (x.ndim - 2)), x, ex[f])
+        resolves += dang
+        print(f"executed feedback, round {r + 1}: {int(dang.sum())} re-solved, "
+              f"{int(ex['danger_hold'].sum())} still dangerous when executed")
+    return {"theta": theta, "ee_error": ee, "ex": ex, "n_resolves": resolves}
 
 
 def make_executor(arm, axes, f_target, safety_params, n_ramp: int, n_steps: int, n_hold_from: int):
@@ -230,6 +283,10 @@ def main():
     p.add_argument("--max-tries", type=int, default=6, help="solves per target (1 + re-solves)")
     p.add_argument("--ramp", type=float, default=0.5, help="execution: linear move in muscle length [s]")
     p.add_argument("--hold", type=float, default=1.5, help="execution: total time incl. the ramp [s]")
+    p.add_argument("--exec-resolves", type=int, default=3,
+                   help="[ours] executed-feedback variant: re-solves after executed danger (0: skip it)")
+    p.add_argument("--d", type=float, default=0.2, help="distance kept from avoidance postures [rad] (paper: 0.2)")
+    p.add_argument("--no-gradient", action="store_true", help="skip the gradient level-2 variant [ours]")
     p.add_argument("--render", action="store_true", help="also render the two postures offscreen (MuJoCo)")
     args = p.parse_args()
     out = common.out_dir(args, "prioritized_ik")
@@ -261,8 +318,8 @@ def main():
     f_t = jnp.full((geo.n_muscles,), args.f_target, jnp.float32)
 
     infos = {}
-    for variant in ("posture", "gradient"):
-        ikp = ik.IKParams(level2=variant, max_tries=args.max_tries)
+    for variant in ("posture",) + (() if args.no_gradient else ("gradient",)):
+        ikp = ik.IKParams(level2=variant, max_tries=args.max_tries, d=args.d)
         solver = make_solver(geo, f_t, ikp)
         t0 = time.perf_counter()
         _, info = solver(variables, theta0, x_ref)
@@ -276,18 +333,19 @@ def main():
     # Execute: plain first solution, both variants' final postures (one compiled call).
     first = infos["posture"].thetas[:, :, 0]
     final = {v: infos[v].thetas[np.arange(A)[:, None], np.arange(T)[None, :], infos[v].chosen] for v in infos}
-    postures = jnp.asarray(np.concatenate([first, final["posture"], final["gradient"]], axis=1))  # (A, 3T, n)
+    postures = jnp.asarray(np.concatenate([first] + [final[v] for v in infos], axis=1))  # (A, (1 + V) T, n)
+    P = 1 + len(infos)
     n_steps = int(round(args.hold / dt))
     n_ramp = max(1, int(round(args.ramp / dt)))
     executor = make_executor(arm, axes, f_t, sp, n_ramp, n_steps, n_ramp)
-    keys = jax.random.split(k_exec, A * 3 * T).reshape(A, 3 * T)
+    keys = jax.random.split(k_exec, A * 3 * T).reshape(A, 3 * T)  # 3 T whatever P: same keys as ever
     t0 = time.perf_counter()
-    ex = executor(models, variables, postures, keys)
+    ex = executor(models, variables, postures, keys[:, :P * T])
     ex = jax.tree.map(np.asarray, jax.block_until_ready(ex))
     timing["execute_s"] = time.perf_counter() - t0
-    print(f"execution: {A * 3 * T} postures x {n_steps} steps, {timing['execute_s']:.1f} s (incl. compile)")
+    print(f"execution: {A * P * T} postures x {n_steps} steps, {timing['execute_s']:.1f} s (incl. compile)")
     part = lambda k: {f: x[:, k * T:(k + 1) * T] for f, x in ex.items()}  # noqa: E731
-    ex_first, ex_final = part(0), {"posture": part(1), "gradient": part(2)}
+    ex_first, ex_final = part(0), {v: part(1 + i) for i, v in enumerate(infos)}
 
     metrics = {}
     for v in infos:
@@ -300,9 +358,36 @@ def main():
               f"within 3 {m['made_safe_within_3']}, of those predicted {m['caught']['made_safe_fraction']}, "
               f"re-solves {m['resolves_mean']}, ee max {m['ee_error_max_m']}")
     dang_first = ex_first["danger_hold"]
+    if args.exec_resolves > 0:
+        t0 = time.perf_counter()
+        fb_solver = make_known_solver(geo, f_t, ik.IKParams(level2="posture", max_tries=1, d=args.d))
+        fb = execution_feedback(fb_solver, executor, models, variables, theta0, x_ref, keys[:, :T], first,
+                                infos["posture"].ee_history[..., 0], ex_first, args.exec_resolves)
+        timing["executed_feedback_s"] = time.perf_counter() - t0  # incl. compile
+        D, safe = dang_first, ~fb["ex"]["danger_hold"]
+        nres, ee = fb["n_resolves"], fb["ee_error"]
+        hand_err = np.linalg.norm(fb["ex"]["hand"] - np.asarray(x_ref), axis=-1)
+        sel = lambda x: float(np.mean(x[D])) if D.any() else None  # noqa: E731
+        metrics["executed"] = {
+            "what": "[ours] avoidance postures from executed danger (no DAN), <= exec_resolves re-solves",
+            "pairs": int(D.size), "dangerous_first": int(D.sum()),
+            "made_safe_fraction": sel(safe), "made_safe_within_3": sel(safe & (nres <= 3)),
+            "resolves_mean": sel(nres), "resolves_max": int(nres[D].max()) if D.any() else None,
+            "ee_error_mean_m": sel(ee), "ee_error_max_m": float(ee[D].max()) if D.any() else None,
+            "ee_error_within_1cm_fraction": sel(ee <= 0.01),
+            "peak_tension_final_mean_N": sel(fb["ex"]["peak_tension"]),
+            "peak_tension_first_mean_N": sel(ex_first["peak_tension"]),
+            "executed_hand_error_mean_m": sel(hand_err),
+            "exec_resolves": args.exec_resolves,
+            "still_dangerous_per_arm": (D & ~safe).sum(axis=1).tolist(),
+        }
+        m = metrics["executed"]
+        print(f"executed : dangerous first {m['dangerous_first']}/{m['pairs']}, made safe {m['made_safe_fraction']}, "
+              f"within 3 {m['made_safe_within_3']}, re-solves {m['resolves_mean']}, ee max {m['ee_error_max_m']}")
     p_first = infos["posture"].p_history[..., 0]
     metrics["first_solution"] = {
         "executed_dangerous": int(dang_first.sum()),
+        "executed_dangerous_per_arm": dang_first.sum(axis=1).tolist(),  # danger is often a property of the arm
         "executed_dangerous_any_phase": int(ex_first["danger_any"].sum()),
         "predicted_dangerous": int((p_first > 0.1).sum()),
         "prediction_vs_execution": prediction_quality(p_first, dang_first, 0.1),
@@ -325,17 +410,19 @@ def main():
         "peak_tension_first_N": float(ex_first["peak_tension"][a, t]),
         "peak_tension_second_N": float(ex_final["posture"]["peak_tension"][a, t]),
         "theta_first_rad": first[a, t].tolist(), "theta_second_rad": final["posture"][a, t].tolist(),
-        "gradient_variant": {"p_final": float(infos["gradient"].p_pred[a, t]),
-                             "n_resolves": int(infos["gradient"].n_resolves[a, t]),
-                             "danger_executed": bool(ex_final["gradient"]["danger_hold"][a, t])},
     }
+    if "gradient" in infos:
+        case["gradient_variant"] = {"p_final": float(infos["gradient"].p_pred[a, t]),
+                                    "n_resolves": int(infos["gradient"].n_resolves[a, t]),
+                                    "danger_executed": bool(ex_final["gradient"]["danger_hold"][a, t])}
     metrics["paper_case"] = case
     print(f"paper case (arm {a}, target {t}; {tier}): p {case['p_first']:.2f} -> {case['p_second']:.2f}, "
           f"executed danger {case['danger_first_executed']} -> {case['danger_second_executed']}")
     metrics["config"] = {"arms": A, "targets": T, "seed": args.seed, "seconds": args.seconds, "f_thre": args.f_thre,
-                         "f_target": args.f_target, "max_tries": args.max_tries, "ramp_s": args.ramp, "hold_s": args.hold,
+                         "f_target": args.f_target, "max_tries": args.max_tries,
+                         "exec_resolves": args.exec_resolves, "ramp_s": args.ramp, "hold_s": args.hold,
                          "danger_label": "safety dl > 0 during the hold (after the ramp)",
-                         "ik_params": {k: getattr(ik.IKParams(), k) for k in ("tolerance", "d", "p_threshold", "p_target",
+                         "ik_params": {k: getattr(ik.IKParams(d=args.d), k) for k in ("tolerance", "d", "p_threshold", "p_target",
                                                                               "max_step", "iterations")},
                          "dan": dan_info, "model": args.model or "built-in"}
     metrics["timing"] = timing

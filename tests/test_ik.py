@@ -248,6 +248,50 @@ def test_dan_loop_turns_dangerous_into_safe(dan_loop):
     np.testing.assert_allclose(theta, info.thetas[np.arange(B), info.chosen])
 
 
+@pytest.fixture(scope="module")
+def known_loop(plain):
+    """solve_avoiding with max_tries=1, a DAN that never warns, and each first solution
+    given as a known-dangerous posture on even targets only; a NaN row on every target."""
+    x, theta1, _ = plain
+    params = PARAMS.replace(max_tries=1)
+    known = jnp.stack([theta1, jnp.full_like(theta1, jnp.nan)], axis=1)  # (B, 2, n)
+    mask = jnp.stack([jnp.arange(B) % 2 == 0, jnp.ones(B, bool)], axis=1)
+    never = lambda l: jnp.zeros(())  # noqa: E731
+
+    def one(x, k, m):
+        return ik.solve_avoiding(THETA0, x, GEO, never, F_TARGET, params, known_avoid=k, known_mask=m)
+
+    theta, info = _jit(jax.vmap(one))(x, known, mask)
+    return theta, info, np.asarray(mask[:, 0])
+
+
+def test_known_dangerous_postures_are_avoided(plain, known_loop):
+    """known_avoid keeps the posture d away from executed-dangerous ones, target kept, NaN rows ignored."""
+    _, theta1, _ = plain
+    theta, info, stored = known_loop
+    theta, theta1 = np.asarray(theta), np.asarray(theta1)
+    assert np.all(np.isfinite(theta))
+    dist = np.linalg.norm(theta - theta1, axis=-1)
+    assert np.all(dist[stored] >= PARAMS.d - PARAMS.avoid_tol)
+    # Unstored rows push nothing: the plain solve up to the QP's redundancy drift (<< d).
+    assert np.all(dist[~stored] < 0.25 * PARAMS.d)
+    assert np.all(np.asarray(info.ee_error) <= PARAMS.tolerance)
+    assert np.all(np.asarray(info.n_solves) == 1)
+
+
+def test_known_avoid_bad_shape_raises():
+    """known_avoid of the wrong width, or known_mask alone, fails eagerly."""
+    x = reachable_targets(0, 1)[0]
+    never = lambda l: jnp.zeros(())  # noqa: E731
+    with pytest.raises(ValueError, match="known_avoid"):
+        ik.solve_avoiding(THETA0, x, GEO, never, F_TARGET, PARAMS, known_avoid=jnp.zeros((2, 3)))
+    with pytest.raises(ValueError, match="known_mask"):
+        ik.solve_avoiding(THETA0, x, GEO, never, F_TARGET, PARAMS, known_mask=jnp.ones(2, bool))
+    with pytest.raises(ValueError, match="known_mask"):
+        ik.solve_avoiding(THETA0, x, GEO, never, F_TARGET, PARAMS,
+                          known_avoid=jnp.zeros((2, N_JOINTS)), known_mask=jnp.ones(3, bool))
+
+
 def test_gradient_variant_reduces_p(plain):
     """level2='gradient' descends the danger through theta -> l -> p without leaving the target."""
     x, theta1, _ = plain
