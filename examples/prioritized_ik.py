@@ -380,6 +380,8 @@ def main():
             "executed_hand_error_mean_m": sel(hand_err),
             "exec_resolves": args.exec_resolves,
             "still_dangerous_per_arm": (D & ~safe).sum(axis=1).tolist(),
+            # Which joints the re-solves could move at all (redundancy left by a 3-D target).
+            "joint_change_max_rad": (np.abs(fb["theta"] - first)[D].max(axis=0).tolist() if D.any() else None),
         }
         m = metrics["executed"]
         print(f"executed : dangerous first {m['dangerous_first']}/{m['pairs']}, made safe {m['made_safe_fraction']}, "

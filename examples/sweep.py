@@ -78,6 +78,7 @@ def main():
             "agreement": float(np.nanmean(s.agreement[sl])),
             "balanced_accuracy": float(np.nanmean(s.balanced_accuracy[sl])),
             "recall": float(np.nanmean(s.recall[sl])),
+            "precision": float(np.nanmean(s.precision[sl])),
             "danger_fraction": float(np.mean(tally.danger[sl] / tally.steps[sl])),
             "data_kept": float(np.mean(tally_learn.added[sl])),
         })
@@ -85,11 +86,12 @@ def main():
     result = {"rows": rows, "configs": C, "arms_per_config": A, "seconds": args.seconds, "eval_seconds": eval_s,
               "learn_wall_s": t_learn, "arm_steps_per_s": C * A * args.seconds / dt / t_learn, **facts}
     common.write_json(out / "sweep.json", result)
-    head = "| c_diff [mm] | n_thre | lr | f_thre [N] | agreement | balanced acc. | recall | danger frac. | data kept |"
-    lines = [head, "|" + "---|" * 9]
+    head = ("| c_diff [mm] | n_thre | lr | f_thre [N] | agreement | balanced acc. | precision | recall | danger frac. "
+            "| data kept |")
+    lines = [head, "|" + "---|" * 10]
     for r in rows:
         lines.append(f"| {r['c_diff']:g} | {r['n_thre']:g} | {r['learning_rate']:g} | {r['f_thre']:g} | {r['agreement']:.3f} | "
-                     f"{r['balanced_accuracy']:.3f} | {r['recall']:.3f} | {r['danger_fraction']:.3f} | {r['data_kept']:.1f} |")
+                     f"{r['balanced_accuracy']:.3f} | {r['precision']:.3f} | {r['recall']:.3f} | {r['danger_fraction']:.3f} | {r['data_kept']:.1f} |")
     (out / "sweep.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines[:12]))
     heatmap(out, rows, args)
