@@ -65,13 +65,61 @@ def device_facts() -> dict:
     return environment(mujoco=mujoco.__version__)
 
 
+def add_dan_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--dan", type=str, default=None,
+                   help="orbax folder of per-arm DANs (online_learning.py's OUT/dan); the arms are those they learned on")
+    p.add_argument("--dan-arms", type=int, default=None,
+                   help="use only the first K arms of the --dan population (e.g. a GPU run's DANs on the CPU)")
+
+
+def adopt_dan_population(args) -> int | None:
+    """Match ``args`` to the arms the ``--dan`` networks learned on (impure: reads files).
+
+    The saved count and seed identify the arms (arm ``i`` is the ``i``-th key of
+    ``split(key(seed), count)``), so they override ``--arms`` / ``--seed``;
+    ``--dan-arms K`` then keeps the first K of them. Returns the saved count (the
+    population to restore before slicing), or None without ``--dan``.
+    """
+    from dan_jax import checkpoint
+
+    if not args.dan:
+        if args.dan_arms is not None:
+            raise ValueError("--dan-arms needs --dan")
+        return None
+    meta = checkpoint.metadata(args.dan)
+    for k in ("arms", "seed"):
+        if k in meta and meta[k] != getattr(args, k):
+            print(f"--dan was learned with {k}={meta[k]}: using it (not {getattr(args, k)})")
+            setattr(args, k, int(meta[k]))
+    saved = args.arms
+    if args.dan_arms is not None:
+        if not 1 <= args.dan_arms <= saved:
+            raise ValueError(f"--dan-arms must be in [1, {saved}] (the saved population), got {args.dan_arms}")
+        args.arms = args.dan_arms
+    args.population = saved
+    return saved
+
+
+def restore_dans(args, like_one, saved: int):
+    """The first ``args.arms`` of the ``saved`` per-arm DANs in ``--dan`` (latest step)."""
+    from dan_jax import checkpoint
+
+    step, v = checkpoint.restore(args.dan, broadcast(like_one, saved))
+    return step, jax.tree.map(lambda x: x[: args.arms], v)
+
+
 def make_arms(args, randomize_params=None):
-    """The arm type, its randomized population and the matching ``in_axes``."""
+    """The arm type, its randomized population and the matching ``in_axes``.
+
+    With ``args.population`` set (``adopt_dan_population``), the arms are the first
+    ``args.arms`` of that population: the same arms whatever the slice.
+    """
     from sims import arm as arm_lib
     from sims import randomize as rnd
 
     arm = arm_lib.make_arm(args.model)
-    keys = jax.random.split(jax.random.key(args.seed), args.arms)
+    n_keys = max(getattr(args, "population", None) or args.arms, args.arms)
+    keys = jax.random.split(jax.random.key(args.seed), n_keys)[: args.arms]
     params = rnd.RandomizeParams() if randomize_params is None else randomize_params
     models, axes = rnd.randomize(arm.nominal, keys, params)
     return arm, models, axes

@@ -20,13 +20,13 @@ import jax
 import numpy as np
 
 import common
-from dan_jax import ModifyParams, SafetyParams, checkpoint, experiments, loop, runner
+from dan_jax import ModifyParams, SafetyParams, experiments, loop, runner
 from dan_jax.loop import LoopConfig, LoopParams
 
 
 def main():
     p = common.parser(__doc__.splitlines()[0], arms=8, seconds=120.0)
-    p.add_argument("--dan", type=str, default=None, help="checkpoint folder of learned DANs (latest step is used)")
+    common.add_dan_args(p)
     p.add_argument("--eval-seconds", type=float, default=None, help="length of the compared motion [s] (default: --seconds / 2)")
     p.add_argument("--c-loss", type=float, default=None, help="override ModifyParams.c_loss")
     p.add_argument("--f-thre", type=float, default=SafetyParams().f_thre)
@@ -37,6 +37,7 @@ def main():
     p.add_argument("--modify-space", choices=["length", "joint"], default="length",
                    help="search muscle lengths (the paper) or the posture behind l_ref [ours]")
     args = p.parse_args()
+    saved = common.adopt_dan_population(args)
     out = common.out_dir(args, "muscle_modification")
     eval_s = args.eval_seconds or args.seconds / 2
     facts = common.device_facts()
@@ -47,11 +48,11 @@ def main():
     params = params.replace(modify=ModifyParams(c_loss=c_loss, slew=args.slew, method=args.method))
 
     v0, _ = common.initial_dan(arm, args.seed)
+    if saved is not None:
+        step, variables = common.restore_dans(args, v0, saved)
+        source = f"{args.dan} step {step}" + (f", first {args.arms} of {saved} arms" if args.arms < saved else "")
     v0 = common.broadcast(v0, args.arms)
-    if args.dan and checkpoint.steps(args.dan):
-        step, variables = checkpoint.restore(args.dan, v0)
-        source = f"{args.dan} step {step}"
-    else:
+    if saved is None:
         learn_fn = common.learn_rollout(arm, LoopConfig(), axes, args)
         state = common.init_states(arm, v0, models, axes, params, args.seed + 1, args.arms)
         state, snaps, _, _ = experiments.learn(learn_fn, state, models, params, args.seconds, [args.seconds], dt,

@@ -54,13 +54,13 @@ from dan_jax.loop import LoopConfig, LoopParams
 # --------------------------------------------------------------------------- DAN per arm
 
 
-def get_dan(args, arm, models, axes, safety_params):
+def get_dan(args, arm, models, axes, safety_params, saved):
     """Per-arm DAN variables (leading arm axis) and where they came from."""
     m = arm.geometric.n_muscles
-    if args.dan:
-        like = common.broadcast(network.init(jax.random.key(0), m), args.arms)
-        step, v = checkpoint.restore(args.dan, like)
-        return v, {"source": str(args.dan), "step": step, **checkpoint.metadata(args.dan, step)}
+    if saved is not None:
+        step, v = common.restore_dans(args, network.init(jax.random.key(0), m), saved)
+        return v, {"source": str(args.dan), "step": step, "used_arms": args.arms,
+                   **checkpoint.metadata(args.dan, step)}
     variables, t_pre = common.initial_dan(arm, args.seed)
     print(f"initial training: {t_pre:.1f} s")
     variables = common.broadcast(variables, args.arms)
@@ -276,7 +276,7 @@ def pick_paper_case(info, dang_first, dang_final, p_thre):
 
 def main():
     p = common.parser(__doc__.splitlines()[0], arms=4, seconds=60.0)
-    p.add_argument("--dan", type=str, default=None, help="orbax folder of per-arm DANs (online_learning.py's OUT/dan)")
+    common.add_dan_args(p)
     p.add_argument("--targets", type=int, default=16, help="random reachable targets per arm")
     p.add_argument("--f-thre", type=float, default=150.0, help="safety threshold [N] (the paper's IK experiment: 150)")
     p.add_argument("--f-target", type=float, default=20.0, help="target tension of the joint -> muscle mapping [N]")
@@ -291,12 +291,7 @@ def main():
     args = p.parse_args()
     out = common.out_dir(args, "prioritized_ik")
     facts = common.device_facts()
-    if args.dan:  # the DANs belong to the arms they learned on: same count and seed
-        meta = checkpoint.metadata(args.dan)
-        for k in ("arms", "seed"):
-            if k in meta and meta[k] != getattr(args, k):
-                print(f"--dan was learned with {k}={meta[k]}: using it (not {getattr(args, k)})")
-                setattr(args, k, int(meta[k]))
+    saved = common.adopt_dan_population(args)  # the DANs belong to the arms they learned on
     print(f"device {facts['device']}, {args.arms} arms x {args.targets} targets, f_thre {args.f_thre:g} N")
 
     arm, models, axes = common.make_arms(args)
@@ -305,7 +300,7 @@ def main():
     sp = SafetyParams(f_thre=args.f_thre, f_fault=max(400.0, 2 * args.f_thre))
     timing = {}
     t0 = time.perf_counter()
-    variables, dan_info = get_dan(args, arm, models, axes, sp)
+    variables, dan_info = get_dan(args, arm, models, axes, sp, saved)
     timing["dan_s"] = time.perf_counter() - t0
 
     # Random reachable targets and random starts (the search for the paper's case too).
