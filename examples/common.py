@@ -147,11 +147,18 @@ def broadcast(tree, n: int):
     return jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), tree)
 
 
-def init_states(arm, variables, models, axes, params, seed: int, n: int):
-    """Initial loop states of ``n`` arms; ``variables`` carry a leading arm axis."""
+def init_states(arm, variables, models, axes, params, seed: int, n: int, repeat: int = 1):
+    """Initial loop states of ``n`` arms; ``variables`` carry a leading arm axis.
+
+    ``repeat = C`` (a sweep's configs, config-major) gives arm ``j`` of every config
+    the same key — the same motions and noise — so configs are compared on paired
+    runs, not on different random motions.
+    """
     from dan_jax import loop
 
-    keys = jax.random.split(jax.random.key(seed), n)
+    if n % repeat:
+        raise ValueError(f"init_states: n={n} is not a multiple of repeat={repeat}")
+    keys = jnp.tile(jax.random.split(jax.random.key(seed), n // repeat), repeat)
     fn = jax.jit(jax.vmap(lambda k, v, m: loop.init(k, arm.plant, arm.geometric, v, m, params), in_axes=(0, 0, axes)))
     return fn(keys, variables, models)
 

@@ -56,8 +56,8 @@ def main():
     params = jax.tree.map(lambda x: jnp.repeat(x, A, axis=0), stack(configs))
     v0, _ = common.initial_dan(arm, args.seed)
     v0 = common.broadcast(v0, C * A)
-    state = common.init_states(arm, v0, models, axes, configs[0], args.seed + 1, C * A)
-    # Per-config command/plant keys differ only by config, arms see the same motions across configs.
+    state = common.init_states(arm, v0, models, axes, configs[0], args.seed + 1, C * A, repeat=C)
+    # Paired runs: arm j of every config gets the same keys (motions, noise), so configs differ only in params.
     learn_fn = common.learn_rollout(arm, LoopConfig(update_every=args.update_every), axes, args, params_axes=0,
                                     n_arms=C * A)
     eval_fn = loop.batched(loop.make_rollout(arm.plant, arm.geometric, LoopConfig(learn=False)), model_axes=axes, params_axes=0)
@@ -66,7 +66,7 @@ def main():
     state, snaps, tally_learn, _ = experiments.learn(learn_fn, state, models, params, args.seconds, [args.seconds],
                                                      dt, args.chunk, progress=not args.no_progress)
     t_learn = time.perf_counter() - t0
-    eval_state = common.init_states(arm, v0, models, axes, configs[0], args.seed + 2, C * A)
+    eval_state = common.init_states(arm, v0, models, axes, configs[0], args.seed + 2, C * A, repeat=C)
     tally, _ = experiments.evaluate(eval_fn, eval_state, models, params, snaps[args.seconds], eval_s, dt, args.chunk,
                                     progress=not args.no_progress)
     s = tally.scores()
