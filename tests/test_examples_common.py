@@ -18,22 +18,22 @@ def _args(**kw):
     return argparse.Namespace(**base)
 
 
-def test_first_arms_of_a_population_are_the_same_arms():
-    """make_arms with population N and arms K gives the first K arms of the N-arm population."""
-    _, full, axes = common.make_arms(_args(arms=8))
+def test_first_arms_of_a_population_are_the_same_arms(monkeypatch):
+    """make_arms with population N and arms K randomizes with the first K keys of the N-arm population."""
+    from sims import arm as arm_lib
+    from sims import randomize as rnd
+
+    seen = []
+    monkeypatch.setattr(arm_lib, "make_arm", lambda model: argparse.Namespace(nominal=None))
+    monkeypatch.setattr(rnd, "randomize", lambda model, keys, params: (seen.append(keys), (None, None))[1])
+    common.make_arms(_args(arms=8))
     sub_args = _args(arms=3)
     sub_args.population = 8
-    _, sub, _ = common.make_arms(sub_args)
-    flat_full, _ = jax.tree.flatten(jax.tree.map(lambda x, a: x if a is None else x[:3], full, axes,
-                                                 is_leaf=lambda x: x is None))
-    flat_sub = jax.tree.leaves(sub)
-    assert len(flat_full) == len(flat_sub)
-    for a, b in zip(flat_full, flat_sub):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    # Arms differ from each other (the slice is not one arm repeated).
-    batched = [np.asarray(x) for x, a in zip(jax.tree.leaves(sub), jax.tree.leaves(axes, is_leaf=lambda x: x is None))
-               if a is not None]
-    assert any(not np.array_equal(x[0], x[1]) for x in batched)
+    common.make_arms(sub_args)
+    full, sub = (np.asarray(jax.random.key_data(k)) for k in seen)
+    assert sub.shape[0] == 3
+    np.testing.assert_array_equal(sub, full[:3])
+    assert not np.array_equal(sub[0], sub[1])  # distinct arms, not one repeated
 
 
 def test_dan_arms_without_dan_is_refused():
