@@ -8,12 +8,16 @@
 # without preallocation. Their wall times are therefore *not* throughput figures: those come
 # from benchmarks/throughput.py, run alone. Each job writes OUT/<job>/ and OUT/<job>.log and
 # is stopped after $JOB_TIMEOUT seconds (default 560) so that the others' results survive.
-# OL_EVAL / MOD_EVAL shorten the evaluation runs [s] (defaults 300 / 150).
+# OL_EVAL / MOD_EVAL shorten the evaluation runs [s] (defaults 300 / 150). DAN=DIR (an
+# online_learning OUT/dan folder, e.g. carried from an earlier call) makes the modification
+# jobs use those 256 arms' DANs instead of learning their own for 300 s first.
 set -u
 OUT=${1:?usage: gpu_experiments.sh OUT [JOB ...]}
 shift
 JOBS=${*:-online_learning muscle_modification modification_approach prioritized_ik sweep calibration soak long_run}
 T=${JOB_TIMEOUT:-560}
+DAN_ARGS=()
+[ -n "${DAN:-}" ] && DAN_ARGS=(--dan "$DAN")
 HERE=$(cd "$(dirname "$0")/.." && pwd)
 export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
 mkdir -p "$OUT"
@@ -30,9 +34,9 @@ for job in $JOBS; do
   case $job in
     online_learning) run "$job" python examples/online_learning.py --arms 256 --seconds 300 --eval-seconds "${OL_EVAL:-300}" \
                        --chunk 500 --no-progress --out "$OUT/$job" ;;
-    muscle_modification) run "$job" python examples/muscle_modification.py --arms 256 --seconds 300 \
+    muscle_modification) run "$job" python examples/muscle_modification.py --arms 256 --seconds 300 ${DAN_ARGS[@]+"${DAN_ARGS[@]}"} \
                        --eval-seconds "${MOD_EVAL:-150}" --chunk 250 --no-progress --out "$OUT/$job" ;;
-    modification_approach) run "$job" python examples/muscle_modification.py --arms 256 --seconds 300 \
+    modification_approach) run "$job" python examples/muscle_modification.py --arms 256 --seconds 300 ${DAN_ARGS[@]+"${DAN_ARGS[@]}"} \
                        --eval-seconds "${MOD_EVAL:-150}" --chunk 250 --method approach --slew 2 --no-progress --out "$OUT/$job" ;;
     prioritized_ik) run "$job" python examples/prioritized_ik.py --arms 64 --targets 64 --seconds 300 \
                        --chunk 500 --no-progress --out "$OUT/$job" ;;
