@@ -118,8 +118,8 @@ def make_arms(args, randomize_params=None):
     from sims import randomize as rnd
 
     arm = arm_lib.make_arm(args.model)
-    n_keys = max(getattr(args, "population", None) or args.arms, args.arms)
-    keys = jax.random.split(jax.random.key(args.seed), n_keys)[: args.arms]
+    population = getattr(args, "population", args.arms)  # >= args.arms (adopt_dan_population)
+    keys = jax.random.split(jax.random.key(args.seed), population)[: args.arms]
     params = rnd.RandomizeParams() if randomize_params is None else randomize_params
     models, axes = rnd.randomize(arm.nominal, keys, params)
     return arm, models, axes
@@ -154,8 +154,6 @@ def init_states(arm, variables, models, axes, params, seed: int, n: int, repeat:
     the same key — the same motions and noise — so configs are compared on paired
     runs, not on different random motions.
     """
-    from dan_jax import loop
-
     if n % repeat:
         raise ValueError(f"init_states: n={n} is not a multiple of repeat={repeat}")
     keys = jnp.tile(jax.random.split(jax.random.key(seed), n // repeat), repeat)

@@ -47,12 +47,12 @@ def main():
     c_loss = ModifyParams().c_loss if args.c_loss is None else args.c_loss
     params = params.replace(modify=ModifyParams(c_loss=c_loss, slew=args.slew, method=args.method))
 
-    v0, _ = common.initial_dan(arm, args.seed)
+    v_one, _ = common.initial_dan(arm, args.seed)
+    v0 = common.broadcast(v_one, args.arms)
     if saved is not None:
-        step, variables = common.restore_dans(args, v0, saved)
+        step, variables = common.restore_dans(args, v_one, saved)
         source = f"{args.dan} step {step}" + (f", first {args.arms} of {saved} arms" if args.arms < saved else "")
-    v0 = common.broadcast(v0, args.arms)
-    if saved is None:
+    else:
         learn_fn = common.learn_rollout(arm, LoopConfig(), axes, args)
         state = common.init_states(arm, v0, models, axes, params, args.seed + 1, args.arms)
         state, snaps, _, _ = experiments.learn(learn_fn, state, models, params, args.seconds, [args.seconds], dt,

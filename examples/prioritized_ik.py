@@ -85,24 +85,19 @@ def get_dan(args, arm, models, axes, safety_params, saved):
 
 
 def make_solver(geo, f_target, ikp: ik.IKParams):
-    """``jit(vmap_arms(vmap_targets(solve_avoiding)))`` for one level-2 variant."""
+    """``jit(vmap_arms(vmap_targets(solve_avoiding)))`` for one level-2 variant.
 
-    def one(v, theta0, x_ref):
-        danger = lambda l: network.predict(v, l)  # noqa: E731
-        logit = (lambda l: network.logit(v, l)) if ikp.level2 == "gradient" else None  # noqa: E731
-        return ik.solve_avoiding(theta0, x_ref, geo, danger, f_target, ikp, logit_fn=logit)
-
-    return jax.jit(jax.vmap(jax.vmap(one, in_axes=(None, 0, 0)), in_axes=(0, 0, 0)))
-
-
-def make_known_solver(geo, f_target, ikp: ik.IKParams):
-    """Like :func:`make_solver`, plus per-pair known-dangerous postures ``(A, T, K0, n)``."""
+    Called as ``solver(variables, theta0, x_ref, known, mask)`` with per-pair
+    known-dangerous postures ``(A, T, K0, n)`` / ``(A, T, K0)``; ``K0 = 0`` for none.
+    """
 
     def one(v, theta0, x_ref, known, mask):
         danger = lambda l: network.predict(v, l)  # noqa: E731
-        return ik.solve_avoiding(theta0, x_ref, geo, danger, f_target, ikp, known_avoid=known, known_mask=mask)
+        logit = (lambda l: network.logit(v, l)) if ikp.level2 == "gradient" else None  # noqa: E731
+        return ik.solve_avoiding(theta0, x_ref, geo, danger, f_target, ikp, logit_fn=logit,
+                                 known_avoid=known, known_mask=mask)
 
-    return jax.jit(jax.vmap(jax.vmap(one, in_axes=(None, 0, 0, 0, 0)), in_axes=(0, 0, 0, 0, 0)))
+    return jax.jit(jax.vmap(jax.vmap(one, in_axes=(None, 0, 0, 0, 0))))
 
 
 def execution_feedback(solver, executor, models, variables, theta0, x_ref, keys, first, ee_first, ex_first,
@@ -317,7 +312,7 @@ def main():
         ikp = ik.IKParams(level2=variant, max_tries=args.max_tries, d=args.d)
         solver = make_solver(geo, f_t, ikp)
         t0 = time.perf_counter()
-        _, info = solver(variables, theta0, x_ref)
+        _, info = solver(variables, theta0, x_ref, jnp.zeros((A, T, 0, n)), jnp.zeros((A, T, 0), bool))
         info = jax.tree.map(np.asarray, jax.block_until_ready(info))
         timing[f"solve_{variant}_s"] = time.perf_counter() - t0  # incl. compile
         infos[variant] = info
@@ -355,7 +350,7 @@ def main():
     dang_first = ex_first["danger_hold"]
     if args.exec_resolves > 0:
         t0 = time.perf_counter()
-        fb_solver = make_known_solver(geo, f_t, ik.IKParams(level2="posture", max_tries=1, d=args.d))
+        fb_solver = make_solver(geo, f_t, ik.IKParams(level2="posture", max_tries=1, d=args.d))
         fb = execution_feedback(fb_solver, executor, models, variables, theta0, x_ref, keys[:, :T], first,
                                 infos["posture"].ee_history[..., 0], ex_first, args.exec_resolves)
         timing["executed_feedback_s"] = time.perf_counter() - t0  # incl. compile
