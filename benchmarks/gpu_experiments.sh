@@ -10,7 +10,9 @@
 # is stopped after $JOB_TIMEOUT seconds (default 560) so that the others' results survive.
 # OL_EVAL / MOD_EVAL shorten the evaluation runs [s] (defaults 300 / 150). DAN=DIR (an
 # online_learning OUT/dan folder, e.g. carried from an earlier call) makes the modification
-# jobs use those 256 arms' DANs instead of learning their own for 300 s first.
+# jobs use those 256 arms' DANs instead of learning their own for 300 s first, and the IK job
+# the first 64 of them (at their f_thre, 200 N); IK_TARGETS sets its targets per arm (64).
+# The sweep is 3 c_diff x 3 lr x 2 n_thre x 2 f_thre = 36 configs x 8 arms (SWEEP_EVAL [s], 60).
 set -u
 OUT=${1:?usage: gpu_experiments.sh OUT [JOB ...]}
 shift
@@ -38,10 +40,10 @@ for job in $JOBS; do
                        --eval-seconds "${MOD_EVAL:-150}" --chunk 250 --no-progress --out "$OUT/$job" ;;
     modification_approach) run "$job" python examples/muscle_modification.py --arms 256 --seconds 300 ${DAN_ARGS[@]+"${DAN_ARGS[@]}"} \
                        --eval-seconds "${MOD_EVAL:-150}" --chunk 250 --method approach --slew 2 --no-progress --out "$OUT/$job" ;;
-    prioritized_ik) run "$job" python examples/prioritized_ik.py --arms 64 --targets 64 --seconds 300 \
-                       --chunk 500 --no-progress --out "$OUT/$job" ;;
-    sweep) run "$job" python examples/sweep.py --arms 16 --seconds 300 --eval-seconds 100 --chunk 500 \
-                       --c-diff 5 10 20 40 --lr 0.003 0.01 0.03 0.1 --n-thre 30 --f-thre 200 --no-progress --out "$OUT/$job" ;;
+    prioritized_ik) run "$job" python examples/prioritized_ik.py --arms 64 --targets "${IK_TARGETS:-64}" --seconds 300 \
+                       ${DAN_ARGS[@]+"${DAN_ARGS[@]}" --dan-arms 64 --f-thre 200} --chunk 500 --no-progress --out "$OUT/$job" ;;
+    sweep) run "$job" python examples/sweep.py --arms 8 --seconds 300 --eval-seconds "${SWEEP_EVAL:-60}" --chunk 500 \
+                       --c-diff 5 20 40 --lr 0.003 0.01 0.03 --n-thre 10 30 --f-thre 150 200 --no-progress --out "$OUT/$job" ;;
     calibration) run "$job" python benchmarks/sim_calibration.py --arms 256 --seconds 300 --seed 0 --max-wall $((T - 30)) --out "$OUT/$job" ;;
     soak) run "$job" python benchmarks/soak.py --arms 4096 --steps 2500 --no-progress --out "$OUT/$job" ;;
     long_run) run "$job" python benchmarks/long_run.py --arms 64 --seconds 3600 --max-wall $((T - 60)) \
