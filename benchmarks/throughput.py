@@ -74,7 +74,7 @@ def main():
     args = p.parse_args()
     if args.quick:
         args.arms, args.steps, args.repeats = [1, 4], 80, 2
-    if args.steps % 8:
+    if args.steps % 8 and "loop_full_u8" in args.variants:
         p.error("--steps must be a multiple of 8 (loop_full_u8 updates every 8 steps)")
     loop_variants = [v for v in args.variants if v != "physics"]
     from sims import arm as arm_lib
