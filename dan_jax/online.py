@@ -6,7 +6,8 @@ mechanism's relaxation), ``p_pred = h(l)`` and the measured label ``p``:
 * keep ``(l, p)`` if ``(p = 1 and p_pred < p_high)`` or ``(p = 0 and p_pred > p_low)``
   — a wrong or ambiguous prediction — and only if ``||l - l_prev_kept||_2 > c_diff``;
 * the buffer holds at most ``n_max`` rows, oldest dropped first (a ring buffer
-  with a count, so shapes are fixed);
+  with a count, so shapes are fixed); with ``OnlineParams(balance=1)`` [ours] the
+  oldest row of the majority class is dropped instead;
 * once it holds more than ``n_thre`` rows, every kept datum triggers an update on
   the whole buffer: ``epochs`` passes in shuffled mini-batches of ``batch_size``
   with momentum SGD (optax).
@@ -56,6 +57,7 @@ class OnlineState(NamedTuple):
     key: jax.Array  # PRNG key for shuffling and noise
     n_updates: jax.Array  # () int32
     pending: jax.Array  # () bool, a datum was kept past n_thre and no update has run since
+    stamp: jax.Array  # (n_max,) int32, insertion order of each row (0 = never written)
 
 
 class OnlineInfo(NamedTuple):
@@ -86,6 +88,7 @@ def init(key: jax.Array, variables, params: OnlineParams = OnlineParams()) -> On
         key=key,
         n_updates=jnp.zeros((), jnp.int32),
         pending=jnp.zeros((), bool),
+        stamp=jnp.zeros((params.n_max,), jnp.int32),
     )
 
 
@@ -99,11 +102,26 @@ def should_keep(l, p, p_pred, state: OnlineState, params: OnlineParams) -> jax.A
     return mismatch & moved & finite & plausible
 
 
+def _slot(p, state: OnlineState, params: OnlineParams) -> jax.Array:
+    """Row to write: the ring's head (FIFO), or once full with ``balance``, the oldest
+    row of the class holding more rows (ties: the incoming row's class)."""
+    danger = state.buffer_p > 0.5  # every row is valid once full
+    n_d = jnp.sum(danger)
+    n_s = state.count - n_d
+    drop_danger = jnp.where(n_d == n_s, p > 0.5, n_d > n_s)
+    oldest = jnp.argmin(jnp.where(danger == drop_danger, state.stamp, jnp.iinfo(jnp.int32).max))
+    full = state.count >= params.n_max
+    return jnp.where(full & (params.balance > 0.5), oldest, state.head)
+
+
 def push(l, p, state: OnlineState, params: OnlineParams) -> OnlineState:
-    """Append one row, dropping the oldest when full (FIFO)."""
+    """Append one row, dropping the oldest (or, with ``balance``, the majority class's
+    oldest) when full."""
+    i = _slot(p, state, params)
     return state._replace(
-        buffer_l=state.buffer_l.at[state.head].set(l),
-        buffer_p=state.buffer_p.at[state.head].set(p),
+        buffer_l=state.buffer_l.at[i].set(l),
+        buffer_p=state.buffer_p.at[i].set(p),
+        stamp=state.stamp.at[i].set(jnp.max(state.stamp) + 1),
         head=(state.head + 1) % params.n_max,
         count=jnp.minimum(state.count + 1, params.n_max),
         last_l=l,

@@ -189,6 +189,10 @@ class OnlineParams:
         only" setting).
       n_max: buffer capacity (100, static).
       batch_size, epochs: 10 and 3 (static).
+      balance: buffer replacement once full [ours]: 0 drops the oldest row (the
+        paper's FIFO); 1 drops the oldest row of the class that holds more rows (ties:
+        the incoming datum's class), so rare dangerous data are not pushed out by a
+        stream of safe false alarms. Traced (> 0.5 means on), so it can be swept.
     """
 
     c_diff: Any = 20.0
@@ -202,9 +206,11 @@ class OnlineParams:
     batch_size: int = static(10)
     epochs: int = static(3)
     l_max: Any = 1e4
+    balance: Any = 0.0
 
     def __post_init__(self):
         _nonnegative(self, "c_diff", "noise_std", "n_thre")
+        _probability(self, "balance")
         _positive(self, "l_max")
         _probability(self, "p_high", "p_low", "momentum")
         _positive(self, "learning_rate")

@@ -36,6 +36,8 @@ def main():
     p.add_argument("--c-diff", type=float, default=OnlineParams().c_diff)
     p.add_argument("--n-max", type=int, default=OnlineParams().n_max)
     p.add_argument("--f-thre", type=float, default=SafetyParams().f_thre)
+    p.add_argument("--balance", type=float, default=OnlineParams().balance,
+                   help="buffer replacement once full: 0 = FIFO (paper), 1 = drop the majority class's oldest row [ours]")
     args = p.parse_args()
     out = common.out_dir(args, "online_learning")
     eval_s = args.eval_seconds or args.seconds / 4
@@ -50,7 +52,8 @@ def main():
         variables = common.broadcast(variables, args.arms)
     params = LoopParams(
         safety=SafetyParams(f_thre=args.f_thre, f_fault=max(400.0, 2 * args.f_thre)),
-        online=OnlineParams(learning_rate=args.learning_rate, c_diff=args.c_diff, n_max=args.n_max),
+        online=OnlineParams(learning_rate=args.learning_rate, c_diff=args.c_diff, n_max=args.n_max,
+                            balance=args.balance),
         commands=CommandParams(),
     )
     cfg = LoopConfig(learn=not args.no_online, dan_input=args.dan_input)
@@ -90,6 +93,7 @@ def main():
                    "update_slots": common.update_slots(args),
                    "online": not args.no_online, "dan_input": args.dan_input, "own_dan": args.own_dan,
                    "learning_rate": args.learning_rate, "c_diff": args.c_diff, "n_max": args.n_max, "f_thre": args.f_thre,
+                   "balance": args.balance,
                    "model": args.model or "built-in"},
         "timing": {"pretrain_s": t_pre, "learn_wall_s": t_learn, "arm_steps_per_s": steps / t_learn, "eval_wall_s": t_eval},
         **facts,

@@ -1,7 +1,7 @@
 """A hyperparameter sweep of online learning compiled into one program.
 
-Every config of a grid over ``c_diff``, ``n_thre``, the online learning rate and
-``f_thre`` runs on the same ``--arms`` randomized arms: configs x arms are one
+Every config of a grid over ``c_diff``, ``n_thre``, the online learning rate,
+``f_thre`` and the buffer's replacement rule (``--balance``) runs on the same ``--arms`` randomized arms: configs x arms are one
 batch of one jitted, vmapped closed loop (params are traced leaves, so no
 recompiles). Each config learns for ``--seconds``, then its networks are scored
 on other random motions for ``--eval-seconds``.
@@ -33,17 +33,19 @@ def main():
     p.add_argument("--n-thre", type=float, nargs="+", default=[10.0, 30.0])
     p.add_argument("--lr", type=float, nargs="+", default=[0.01, 0.03])
     p.add_argument("--f-thre", type=float, nargs="+", default=[150.0, 200.0])
+    p.add_argument("--balance", type=float, nargs="+", default=[0.0],
+                   help="buffer replacement: 0 = FIFO (paper), 1 = drop the majority class's oldest row [ours]")
     p.add_argument("--update-every", type=int, default=1)
     args = p.parse_args()
     out = common.out_dir(args, "sweep")
     eval_s = args.eval_seconds or args.seconds / 2
     facts = common.device_facts()
 
-    grid = list(itertools.product(args.c_diff, args.n_thre, args.lr, args.f_thre))
+    grid = list(itertools.product(args.c_diff, args.n_thre, args.lr, args.f_thre, args.balance))
     configs = [
         LoopParams(safety=SafetyParams(f_thre=f, f_fault=max(400.0, 2 * f)),
-                   online=OnlineParams(c_diff=c, n_thre=n, learning_rate=lr))
-        for c, n, lr, f in grid
+                   online=OnlineParams(c_diff=c, n_thre=n, learning_rate=lr, balance=b))
+        for c, n, lr, f, b in grid
     ]
     C, A = len(configs), args.arms
     print(f"device {facts['device']}: {C} configs x {A} arms = {C * A} closed loops in one program")
@@ -71,10 +73,10 @@ def main():
                                     progress=not args.no_progress)
     s = tally.scores()
     rows = []
-    for i, (c, n, lr, f) in enumerate(grid):
+    for i, (c, n, lr, f, b) in enumerate(grid):
         sl = slice(i * A, (i + 1) * A)
         rows.append({
-            "c_diff": c, "n_thre": n, "learning_rate": lr, "f_thre": f,
+            "c_diff": c, "n_thre": n, "learning_rate": lr, "f_thre": f, "balance": b,
             "agreement": float(np.nanmean(s.agreement[sl])),
             "balanced_accuracy": float(np.nanmean(s.balanced_accuracy[sl])),
             "recall": float(np.nanmean(s.recall[sl])),
@@ -86,11 +88,12 @@ def main():
     result = {"rows": rows, "configs": C, "arms_per_config": A, "seconds": args.seconds, "eval_seconds": eval_s,
               "learn_wall_s": t_learn, "arm_steps_per_s": C * A * args.seconds / dt / t_learn, **facts}
     common.write_json(out / "sweep.json", result)
-    head = ("| c_diff [mm] | n_thre | lr | f_thre [N] | agreement | balanced acc. | precision | recall | danger frac. "
-            "| data kept |")
-    lines = [head, "|" + "---|" * 10]
+    head = ("| c_diff [mm] | n_thre | lr | f_thre [N] | balance | agreement | balanced acc. | precision | recall "
+            "| danger frac. | data kept |")
+    lines = [head, "|" + "---|" * 11]
     for r in rows:
-        lines.append(f"| {r['c_diff']:g} | {r['n_thre']:g} | {r['learning_rate']:g} | {r['f_thre']:g} | {r['agreement']:.3f} | "
+        lines.append(f"| {r['c_diff']:g} | {r['n_thre']:g} | {r['learning_rate']:g} | {r['f_thre']:g} | {r['balance']:g} "
+                     f"| {r['agreement']:.3f} | "
                      f"{r['balanced_accuracy']:.3f} | {r['precision']:.3f} | {r['recall']:.3f} | {r['danger_fraction']:.3f} | {r['data_kept']:.1f} |")
     (out / "sweep.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines[:12]))

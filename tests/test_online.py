@@ -66,6 +66,31 @@ def test_fifo_drops_oldest():
     assert kept == [float(far(i)[0]) for i in range(3, 11)]
 
 
+def test_balanced_buffer_keeps_the_minority_class():
+    """With balance=1 a full buffer drops the majority class's oldest row, never a rare danger row."""
+    p = SMALL.replace(n_thre=100, balance=1.0)
+    step = jax.jit(online.step, static_argnames=("config",))
+    s = fresh(p)
+    labels = [1.0, 1.0] + [0.0] * 10  # 2 danger rows, then a stream of safe false alarms
+    for i, lab in enumerate(labels):
+        s, _ = step(far(i), jnp.float32(lab), s, p, p_pred=jnp.float32(0.5))
+    assert int(s.count) == 8 and int(jnp.sum(s.buffer_p > 0.5)) == 2
+    safe = sorted(float(x) for x, y in zip(s.buffer_l[:, 0], s.buffer_p) if y < 0.5)
+    assert safe == [float(far(i)[0]) for i in range(6, 12)]  # the oldest safe rows went first
+    s, _ = step(far(12), jnp.float32(1.0), s, p, p_pred=jnp.float32(0.5))  # a danger row replaces a safe one
+    assert int(jnp.sum(s.buffer_p > 0.5)) == 3
+
+
+def test_balance_off_is_the_papers_fifo():
+    """balance=0 (default) on the same stream drops the early danger rows (FIFO)."""
+    p = SMALL.replace(n_thre=100)
+    step = jax.jit(online.step, static_argnames=("config",))
+    s = fresh(p)
+    for i, lab in enumerate([1.0, 1.0] + [0.0] * 10):
+        s, _ = step(far(i), jnp.float32(lab), s, p, p_pred=jnp.float32(0.5))
+    assert int(jnp.sum(s.buffer_p > 0.5)) == 0
+
+
 def test_no_update_until_more_than_n_thre(step):
     """No update while the buffer holds <= n_thre rows; the next kept datum updates."""
     s = fresh()
@@ -164,3 +189,5 @@ def test_bad_inputs_raise():
         OnlineParams(p_high=1.5)
     with pytest.raises(ValueError, match="n_max"):
         OnlineParams(n_max=0)
+    with pytest.raises(ValueError, match="balance"):
+        OnlineParams(balance=2.0)
