@@ -95,6 +95,8 @@ def main():
     p.add_argument("--window", type=float, default=60.0, help="[s] robot time per recorded window")
     p.add_argument("--chunk", type=int, default=250, help="steps per compiled call")
     p.add_argument("--update-every", type=int, default=1, help="learner update amortised over this many steps (1: paper)")
+    p.add_argument("--update-slots", type=int, default=-1,
+                   help="learner updates computed per step (-1: ceil(arms/64), as the examples; 0: every arm, masked)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--quick", action="store_true", help="small CPU run: 16 arms, 60 s, 10 s windows, update every 10 steps")
     p.add_argument("--checkpoint-dir", default=None, help="save after every window; resume from the last")
@@ -115,9 +117,15 @@ def main():
     if w_steps % args.chunk or args.chunk % args.update_every:
         p.error(f"--window ({w_steps} steps) must be a multiple of --chunk, and --chunk of --update-every")
     params = LoopParams(safety=SafetyParams(), online=OnlineParams(), commands=CommandParams())
+    slots = loop.auto_update_slots(args.arms) if args.update_slots == -1 else args.update_slots
+    if slots < 0 or slots > args.arms:
+        p.error(f"--update-slots must be -1 (auto), 0 or 1..{args.arms}, got {args.update_slots}")
     cfg = {k: getattr(args, k) for k in ("plant", "arms", "seconds", "window", "chunk", "update_every", "seed")}
+    if slots:  # runs checkpointed before the option existed (masked updates) resume unchanged
+        cfg["update_slots"] = slots
     print(f"device {facts['device']}: {args.arms} {args.plant} arms, {args.seconds:.0f} s robot time in "
-          f"{n_windows} windows of {args.window:.0f} s, update every {args.update_every} step(s)")
+          f"{n_windows} windows of {args.window:.0f} s, update every {args.update_every} step(s), "
+          f"{slots or 'all'} update slot(s)")
 
     v = rel.initial_dan(pop, args.seed, args.quick)
     state = rel.init_states(pop, v, params, args.seed + 1, args.arms)
@@ -130,8 +138,8 @@ def main():
         state = jax.device_put(state)
         history = meta["history"]
         print(f"resumed at step {step} ({step * dt:.0f} s robot time)")
-    fn = loop.batched(loop.make_rollout(pop.plant, pop.geometric, LoopConfig(update_every=args.update_every)),
-                      model_axes=pop.axes)
+    fn = loop.batched_rollout(pop.plant, pop.geometric, LoopConfig(update_every=args.update_every, update_slots=slots),
+                              model_axes=pop.axes)
 
     def write():
         walls = [h["wall_s"] for h in history]

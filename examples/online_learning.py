@@ -75,6 +75,17 @@ def main():
         if step not in checkpoint.steps(ckpt_dir):
             checkpoint.save(ckpt_dir, step, v, {"seconds": t_snap, "arms": args.arms, "seed": args.seed})
 
+    # The learning run's figures are written before the (long) evaluation, so a run cut off by a
+    # time limit keeps them (impure: file I/O).
+    config = {"arms": args.arms, "seconds": args.seconds, "eval_seconds": eval_s, "seed": args.seed,
+              "update_slots": common.update_slots(args),
+              "online": not args.no_online, "dan_input": args.dan_input, "own_dan": args.own_dan,
+              "learning_rate": args.learning_rate, "c_diff": args.c_diff, "n_max": args.n_max, "f_thre": args.f_thre,
+              "balance": args.balance, "model": args.model or "built-in"}
+    timing = {"pretrain_s": t_pre, "learn_wall_s": t_learn, "arm_steps_per_s": steps / t_learn}
+    learn_only = {k: v for k, v in experiments.online_learning_metrics({}, tally, args.seconds).items() if v != {}}
+    common.write_json(out / "metrics.json", {**learn_only, "complete": False, "config": config, "timing": timing, **facts})
+
     # Evaluate every snapshot on the same *other* random motions (other command keys).
     eval_state = common.init_states(arm, variables, models, axes, params, args.seed + 2, args.arms)
     t0 = time.perf_counter()
@@ -89,13 +100,8 @@ def main():
 
     metrics = {
         **experiments.online_learning_metrics(results, tally, args.seconds),
-        "config": {"arms": args.arms, "seconds": args.seconds, "eval_seconds": eval_s, "seed": args.seed,
-                   "update_slots": common.update_slots(args),
-                   "online": not args.no_online, "dan_input": args.dan_input, "own_dan": args.own_dan,
-                   "learning_rate": args.learning_rate, "c_diff": args.c_diff, "n_max": args.n_max, "f_thre": args.f_thre,
-                   "balance": args.balance,
-                   "model": args.model or "built-in"},
-        "timing": {"pretrain_s": t_pre, "learn_wall_s": t_learn, "arm_steps_per_s": steps / t_learn, "eval_wall_s": t_eval},
+        "complete": True, "config": config,
+        "timing": {**timing, "eval_wall_s": t_eval},
         **facts,
     }
     common.write_json(out / "metrics.json", metrics)
