@@ -12,11 +12,12 @@
 # online_learning OUT/dan folder, e.g. carried from an earlier call) makes the modification
 # jobs use those 256 arms' DANs instead of learning their own for 300 s first, and the IK job
 # the first 64 of them (at their f_thre, 200 N); IK_TARGETS sets its targets per arm (64).
-# The sweep is 3 c_diff x 3 lr x 2 n_thre x 2 f_thre = 36 configs x 8 arms (SWEEP_EVAL [s], 60).
+# The sweep is 3 c_diff x 3 lr x 2 n_thre x 2 f_thre x 2 buffer rules = 72 configs x 8 arms
+# (SWEEP_EVAL [s], 60). online_learning_balanced is online_learning with the class-balanced buffer.
 set -u
 OUT=${1:?usage: gpu_experiments.sh OUT [JOB ...]}
 shift
-JOBS=${*:-online_learning muscle_modification modification_approach prioritized_ik sweep calibration soak long_run}
+JOBS=${*:-online_learning online_learning_balanced muscle_modification modification_approach prioritized_ik sweep calibration soak long_run}
 T=${JOB_TIMEOUT:-560}
 DAN_ARGS=()
 [ -n "${DAN:-}" ] && DAN_ARGS=(--dan "$DAN")
@@ -36,6 +37,8 @@ for job in $JOBS; do
   case $job in
     online_learning) run "$job" python examples/online_learning.py --arms 256 --seconds 300 --eval-seconds "${OL_EVAL:-300}" \
                        --chunk 500 --no-progress --out "$OUT/$job" ;;
+    online_learning_balanced) run "$job" python examples/online_learning.py --arms 256 --seconds 300 --eval-seconds "${OL_EVAL:-300}" \
+                       --balance 1 --chunk 500 --no-progress --out "$OUT/$job" ;;
     muscle_modification) run "$job" python examples/muscle_modification.py --arms 256 --seconds 300 ${DAN_ARGS[@]+"${DAN_ARGS[@]}"} \
                        --eval-seconds "${MOD_EVAL:-150}" --chunk 250 --no-progress --out "$OUT/$job" ;;
     modification_approach) run "$job" python examples/muscle_modification.py --arms 256 --seconds 300 ${DAN_ARGS[@]+"${DAN_ARGS[@]}"} \
@@ -43,7 +46,7 @@ for job in $JOBS; do
     prioritized_ik) run "$job" python examples/prioritized_ik.py --arms 64 --targets "${IK_TARGETS:-64}" --seconds 300 \
                        ${DAN_ARGS[@]+"${DAN_ARGS[@]}" --dan-arms 64 --f-thre 200} --chunk 500 --no-progress --out "$OUT/$job" ;;
     sweep) run "$job" python examples/sweep.py --arms 8 --seconds 300 --eval-seconds "${SWEEP_EVAL:-60}" --chunk 500 \
-                       --c-diff 5 20 40 --lr 0.003 0.01 0.03 --n-thre 10 30 --f-thre 150 200 --no-progress --out "$OUT/$job" ;;
+                       --c-diff 5 20 40 --lr 0.003 0.01 0.03 --n-thre 10 30 --f-thre 150 200 --balance 0 1 --no-progress --out "$OUT/$job" ;;
     calibration) run "$job" python benchmarks/sim_calibration.py --arms 256 --seconds 300 --seed 0 --max-wall $((T - 30)) --out "$OUT/$job" ;;
     soak) run "$job" python benchmarks/soak.py --arms 4096 --steps 2500 --no-progress --out "$OUT/$job" ;;
     long_run) run "$job" python benchmarks/long_run.py --arms 64 --seconds 3600 --max-wall $((T - 60)) \
