@@ -14,6 +14,8 @@
 # the first 64 of them (at their f_thre, 200 N); IK_TARGETS sets its targets per arm (64).
 # The sweep is 3 c_diff x 3 lr x 2 n_thre x 2 f_thre x 2 buffer rules = 72 configs x 8 arms
 # (SWEEP_EVAL [s], 60). online_learning_balanced is online_learning with the class-balanced buffer.
+# LONG_CKPT=DIR resumes the long run from a carried checkpoint folder (e.g. the CPU run's
+# runs/long_run_cpu64/ckpt: same config, so the hour can be finished in pieces on either device).
 set -u
 OUT=${1:?usage: gpu_experiments.sh OUT [JOB ...]}
 shift
@@ -49,7 +51,8 @@ for job in $JOBS; do
                        --c-diff 5 20 40 --lr 0.003 0.01 0.03 --n-thre 10 30 --f-thre 150 200 --balance 0 1 --no-progress --out "$OUT/$job" ;;
     calibration) run "$job" python benchmarks/sim_calibration.py --arms 256 --seconds 300 --seed 0 --max-wall $((T - 30)) --out "$OUT/$job" ;;
     soak) run "$job" python benchmarks/soak.py --arms 4096 --steps 2500 --no-progress --out "$OUT/$job" ;;
-    long_run) run "$job" python benchmarks/long_run.py --arms 64 --seconds 3600 --max-wall $((T - 60)) \
+    long_run) [ -n "${LONG_CKPT:-}" ] && mkdir -p "$OUT/$job" && cp -r "$LONG_CKPT" "$OUT/$job/ckpt"
+              run "$job" python benchmarks/long_run.py --arms 64 --seconds 3600 --max-wall $((T - 60)) \
                        --checkpoint-dir "$OUT/$job/ckpt" --no-progress --out "$OUT/$job" ;;
     *) echo "unknown job $job" >&2 ;;
   esac
