@@ -68,6 +68,15 @@ def main():
     state, snaps, tally_learn, _ = experiments.learn(learn_fn, state, models, params, args.seconds, [args.seconds],
                                                      dt, args.chunk, progress=not args.no_progress)
     t_learn = time.perf_counter() - t0
+    # The learning run's per-config figures are written before the evaluation, so a sweep cut off
+    # by a time limit keeps them (impure: file I/O).
+    learned = [{"c_diff": c, "n_thre": n, "learning_rate": lr, "f_thre": f, "balance": b,
+                "learn_danger_fraction": float(np.mean(tally_learn.danger[i * A:(i + 1) * A] / tally_learn.steps[i * A:(i + 1) * A])),
+                "data_kept": float(np.mean(tally_learn.added[i * A:(i + 1) * A])),
+                "updates": float(np.mean(tally_learn.updated[i * A:(i + 1) * A]))}
+               for i, (c, n, lr, f, b) in enumerate(grid)]
+    common.write_json(out / "sweep.json", {"complete": False, "learned": learned, "configs": C, "arms_per_config": A,
+                                           "seconds": args.seconds, "learn_wall_s": t_learn, **facts})
     eval_state = common.init_states(arm, v0, models, axes, configs[0], args.seed + 2, C * A, repeat=C)
     tally, _ = experiments.evaluate(eval_fn, eval_state, models, params, snaps[args.seconds], eval_s, dt, args.chunk,
                                     progress=not args.no_progress)
@@ -85,7 +94,7 @@ def main():
             "data_kept": float(np.mean(tally_learn.added[sl])),
         })
     rows.sort(key=lambda r: -r["balanced_accuracy"])
-    result = {"rows": rows, "configs": C, "arms_per_config": A, "seconds": args.seconds, "eval_seconds": eval_s,
+    result = {"complete": True, "rows": rows, "configs": C, "arms_per_config": A, "seconds": args.seconds, "eval_seconds": eval_s,
               "learn_wall_s": t_learn, "arm_steps_per_s": C * A * args.seconds / dt / t_learn, **facts}
     common.write_json(out / "sweep.json", result)
     head = ("| c_diff [mm] | n_thre | lr | f_thre [N] | balance | agreement | balanced acc. | precision | recall "
