@@ -120,9 +120,8 @@ def main():
     slots = loop.auto_update_slots(args.arms) if args.update_slots == -1 else args.update_slots
     if slots < 0 or slots > args.arms:
         p.error(f"--update-slots must be -1 (auto), 0 or 1..{args.arms}, got {args.update_slots}")
-    cfg = {k: getattr(args, k) for k in ("plant", "arms", "seconds", "window", "chunk", "update_every", "seed")}
-    if slots:  # runs checkpointed before the option existed (masked updates) resume unchanged
-        cfg["update_slots"] = slots
+    cfg = {**{k: getattr(args, k) for k in ("plant", "arms", "seconds", "window", "chunk", "update_every", "seed")},
+           "update_slots": slots}
     print(f"device {facts['device']}: {args.arms} {args.plant} arms, {args.seconds:.0f} s robot time in "
           f"{n_windows} windows of {args.window:.0f} s, update every {args.update_every} step(s), "
           f"{slots or 'all'} update slot(s)")

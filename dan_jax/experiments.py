@@ -202,6 +202,19 @@ def summarize(tally: Tally, seconds: float) -> dict[str, Any]:
     }
 
 
+def learning_metrics(learn_tally: Tally, seconds: float) -> dict[str, Any]:
+    """The learning run's keys of ``metrics.json`` (known before any evaluation)."""
+    learn = summarize(learn_tally, seconds)
+    return {
+        "danger_fraction": learn["danger_fraction"],
+        "episodes_per_300s": learn["episodes_per_300s"],
+        "data_kept": spread(learn_tally.added),
+        "updates": spread(learn_tally.updated),
+        "peak_tension": learn["peak_tension"],
+        "nonfinite_steps": learn["nonfinite_steps"],
+    }
+
+
 def online_learning_metrics(results: dict, learn_tally: Tally, seconds: float) -> dict[str, Any]:
     """The keys of the online-learning experiment's ``metrics.json``.
 
@@ -210,7 +223,6 @@ def online_learning_metrics(results: dict, learn_tally: Tally, seconds: float) -
       learn_tally: the tally of the learning run.
       seconds: length of the learning run [s].
     """
-    learn = summarize(learn_tally, seconds)
     key = lambda t: f"{t:g}"  # noqa: E731
     per = lambda name: {key(t): r[name] for t, r in results.items()}  # noqa: E731
     return {
@@ -220,10 +232,5 @@ def online_learning_metrics(results: dict, learn_tally: Tally, seconds: float) -
         "recall": per("recall"),
         "never_danger": per("never_danger"),
         "eval_danger_fraction": per("danger_fraction"),
-        "danger_fraction": learn["danger_fraction"],
-        "episodes_per_300s": learn["episodes_per_300s"],
-        "data_kept": spread(learn_tally.added),
-        "updates": spread(learn_tally.updated),
-        "peak_tension": learn["peak_tension"],
-        "nonfinite_steps": learn["nonfinite_steps"],
+        **learning_metrics(learn_tally, seconds),
     }

@@ -83,8 +83,8 @@ def main():
               "learning_rate": args.learning_rate, "c_diff": args.c_diff, "n_max": args.n_max, "f_thre": args.f_thre,
               "balance": args.balance, "model": args.model or "built-in"}
     timing = {"pretrain_s": t_pre, "learn_wall_s": t_learn, "arm_steps_per_s": steps / t_learn}
-    learn_only = {k: v for k, v in experiments.online_learning_metrics({}, tally, args.seconds).items() if v != {}}
-    common.write_json(out / "metrics.json", {**learn_only, "complete": False, "config": config, "timing": timing, **facts})
+    common.write_json(out / "metrics.json", {**experiments.learning_metrics(tally, args.seconds), "complete": False,
+                                             "config": config, "timing": timing, **facts})
 
     # Evaluate every snapshot on the same *other* random motions (other command keys).
     eval_state = common.init_states(arm, variables, models, axes, params, args.seed + 2, args.arms)

@@ -70,11 +70,12 @@ def main():
     t_learn = time.perf_counter() - t0
     # The learning run's per-config figures are written before the evaluation, so a sweep cut off
     # by a time limit keeps them (impure: file I/O).
-    learned = [{"c_diff": c, "n_thre": n, "learning_rate": lr, "f_thre": f, "balance": b,
-                "learn_danger_fraction": float(np.mean(tally_learn.danger[i * A:(i + 1) * A] / tally_learn.steps[i * A:(i + 1) * A])),
-                "data_kept": float(np.mean(tally_learn.added[i * A:(i + 1) * A])),
-                "updates": float(np.mean(tally_learn.updated[i * A:(i + 1) * A]))}
-               for i, (c, n, lr, f, b) in enumerate(grid)]
+    per_config = lambda x: x.reshape(C, A).mean(1)  # noqa: E731  (config-major batch -> mean over arms)
+    names = [{"c_diff": c, "n_thre": n, "learning_rate": lr, "f_thre": f, "balance": b} for c, n, lr, f, b in grid]
+    kept = per_config(tally_learn.added)
+    learned = [{**nm, "learn_danger_fraction": float(dg), "data_kept": float(k), "updates": float(u)}
+               for nm, dg, k, u in zip(names, per_config(tally_learn.danger / tally_learn.steps), kept,
+                                       per_config(tally_learn.updated))]
     common.write_json(out / "sweep.json", {"complete": False, "learned": learned, "configs": C, "arms_per_config": A,
                                            "seconds": args.seconds, "learn_wall_s": t_learn, **facts})
     eval_state = common.init_states(arm, v0, models, axes, configs[0], args.seed + 2, C * A, repeat=C)
@@ -82,16 +83,16 @@ def main():
                                     progress=not args.no_progress)
     s = tally.scores()
     rows = []
-    for i, (c, n, lr, f, b) in enumerate(grid):
+    for i, nm in enumerate(names):
         sl = slice(i * A, (i + 1) * A)
         rows.append({
-            "c_diff": c, "n_thre": n, "learning_rate": lr, "f_thre": f, "balance": b,
+            **nm,
             "agreement": float(np.nanmean(s.agreement[sl])),
             "balanced_accuracy": float(np.nanmean(s.balanced_accuracy[sl])),
             "recall": float(np.nanmean(s.recall[sl])),
             "precision": float(np.nanmean(s.precision[sl])),
             "danger_fraction": float(np.mean(tally.danger[sl] / tally.steps[sl])),
-            "data_kept": float(np.mean(tally_learn.added[sl])),
+            "data_kept": float(kept[i]),
         })
     rows.sort(key=lambda r: -r["balanced_accuracy"])
     result = {"complete": True, "rows": rows, "configs": C, "arms_per_config": A, "seconds": args.seconds, "eval_seconds": eval_s,
