@@ -29,6 +29,7 @@ class Population(NamedTuple):
     axes: Any  # in_axes of model
     peak: Any  # batched extras -> (...) [N] true peak tension of each step (for overshoot); None without faults
     name: str
+    impl: str = "jax"  # physics backend of a "sims" population (sims.config.ArmConfig.impl, resolved)
 
 
 def sims_payload(model, load_kg):
@@ -38,16 +39,19 @@ def sims_payload(model, load_kg):
     return model.replace(mjx=mx.tree_replace({"body_mass": mx.body_mass.at[model.info.ee_body].add(load_kg)}))
 
 
-def population(kind: str, n_arms: int, seed: int, fault_params=None) -> Population:
-    """``n_arms`` randomized arms of ``kind`` ("sims": the Musashi-like MJX arm; "toy":
-    the pure-JAX test plant), wrapped with faults if ``fault_params`` (per-arm
-    :class:`dan_jax.faults.FaultParams`, or a callable ``(n_muscles) -> FaultParams``) is given."""
+def population(kind: str, n_arms: int, seed: int, fault_params=None, impl: str = "auto") -> Population:
+    """``n_arms`` randomized arms of ``kind`` ("sims": the Musashi-like MJX arm, physics
+    backend ``impl``; "toy": the pure-JAX test plant), wrapped with faults if
+    ``fault_params`` (per-arm :class:`dan_jax.faults.FaultParams`, or a callable
+    ``(n_muscles) -> FaultParams``) is given."""
     keys = jax.random.split(jax.random.key(seed), n_arms)
     if kind == "sims":
         from sims import arm as arm_lib
         from sims import randomize as rnd
+        from sims.config import ArmConfig
 
-        arm = arm_lib.make_arm()
+        arm = arm_lib.make_arm(config=ArmConfig(impl=impl, warp_max_arms=max(ArmConfig().warp_max_arms, n_arms)))
+        impl = arm.impl
         plant, geo = arm.plant, arm.geometric
         model, axes = rnd.randomize(arm.nominal, keys)
         payload = sims_payload
@@ -60,14 +64,15 @@ def population(kind: str, n_arms: int, seed: int, fault_params=None) -> Populati
         model, axes = tp.models(jax.random.key(seed), n_arms), 0
         payload = tp.payload
         inner_peak = None
+        impl = "jax"
     else:
         raise ValueError(f"plant must be 'sims' or 'toy', got {kind!r}")
     if fault_params is None:
-        return Population(plant, geo, model, axes, None, kind)
+        return Population(plant, geo, model, axes, None, kind, impl)
     fp = fault_params(plant.n_muscles) if callable(fault_params) else fault_params
     wrapped = faults.with_faults(plant, payload=payload)
     peak = (lambda e: jnp.max(e.tension_true, axis=-1)) if inner_peak is None else (lambda e: inner_peak(e.inner))
-    return Population(wrapped, geo, faults.FaultModel(model, fp), faults.FaultModel(axes, 0), peak, kind)
+    return Population(wrapped, geo, faults.FaultModel(model, fp), faults.FaultModel(axes, 0), peak, kind, impl)
 
 
 def initial_dan(pop: Population, seed: int, quick: bool):

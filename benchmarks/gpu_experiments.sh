@@ -15,7 +15,9 @@
 # The sweep is 3 c_diff x 3 lr x 2 n_thre x 2 f_thre x 2 buffer rules = 72 configs x 8 arms
 # (SWEEP_EVAL [s], 60). online_learning_balanced is online_learning with the class-balanced buffer.
 # LONG_CKPT=DIR resumes the long run from a carried checkpoint folder (e.g. the CPU run's
-# runs/long_run_cpu64/ckpt: same config, so the hour can be finished in pieces on either device).
+# runs/long_run_cpu64/ckpt: same config, so the hour can be finished in pieces on either device;
+# it then runs JAX physics, as the CPU did; LONG_IMPL overrides). The examples pick their
+# physics backend with --impl (default auto: MuJoCo Warp when warp-lang is installed on a GPU).
 set -u
 OUT=${1:?usage: gpu_experiments.sh OUT [JOB ...]}
 shift
@@ -52,7 +54,9 @@ for job in $JOBS; do
     calibration) run "$job" python benchmarks/sim_calibration.py --arms 256 --seconds 300 --seed 0 --max-wall $((T - 30)) --out "$OUT/$job" ;;
     soak) run "$job" python benchmarks/soak.py --arms 4096 --steps 2500 --no-progress --out "$OUT/$job" ;;
     long_run) [ -n "${LONG_CKPT:-}" ] && mkdir -p "$OUT/$job" && cp -r "$LONG_CKPT" "$OUT/$job/ckpt"
-              run "$job" python benchmarks/long_run.py --arms 64 --seconds 3600 --max-wall $((T - 60)) \
+              # a carried CPU checkpoint is JAX physics: a run resumes only on its own backend
+              LI=${LONG_IMPL:-auto}; [ -n "${LONG_CKPT:-}" ] && LI=${LONG_IMPL:-jax}
+              run "$job" python benchmarks/long_run.py --arms 64 --seconds 3600 --max-wall $((T - 60)) --impl "$LI" \
                        --checkpoint-dir "$OUT/$job/ckpt" --no-progress --out "$OUT/$job" ;;
     *) echo "unknown job $job" >&2 ;;
   esac

@@ -98,6 +98,8 @@ def main():
     p.add_argument("--update-slots", type=int, default=-1,
                    help="learner updates computed per step (-1: ceil(arms/64), as the examples; 0: every arm, masked)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--impl", choices=["auto", "jax", "warp"], default="auto",
+                   help="physics backend (auto: MuJoCo Warp on a GPU with warp-lang); a run resumes only on its own")
     p.add_argument("--quick", action="store_true", help="small CPU run: 16 arms, 60 s, 10 s windows, update every 10 steps")
     p.add_argument("--checkpoint-dir", default=None, help="save after every window; resume from the last")
     p.add_argument("--keep", type=int, default=2, help="checkpoints kept in --checkpoint-dir (older ones are "
@@ -110,7 +112,7 @@ def main():
         args.arms, args.seconds, args.window, args.update_every = 16, 60.0, 10.0, 10
     t_start = time.perf_counter()
     facts = _common.facts()
-    pop = rel.population(args.plant, args.arms, args.seed)
+    pop = rel.population(args.plant, args.arms, args.seed, impl=args.impl)
     dt = pop.plant.dt
     w_steps = int(round(args.window / dt))
     n_windows = int(round(args.seconds / args.window))
@@ -121,17 +123,18 @@ def main():
     if slots < 0 or slots > args.arms:
         p.error(f"--update-slots must be -1 (auto), 0 or 1..{args.arms}, got {args.update_slots}")
     cfg = {**{k: getattr(args, k) for k in ("plant", "arms", "seconds", "window", "chunk", "update_every", "seed")},
-           "update_slots": slots}
+           "update_slots": slots, "impl": pop.impl}
     print(f"device {facts['device']}: {args.arms} {args.plant} arms, {args.seconds:.0f} s robot time in "
           f"{n_windows} windows of {args.window:.0f} s, update every {args.update_every} step(s), "
-          f"{slots or 'all'} update slot(s)")
+          f"{slots or 'all'} update slot(s), {pop.impl} physics")
 
     v = rel.initial_dan(pop, args.seed, args.quick)
     state = rel.init_states(pop, v, params, args.seed + 1, args.arms)
     history = []
     if args.checkpoint_dir and checkpoint.steps(args.checkpoint_dir):
         meta = checkpoint.metadata(args.checkpoint_dir)
-        if meta.get("config") != json.loads(json.dumps(cfg)):
+        saved_cfg = {"impl": "jax", **meta.get("config", {})}  # runs from before --impl were all JAX physics
+        if saved_cfg != json.loads(json.dumps(cfg)):
             raise SystemExit(f"{args.checkpoint_dir} holds a run of another config: {meta.get('config')}")
         step, state = checkpoint.restore(args.checkpoint_dir, state)
         state = jax.device_put(state)

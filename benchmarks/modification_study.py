@@ -476,7 +476,7 @@ def main():
     print(f"{S} settings x {N} arms = {S * N} arms in one program", flush=True)
 
     cargs = argparse.Namespace(model=None, seed=args.seed, arms=N)
-    arm, models, axes = common.make_arms(cargs)
+    arm, models, axes = common.make_arms(cargs, max_batch=S * N)
     dt = arm.plant.dt
     base = LoopParams(safety=SafetyParams(f_thre=args.f_thre, f_fault=max(400.0, 2 * args.f_thre)))
     # Only a template for the checkpoint (its values are replaced by the learned DANs).
@@ -484,7 +484,7 @@ def main():
     step, variables = checkpoint.restore(args.dan, v0)
     motion_seed = args.seed + 3 if args.motion_seed is None else args.motion_seed
     state0 = common.init_states(arm, v0, models, axes, base, motion_seed, N)
-    state = experiments._tile(state0, S)
+    state = experiments.tile_state(state0, S)
     state = loop.set_variables(state, jax.tree.map(lambda x: jnp.concatenate([jnp.asarray(x)] * S), variables))
     tiled_models = experiments._tile(models, S, axes)
     params = stack_params(settings, N, base)

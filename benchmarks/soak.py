@@ -88,6 +88,8 @@ def main():
     p.add_argument("--no-modify", action="store_true", help="leave muscle-length modification off (on by default: "
                    "every part of the loop runs while faults happen)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--impl", choices=["auto", "jax", "warp"], default="auto",
+                   help="physics backend of the sims arms (auto: MuJoCo Warp on a GPU with warp-lang)")
     p.add_argument("--quick", action="store_true", help="small CPU run: 32 arms x 500 steps (toy: 256 x 2000)")
     p.add_argument("--out", default=None, help="folder for soak.json")
     p.add_argument("--no-progress", action="store_true")
@@ -102,7 +104,7 @@ def main():
           f"{args.arms * args.steps:.3g} arm-steps, fault rate {args.rate}/kind/step, {args.duration}-step episodes")
 
     fault_params = lambda m: faults.random(args.rate, args.duration, {"PAYLOAD": payload}, n_arms=args.arms)  # noqa: E731
-    pop = rel.population(args.plant, args.arms, args.seed, fault_params)
+    pop = rel.population(args.plant, args.arms, args.seed, fault_params, impl=args.impl)
     params = LoopParams(safety=SafetyParams(), online=OnlineParams(n_thre=args.n_thre), commands=CommandParams())
     t = time.perf_counter()
     v = rel.initial_dan(pop, args.seed, args.quick)
@@ -153,7 +155,8 @@ def main():
     timing = {"pretrain_s": t_pre, "wall_s": wall, "first_chunk_incl_compile_s": first,
               "steady_arm_steps_per_s": args.arms * args.chunk / steady if len(marks) > 1 else None,
               "peak_memory_bytes": _common.peak_memory_bytes(), **rel.memory_bytes()}
-    out = {"benchmark": "soak", "config": vars(args), "f_thre": float(sp.f_thre), "result": result, "timing": timing, **facts}
+    out = {"benchmark": "soak", "config": vars(args), "f_thre": float(sp.f_thre), "result": result, "timing": timing,
+           "physics": pop.impl, **facts}
     path = _common.write(args.out, "soak.json", out)
     print(f"{n:,} arm-steps, {result['faulted_fraction']:.1%} faulted; non-finite commands {result['nonfinite_commands']}; "
           f"dl max {result['dl_max_mm']:.1f} mm (bound {result['dl_bound_mm']:.0f}); kept on faulted steps "

@@ -145,6 +145,30 @@ def _tile(tree, k: int, axes=0):
     return jax.tree.unflatten(treedef, tiled)
 
 
+def state_axes(state):
+    """``0`` for the leaves of a batched loop state that carry the arm axis, ``None`` for
+    those the batch shares.
+
+    The one shared part today is MuJoCo Warp's contact buffer (``_impl.contact__*``
+    of the plant's ``mjx.Data``: one buffer for all arms, rewritten every step), which
+    must be neither copied per arm nor tiled. Anything whose leading size is not the arm
+    count is shared too.
+    """
+    n_arms = jax.tree.leaves(state.t)[0].shape[0]
+
+    def axis(path, x):
+        shared = "contact__" in jax.tree_util.keystr(path) or jnp.ndim(x) == 0 or jnp.shape(x)[0] != n_arms
+        return None if shared else 0
+
+    return jax.tree_util.tree_map_with_path(axis, state)
+
+
+def tile_state(state, k: int):
+    """``k`` copies of a batched loop state along the arm axis (arm ``i`` of copy ``j`` is
+    arm ``j * N + i``); shared leaves (`state_axes`) are kept once."""
+    return _tile(state, k, state_axes(state))
+
+
 def _slice_tally(tally: Tally, sl: slice) -> Tally:
     return Tally(*(np.asarray(f)[sl] for f in tally))
 
@@ -163,7 +187,7 @@ def evaluate_snapshots(fn, state0, model, params, snapshots: dict, seconds: floa
     if k == 0:
         return {}
     n_arms = jax.tree.leaves(state0.t)[0].shape[0]
-    state = _tile(state0, k)
+    state = tile_state(state0, k)
     variables = jax.tree.map(lambda *v: jnp.concatenate([jnp.asarray(x) for x in v]), *[snapshots[t] for t in ts])
     state = loop.set_variables(state, variables)
     tiled_model = _tile(model, k, model_axes)

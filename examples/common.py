@@ -29,6 +29,9 @@ def parser(description: str, arms: int, seconds: float) -> argparse.ArgumentPars
     p.add_argument("--out", type=str, required=False, default=None, help="output folder (default: out/<script>)")
     p.add_argument("--chunk", type=int, default=250, help="control steps per compiled call")
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
+    p.add_argument("--impl", choices=["auto", "jax", "warp"], default="auto",
+                   help="physics backend (sims.config.ArmConfig.impl): auto = MuJoCo Warp on a GPU with "
+                        "warp-lang, else MJX's JAX implementation")
     p.add_argument("--update-slots", type=int, default=-1,
                    help="learner updates computed per step across the batch: -1 = ceil(arms/64), "
                         "0 = every arm's masked update (the paper's timing exactly; slower)")
@@ -49,6 +52,23 @@ def learn_rollout(arm, config, axes, args, params_axes=None, n_arms: int | None 
     if config.learn:
         config = dataclasses.replace(config, update_slots=update_slots(args, n_arms))
     return loop.batched_rollout(arm.plant, arm.geometric, config, model_axes=axes, params_axes=params_axes)
+
+
+def check_durations(p: argparse.ArgumentParser, dt: float, chunk: int, **seconds: float) -> None:
+    """Refuse, before anything runs, a duration that is not whole chunks of control steps.
+
+    ``seconds`` maps a flag's name (``eval_seconds``) to its value [s]. The runner
+    needs whole chunks; checking here spares a GPU run that would learn for minutes and
+    then stop at the evaluation.
+    """
+    if chunk < 1:
+        p.error(f"--chunk must be >= 1, got {chunk}")
+    for name, s in seconds.items():
+        n = s / dt
+        if not (n > 0 and abs(n - round(n)) < 1e-6 and round(n) % chunk == 0):
+            flag = "--" + name.replace("_", "-")
+            p.error(f"{flag} {s:g} s is {n:g} control steps of {dt * 1e3:g} ms, not a multiple of "
+                    f"--chunk {chunk} ({chunk * dt:g} s): use a multiple of {chunk * dt:g} s or another --chunk")
 
 
 def out_dir(args, name: str) -> Path:
@@ -108,16 +128,22 @@ def restore_dans(args, like_one, saved: int):
     return step, jax.tree.map(lambda x: x[: args.arms], v)
 
 
-def make_arms(args, randomize_params=None):
+def make_arms(args, randomize_params=None, max_batch: int | None = None):
     """The arm type, its randomized population and the matching ``in_axes``.
 
     With ``args.population`` set (``adopt_dan_population``), the arms are the first
-    ``args.arms`` of that population: the same arms whatever the slice.
+    ``args.arms`` of that population: the same arms whatever the slice. ``max_batch`` is
+    the most arms one compiled program will step (default ``4 * args.arms``: the
+    snapshot evaluation runs four snapshots as one batch); MuJoCo Warp sizes its shared
+    contact buffer for it (``ArmConfig.warp_max_arms``).
     """
     from sims import arm as arm_lib
     from sims import randomize as rnd
+    from sims.config import ArmConfig
 
-    arm = arm_lib.make_arm(args.model)
+    batch = 4 * args.arms if max_batch is None else max_batch
+    config = ArmConfig(impl=getattr(args, "impl", "auto"), warp_max_arms=max(ArmConfig().warp_max_arms, batch))
+    arm = arm_lib.make_arm(args.model, config)
     population = getattr(args, "population", args.arms)  # >= args.arms (adopt_dan_population)
     keys = jax.random.split(jax.random.key(args.seed), population)[: args.arms]
     params = rnd.RandomizeParams() if randomize_params is None else randomize_params

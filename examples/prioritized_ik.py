@@ -289,7 +289,8 @@ def main():
     saved = common.adopt_dan_population(args)  # the DANs belong to the arms they learned on
     print(f"device {facts['device']}, {args.arms} arms x {args.targets} targets, f_thre {args.f_thre:g} N")
 
-    arm, models, axes = common.make_arms(args)
+    arm, models, axes = common.make_arms(args, max_batch=3 * args.arms * args.targets)  # postures executed at once
+    facts["physics"] = arm.impl
     geo = arm.geometric
     dt = arm.plant.dt
     sp = SafetyParams(f_thre=args.f_thre, f_fault=max(400.0, 2 * args.f_thre))

@@ -20,7 +20,8 @@ Non-finite physics (an exploding arm) is detected per arm: the arm's state is fr
 its last finite value and ``extras.finite`` is False from then on, so NaNs never leak into
 other arms of a batch or into averages.
 
-Backends (``ArmConfig.impl``). ``"jax"`` runs the stages above one by one. ``"warp"``
+Backends (``ArmConfig.impl``; the default ``"auto"`` is ``"warp"`` on a GPU with warp-lang,
+else ``"jax"``, see `resolve_impl`). ``"jax"`` runs the stages above one by one. ``"warp"``
 (MuJoCo Warp) only offers whole pipeline calls, so the muscle force cannot be injected
 between stages; each substep instead calls ``mjx.kinematics``, ``mjx.com_pos`` and
 ``mjx.tendon`` at the CURRENT state (tendon lengths and Jacobian, velocities as
@@ -47,7 +48,7 @@ from mujoco import mjx
 from dan_jax.plant import GeometricModel, Measurement, Plant
 from sims import geometric as geo
 from sims import muscle as muscle_lib
-from sims.config import ArmConfig
+from sims.config import IMPLS, ArmConfig
 from sims.mjcf import ArmInfo, prepare
 
 #: Constraint types of contact rows (MuJoCo's ``mjtConstraint``, shared by MuJoCo Warp).
@@ -134,6 +135,7 @@ class Arm:
     fns: `sims.geometric.GeometricFns` (path lengths, moment arms, holding tensions).
     info: static index data; muscle_names, joint_names: names in order.
     theta0: (n,) [rad] initial posture; wire0: (m,) [mm] its wire lengths.
+    impl: the physics backend the plant steps with (``ArmConfig.impl`` resolved).
   """
 
   plant: Plant
@@ -148,6 +150,7 @@ class Arm:
   joint_names: tuple[str, ...]
   theta0: Array
   wire0: Array
+  impl: str = "jax"
 
 
 def _contact_diag(info: ArmInfo, d: mjx.Data) -> tuple[Array, Array]:
@@ -428,6 +431,22 @@ def _put_warp(mj_model: mujoco.MjModel, data_jax: mjx.Data,
   return mx, data0
 
 
+def resolve_impl(impl: str) -> str:
+  """The backend ``ArmConfig.impl`` names: ``"auto"`` is ``"warp"`` on a GPU with warp-lang
+  importable, else ``"jax"``; ``"jax"`` and ``"warp"`` are returned as they are."""
+  if impl not in IMPLS:
+    raise ValueError(f"ArmConfig.impl must be one of {IMPLS}, got {impl!r}")
+  if impl != "auto":
+    return impl
+  if jax.default_backend() != "gpu":
+    return "jax"  # MuJoCo Warp on the CPU is a kernel-compiling fallback, not faster
+  try:
+    import mujoco.mjx.warp as mjxw
+  except (ImportError, RuntimeError):
+    return "jax"
+  return "warp" if mjxw.WARP_INSTALLED else "jax"
+
+
 def make_arm(xml_path_or_spec: Any = None, config: ArmConfig = ArmConfig(),
              theta0=None) -> Arm:
   """Build an `Arm` from an MJCF (None: the built-in Musashi-like arm).
@@ -441,13 +460,14 @@ def make_arm(xml_path_or_spec: Any = None, config: ArmConfig = ArmConfig(),
     ValueError: bad model (no tendons, unsupported joints), bad config or posture.
     ImportError: ``config.impl == "warp"`` but warp-lang / MuJoCo Warp cannot be imported.
   """
+  impl = resolve_impl(config.impl)
   mj_model, info = prepare(xml_path_or_spec, config)
   mx = mjx.put_model(mj_model)
   data0 = jax.device_put(mjx.make_data(mx))
   nominal = nominal_muscle_params(info, config)
   lower, upper = geo.joint_limits(mj_model, config.limit_margin)
   fns = geo.make_geometric(mx, data0, info, nominal, config)  # always JAX: differentiated
-  if config.impl == "warp":
+  if impl == "warp":
     mx, data0 = _put_warp(mj_model, data0, config.warp_max_arms)
   if theta0 is None:
     theta0 = default_posture(lower, upper, info.joint_names)
@@ -460,11 +480,11 @@ def make_arm(xml_path_or_spec: Any = None, config: ArmConfig = ArmConfig(),
     if not isinstance(getattr(mx, f, None), jax.Array):
       raise ValueError(f"ArmConfig.traced_fields: {f!r} is not a jax.Array field of mjx.Model")
   plant = make_plant(info, data0, jnp.asarray(theta0), wire0, mj_model.jnt_limited, mx,
-                     tuple(config.traced_fields), impl=config.impl)
+                     tuple(config.traced_fields), impl=impl)
   return Arm(
       plant=plant, model=mx, muscle=nominal,
       nominal=ArmModel(mjx=mx, muscle=nominal, info=info),
       mj_model=mj_model,
       geometric=geo.geometric_model(fns, lower, upper, info),
       fns=fns, info=info, muscle_names=info.muscle_names, joint_names=info.joint_names,
-      theta0=jnp.asarray(theta0), wire0=wire0)
+      theta0=jnp.asarray(theta0), wire0=wire0, impl=impl)

@@ -19,8 +19,9 @@ DEFAULT_XML = "musashi_arm.xml"
 TRACED_MJX_FIELDS = ("site_pos", "geom_size", "geom_rbound", "body_mass",
                      "dof_frictionloss", "dof_damping")
 
-#: Physics backends of `mujoco.mjx` the plant can step with (`ArmConfig.impl`).
-IMPLS = ("jax", "warp")
+#: Physics backends of `mujoco.mjx` the plant can step with (`ArmConfig.impl`); "auto"
+#: picks the faster one for the default JAX device (`sims.arm.resolve_impl`).
+IMPLS = ("auto", "jax", "warp")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -51,9 +52,15 @@ class ArmConfig:
       against gravity (min-norm change from the target tension) before inverting the
       elastic law; without it the arm sags and tracking is poor.
     impl: physics backend: ``"jax"`` (MJX's JAX implementation, differentiable, any
-      device) or ``"warp"`` (MuJoCo Warp through ``mjx.put_model(..., impl="warp")``:
-      float32, no autodiff, CUDA GPU or CPU; needs ``pip install warp-lang``). The
-      geometric model always uses the JAX implementation (it is differentiated).
+      device), ``"warp"`` (MuJoCo Warp through ``mjx.put_model(..., impl="warp")``:
+      float32, no autodiff, CUDA GPU or CPU; needs ``pip install warp-lang``) or
+      ``"auto"`` (default): ``"warp"`` when JAX's default device is a GPU and warp-lang
+      imports, else ``"jax"`` -- the faster one measured on each (H200, 4096 arms: the
+      full closed loop 703 k vs 435 k arm-steps/s; benchmarks/RESULTS.md). Nothing in
+      the closed loop differentiates the plant. The geometric model always uses the JAX
+      implementation (it is differentiated). Runs on different backends differ
+      numerically, and their plant states are different trees (a checkpoint resumes only
+      on the backend that wrote it); pin ``"jax"`` or ``"warp"`` to compare devices.
     warp_max_arms: (warp only) most arms one batch may hold. MuJoCo Warp allocates
       contacts for ALL arms of a batch in one buffer; it holds ``warp_max_arms`` x twice
       the JAX implementation's per-arm contacts. When it overflows, every arm of the batch
@@ -82,7 +89,7 @@ class ArmConfig:
   f_min: float = 5.0
   gravity_comp: bool = True
   traced_fields: tuple[str, ...] = TRACED_MJX_FIELDS
-  impl: str = "jax"
+  impl: str = "auto"
   warp_max_arms: int = 8192
 
   def __post_init__(self):

@@ -24,7 +24,7 @@ def test_first_arms_of_a_population_are_the_same_arms(monkeypatch):
     from sims import randomize as rnd
 
     seen = []
-    monkeypatch.setattr(arm_lib, "make_arm", lambda model: argparse.Namespace(nominal=None))
+    monkeypatch.setattr(arm_lib, "make_arm", lambda model, config=None: argparse.Namespace(nominal=None))
     monkeypatch.setattr(rnd, "randomize", lambda model, keys, params: (seen.append(keys), (None, None))[1])
     common.make_arms(_args(arms=8))
     sub_args = _args(arms=3)
@@ -40,3 +40,20 @@ def test_dan_arms_without_dan_is_refused():
     """--dan-arms alone is a clear error, not a silent full population."""
     with pytest.raises(ValueError, match="--dan-arms needs --dan"):
         common.adopt_dan_population(_args(dan_arms=2))
+
+
+def test_durations_off_the_chunk_grid_are_refused_before_running():
+    """check_durations names the flag whose seconds are not whole chunks (the sweep once learned 4 min, then failed)."""
+    p = argparse.ArgumentParser()
+    common.check_durations(p, 0.008, 500, seconds=300.0, eval_seconds=40.0)  # 37500 and 5000 steps
+    with pytest.raises(SystemExit):
+        common.check_durations(p, 0.008, 500, seconds=300.0, eval_seconds=30.0)  # 3750 steps
+
+
+def test_duration_error_message_names_the_flag(capsys):
+    """The error says which flag, its steps and the chunk."""
+    p = argparse.ArgumentParser()
+    with pytest.raises(SystemExit):
+        common.check_durations(p, 0.008, 500, eval_seconds=30.0)
+    err = capsys.readouterr().err
+    assert "--eval-seconds 30 s is 3750 control steps" in err and "--chunk 500" in err

@@ -39,3 +39,21 @@ def test_learn_evaluate_and_metrics_keys():
         one = experiments.evaluate(eval_fn, eval_state, models, PARAMS, s, 0.4, dt, chunk, progress=False)[0]
         for name, a, b in zip(experiments.Tally._fields, one, batched[t]):
             np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6, err_msg=name)
+
+
+def test_tile_state_keeps_shared_leaves_once():
+    """tile_state copies per-arm leaves K times and leaves a batch-shared buffer (MuJoCo Warp's contacts) alone."""
+    models = tp.models(jax.random.key(1), 3)
+    v = network.init(jax.random.key(0), tp.M)
+    state = jax.vmap(lambda k, m: loop.init(k, tp.PLANT, tp.GEOMETRIC, v, m, PARAMS))(
+        jax.random.split(jax.random.key(2), 3), models)
+    shared = {"_impl": {"contact__dist": np.zeros((7,), np.float32), "contact__pos": np.zeros((3, 3), np.float32)}}
+    state = state._replace(plant=(state.plant, shared))  # a stand-in for warp's shared contact buffer
+    axes = experiments.state_axes(state)
+    assert axes.plant[1]["_impl"]["contact__dist"] is None and axes.plant[1]["_impl"]["contact__pos"] is None
+    tiled = experiments.tile_state(state, 2)
+    assert tiled.plant[1]["_impl"]["contact__pos"].shape == (3, 3)  # leading 3 = arms, but a contact buffer
+    assert tiled.plant[1]["_impl"]["contact__dist"].shape == (7,)
+    np.testing.assert_array_equal(np.asarray(tiled.t), np.concatenate([np.asarray(state.t)] * 2))
+    for a, b in zip(jax.tree.leaves(tiled.learner), jax.tree.leaves(state.learner)):
+        assert a.shape[0] == 2 * b.shape[0]

@@ -45,6 +45,18 @@ def test_config_rejects_unknown_backend():
         ArmConfig(impl="warp", warp_max_arms=0)
 
 
+def test_auto_backend_is_jax_off_gpu():
+    """impl="auto" (the default) resolves to MJX's JAX implementation when JAX has no GPU."""
+    from sims.arm import resolve_impl
+
+    assert ArmConfig().impl == "auto"
+    if jax.default_backend() != "gpu":
+        assert resolve_impl("auto") == "jax"
+    assert resolve_impl("jax") == "jax" and resolve_impl("warp") == "warp"
+    with pytest.raises(ValueError, match="impl"):
+        resolve_impl("cuda")
+
+
 @pytest.mark.skipif(HAVE_WARP, reason="warp-lang is installed")
 def test_missing_warp_names_the_install():
     with pytest.raises(ImportError, match="pip install warp-lang"):
