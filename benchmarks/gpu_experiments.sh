@@ -8,7 +8,10 @@
 # without preallocation. Their wall times are therefore *not* throughput figures: those come
 # from benchmarks/throughput.py, run alone. Each job writes OUT/<job>/ and OUT/<job>.log and
 # is stopped after $JOB_TIMEOUT seconds (default 560) so that the others' results survive.
-# OL_EVAL / MOD_EVAL shorten the evaluation runs [s] (defaults 300 / 150). DAN=DIR (an
+# OL_EVAL / MOD_EVAL set the evaluation runs [s] (defaults 60 / 60, sized from measured
+# wall times: online_learning with 60 s took 314 s alone on an H100; the two modification
+# jobs side by side on an H200 took 204-221 s with 40 s, about 4 s of wall per second of
+# evaluation, so 100 s did not finish in 300 s). DAN=DIR (an
 # online_learning OUT/dan folder, e.g. carried from an earlier call) makes the modification
 # jobs use those 256 arms' DANs instead of learning their own for 300 s first, and the IK job
 # the first 64 of them (at their f_thre, 200 N); IK_TARGETS sets its targets per arm (64).
@@ -39,14 +42,14 @@ run() {  # name, command...
 
 for job in $JOBS; do
   case $job in
-    online_learning) run "$job" python examples/online_learning.py --arms 256 --seconds 300 --eval-seconds "${OL_EVAL:-300}" \
+    online_learning) run "$job" python examples/online_learning.py --arms 256 --seconds 300 --eval-seconds "${OL_EVAL:-60}" \
                        --chunk 500 --no-progress --out "$OUT/$job" ;;
-    online_learning_balanced) run "$job" python examples/online_learning.py --arms 256 --seconds 300 --eval-seconds "${OL_EVAL:-300}" \
+    online_learning_balanced) run "$job" python examples/online_learning.py --arms 256 --seconds 300 --eval-seconds "${OL_EVAL:-60}" \
                        --balance 1 --chunk 500 --no-progress --out "$OUT/$job" ;;
     muscle_modification) run "$job" python examples/muscle_modification.py --arms 256 --seconds 300 ${DAN_ARGS[@]+"${DAN_ARGS[@]}"} \
-                       --eval-seconds "${MOD_EVAL:-150}" --chunk 250 --no-progress --out "$OUT/$job" ;;
+                       --eval-seconds "${MOD_EVAL:-60}" --chunk 250 --no-progress --out "$OUT/$job" ;;
     modification_approach) run "$job" python examples/muscle_modification.py --arms 256 --seconds 300 ${DAN_ARGS[@]+"${DAN_ARGS[@]}"} \
-                       --eval-seconds "${MOD_EVAL:-150}" --chunk 250 --method approach --slew 2 --no-progress --out "$OUT/$job" ;;
+                       --eval-seconds "${MOD_EVAL:-60}" --chunk 250 --method approach --slew 2 --no-progress --out "$OUT/$job" ;;
     prioritized_ik) run "$job" python examples/prioritized_ik.py --arms 64 --targets "${IK_TARGETS:-64}" --seconds 300 \
                        ${DAN_ARGS[@]+"${DAN_ARGS[@]}" --dan-arms 64 --f-thre 200} --chunk 500 --no-progress --out "$OUT/$job" ;;
     sweep) run "$job" python examples/sweep.py --arms 8 --seconds 300 --eval-seconds "${SWEEP_EVAL:-60}" --chunk 500 \
