@@ -114,15 +114,24 @@ def percentiles_from_hist(hist: np.ndarray, top: float, qs=(50, 90, 99, 99.9)) -
 
 
 def bn_stats(variables) -> dict:
-    """Bounds of the BatchNorm running statistics over all arms and layers."""
+    """Bounds of the BatchNorm running statistics over all arms and layers, and the
+    median arm's (leaves carry a leading arm axis): the maximum is one arm's, the median
+    tells whether the population drifts or a few arms do."""
     means = [np.asarray(v["mean"]) for v in variables["batch_stats"].values()]
     vars_ = [np.asarray(v["var"]) for v in variables["batch_stats"].values()]
-    return {
+    per_arm = lambda xs, f: np.max(np.stack([f(x.reshape(x.shape[0], -1)).max(axis=1) for x in xs]), axis=0)  # noqa: E731
+    arm_var = per_arm(vars_, lambda x: x) if vars_[0].ndim > 1 else None
+    arm_mean = per_arm(means, np.abs) if means[0].ndim > 1 else None
+    out = {
         "finite": bool(all(np.all(np.isfinite(x)) for x in means + vars_)),
         "max_abs_mean": float(max(np.nanmax(np.abs(x)) for x in means)),
         "max_var": float(max(np.nanmax(x) for x in vars_)),
         "min_var": float(min(np.nanmin(x) for x in vars_)),
     }
+    if arm_var is not None:
+        out.update({"median_arm_max_var": float(np.nanmedian(arm_var)), "max_var_arm": int(np.nanargmax(arm_var)),
+                    "median_arm_max_abs_mean": float(np.nanmedian(arm_mean))})
+    return out
 
 
 def all_finite(tree) -> np.ndarray:

@@ -80,6 +80,9 @@ def overall(history) -> dict:
         "bn_max_abs_mean": max(h["bn"]["max_abs_mean"] for h in history),
         "bn_max_var": max(h["bn"]["max_var"] for h in history),
         "bn_min_var": min(h["bn"]["min_var"] for h in history),
+        # the median arm's largest running variance (windows since it was recorded): drift of the
+        # population, as opposed to the maximum, which is one arm's
+        "bn_median_arm_max_var": [h["bn"]["median_arm_max_var"] for h in history if "median_arm_max_var" in h["bn"]],
         "agreement_first": agree[0], "agreement_last": agree[-1], "agreement_min": min(agree),
         "memory_key": mem_key, "memory_first_bytes": mem[0], "memory_last_bytes": mem[-1], "memory_max_bytes": max(mem),
         # growth after the first window (which includes compilation and first allocations)
@@ -170,7 +173,7 @@ def main():
         write()
         print(f"  t={h['t_robot_s']:6.0f} s  agreement {h['agreement']:.3f}  balanced {h['balanced_accuracy']:.3f}  "
               f"updates {h['updates']}  loss {h['loss_mean'] or float('nan'):.3f}  bn |mean|<={h['bn']['max_abs_mean']:.3g} "
-              f"var in [{h['bn']['min_var']:.3g}, {h['bn']['max_var']:.3g}]  rss {h['rss_bytes'] / 2**20:.0f} MiB"
+              f"var in [{h['bn']['min_var']:.3g}, {h['bn']['max_var']:.3g}] (median arm {h['bn']['median_arm_max_var']:.3g})  rss {h['rss_bytes'] / 2**20:.0f} MiB"
               + (f"  device {h['device_bytes_in_use'] / 2**20:.0f} MiB" if "device_bytes_in_use" in h else ""))
     path = write()
     o = overall(history)
