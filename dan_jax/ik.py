@@ -12,6 +12,10 @@ Every Gauss-Newton iteration linearises the tasks around the current angles
 * hard (every level):  ``lower <= theta + dtheta <= upper`` and
   ``|dtheta_j| <= radius <= max_step`` (the trust region of the loop below);
 * level 1:  ``J dtheta = x_ref - fk(theta)``  (``J = dfk/dtheta``, task units, m);
+  with ``level1="box"`` [ours] the inequality ``|x_ref - fk(theta) - J dtheta|_i <= s``
+  per task axis, ``s = target_slack / sqrt(k)`` (so the hand ends within
+  ``target_slack`` [m] of ``x_ref``, Euclidean): the lower levels may use what that
+  slack frees (on an arm whose hand lies on the forearm axis, the elbow flexion);
 * level 2, ``level2="posture"`` (the paper): for every stored avoidance posture
   ``theta_a,i`` (fixed capacity ``K`` + mask), ``|theta - theta_a,i| > d`` linearised as
   ``n_i . (theta + dtheta - theta_a,i) >= d`` with ``n_i = (theta - theta_a,i) / |.|``,
@@ -157,6 +161,11 @@ class IKParams:
         avoidance-set capacity.
       level2: static, ``"posture"`` (the paper) or ``"gradient"`` (posture rows plus
         the linearised DAN danger) [ours].
+      level1: static, ``"exact"`` (the paper: reach ``x_ref``) or ``"box"`` [ours]:
+        reach within ``target_slack`` of it, so lower levels get that freedom.
+      target_slack: [m] ``level1="box"`` only (``>= 0``): the Euclidean distance from
+        ``x_ref`` that counts as reached (a box of half-width ``target_slack /
+        sqrt(k)`` per axis, inside that ball). ``tolerance`` applies on top.
     """
 
     tolerance: float = 1e-3
@@ -172,6 +181,8 @@ class IKParams:
     qp_iterations: int = static(20)
     max_tries: int = static(4)
     level2: str = static("posture")
+    target_slack: float = 0.0
+    level1: str = static("exact")
 
     def __post_init__(self):
         for name in ("iterations", "qp_iterations", "max_tries"):
@@ -180,6 +191,18 @@ class IKParams:
                 raise ValueError(f"IKParams.{name} must be an int >= 1, got {v!r}")
         if self.level2 not in ("posture", "gradient"):
             raise ValueError(f"IKParams.level2 must be 'posture' or 'gradient', got {self.level2!r}")
+        if self.level1 not in ("exact", "box"):
+            raise ValueError(f"IKParams.level1 must be 'exact' or 'box', got {self.level1!r}")
+        if not isinstance(self.target_slack, jax.core.Tracer):
+            try:
+                slack = np.asarray(self.target_slack, np.float64)
+            except (TypeError, ValueError):
+                slack = None  # sentinels placed by jax tree utilities
+            if slack is not None:
+                if not (np.all(np.isfinite(slack)) and np.all(slack >= 0)):
+                    raise ValueError(f"IKParams.target_slack must be a finite [m] >= 0, got {self.target_slack!r}")
+                if self.level1 == "exact" and np.any(slack != 0):
+                    raise ValueError("IKParams.target_slack > 0 needs level1='box' (exact reaching ignores it)")
         for name in ("tolerance", "damping", "max_step", "d", "step_tol", "rank_tol", "avoid_tol"):
             v = getattr(self, name)
             if not isinstance(v, jax.core.Tracer):
@@ -261,6 +284,11 @@ def stack_tasks(*tasks: LinearTask) -> LinearTask:
     kind = kinds.pop() if len(kinds) == 1 else "range"
     cat = lambda f: jnp.concatenate([getattr(t, f) for t in tasks])  # noqa: E731
     return LinearTask(cat("A"), cat("lower"), cat("upper"), cat("mask"), kind)
+
+
+def _reach_limit(params: IKParams):
+    """[m] end-effector error up to which a target counts as reached."""
+    return params.tolerance + (params.target_slack if params.level1 == "box" else 0.0)
 
 
 def _check_shape(name: str, x, shape: tuple) -> None:
@@ -529,8 +557,19 @@ def solve(
         J, x = fk_jac(theta)
         return jnp.asarray(x, dtype), jnp.asarray(J, dtype)
 
+    norm = lambda v: jnp.sqrt(jnp.sum(v**2))  # noqa: E731
+    # level1="box": half-width per task axis of a box inside the target_slack ball
+    half = jnp.asarray(params.target_slack, dtype) / jnp.sqrt(jnp.asarray(x_ref.shape[0], dtype))
+
+    def level1_violation(x):
+        """[m] how far fk(theta) = x is from counting as reached (the level-1 error)."""
+        if params.level1 == "exact":
+            return norm(x_ref - x)
+        return norm(jnp.maximum(jnp.abs(x_ref - x) - half, 0.0))
+
     def tasks_at(theta, x, J):
-        level1 = equality_task(J, x_ref - x)
+        e = x_ref - x
+        level1 = equality_task(J, e) if params.level1 == "exact" else inequality_task(J, upper=e + half, lower=e - half)
         level2 = []
         if avoid.shape[0] > 0:
             level2.append(_avoid_rows(theta, J, avoid, avoid_mask, params.d)[0])
@@ -575,7 +614,6 @@ def solve(
     x_init, J_init = kin(theta_init)
     _, hinfo0 = jax.eval_shape(step, theta_init, x_init, J_init, jnp.asarray(params.max_step, dtype))
     zeros_res = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), hinfo0.residuals)
-    norm = lambda v: jnp.sqrt(jnp.sum(v**2))  # noqa: E731
 
     class Carry(NamedTuple):
         theta: Array
@@ -593,8 +631,8 @@ def solve(
         cand, hinfo = step(c.theta, c.x, c.J, c.radius)
         cand = correct(c.theta, c.x, c.J, c.radius, cand)
         x_c, J_c = kin_pair(cand)
-        err = norm(x_ref - c.x)
-        err_c = jnp.sqrt(jnp.sum((x_ref[None, :] - x_c) ** 2, axis=-1))  # (2,)
+        err = level1_violation(c.x)
+        err_c = jax.vmap(level1_violation)(x_c)  # (2,)
         # Trust-region acceptance on the level-1 error (the nonlinear face of strict
         # priority): a step may not make level 1 worse, except for second-order drift
         # below half the tolerance, which lets level 2 move once the target is reached.
@@ -635,7 +673,7 @@ def solve(
     if params.level2 == "gradient":
         l2_ok = l2_ok & (jnp.reshape(danger(theta), ()) <= params.p_target + 1e-3)
     status = jnp.where(
-        ee > params.tolerance, Status.LEVEL1_INFEASIBLE,
+        level1_violation(c.x) > params.tolerance, Status.LEVEL1_INFEASIBLE,
         jnp.where(l2_ok, Status.CONVERGED, Status.LEVEL2_INFEASIBLE),
     ).astype(jnp.int32)
     return theta, IKInfo(status, ee, margin.astype(dtype), it, res)
@@ -777,14 +815,14 @@ def solve_avoiding(
     c = jax.lax.while_loop(cond, body, init)
     k, thetas, p_hist, ee_hist, safe = c.k, c.thetas, c.p_hist, c.ee_hist, c.safe
     tried = jnp.arange(K) < k
-    reached = tried & (ee_hist <= params.tolerance)
+    reached = tried & (ee_hist <= _reach_limit(params))
     # Prefer: reached target, then lowest p; among unreached, the lowest ee error.
     score = jnp.where(reached, p_hist, jnp.where(tried, 2.0 + ee_hist, jnp.inf))
     chosen = jnp.where(safe, k - 1, jnp.argmin(score)).astype(jnp.int32)
     theta = thetas[chosen]
     p_c, ee_c = p_hist[chosen], ee_hist[chosen]
     status = jnp.where(
-        ee_c > params.tolerance, AvoidStatus.LEVEL1_INFEASIBLE,
+        ee_c > _reach_limit(params), AvoidStatus.LEVEL1_INFEASIBLE,
         jnp.where(p_c <= params.p_threshold, AvoidStatus.SAFE, AvoidStatus.UNSAFE),
     ).astype(jnp.int32)
     return theta, AvoidInfo(

@@ -19,6 +19,10 @@ runs with two level-2 variants:
   ``--exec-resolves`` times. It measures the posture mechanism with a perfect
   danger judge, and is what a real robot can do by trying a posture.
 
+``--target-slack S`` [ours] lets every variant reach within ``S`` [m] of the target
+(``IKParams(level1="box")``) instead of exactly, so level 2 may use that freedom; on an
+arm whose hand lies on the forearm axis an exact 3-D target fixes the elbow flexion.
+
 Each posture is checked by *executing* it: from the arm's rest state the command
 moves linearly in muscle length to ``l = g(theta, f_target)`` over ``--ramp``
 seconds and holds it until ``--hold`` seconds, through the randomized arm's plant
@@ -281,9 +285,14 @@ def main():
     p.add_argument("--exec-resolves", type=int, default=3,
                    help="[ours] executed-feedback variant: re-solves after executed danger (0: skip it)")
     p.add_argument("--d", type=float, default=0.2, help="distance kept from avoidance postures [rad] (paper: 0.2)")
+    p.add_argument("--target-slack", type=float, default=0.0,
+                   help="[m] reach within this distance of the target (IKParams level1='box') so level 2 can use it; "
+                        "0: exact, the paper [ours]")
     p.add_argument("--no-gradient", action="store_true", help="skip the gradient level-2 variant [ours]")
     p.add_argument("--render", action="store_true", help="also render the two postures offscreen (MuJoCo)")
     args = p.parse_args()
+    if not (np.isfinite(args.target_slack) and args.target_slack >= 0):
+        p.error(f"--target-slack must be a finite distance >= 0 [m], got {args.target_slack}")
     out = common.out_dir(args, "prioritized_ik")
     facts = common.device_facts()
     saved = common.adopt_dan_population(args)  # the DANs belong to the arms they learned on
@@ -308,9 +317,10 @@ def main():
     x_ref = jax.jit(jax.vmap(jax.vmap(geo.forward_kinematics)))(theta_goal)
     f_t = jnp.full((geo.n_muscles,), args.f_target, jnp.float32)
 
+    level1 = {"level1": "box", "target_slack": args.target_slack} if args.target_slack > 0 else {}
     infos = {}
     for variant in ("posture",) + (() if args.no_gradient else ("gradient",)):
-        ikp = ik.IKParams(level2=variant, max_tries=args.max_tries, d=args.d)
+        ikp = ik.IKParams(level2=variant, max_tries=args.max_tries, d=args.d, **level1)
         solver = make_solver(geo, f_t, ikp)
         t0 = time.perf_counter()
         _, info = solver(variables, theta0, x_ref, jnp.zeros((A, T, 0, n)), jnp.zeros((A, T, 0), bool))
@@ -351,7 +361,7 @@ def main():
     dang_first = ex_first["danger_hold"]
     if args.exec_resolves > 0:
         t0 = time.perf_counter()
-        fb_solver = make_solver(geo, f_t, ik.IKParams(level2="posture", max_tries=1, d=args.d))
+        fb_solver = make_solver(geo, f_t, ik.IKParams(level2="posture", max_tries=1, d=args.d, **level1))
         fb = execution_feedback(fb_solver, executor, models, variables, theta0, x_ref, keys[:, :T], first,
                                 infos["posture"].ee_history[..., 0], ex_first, args.exec_resolves)
         timing["executed_feedback_s"] = time.perf_counter() - t0  # incl. compile
@@ -415,8 +425,9 @@ def main():
                          "f_target": args.f_target, "max_tries": args.max_tries,
                          "exec_resolves": args.exec_resolves, "ramp_s": args.ramp, "hold_s": args.hold,
                          "danger_label": "safety dl > 0 during the hold (after the ramp)",
-                         "ik_params": {k: getattr(ik.IKParams(d=args.d), k) for k in ("tolerance", "d", "p_threshold", "p_target",
-                                                                              "max_step", "iterations")},
+                         "ik_params": {k: getattr(ik.IKParams(d=args.d, **level1), k)
+                                       for k in ("tolerance", "d", "p_threshold", "p_target", "max_step", "iterations",
+                                                 "level1", "target_slack")},
                          "dan": dan_info, "model": args.model or "built-in"}
     metrics["timing"] = timing
     metrics.update(facts)

@@ -319,3 +319,63 @@ def test_bad_shapes_raise_value_error():
         ik.solve(THETA0, jnp.zeros(3), fk, LOWER, UPPER, avoid, jnp.zeros(3, bool))
     with pytest.raises(ValueError, match="level2"):
         ik.IKParams(level2="nope")
+
+
+# ------------------------------------------------------- level1="box" [ours]
+
+
+def _fk2(q):
+    """Planar 2-link arm (0.3 m, 0.25 m): theta [rad] -> hand (x, y) [m]; no null space."""
+    a = jnp.cumsum(q)
+    return jnp.array([0.3 * jnp.cos(a[0]) + 0.25 * jnp.cos(a[1]), 0.3 * jnp.sin(a[0]) + 0.25 * jnp.sin(a[1])])
+
+
+LO2, HI2 = jnp.array([-2.5, 0.1]), jnp.array([2.5, 2.5])
+BOX = ik.IKParams(level1="box", target_slack=0.03, d=0.05)
+
+
+@pytest.fixture(scope="module")
+def box_case():
+    """An avoidance posture at the exact solution of a 2-link arm, solved exact and with a 3-cm box."""
+    q0, x = jnp.array([0.3, 0.8]), _fk2(jnp.array([0.5, 1.2]))
+    none = (jnp.zeros((1, 2)), jnp.zeros(1, bool))
+    theta1, _ = _jit(lambda: ik.solve(q0, x, _fk2, LO2, HI2, *none))()
+    avoid = (theta1[None, :], jnp.ones(1, bool))
+    exact = _jit(lambda: ik.solve(q0, x, _fk2, LO2, HI2, *avoid, ik.IKParams(d=0.05)))()
+    box = _jit(lambda: ik.solve(q0, x, _fk2, LO2, HI2, *avoid, BOX))()
+    return x, theta1, exact, box
+
+
+def test_exact_level1_leaves_no_room_without_null_space(box_case):
+    """With 2 joints and a 2-D target, the exact hierarchy cannot move off the avoided posture."""
+    _, _, (_, info), _ = box_case
+    assert int(info.status) == ik.Status.LEVEL2_INFEASIBLE and float(info.ee_error) < 1e-3
+
+
+def test_box_level1_frees_level2_within_the_slack(box_case):
+    """level1='box' keeps d from the avoided posture and the hand within target_slack of x_ref."""
+    x, theta1, _, (theta, info) = box_case
+    assert int(info.status) == ik.Status.CONVERGED
+    assert float(jnp.linalg.norm(theta - theta1)) >= BOX.d - BOX.avoid_tol
+    assert float(info.ee_error) <= BOX.target_slack + BOX.tolerance
+    assert float(jnp.linalg.norm(_fk2(theta) - x)) == pytest.approx(float(info.ee_error), abs=1e-5)
+    assert bool(jnp.all((theta >= LO2) & (theta <= HI2)))
+
+
+def test_box_without_avoidance_reaches_inside_the_box():
+    """Without lower levels, the box is reached (0.7 rad away) and the status says so."""
+    x = _fk2(jnp.array([0.9, 0.4]))
+    theta, info = _jit(lambda: ik.solve(jnp.array([0.3, 1.5]), x, _fk2, LO2, HI2, jnp.zeros((0, 2)),
+                                        jnp.zeros(0, bool), BOX))()
+    assert int(info.status) == ik.Status.CONVERGED and float(info.ee_error) <= BOX.target_slack + BOX.tolerance
+
+
+def test_target_slack_needs_box_and_must_be_nonnegative():
+    """A slack with exact reaching, or a negative / non-finite slack, is refused."""
+    with pytest.raises(ValueError, match="level1='box'"):
+        ik.IKParams(target_slack=0.01)
+    for bad in (-0.01, float("nan")):
+        with pytest.raises(ValueError, match="target_slack"):
+            ik.IKParams(level1="box", target_slack=bad)
+    with pytest.raises(ValueError, match="level1"):
+        ik.IKParams(level1="ball")
