@@ -152,3 +152,25 @@ def test_warp_contact_overflow_is_flagged():
             np.testing.assert_array_equal(np.asarray(state.data.qpos), np.broadcast_to(qpos0, (n, qpos0.size)))
         else:
             assert np.all(meas.extras.finite) and np.all(meas.extras.torso_contact)
+
+
+@needs_warp
+def test_tiled_warp_loop_state_steps(warp_arm):
+    """experiments.tile_state keeps MuJoCo Warp's shared contact buffer once, so the tiled
+    state (the snapshot evaluation's K x N arms) steps; tiling it per arm was refused by MJX."""
+    from dan_jax import experiments, loop, network
+    from dan_jax.loop import LoopConfig, LoopParams
+
+    arm, n = warp_arm, 2
+    models, axes = randomize(arm.nominal, jax.random.split(jax.random.key(1), n))
+    v = network.init(jax.random.key(0), arm.plant.n_muscles)
+    state = jax.vmap(lambda k, m: loop.init(k, arm.plant, arm.geometric, v, m, LoopParams()), in_axes=(0, axes))(
+        jax.random.split(jax.random.key(2), n), models)
+    tiled = experiments.tile_state(state, 2)
+    assert tiled.plant.data._impl.contact__dist.shape == state.plant.data._impl.contact__dist.shape
+    assert tiled.plant.data.qpos.shape == (2 * n, arm.plant.n_joints)
+    fn = loop.batched(loop.make_rollout(arm.plant, arm.geometric, LoopConfig(learn=False)), model_axes=axes)
+    out, rec = fn(tiled, experiments._tile(models, 2, axes), LoopParams(), 3)
+    assert bool(jnp.all(jnp.isfinite(out.plant.data.qpos)))
+    # the copies of an arm start alike and see the same keys: they stay identical
+    np.testing.assert_array_equal(np.asarray(out.plant.data.qpos[:n]), np.asarray(out.plant.data.qpos[n:]))
