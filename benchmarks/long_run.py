@@ -33,6 +33,7 @@ import _common
 import _reliability as rel
 from dan_jax import CommandParams, OnlineParams, SafetyParams, checkpoint, loop, metrics, runner
 from dan_jax.loop import LoopConfig, LoopParams
+from sims.config import IMPLS
 
 
 @jax.jit
@@ -80,9 +81,10 @@ def overall(history) -> dict:
         "bn_max_abs_mean": max(h["bn"]["max_abs_mean"] for h in history),
         "bn_max_var": max(h["bn"]["max_var"] for h in history),
         "bn_min_var": min(h["bn"]["min_var"] for h in history),
-        # the median arm's largest running variance (windows since it was recorded): drift of the
+        # the median arm's largest running variance (max over the windows that record it): drift of the
         # population, as opposed to the maximum, which is one arm's
-        "bn_median_arm_max_var": [h["bn"]["median_arm_max_var"] for h in history if "median_arm_max_var" in h["bn"]],
+        "bn_median_arm_max_var": max((h["bn"]["median_arm_max_var"] for h in history if "median_arm_max_var" in h["bn"]),
+                                     default=None),
         "agreement_first": agree[0], "agreement_last": agree[-1], "agreement_min": min(agree),
         "memory_key": mem_key, "memory_first_bytes": mem[0], "memory_last_bytes": mem[-1], "memory_max_bytes": max(mem),
         # growth after the first window (which includes compilation and first allocations)
@@ -101,7 +103,7 @@ def main():
     p.add_argument("--update-slots", type=int, default=-1,
                    help="learner updates computed per step (-1: ceil(arms/64), as the examples; 0: every arm, masked)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--impl", choices=["auto", "jax", "warp"], default="auto",
+    p.add_argument("--impl", choices=IMPLS, default="auto",
                    help="physics backend (auto: MuJoCo Warp on a GPU with warp-lang); a run resumes only on its own")
     p.add_argument("--quick", action="store_true", help="small CPU run: 16 arms, 60 s, 10 s windows, update every 10 steps")
     p.add_argument("--checkpoint-dir", default=None, help="save after every window; resume from the last")

@@ -33,6 +33,7 @@ import _common
 import _reliability as rel
 from dan_jax import CommandParams, OnlineParams, SafetyParams, faults, loop, runner
 from dan_jax.loop import LoopConfig, LoopParams
+from sims.config import IMPLS
 
 
 def make_reduce(pop, f_thre):
@@ -88,7 +89,7 @@ def main():
     p.add_argument("--no-modify", action="store_true", help="leave muscle-length modification off (on by default: "
                    "every part of the loop runs while faults happen)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--impl", choices=["auto", "jax", "warp"], default="auto",
+    p.add_argument("--impl", choices=IMPLS, default="auto",
                    help="physics backend of the sims arms (auto: MuJoCo Warp on a GPU with warp-lang)")
     p.add_argument("--quick", action="store_true", help="small CPU run: 32 arms x 500 steps (toy: 256 x 2000)")
     p.add_argument("--out", default=None, help="folder for soak.json")

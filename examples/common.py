@@ -29,7 +29,9 @@ def parser(description: str, arms: int, seconds: float) -> argparse.ArgumentPars
     p.add_argument("--out", type=str, required=False, default=None, help="output folder (default: out/<script>)")
     p.add_argument("--chunk", type=int, default=250, help="control steps per compiled call")
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
-    p.add_argument("--impl", choices=["auto", "jax", "warp"], default="auto",
+    from sims.config import IMPLS
+
+    p.add_argument("--impl", choices=IMPLS, default="auto",
                    help="physics backend (sims.config.ArmConfig.impl): auto = MuJoCo Warp on a GPU with "
                         "warp-lang, else MJX's JAX implementation")
     p.add_argument("--update-slots", type=int, default=-1,
@@ -54,20 +56,19 @@ def learn_rollout(arm, config, axes, args, params_axes=None, n_arms: int | None 
     return loop.batched_rollout(arm.plant, arm.geometric, config, model_axes=axes, params_axes=params_axes)
 
 
-def check_durations(p: argparse.ArgumentParser, dt: float, chunk: int, **seconds: float) -> None:
+def check_durations(p: argparse.ArgumentParser, dt: float, chunk: int, durations: dict[str, float]) -> None:
     """Refuse, before anything runs, a duration that is not whole chunks of control steps.
 
-    ``seconds`` maps a flag's name (``eval_seconds``) to its value [s]. The runner
-    needs whole chunks; checking here spares a GPU run that would learn for minutes and
-    then stop at the evaluation.
+    ``durations`` maps what the user set (``"--eval-seconds"``, or e.g. ``"--seconds / 3"``
+    for snapshot times) to its value [s]. The runner needs whole chunks; checking here
+    spares a GPU run that would learn for minutes and then stop at the evaluation.
     """
     if chunk < 1:
         p.error(f"--chunk must be >= 1, got {chunk}")
-    for name, s in seconds.items():
+    for label, s in durations.items():
         n = s / dt
         if not (n > 0 and abs(n - round(n)) < 1e-6 and round(n) % chunk == 0):
-            flag = "--" + name.replace("_", "-")
-            p.error(f"{flag} {s:g} s is {n:g} control steps of {dt * 1e3:g} ms, not a multiple of "
+            p.error(f"{label} {s:g} s is {n:g} control steps of {dt * 1e3:g} ms, not a multiple of "
                     f"--chunk {chunk} ({chunk * dt:g} s): use a multiple of {chunk * dt:g} s or another --chunk")
 
 

@@ -44,8 +44,8 @@ def main():
     arm, models, axes = common.make_arms(args)
     facts["physics"] = arm.impl
     dt = arm.plant.dt
-    common.check_durations(p, dt, args.chunk, eval_seconds=eval_s,
-                           **({} if saved is not None else {"seconds": args.seconds}))
+    common.check_durations(p, dt, args.chunk, {"--eval-seconds": eval_s,
+                                               **({} if saved is not None else {"--seconds": args.seconds})})
     params = LoopParams(safety=SafetyParams(f_thre=args.f_thre, f_fault=max(400.0, 2 * args.f_thre)))
     c_loss = ModifyParams().c_loss if args.c_loss is None else args.c_loss
     params = params.replace(modify=ModifyParams(c_loss=c_loss, slew=args.slew, method=args.method))

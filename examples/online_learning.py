@@ -48,7 +48,8 @@ def main():
     facts["physics"] = arm.impl
     dt = arm.plant.dt
     # the snapshots at 1/3 and 2/3 of the run fall on chunk boundaries too
-    common.check_durations(p, dt, args.chunk, seconds=args.seconds / 3, eval_seconds=eval_s)
+    common.check_durations(p, dt, args.chunk, {"--seconds / 3 (snapshot spacing)": args.seconds / 3,
+                                               "--eval-seconds": eval_s})
     variables, t_pre = common.initial_dan(arm, args.seed, args.arms if args.own_dan else None, joint=args.dan_input == "joint")
     print(f"initial training: {t_pre:.1f} s")
     if not args.own_dan:

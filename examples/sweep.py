@@ -53,7 +53,7 @@ def main():
     arm, models_a, axes = common.make_arms(args, max_batch=C * A)
     facts["physics"] = arm.impl
     dt = arm.plant.dt
-    common.check_durations(p, dt, args.chunk, seconds=args.seconds, eval_seconds=eval_s)
+    common.check_durations(p, dt, args.chunk, {"--seconds": args.seconds, "--eval-seconds": eval_s})
     # configs x arms flattened into one batch axis: config-major.
     tile = lambda x, ax: x if ax is None else jnp.tile(x, (C,) + (1,) * (x.ndim - 1))  # noqa: E731
     models = jax.tree.map(tile, models_a, axes)

@@ -45,15 +45,15 @@ def test_dan_arms_without_dan_is_refused():
 def test_durations_off_the_chunk_grid_are_refused_before_running():
     """check_durations names the flag whose seconds are not whole chunks (the sweep once learned 4 min, then failed)."""
     p = argparse.ArgumentParser()
-    common.check_durations(p, 0.008, 500, seconds=300.0, eval_seconds=40.0)  # 37500 and 5000 steps
+    common.check_durations(p, 0.008, 500, {"--seconds": 300.0, "--eval-seconds": 40.0})  # 37500 and 5000 steps
     with pytest.raises(SystemExit):
-        common.check_durations(p, 0.008, 500, seconds=300.0, eval_seconds=30.0)  # 3750 steps
+        common.check_durations(p, 0.008, 500, {"--seconds": 300.0, "--eval-seconds": 30.0})  # 3750 steps
 
 
 def test_duration_error_message_names_the_flag(capsys):
     """The error says which flag, its steps and the chunk."""
     p = argparse.ArgumentParser()
     with pytest.raises(SystemExit):
-        common.check_durations(p, 0.008, 500, eval_seconds=30.0)
+        common.check_durations(p, 0.008, 500, {"--eval-seconds": 30.0})
     err = capsys.readouterr().err
     assert "--eval-seconds 30 s is 3750 control steps" in err and "--chunk 500" in err

@@ -1,0 +1,54 @@
+"""Per-layer, per-arm BatchNorm statistics and kernel norms of a long run's checkpoints.
+
+Reads every complete step in ``long_run.py``'s ``--checkpoint-dir`` (sims arms; the
+template state is built for ``--arms`` arms, so it must match the run) and prints, per
+step and layer, the largest running variance, the median arm's largest, the arm that
+holds the maximum, and the Dense kernel norms (max and median over arms) as JSON.
+Impure: reads files, prints.
+
+    python benchmarks/bn_inspect.py runs/long_run_cpu64/ckpt --arms 64
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import jax
+import numpy as np
+
+import _reliability as rel
+from dan_jax import CommandParams, OnlineParams, SafetyParams, checkpoint, network
+from dan_jax.loop import LoopParams
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("checkpoint_dir")
+    p.add_argument("--arms", type=int, default=64)
+    p.add_argument("--impl", default="jax", help="physics backend the run used (its state tree)")
+    args = p.parse_args()
+    pop = rel.population("sims", args.arms, 0, impl=args.impl)
+    v = network.init(jax.random.key(0), pop.geometric.n_muscles)  # a template: values are replaced
+    params = LoopParams(safety=SafetyParams(), online=OnlineParams(), commands=CommandParams())
+    like = rel.init_states(pop, v, params, 1, args.arms)
+    out = {}
+    for step in checkpoint.steps(args.checkpoint_dir):
+        variables = checkpoint.restore(args.checkpoint_dir, like, step)[1].learner.variables
+        row = {}
+        for name, s in variables["batch_stats"].items():
+            var = np.asarray(s["var"]).reshape(args.arms, -1)
+            mean = np.abs(np.asarray(s["mean"])).reshape(args.arms, -1)
+            row[name] = {"max_var": float(var.max()), "median_arm_max_var": float(np.median(var.max(1))),
+                         "max_var_arm": int(var.max(1).argmax()), "max_abs_mean": float(mean.max()),
+                         "median_arm_max_abs_mean": float(np.median(mean.max(1)))}
+        for name, leaf in variables["params"].items():
+            if "kernel" in leaf:
+                norm = np.linalg.norm(np.asarray(leaf["kernel"]).reshape(args.arms, -1), axis=1)
+                row[f"{name}_kernel_norm"] = {"max": float(norm.max()), "median": float(np.median(norm))}
+        out[step] = row
+    print(json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    main()
