@@ -89,7 +89,19 @@ def overall(history) -> dict:
         "memory_key": mem_key, "memory_first_bytes": mem[0], "memory_last_bytes": mem[-1], "memory_max_bytes": max(mem),
         # growth after the first window (which includes compilation and first allocations)
         "memory_growth_after_first_window_bytes": mem[-1] - mem[0],
+        # a resumed run is several processes, each with its own baseline: growth within each
+        # (windows after its first), for the windows that record their process
+        "memory_growth_within_processes_bytes": {
+            proc: ws[-1][mem_key] - ws[0][mem_key] for proc, ws in _by_process(history).items() if len(ws) > 1},
     }
+
+
+def _by_process(history) -> dict:
+    groups: dict = {}
+    for h in history:
+        if "process" in h:
+            groups.setdefault(h["process"], []).append(h)
+    return groups
 
 
 def main():
@@ -167,6 +179,7 @@ def main():
                                  reduce=lambda r: jax.device_get(reduce(r)), progress=not args.no_progress,
                                  desc=f"window {len(history) + 1}/{n_windows}")
         h = window_summary(sums, state, (len(history) + 1) * args.window, time.perf_counter() - t0)
+        h["process"] = facts["date"]  # which process ran the window (a resumed run is several)
         history.append(h)
         if args.checkpoint_dir:
             checkpoint.save(args.checkpoint_dir, len(history) * w_steps, state, {"config": cfg, "history": history})

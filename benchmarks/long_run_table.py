@@ -1,0 +1,92 @@
+"""RESULTS.md's long-run table from a ``long_run.py`` output folder (impure: reads files, prints).
+
+    python benchmarks/long_run_table.py runs/long_run_cpu64            # the markdown table
+    python benchmarks/long_run_table.py runs/long_run_cpu64 --summary  # and the per-process facts
+
+A run finished in pieces is several processes, each with its own memory baseline
+and first-window compile. Windows written since session 7 record their process; for
+older ones the boundaries come from the ``resumed at step N`` lines of the folder's
+``log*.txt`` files (window ``N / steps-per-window`` is the last one before a restart).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+from pathlib import Path
+
+
+def process_of_windows(run: Path, history: list, dt: float, window_s: float) -> list:
+    """A process label per window: its recorded one, else the one implied by the logs."""
+    starts = set()
+    for log in sorted(run.glob("log*.txt")):
+        for m in re.finditer(r"resumed at step (\d+)", log.read_text(errors="replace")):
+            starts.add(int(round(int(m.group(1)) * dt / window_s)))  # windows done before that restart
+    labels, current = [], 0
+    for i, h in enumerate(history):
+        if i in starts:
+            current += 1
+        labels.append(h.get("process", f"process {current + 1} (from logs)"))
+    return labels
+
+
+def fmt(x, spec):
+    return "–" if x is None else format(x, spec)
+
+
+def table(history: list) -> str:
+    rows = ["| t [s] | wall [s] | agreement | balanced acc. | data kept | updates | loss mean / max | BN max \\|mean\\| "
+            "| BN var range | median arm's max var | RSS [MiB] |",
+            "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for h in history:
+        bn = h["bn"]
+        loss = f"{fmt(h['loss_mean'], '.3f')} / {fmt(h['loss_max'], '.3f')}"
+        rows.append(f"| {h['t_robot_s']:.0f} | {h['wall_s']:.0f} | {h['agreement']:.3f} | {h['balanced_accuracy']:.3f} "
+                    f"| {h['data_kept']} | {h['updates']} | {loss} | {bn['max_abs_mean']:.2f} "
+                    f"| {bn['min_var']:.3f}–{bn['max_var']:.2f} | {fmt(bn.get('median_arm_max_var'), '.2f')} "
+                    f"| {h['rss_bytes'] / 2**20:.0f} |")
+    return "\n".join(rows)
+
+
+def summary(history: list, labels: list) -> dict:
+    procs: dict = {}
+    for h, lab in zip(history, labels):
+        procs.setdefault(lab, []).append(h)
+    out = {}
+    for lab, ws in procs.items():
+        out[lab] = {"windows": f"{history.index(ws[0]) + 1}-{history.index(ws[-1]) + 1}",
+                    "rss_first_MiB": round(ws[0]["rss_bytes"] / 2**20),
+                    "rss_last_MiB": round(ws[-1]["rss_bytes"] / 2**20),
+                    "rss_growth_MiB": round((ws[-1]["rss_bytes"] - ws[0]["rss_bytes"]) / 2**20),
+                    "wall_s": round(sum(h["wall_s"] for h in ws))}
+    late = [h for h in history if h["t_robot_s"] > 120]
+    out["since t > 120 s"] = {
+        "agreement": [min(h["agreement"] for h in late), max(h["agreement"] for h in late)] if late else None,
+        "balanced_accuracy": [min(h["balanced_accuracy"] for h in late), max(h["balanced_accuracy"] for h in late)]
+        if late else None,
+        "all_finite": all(h["loss_nonfinite"] == 0 and h["learner_nonfinite_arms"] == 0 and h["bn"]["finite"]
+                          for h in history),
+    }
+    return out
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("run", type=Path, help="long_run.py --out folder (long_run.json, log*.txt)")
+    p.add_argument("--summary", action="store_true", help="also print per-process memory and wall time")
+    args = p.parse_args()
+    d = json.loads((args.run / "long_run.json").read_text())
+    history = d["windows"]
+    steps_per_window = None
+    if len(history) and d["timing"].get("arm_steps"):
+        steps_per_window = d["timing"]["arm_steps"] / len(history) / d["config"]["arms"]
+    dt = d["config"]["window"] / steps_per_window if steps_per_window else 0.008
+    print(table(history))
+    if args.summary:
+        labels = process_of_windows(args.run, history, dt, d["config"]["window"])
+        print(json.dumps(summary(history, labels), indent=1))
+
+
+if __name__ == "__main__":
+    main()
