@@ -15,6 +15,11 @@
 # online_learning OUT/dan folder, e.g. carried from an earlier call) makes the modification
 # jobs use those 256 arms' DANs instead of learning their own for 300 s first, and the IK job
 # the first 64 of them (at their f_thre, 200 N); IK_TARGETS sets its targets per arm (64).
+# prioritized_ik_posture + prioritized_ik_gradient are prioritized_ik split in two processes
+# (posture + executed feedback + the safe-posture search from IK_SEARCH starts (8) / posture +
+# gradient), each within one call's time limit.
+# Compiled programs are cached in $JAX_CACHE (default /tmp/jax_cache), so a job repeated on
+# the same warm machine skips most of its compile.
 # The sweep is 3 c_diff x 3 lr x 2 n_thre x 2 f_thre x 2 buffer rules = 72 configs x 8 arms
 # (SWEEP_EVAL [s], 60). online_learning_balanced is online_learning with the class-balanced buffer.
 # LONG_CKPT=DIR resumes the long run from a carried checkpoint folder (e.g. the CPU run's
@@ -29,7 +34,7 @@ T=${JOB_TIMEOUT:-560}
 DAN_ARGS=()
 [ -n "${DAN:-}" ] && DAN_ARGS=(--dan "$DAN")
 HERE=$(cd "$(dirname "$0")/.." && pwd)
-export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
+export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1 JAX_COMPILATION_CACHE_DIR=${JAX_CACHE:-/tmp/jax_cache}
 mkdir -p "$OUT"
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > "$OUT/gpu.txt" 2>&1 || true
 
@@ -50,8 +55,14 @@ for job in $JOBS; do
                        --eval-seconds "${MOD_EVAL:-60}" --chunk 250 --no-progress --out "$OUT/$job" ;;
     modification_approach) run "$job" python examples/muscle_modification.py --arms 256 --seconds 300 ${DAN_ARGS[@]+"${DAN_ARGS[@]}"} \
                        --eval-seconds "${MOD_EVAL:-60}" --chunk 250 --method approach --slew 2 --no-progress --out "$OUT/$job" ;;
-    prioritized_ik) run "$job" python examples/prioritized_ik.py --arms 64 --targets "${IK_TARGETS:-64}" --seconds 300 \
-                       ${DAN_ARGS[@]+"${DAN_ARGS[@]}" --dan-arms 64 --f-thre 200} --chunk 500 --no-progress --out "$OUT/$job" ;;
+    # prioritized_ik runs every variant in one process; _posture (with the executed-feedback
+    # variant) and _gradient split it in two processes that compile side by side.
+    prioritized_ik|prioritized_ik_posture|prioritized_ik_gradient)
+                    IKV=(); [ "$job" = prioritized_ik_posture ] && IKV=(--no-gradient --search-starts "${IK_SEARCH:-8}")
+                    [ "$job" = prioritized_ik_gradient ] && IKV=(--exec-resolves 0)
+                    run "$job" python examples/prioritized_ik.py --arms 64 --targets "${IK_TARGETS:-64}" --seconds 300 \
+                       ${DAN_ARGS[@]+"${DAN_ARGS[@]}" --dan-arms 64 --f-thre 200} ${IKV[@]+"${IKV[@]}"} \
+                       --chunk 500 --no-progress --out "$OUT/$job" ;;
     sweep) run "$job" python examples/sweep.py --arms 8 --seconds 300 --eval-seconds "${SWEEP_EVAL:-60}" --chunk 500 \
                        --c-diff 5 20 40 --lr 0.003 0.01 0.03 --n-thre 10 30 --f-thre 150 200 --balance 0 1 --no-progress --out "$OUT/$job" ;;
     calibration) run "$job" python benchmarks/sim_calibration.py --arms 256 --seconds 300 --seed 0 --max-wall $((T - 30)) --out "$OUT/$job" ;;

@@ -110,7 +110,8 @@ def adopt_dan_population(args) -> int | None:
     meta = checkpoint.metadata(args.dan)
     for k in ("arms", "seed"):
         if k in meta and meta[k] != getattr(args, k):
-            print(f"--dan was learned with {k}={meta[k]}: using it (not {getattr(args, k)})")
+            keep = f"; --dan-arms {args.dan_arms} keeps the first {args.dan_arms}" if k == "arms" and args.dan_arms else ""
+            print(f"--dan was learned with {k}={meta[k]}: using it (not {getattr(args, k)}){keep}")
             setattr(args, k, int(meta[k]))
     saved = args.arms
     if args.dan_arms is not None:

@@ -19,6 +19,11 @@ runs with two level-2 variants:
   ``--exec-resolves`` times. It measures the posture mechanism with a perfect
   danger judge, and is what a real robot can do by trying a posture.
 
+``--search-starts K`` [ours] bounds what any of them could do: for every target it
+executes the joint angles the target was made from and plain IK from ``K`` random
+starts, and reports how many dangerous first solutions have *some* safe posture
+reaching the target, and each variant's made-safe fraction among those.
+
 ``--target-slack S`` [ours] lets every variant reach within ``S`` [m] of the target
 (``IKParams(level1="box")``) instead of exactly, so level 2 may use that freedom; on an
 arm whose hand lies on the forearm axis an exact 3-D target fixes the elbow flexion.
@@ -139,6 +144,37 @@ def execution_feedback(solver, executor, models, variables, theta0, x_ref, keys,
         print(f"executed feedback, round {r + 1}: {int(dang.sum())} re-solved, "
               f"{int(ex['danger_hold'].sum())} still dangerous when executed")
     return {"theta": theta, "ee_error": ee, "ex": ex, "n_resolves": resolves}
+
+
+
+def safe_posture_search(solver, executor, models, variables, x_ref, keys, lo, hi, theta_goal, starts: int,
+                        rounds: int, reach: float, key) -> dict:
+    """[ours] Is there any posture reaching the target that executes safely?
+
+    An upper bound for every method that only chooses the posture: candidates are
+    the joint angles the target was made from (``x_ref = FK(theta_goal)``) and plain
+    IK (no avoidance) from ``starts`` random start postures; a candidate counts when
+    it reaches the target (ee error <= ``reach`` [m]) and its execution (the pair's
+    key, as for every other posture) is safe. ``solver`` is the one-try solver of the
+    executed-feedback variant (known-posture capacity ``rounds``, all empty here),
+    so nothing new is compiled. Impure driver (a host loop over compiled calls).
+    """
+    A, T, n = theta_goal.shape
+    known = jnp.full((A, T, rounds, n), jnp.nan, jnp.float32)
+    mask = jnp.zeros((A, T, rounds), bool)
+    cands = [(np.asarray(theta_goal), np.zeros((A, T), np.float32))]
+    for s in range(starts):
+        th0 = lo + jax.random.uniform(jax.random.fold_in(key, s), (A, T, n)) * (hi - lo)
+        th, info = solver(variables, th0, x_ref, known, mask)
+        cands.append((np.asarray(th), np.asarray(info.ee_error)))
+    reached, safe = [], []
+    for th, ee in cands:
+        ex = jax.tree.map(np.asarray, executor(models, variables, jnp.asarray(th), keys))
+        reached.append(ee <= reach)
+        safe.append((ee <= reach) & ~ex["danger_hold"])
+    reached, safe = np.stack(reached), np.stack(safe)  # (1 + starts, A, T)
+    return {"safe_any": safe.any(axis=0), "goal_safe": safe[0], "n_safe": safe.sum(axis=0),
+            "n_reached": reached.sum(axis=0)}
 
 
 def make_executor(arm, axes, f_target, safety_params, n_ramp: int, n_steps: int, n_hold_from: int):
@@ -289,10 +325,16 @@ def main():
                    help="[m] reach within this distance of the target (IKParams level1='box') so level 2 can use it; "
                         "0: exact, the paper [ours]")
     p.add_argument("--no-gradient", action="store_true", help="skip the gradient level-2 variant [ours]")
+    p.add_argument("--search-starts", type=int, default=0,
+                   help="[ours] also search for any safe posture reaching each target: the target's own joint "
+                        "angles and plain IK from this many random starts, each executed (an upper bound for "
+                        "posture-choosing methods; 0: skip)")
     p.add_argument("--render", action="store_true", help="also render the two postures offscreen (MuJoCo)")
     args = p.parse_args()
     if not (np.isfinite(args.target_slack) and args.target_slack >= 0):
         p.error(f"--target-slack must be a finite distance >= 0 [m], got {args.target_slack}")
+    if args.search_starts < 0 or args.exec_resolves < 0:
+        p.error("--search-starts and --exec-resolves must be >= 0")
     out = common.out_dir(args, "prioritized_ik")
     facts = common.device_facts()
     saved = common.adopt_dan_population(args)  # the DANs belong to the arms they learned on
@@ -359,9 +401,34 @@ def main():
               f"within 3 {m['made_safe_within_3']}, of those predicted {m['caught']['made_safe_fraction']}, "
               f"re-solves {m['resolves_mean']}, ee max {m['ee_error_max_m']}")
     dang_first = ex_first["danger_hold"]
+    p_first = infos["posture"].p_history[..., 0]
+    metrics["first_solution"] = {
+        "executed_dangerous": int(dang_first.sum()),
+        "executed_dangerous_per_arm": dang_first.sum(axis=1).tolist(),  # danger is often a property of the arm
+        "executed_dangerous_any_phase": int(ex_first["danger_any"].sum()),
+        "predicted_dangerous": int((p_first > 0.1).sum()),
+        "prediction_vs_execution": prediction_quality(p_first, dang_first, 0.1),
+        "peak_tension_mean_N": float(ex_first["peak_tension"].mean()),
+        "nonfinite_executions": int((~ex["finite"]).sum()),
+    }
+
+    metrics["config"] = {"arms": A, "targets": T, "seed": args.seed, "seconds": args.seconds, "f_thre": args.f_thre,
+                         "f_target": args.f_target, "max_tries": args.max_tries,
+                         "exec_resolves": args.exec_resolves, "ramp_s": args.ramp, "hold_s": args.hold,
+                         "danger_label": "safety dl > 0 during the hold (after the ramp)",
+                         "ik_params": {k: getattr(ik.IKParams(d=args.d, **level1), k)
+                                       for k in ("tolerance", "d", "p_threshold", "p_target", "max_step", "iterations",
+                                                 "level1", "target_slack")},
+                         "dan": dan_info, "model": args.model or "built-in"}
+    metrics["timing"] = timing  # the same dict: later stages add to it
+    metrics.update(facts)
+    # Written after every stage, so a run cut off (a time limit) keeps what it measured.
+    metrics["stage"] = "solved and executed"
+    common.write_json(out / "metrics.json", metrics)
+    fb_params = ik.IKParams(level2="posture", max_tries=1, d=args.d, **level1)
+    fb_solver = make_solver(geo, f_t, fb_params)  # one try; compiled at its first call
     if args.exec_resolves > 0:
         t0 = time.perf_counter()
-        fb_solver = make_solver(geo, f_t, ik.IKParams(level2="posture", max_tries=1, d=args.d, **level1))
         fb = execution_feedback(fb_solver, executor, models, variables, theta0, x_ref, keys[:, :T], first,
                                 infos["posture"].ee_history[..., 0], ex_first, args.exec_resolves)
         timing["executed_feedback_s"] = time.perf_counter() - t0  # incl. compile
@@ -387,17 +454,33 @@ def main():
         m = metrics["executed"]
         print(f"executed : dangerous first {m['dangerous_first']}/{m['pairs']}, made safe {m['made_safe_fraction']}, "
               f"within 3 {m['made_safe_within_3']}, re-solves {m['resolves_mean']}, ee max {m['ee_error_max_m']}")
-    p_first = infos["posture"].p_history[..., 0]
-    metrics["first_solution"] = {
-        "executed_dangerous": int(dang_first.sum()),
-        "executed_dangerous_per_arm": dang_first.sum(axis=1).tolist(),  # danger is often a property of the arm
-        "executed_dangerous_any_phase": int(ex_first["danger_any"].sum()),
-        "predicted_dangerous": int((p_first > 0.1).sum()),
-        "prediction_vs_execution": prediction_quality(p_first, dang_first, 0.1),
-        "peak_tension_mean_N": float(ex_first["peak_tension"].mean()),
-        "nonfinite_executions": int((~ex["finite"]).sum()),
-    }
-
+    if args.search_starts > 0:
+        common.write_json(out / "metrics.json", metrics)  # the stage before, kept if this one is cut off
+        t0 = time.perf_counter()
+        sr = safe_posture_search(fb_solver, executor, models, variables, x_ref, keys[:, :T], lo, hi, theta_goal,
+                                 args.search_starts, args.exec_resolves, ik._reach_limit(fb_params),
+                                 jax.random.fold_in(k_start, 1))
+        timing["safe_posture_search_s"] = time.perf_counter() - t0
+        D, fixable = dang_first, sr["safe_any"]
+        sel = lambda x, m=D: float(np.mean(x[m])) if m.any() else None  # noqa: E731
+        made_safe = {v: ~ex_final[v]["danger_hold"] for v in infos}
+        if "executed" in metrics:
+            made_safe["executed"] = ~fb["ex"]["danger_hold"]
+        metrics["safe_posture_search"] = {
+            "what": "[ours] some posture reaching the target executes safely (target's own angles or plain IK "
+                    "from random starts): the most any posture-choosing method can make safe",
+            "candidates": 1 + args.search_starts, "dangerous_first": int(D.sum()),
+            "safe_posture_exists_fraction": sel(fixable),
+            "goal_posture_safe_fraction": sel(sr["goal_safe"]),
+            "safe_candidates_mean": sel(sr["n_safe"]), "reaching_candidates_mean": sel(sr["n_reached"]),
+            "all_pairs_safe_posture_exists_fraction": float(fixable.mean()),
+            # Each variant's made-safe fraction among the dangerous first solutions that can be made safe.
+            "made_safe_of_fixable": {v: sel(ms, D & fixable) for v, ms in made_safe.items()},
+            "fixable_per_arm": (D & fixable).sum(axis=1).tolist(),
+        }
+        m = metrics["safe_posture_search"]
+        print(f"search   : a safe reaching posture exists for {m['safe_posture_exists_fraction']} of the "
+              f"{m['dangerous_first']} dangerous first solutions; made safe of those: {m['made_safe_of_fixable']}")
     # The paper's case.
     info = infos["posture"]
     a, t, tier = pick_paper_case(info, dang_first, ex_final["posture"]["danger_hold"], 0.1)
@@ -421,16 +504,7 @@ def main():
     metrics["paper_case"] = case
     print(f"paper case (arm {a}, target {t}; {tier}): p {case['p_first']:.2f} -> {case['p_second']:.2f}, "
           f"executed danger {case['danger_first_executed']} -> {case['danger_second_executed']}")
-    metrics["config"] = {"arms": A, "targets": T, "seed": args.seed, "seconds": args.seconds, "f_thre": args.f_thre,
-                         "f_target": args.f_target, "max_tries": args.max_tries,
-                         "exec_resolves": args.exec_resolves, "ramp_s": args.ramp, "hold_s": args.hold,
-                         "danger_label": "safety dl > 0 during the hold (after the ramp)",
-                         "ik_params": {k: getattr(ik.IKParams(d=args.d, **level1), k)
-                                       for k in ("tolerance", "d", "p_threshold", "p_target", "max_step", "iterations",
-                                                 "level1", "target_slack")},
-                         "dan": dan_info, "model": args.model or "built-in"}
-    metrics["timing"] = timing
-    metrics.update(facts)
+    metrics["stage"] = "complete"
     common.write_json(out / "metrics.json", metrics)
     figure(out, arm, case, ex_first, ex_final["posture"], a, t, dt, n_ramp, args)
     print(f"wrote {out / 'metrics.json'} and {out / 'ik.png'}")
