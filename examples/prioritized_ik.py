@@ -383,8 +383,10 @@ def main():
     executor = make_executor(arm, axes, f_t, sp, n_ramp, n_steps, n_ramp)
     keys = jax.random.split(k_exec, A * 3 * T).reshape(A, 3 * T)  # 3 T whatever P: same keys as ever
     t0 = time.perf_counter()
-    ex = executor(models, variables, postures, keys[:, :P * T])
-    ex = jax.tree.map(np.asarray, jax.block_until_ready(ex))
+    # T postures per arm per call: the one shape every later stage executes, so one compile.
+    parts = [jax.tree.map(np.asarray, executor(models, variables, postures[:, k * T:(k + 1) * T],
+                                               keys[:, k * T:(k + 1) * T])) for k in range(P)]
+    ex = jax.tree.map(lambda *xs: np.concatenate(xs, axis=1), *parts)
     timing["execute_s"] = time.perf_counter() - t0
     print(f"execution: {A * P * T} postures x {n_steps} steps, {timing['execute_s']:.1f} s (incl. compile)")
     part = lambda k: {f: x[:, k * T:(k + 1) * T] for f, x in ex.items()}  # noqa: E731
