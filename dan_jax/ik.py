@@ -163,9 +163,9 @@ class IKParams:
         the linearised DAN danger) [ours].
       level1: static, ``"exact"`` (the paper: reach ``x_ref``) or ``"box"`` [ours]:
         reach within ``target_slack`` of it, so lower levels get that freedom.
-      target_slack: [m] ``level1="box"`` only (``>= 0``): the Euclidean distance from
-        ``x_ref`` that counts as reached (a box of half-width ``target_slack /
-        sqrt(k)`` per axis, inside that ball). ``tolerance`` applies on top.
+      target_slack: [m] ``level1="box"`` only (``>= 0``): reached means inside the box
+        of half-width ``target_slack / sqrt(k)`` per axis around ``x_ref`` (so within
+        ``target_slack`` of it, Euclidean), up to ``tolerance`` [m] outside the box.
     """
 
     tolerance: float = 1e-3
@@ -284,11 +284,6 @@ def stack_tasks(*tasks: LinearTask) -> LinearTask:
     kind = kinds.pop() if len(kinds) == 1 else "range"
     cat = lambda f: jnp.concatenate([getattr(t, f) for t in tasks])  # noqa: E731
     return LinearTask(cat("A"), cat("lower"), cat("upper"), cat("mask"), kind)
-
-
-def _reach_limit(params: IKParams):
-    """[m] end-effector error up to which a target counts as reached."""
-    return params.tolerance + (params.target_slack if params.level1 == "box" else 0.0)
 
 
 def _check_shape(name: str, x, shape: tuple) -> None:
@@ -815,14 +810,16 @@ def solve_avoiding(
     c = jax.lax.while_loop(cond, body, init)
     k, thetas, p_hist, ee_hist, safe = c.k, c.thetas, c.p_hist, c.ee_hist, c.safe
     tried = jnp.arange(K) < k
-    reached = tried & (ee_hist <= _reach_limit(params))
+    # Reached means what solve's status says (level 1 within tolerance; with level1="box",
+    # of the box), so a try and the loop never disagree about it.
+    reached = tried & (c.status_hist != Status.LEVEL1_INFEASIBLE)
     # Prefer: reached target, then lowest p; among unreached, the lowest ee error.
     score = jnp.where(reached, p_hist, jnp.where(tried, 2.0 + ee_hist, jnp.inf))
     chosen = jnp.where(safe, k - 1, jnp.argmin(score)).astype(jnp.int32)
     theta = thetas[chosen]
     p_c, ee_c = p_hist[chosen], ee_hist[chosen]
     status = jnp.where(
-        ee_c > _reach_limit(params), AvoidStatus.LEVEL1_INFEASIBLE,
+        ~reached[chosen], AvoidStatus.LEVEL1_INFEASIBLE,
         jnp.where(p_c <= params.p_threshold, AvoidStatus.SAFE, AvoidStatus.UNSAFE),
     ).astype(jnp.int32)
     return theta, AvoidInfo(

@@ -148,13 +148,13 @@ def execution_feedback(solver, executor, models, variables, theta0, x_ref, keys,
 
 
 def safe_posture_search(solver, executor, models, variables, x_ref, keys, lo, hi, theta_goal, starts: int,
-                        rounds: int, reach: float, key) -> dict:
+                        rounds: int, key) -> dict:
     """[ours] Is there any posture reaching the target that executes safely?
 
     An upper bound for every method that only chooses the posture: candidates are
     the joint angles the target was made from (``x_ref = FK(theta_goal)``) and plain
     IK (no avoidance) from ``starts`` random start postures; a candidate counts when
-    it reaches the target (ee error <= ``reach`` [m]) and its execution (the pair's
+    it reaches the target (IK status not ``LEVEL1_INFEASIBLE``) and its execution (the pair's
     key, as for every other posture) is safe. ``solver`` is the one-try solver of the
     executed-feedback variant (known-posture capacity ``rounds``, all empty here),
     so nothing new is compiled. Impure driver (a host loop over compiled calls).
@@ -162,16 +162,16 @@ def safe_posture_search(solver, executor, models, variables, x_ref, keys, lo, hi
     A, T, n = theta_goal.shape
     known = jnp.full((A, T, rounds, n), jnp.nan, jnp.float32)
     mask = jnp.zeros((A, T, rounds), bool)
-    cands = [(np.asarray(theta_goal), np.zeros((A, T), np.float32))]
+    cands = [(np.asarray(theta_goal), np.ones((A, T), bool))]  # x_ref = FK(theta_goal): reached
     for s in range(starts):
         th0 = lo + jax.random.uniform(jax.random.fold_in(key, s), (A, T, n)) * (hi - lo)
         th, info = solver(variables, th0, x_ref, known, mask)
-        cands.append((np.asarray(th), np.asarray(info.ee_error)))
+        cands.append((np.asarray(th), np.asarray(info.status) != ik.AvoidStatus.LEVEL1_INFEASIBLE))
     reached, safe = [], []
-    for th, ee in cands:
+    for th, ok in cands:
         ex = jax.tree.map(np.asarray, executor(models, variables, jnp.asarray(th), keys))
-        reached.append(ee <= reach)
-        safe.append((ee <= reach) & ~ex["danger_hold"])
+        reached.append(ok)
+        safe.append(ok & ~ex["danger_hold"])
     reached, safe = np.stack(reached), np.stack(safe)  # (1 + starts, A, T)
     return {"safe_any": safe.any(axis=0), "goal_safe": safe[0], "n_safe": safe.sum(axis=0),
             "n_reached": reached.sum(axis=0)}
@@ -460,7 +460,7 @@ def main():
         common.write_json(out / "metrics.json", metrics)  # the stage before, kept if this one is cut off
         t0 = time.perf_counter()
         sr = safe_posture_search(fb_solver, executor, models, variables, x_ref, keys[:, :T], lo, hi, theta_goal,
-                                 args.search_starts, args.exec_resolves, ik._reach_limit(fb_params),
+                                 args.search_starts, args.exec_resolves,
                                  jax.random.fold_in(k_start, 1))
         timing["safe_posture_search_s"] = time.perf_counter() - t0
         D, fixable = dang_first, sr["safe_any"]
