@@ -86,6 +86,10 @@ direction the danger falls, so with a small null space a re-solve can land on
 another dangerous posture (seen on a planar 3-link arm). ``level2="gradient"``
 pushes down the predicted danger itself and usually needs no re-solve; pass the
 DAN's logit (``logit_fn``) so that saturated predictions keep a gradient.
+``retry_starts`` [ours] starts each re-solve elsewhere instead, so it may reach
+another branch of the target's solutions: on the randomized arms of
+``examples/prioritized_ik.py`` a safe reaching posture existed for most dangerous
+first solutions, but seldom within the local reach of the avoidance rows.
 
 Units: angles [rad], positions in the task's units ([m] for ``fk``), lengths [mm].
 
@@ -710,6 +714,7 @@ def solve_avoiding(
     logit_fn: Callable[[Array], Array] | None = None,
     known_avoid: Array | None = None,
     known_mask: Array | None = None,
+    retry_starts: Array | None = None,
 ) -> tuple[Array, AvoidInfo]:
     """The paper's loop: solve, predict danger, store dangerous postures, re-solve.
 
@@ -740,6 +745,13 @@ def solve_avoiding(
       known_avoid: optional (K0, n) [rad] postures known to be dangerous.
       known_mask: optional (K0,) bool, which rows of ``known_avoid`` are stored
         (default: all).
+      retry_starts: optional (max_tries - 1, n) [rad] start posture of each re-solve
+        [ours]; default ``theta0`` every time (the paper). The avoidance rows are
+        linearised where the solve starts, so they push the posture along the
+        target's solution set only locally; a re-solve from elsewhere can land on
+        another branch of it (elbow up instead of down, another swivel), which is where
+        the safe postures of a dangerous target often are. Clipped to the limits;
+        non-finite rows fall back to ``theta0``.
 
     Returns:
       ``(theta, info)`` with :class:`AvoidInfo` (``thetas`` holds this call's tries
@@ -769,6 +781,11 @@ def solve_avoiding(
     _check_shape("solve_avoiding known_mask", known_mask, (known_avoid.shape[0],))
     known_mask = jnp.asarray(known_mask, bool) & jnp.all(jnp.isfinite(known_avoid), axis=-1)
 
+    if retry_starts is None:
+        retry_starts = jnp.broadcast_to(jnp.clip(theta0.astype(dtype), lower, upper), (K - 1, n))
+    retry_starts = jnp.asarray(retry_starts, dtype)
+    _check_shape("solve_avoiding retry_starts", retry_starts, (K - 1, n))
+
     def danger_theta(theta):
         return jnp.reshape(danger_fn(geometric.muscle_length(theta, f_target)), ()).astype(dtype)
 
@@ -777,6 +794,8 @@ def solve_avoiding(
     if params.level2 == "gradient" and logit_fn is not None:
         grad_logit = lambda q: jnp.reshape(logit_fn(geometric.muscle_length(q, f_target)), ())  # noqa: E731
     theta0 = jnp.clip(theta0.astype(dtype), lower, upper)
+    retry_ok = jnp.all(jnp.isfinite(retry_starts), axis=-1, keepdims=True)
+    starts = jnp.concatenate([theta0[None], jnp.where(retry_ok, jnp.clip(retry_starts, lower, upper), theta0)])
 
     def cond(c):
         return (c.k < K) & ~c.safe
@@ -784,7 +803,7 @@ def solve_avoiding(
     def body(c):
         avoid = jnp.concatenate([known_avoid, c.thetas])
         mask = jnp.concatenate([known_mask, c.mask])
-        theta, info = solve(theta0, x_ref, fk, lower, upper, avoid, mask, params, grad_danger, grad_logit)
+        theta, info = solve(starts[c.k], x_ref, fk, lower, upper, avoid, mask, params, grad_danger, grad_logit)
         p = danger_theta(theta)
         p = jnp.where(jnp.isfinite(p), p, 1.0)  # an undefined prediction counts as danger
         dangerous = p > params.p_threshold

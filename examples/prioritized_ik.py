@@ -11,13 +11,19 @@ runs with two level-2 variants:
   an avoidance posture (``|theta - theta_a| > d``, one level below the target) and
   the target is solved again;
 * ``gradient`` [ours]: level 2 also bounds the DAN's danger itself, linearised
-  through ``theta -> l -> logit p``.
+  through ``theta -> l -> logit p``;
+* ``posture_restarts`` [ours]: the paper's loop, but each re-solve starts from a new
+  random posture (``solve_avoiding(..., retry_starts=...)``), so it can reach another
+  branch of the target's solutions (the same compiled solver as ``posture``).
 
 * ``executed`` [ours]: the paper's avoidance postures, but a posture is stored when
   it was dangerous *when executed* (no DAN): solve, execute, and while danger
   happened re-solve away from every executed-dangerous posture, at most
   ``--exec-resolves`` times. It measures the posture mechanism with a perfect
-  danger judge, and is what a real robot can do by trying a posture.
+  danger judge, and is what a real robot can do by trying a posture;
+  ``executed_restarts`` re-solves from a new random start each time.
+
+``--no-restarts`` skips the two restart variants.
 
 ``--search-starts K`` [ours] bounds what any of them could do: for every target it
 executes the joint angles the target was made from and plain IK from ``K`` random
@@ -96,21 +102,22 @@ def get_dan(args, arm, models, axes, safety_params, saved):
 def make_solver(geo, f_target, ikp: ik.IKParams):
     """``jit(vmap_arms(vmap_targets(solve_avoiding)))`` for one level-2 variant.
 
-    Called as ``solver(variables, theta0, x_ref, known, mask)`` with per-pair
-    known-dangerous postures ``(A, T, K0, n)`` / ``(A, T, K0)``; ``K0 = 0`` for none.
+    Called as ``solver(variables, theta0, x_ref, known, mask, retry)`` with per-pair
+    known-dangerous postures ``(A, T, K0, n)`` / ``(A, T, K0)`` (``K0 = 0`` for none)
+    and re-solve starts ``(A, T, max_tries - 1, n)`` (``theta0`` repeated: the paper).
     """
 
-    def one(v, theta0, x_ref, known, mask):
+    def one(v, theta0, x_ref, known, mask, retry):
         danger = lambda l: network.predict(v, l)  # noqa: E731
         logit = (lambda l: network.logit(v, l)) if ikp.level2 == "gradient" else None  # noqa: E731
         return ik.solve_avoiding(theta0, x_ref, geo, danger, f_target, ikp, logit_fn=logit,
-                                 known_avoid=known, known_mask=mask)
+                                 known_avoid=known, known_mask=mask, retry_starts=retry)
 
-    return jax.jit(jax.vmap(jax.vmap(one, in_axes=(None, 0, 0, 0, 0))))
+    return jax.jit(jax.vmap(jax.vmap(one, in_axes=(None, 0, 0, 0, 0, 0))))
 
 
 def execution_feedback(solver, executor, models, variables, theta0, x_ref, keys, first, ee_first, ex_first,
-                       rounds: int) -> dict:
+                       rounds: int, starts=None, name: str = "executed") -> dict:
     """[ours] The paper's avoidance postures, judged by executing instead of predicting.
 
     Round 0 is the plain first solution, already executed (``ex_first``). While a
@@ -119,9 +126,12 @@ def execution_feedback(solver, executor, models, variables, theta0, x_ref, keys,
     (one solve, ``|theta - theta_a| > d`` from every posture in the set) and
     executed, at most ``rounds`` times. Pairs that are safe stop moving. Each
     execution uses the pair's key of the first one, so a posture's label does not
-    change with the round. Impure driver (a host loop over compiled calls).
+    change with the round. ``starts`` (A, T, rounds, n) [ours]: round ``r`` solves
+    from ``starts[..., r, :]`` instead of ``theta0``. Impure driver (a host loop over
+    compiled calls).
     """
     A, T, n = first.shape
+    no_retry = jnp.zeros((A, T, 0, n))
     known = np.full((A, T, rounds, n), np.nan, np.float32)
     mask = np.zeros((A, T, rounds), bool)
     theta, ee = first.copy(), ee_first.copy()
@@ -133,7 +143,8 @@ def execution_feedback(solver, executor, models, variables, theta0, x_ref, keys,
             break
         known[:, :, r] = np.where(dang[..., None], theta, np.nan)
         mask[:, :, r] = dang
-        th, info = solver(variables, theta0, x_ref, jnp.asarray(known), jnp.asarray(mask))
+        start = theta0 if starts is None else starts[:, :, r]
+        th, info = solver(variables, start, x_ref, jnp.asarray(known), jnp.asarray(mask), no_retry)
         ex_r = jax.tree.map(np.asarray, executor(models, variables, th, keys))
         th, info = np.asarray(th), jax.tree.map(np.asarray, info)
         theta = np.where(dang[..., None], th, theta)
@@ -141,7 +152,7 @@ def execution_feedback(solver, executor, models, variables, theta0, x_ref, keys,
         for f, x in ex_r.items():
             ex[f] = np.where(dang.reshape(dang.shape + (1,) * (x.ndim - 2)), x, ex[f])
         resolves += dang
-        print(f"executed feedback, round {r + 1}: {int(dang.sum())} re-solved, "
+        print(f"{name} feedback, round {r + 1}: {int(dang.sum())} re-solved, "
               f"{int(ex['danger_hold'].sum())} still dangerous when executed")
     return {"theta": theta, "ee_error": ee, "ex": ex, "n_resolves": resolves}
 
@@ -165,7 +176,7 @@ def safe_posture_search(solver, executor, models, variables, x_ref, keys, lo, hi
     cands = [(np.asarray(theta_goal), np.ones((A, T), bool))]  # x_ref = FK(theta_goal): reached
     for s in range(starts):
         th0 = lo + jax.random.uniform(jax.random.fold_in(key, s), (A, T, n)) * (hi - lo)
-        th, info = solver(variables, th0, x_ref, known, mask)
+        th, info = solver(variables, th0, x_ref, known, mask, jnp.zeros((A, T, 0, n)))
         cands.append((np.asarray(th), np.asarray(info.status) != ik.AvoidStatus.LEVEL1_INFEASIBLE))
     reached, safe = [], []
     for th, ok in cands:
@@ -325,6 +336,9 @@ def main():
                    help="[m] reach within this distance of the target (IKParams level1='box') so level 2 can use it; "
                         "0: exact, the paper [ours]")
     p.add_argument("--no-gradient", action="store_true", help="skip the gradient level-2 variant [ours]")
+    p.add_argument("--no-restarts", action="store_true",
+                   help="skip the restart variants [ours] (re-solves from random starts: posture_restarts, "
+                        "executed_restarts)")
     p.add_argument("--search-starts", type=int, default=0,
                    help="[ours] also search for any safe posture reaching each target: the target's own joint "
                         "angles and plain IK from this many random starts, each executed (an upper bound for "
@@ -360,12 +374,20 @@ def main():
     f_t = jnp.full((geo.n_muscles,), args.f_target, jnp.float32)
 
     level1 = {"level1": "box", "target_slack": args.target_slack} if args.target_slack > 0 else {}
-    infos = {}
-    for variant in ("posture",) + (() if args.no_gradient else ("gradient",)):
-        ikp = ik.IKParams(level2=variant, max_tries=args.max_tries, d=args.d, **level1)
-        solver = make_solver(geo, f_t, ikp)
+    variants = ["posture"] + ([] if args.no_gradient else ["gradient"]) + ([] if args.no_restarts else ["posture_restarts"])
+    K = args.max_tries
+    same_start = jnp.broadcast_to(theta0[:, :, None], (A, T, K - 1, n))  # the paper: re-solve from theta0
+    random_starts = lambda key, k: lo + jax.random.uniform(key, (A, T, k, n)) * (hi - lo)  # noqa: E731
+    retry = {v: same_start for v in variants}
+    retry["posture_restarts"] = random_starts(jax.random.fold_in(k_start, 2), K - 1)
+    solvers, infos = {}, {}
+    for variant in variants:
+        level2 = "posture" if variant == "posture_restarts" else variant
+        if level2 not in solvers:  # posture_restarts reuses the posture solver: only its inputs differ
+            solvers[level2] = make_solver(geo, f_t, ik.IKParams(level2=level2, max_tries=K, d=args.d, **level1))
         t0 = time.perf_counter()
-        _, info = solver(variables, theta0, x_ref, jnp.zeros((A, T, 0, n)), jnp.zeros((A, T, 0), bool))
+        _, info = solvers[level2](variables, theta0, x_ref, jnp.zeros((A, T, 0, n)), jnp.zeros((A, T, 0), bool),
+                                  retry[variant])
         info = jax.tree.map(np.asarray, jax.block_until_ready(info))
         timing[f"solve_{variant}_s"] = time.perf_counter() - t0  # incl. compile
         infos[variant] = info
@@ -373,24 +395,25 @@ def main():
               f"first p_pred > 0.1: {(info.p_history[..., 0] > 0.1).mean():.2f}, "
               f"re-solves mean {info.n_resolves.mean():.2f}, ee max {info.ee_error.max() * 1e3:.2f} mm")
 
-    # Execute: plain first solution, both variants' final postures (one compiled call).
+    # Execute: plain first solution, every variant's final posture.
     first = infos["posture"].thetas[:, :, 0]
     final = {v: infos[v].thetas[np.arange(A)[:, None], np.arange(T)[None, :], infos[v].chosen] for v in infos}
-    postures = jnp.asarray(np.concatenate([first] + [final[v] for v in infos], axis=1))  # (A, (1 + V) T, n)
-    P = 1 + len(infos)
     n_steps = int(round(args.hold / dt))
     n_ramp = max(1, int(round(args.ramp / dt)))
     executor = make_executor(arm, axes, f_t, sp, n_ramp, n_steps, n_ramp)
-    keys = jax.random.split(k_exec, A * 3 * T).reshape(A, 3 * T)  # 3 T whatever P: same keys as ever
+    # Noise keys per group of postures, fixed by name (the first three as in earlier versions).
+    k3 = jax.random.split(k_exec, A * 3 * T).reshape(A, 3, T)
+    keys = {"first": k3[:, 0], "posture": k3[:, 1], "gradient": k3[:, 2],
+            "posture_restarts": jax.random.split(jax.random.fold_in(k_exec, 3), A * T).reshape(A, T)}
     t0 = time.perf_counter()
     # T postures per arm per call: the one shape every later stage executes, so one compile.
-    parts = [jax.tree.map(np.asarray, executor(models, variables, postures[:, k * T:(k + 1) * T],
-                                               keys[:, k * T:(k + 1) * T])) for k in range(P)]
-    ex = jax.tree.map(lambda *xs: np.concatenate(xs, axis=1), *parts)
+    groups = {"first": first, **final}
+    ex_all = {g: jax.tree.map(np.asarray, executor(models, variables, jnp.asarray(th), keys[g]))
+              for g, th in groups.items()}
     timing["execute_s"] = time.perf_counter() - t0
-    print(f"execution: {A * P * T} postures x {n_steps} steps, {timing['execute_s']:.1f} s (incl. compile)")
-    part = lambda k: {f: x[:, k * T:(k + 1) * T] for f, x in ex.items()}  # noqa: E731
-    ex_first, ex_final = part(0), {v: part(1 + i) for i, v in enumerate(infos)}
+    print(f"execution: {A * len(groups) * T} postures x {n_steps} steps, {timing['execute_s']:.1f} s (incl. compile)")
+    ex_first, ex_final = ex_all["first"], {v: ex_all[v] for v in infos}
+    ex = {"finite": np.concatenate([e["finite"] for e in ex_all.values()], axis=1)}
 
     metrics = {}
     for v in infos:
@@ -429,17 +452,23 @@ def main():
     common.write_json(out / "metrics.json", metrics)
     fb_params = ik.IKParams(level2="posture", max_tries=1, d=args.d, **level1)
     fb_solver = make_solver(geo, f_t, fb_params)  # one try; compiled at its first call
-    if args.exec_resolves > 0:
+    fbs = {}  # executed-feedback variants [ours]: name -> result
+    fb_runs = [("executed", None)] + ([] if args.no_restarts else
+                                      [("executed_restarts", random_starts(jax.random.fold_in(k_start, 3),
+                                                                           args.exec_resolves))])
+    for name, starts in fb_runs if args.exec_resolves > 0 else []:
         t0 = time.perf_counter()
-        fb = execution_feedback(fb_solver, executor, models, variables, theta0, x_ref, keys[:, :T], first,
-                                infos["posture"].ee_history[..., 0], ex_first, args.exec_resolves)
-        timing["executed_feedback_s"] = time.perf_counter() - t0  # incl. compile
+        fb = execution_feedback(fb_solver, executor, models, variables, theta0, x_ref, keys["first"], first,
+                                infos["posture"].ee_history[..., 0], ex_first, args.exec_resolves, starts, name)
+        timing[f"{name}_feedback_s"] = time.perf_counter() - t0  # the first incl. compile
+        fbs[name] = fb
         D, safe = dang_first, ~fb["ex"]["danger_hold"]
         nres, ee = fb["n_resolves"], fb["ee_error"]
         hand_err = np.linalg.norm(fb["ex"]["hand"] - np.asarray(x_ref), axis=-1)
         sel = lambda x: float(np.mean(x[D])) if D.any() else None  # noqa: E731
-        metrics["executed"] = {
-            "what": "[ours] avoidance postures from executed danger (no DAN), <= exec_resolves re-solves",
+        metrics[name] = {
+            "what": "[ours] avoidance postures from executed danger (no DAN), <= exec_resolves re-solves"
+                    + (", each from a new random start" if starts is not None else ", each from theta0"),
             "pairs": int(D.size), "dangerous_first": int(D.sum()),
             "made_safe_fraction": sel(safe), "made_safe_within_3": sel(safe & (nres <= 3)),
             "resolves_mean": sel(nres), "resolves_max": int(nres[D].max()) if D.any() else None,
@@ -449,25 +478,25 @@ def main():
             "peak_tension_first_mean_N": sel(ex_first["peak_tension"]),
             "executed_hand_error_mean_m": sel(hand_err),
             "exec_resolves": args.exec_resolves,
+            "newly_dangerous": 0,  # only dangerous first solutions are re-solved
             "still_dangerous_per_arm": (D & ~safe).sum(axis=1).tolist(),
             # Which joints the re-solves could move at all (redundancy left by a 3-D target).
             "joint_change_max_rad": (np.abs(fb["theta"] - first)[D].max(axis=0).tolist() if D.any() else None),
         }
-        m = metrics["executed"]
-        print(f"executed : dangerous first {m['dangerous_first']}/{m['pairs']}, made safe {m['made_safe_fraction']}, "
+        m = metrics[name]
+        print(f"{name}: dangerous first {m['dangerous_first']}/{m['pairs']}, made safe {m['made_safe_fraction']}, "
               f"within 3 {m['made_safe_within_3']}, re-solves {m['resolves_mean']}, ee max {m['ee_error_max_m']}")
+        common.write_json(out / "metrics.json", metrics)
     if args.search_starts > 0:
-        common.write_json(out / "metrics.json", metrics)  # the stage before, kept if this one is cut off
         t0 = time.perf_counter()
-        sr = safe_posture_search(fb_solver, executor, models, variables, x_ref, keys[:, :T], lo, hi, theta_goal,
+        sr = safe_posture_search(fb_solver, executor, models, variables, x_ref, keys["first"], lo, hi, theta_goal,
                                  args.search_starts, args.exec_resolves,
                                  jax.random.fold_in(k_start, 1))
         timing["safe_posture_search_s"] = time.perf_counter() - t0
         D, fixable = dang_first, sr["safe_any"]
         sel = lambda x, m=D: float(np.mean(x[m])) if m.any() else None  # noqa: E731
         made_safe = {v: ~ex_final[v]["danger_hold"] for v in infos}
-        if "executed" in metrics:
-            made_safe["executed"] = ~fb["ex"]["danger_hold"]
+        made_safe.update({name: ~fb["ex"]["danger_hold"] for name, fb in fbs.items()})
         metrics["safe_posture_search"] = {
             "what": "[ours] some posture reaching the target executes safely (target's own angles or plain IK "
                     "from random starts): the most any posture-choosing method can make safe",

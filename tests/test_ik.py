@@ -379,3 +379,41 @@ def test_target_slack_needs_box_and_must_be_nonnegative():
             ik.IKParams(level1="box", target_slack=bad)
     with pytest.raises(ValueError, match="level1"):
         ik.IKParams(level1="ball")
+
+
+# ------------------------------------------------------- retry_starts [ours]
+
+LO2B, HI2B = jnp.array([-2.5, -2.5]), jnp.array([2.5, 2.5])  # both elbow branches allowed
+M2 = jnp.array([[10.0, 0.0], [0.0, 10.0], [-10.0, 0.0], [0.0, -10.0]])  # [mm/rad]
+GEO2 = GeometricModel(LO2B, HI2B, lambda q, f: 250.0 + M2 @ q - 0.01 * f, 4, 2, _fk2)
+ELBOW_UP = lambda l: jax.nn.sigmoid(5.0 * (l[1] - 250.0))  # noqa: E731  p ~ 1 for elbow > 0 (l[1] = 250 + 10 q1)
+
+
+@pytest.fixture(scope="module")
+def retry_case():
+    """solve_avoiding on a 2-link arm whose elbow-up solutions are dangerous, vmapped over
+    retry_starts: theta0 again (the paper) / an elbow-down start."""
+    q0, x = jnp.array([0.3, 0.8]), _fk2(jnp.array([0.5, 1.2]))
+    params = ik.IKParams(max_tries=3, d=0.05)
+    starts = jnp.stack([jnp.tile(q0, (2, 1)), jnp.tile(jnp.array([1.2, -0.8]), (2, 1))])  # (2 cases, K - 1, n)
+    f = jnp.full(4, 10.0)
+    run = _jit(jax.vmap(lambda r: ik.solve_avoiding(q0, x, GEO2, ELBOW_UP, f, params, retry_starts=r)))
+    return x, params, run(starts)
+
+
+def test_retry_start_reaches_the_safe_branch(retry_case):
+    """An exact 2-D target with no null space: re-solving from theta0 stays dangerous, a retry start finds the safe branch."""
+    x, params, (theta, info) = retry_case
+    status, n_res = np.asarray(info.status), np.asarray(info.n_resolves)
+    assert status[0] == ik.AvoidStatus.UNSAFE and n_res[0] == params.max_tries - 1
+    assert status[1] == ik.AvoidStatus.SAFE and n_res[1] == 1
+    assert float(theta[1, 1]) < 0.0  # elbow down
+    assert float(jnp.linalg.norm(_fk2(theta[1]) - x)) <= params.tolerance
+
+
+def test_retry_starts_bad_shape_raises():
+    """retry_starts must be (max_tries - 1, n)."""
+    x = _fk2(jnp.array([0.5, 1.2]))
+    with pytest.raises(ValueError, match="retry_starts"):
+        ik.solve_avoiding(jnp.zeros(2), x, GEO2, ELBOW_UP, jnp.full(4, 10.0), ik.IKParams(max_tries=3),
+                          retry_starts=jnp.zeros((3, 2)))
