@@ -1,0 +1,86 @@
+"""Resident memory per checkpoint save (impure: files, process memory).
+
+    python benchmarks/checkpoint_memory.py --leaves 400 --saves 160 --out results/checkpoint_memory_cpu
+
+The long run's memory grows by a few MiB per window, and only when it checkpoints
+(``long_run.py --quick`` with and without ``--checkpoint-dir``: RESULTS.md § 6). This
+isolates the save: ``--saves`` saves of a tree of ``--leaves`` (64, 50) float32 leaves,
+keeping the last two as ``long_run.py`` does, with ``dan_jax.checkpoint.save``, with a
+fresh ``orbax.checkpoint.StandardCheckpointer`` per save (``raw``), or with one reused
+(``reuse``). RSS is read from ``/proc/self/status`` (Linux).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import tempfile
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import orbax.checkpoint as ocp
+
+import _common
+from dan_jax import checkpoint
+
+
+def rss_mib() -> float:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmRSS"):
+                return int(line.split()[1]) / 1024
+    raise RuntimeError("no VmRSS in /proc/self/status")
+
+
+def run(mode: str, leaves: int, saves: int, every: int) -> dict:
+    rng = np.random.default_rng(0)
+    tree = {f"k{j}": jnp.asarray(rng.random((64, 50), np.float32)) for j in range(leaves)}
+    d = tempfile.mkdtemp()
+    reused = ocp.StandardCheckpointer() if mode == "reuse" else None
+    trace = []
+    try:
+        for i in range(saves):
+            if mode == "dan_jax":
+                checkpoint.save(d, i, tree)
+            else:
+                c = reused or ocp.StandardCheckpointer()
+                c.save(os.path.join(d, f"step_{i}"), jax.device_get(tree))
+                c.wait_until_finished()
+                if reused is None:
+                    c.close()
+            for old in sorted(os.listdir(d), key=lambda n: int(n.split("_")[-1]))[:-2]:
+                shutil.rmtree(os.path.join(d, old))
+            if (i + 1) % every == 0:
+                trace.append({"saves": i + 1, "rss_mib": rss_mib()})
+    finally:
+        if reused is not None:
+            reused.close()
+        shutil.rmtree(d, ignore_errors=True)
+    first, last = trace[0], trace[-1]
+    per_save = (last["rss_mib"] - first["rss_mib"]) / max(last["saves"] - first["saves"], 1)
+    return {"mode": mode, "leaves": leaves, "bytes": leaves * 64 * 50 * 4, "trace": trace,
+            "mib_per_save_after_first_point": per_save}
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--leaves", type=int, default=400)
+    p.add_argument("--saves", type=int, default=160)
+    p.add_argument("--every", type=int, default=20, help="record RSS every this many saves")
+    p.add_argument("--modes", nargs="+", default=["dan_jax", "raw", "reuse"], choices=["dan_jax", "raw", "reuse"])
+    p.add_argument("--out", default=None)
+    args = p.parse_args()
+    results = []
+    for mode in args.modes:  # one process: later modes start from the earlier ones' memory
+        r = run(mode, args.leaves, args.saves, args.every)
+        results.append(r)
+        print(f"{mode:8s}: {' '.join(str(round(t['rss_mib'])) for t in r['trace'])} MiB; "
+              f"{r['mib_per_save_after_first_point']:.3f} MiB per save")
+    _common.write(args.out, "checkpoint_memory.json", {"benchmark": "checkpoint_memory", "config": vars(args),
+                                                      "results": results, **_common.facts()})
+
+
+if __name__ == "__main__":
+    main()
