@@ -1,6 +1,6 @@
 """Resident memory per checkpoint save (impure: files, process memory).
 
-    python benchmarks/checkpoint_memory.py --leaves 400 --saves 160 --out results/checkpoint_memory_cpu
+    for m in dan_jax raw reuse; do python benchmarks/checkpoint_memory.py --modes $m --out results/checkpoint_memory_cpu_$m; done
 
 The long run's memory grows by a few MiB per window, and only when it checkpoints
 (``long_run.py --quick`` with and without ``--checkpoint-dir``: RESULTS.md § 6). This
@@ -69,11 +69,13 @@ def main():
     p.add_argument("--leaves", type=int, default=400)
     p.add_argument("--saves", type=int, default=160)
     p.add_argument("--every", type=int, default=20, help="record RSS every this many saves")
-    p.add_argument("--modes", nargs="+", default=["dan_jax", "raw", "reuse"], choices=["dan_jax", "raw", "reuse"])
+    p.add_argument("--modes", nargs="+", default=["dan_jax"], choices=["dan_jax", "raw", "reuse"],
+                   help="several share one process (later ones start from the earlier ones' memory): "
+                        "for comparable figures run one per process, as RESULTS.md does")
     p.add_argument("--out", default=None)
     args = p.parse_args()
     results = []
-    for mode in args.modes:  # one process: later modes start from the earlier ones' memory
+    for mode in args.modes:
         r = run(mode, args.leaves, args.saves, args.every)
         results.append(r)
         print(f"{mode:8s}: {' '.join(str(round(t['rss_mib'])) for t in r['trace'])} MiB; "

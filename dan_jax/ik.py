@@ -782,7 +782,7 @@ def solve_avoiding(
     known_mask = jnp.asarray(known_mask, bool) & jnp.all(jnp.isfinite(known_avoid), axis=-1)
 
     if retry_starts is None:
-        retry_starts = jnp.broadcast_to(jnp.clip(theta0.astype(dtype), lower, upper), (K - 1, n))
+        retry_starts = jnp.broadcast_to(theta0, (K - 1, n))  # the paper: every re-solve from theta0
     retry_starts = jnp.asarray(retry_starts, dtype)
     _check_shape("solve_avoiding retry_starts", retry_starts, (K - 1, n))
 

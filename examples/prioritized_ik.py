@@ -25,7 +25,7 @@ runs with two level-2 variants:
 
 ``--no-restarts`` skips the two restart variants.
 
-``--search-starts K`` [ours] bounds what any of them could do: for every target it
+``--search-starts K`` [ours] puts them in perspective: for every target it
 executes the joint angles the target was made from and plain IK from ``K`` random
 starts, and reports how many dangerous first solutions have *some* safe posture
 reaching the target, and each variant's made-safe fraction among those.
@@ -157,12 +157,12 @@ def execution_feedback(solver, executor, models, variables, theta0, x_ref, keys,
     return {"theta": theta, "ee_error": ee, "ex": ex, "n_resolves": resolves}
 
 
-
 def safe_posture_search(solver, executor, models, variables, x_ref, keys, lo, hi, theta_goal, starts: int,
                         rounds: int, key) -> dict:
     """[ours] Is there any posture reaching the target that executes safely?
 
-    An upper bound for every method that only chooses the posture: candidates are
+    A reference for methods that only choose the posture (what ``1 + starts``
+    candidates find; more candidates may find more): candidates are
     the joint angles the target was made from (``x_ref = FK(theta_goal)``) and plain
     IK (no avoidance) from ``starts`` random start postures; a candidate counts when
     it reaches the target (IK status not ``LEVEL1_INFEASIBLE``) and its execution (the pair's
@@ -413,7 +413,6 @@ def main():
     timing["execute_s"] = time.perf_counter() - t0
     print(f"execution: {A * len(groups) * T} postures x {n_steps} steps, {timing['execute_s']:.1f} s (incl. compile)")
     ex_first, ex_final = ex_all["first"], {v: ex_all[v] for v in infos}
-    ex = {"finite": np.concatenate([e["finite"] for e in ex_all.values()], axis=1)}
 
     metrics = {}
     for v in infos:
@@ -434,7 +433,7 @@ def main():
         "predicted_dangerous": int((p_first > 0.1).sum()),
         "prediction_vs_execution": prediction_quality(p_first, dang_first, 0.1),
         "peak_tension_mean_N": float(ex_first["peak_tension"].mean()),
-        "nonfinite_executions": int((~ex["finite"]).sum()),
+        "nonfinite_executions": sum(int((~e["finite"]).sum()) for e in ex_all.values()),
     }
 
     metrics["config"] = {"arms": A, "targets": T, "seed": args.seed, "seconds": args.seconds, "f_thre": args.f_thre,
@@ -478,7 +477,6 @@ def main():
             "peak_tension_first_mean_N": sel(ex_first["peak_tension"]),
             "executed_hand_error_mean_m": sel(hand_err),
             "exec_resolves": args.exec_resolves,
-            "newly_dangerous": 0,  # only dangerous first solutions are re-solved
             "still_dangerous_per_arm": (D & ~safe).sum(axis=1).tolist(),
             # Which joints the re-solves could move at all (redundancy left by a 3-D target).
             "joint_change_max_rad": (np.abs(fb["theta"] - first)[D].max(axis=0).tolist() if D.any() else None),
@@ -499,7 +497,7 @@ def main():
         made_safe.update({name: ~fb["ex"]["danger_hold"] for name, fb in fbs.items()})
         metrics["safe_posture_search"] = {
             "what": "[ours] some posture reaching the target executes safely (target's own angles or plain IK "
-                    "from random starts): the most any posture-choosing method can make safe",
+                    "from random starts): what a posture-choosing method could make safe with these candidates",
             "candidates": 1 + args.search_starts, "dangerous_first": int(D.sum()),
             "safe_posture_exists_fraction": sel(fixable),
             "goal_posture_safe_fraction": sel(sr["goal_safe"]),
