@@ -6,6 +6,7 @@ reductions of one chunk's records, so only a few numbers per chunk reach the hos
 
 from __future__ import annotations
 
+import ctypes
 import os
 import resource
 import sys
@@ -84,6 +85,17 @@ def initial_dan(pop: Population, seed: int, quick: bool):
 def init_states(pop: Population, variables, params, seed: int, n_arms: int):
     fn = jax.jit(jax.vmap(lambda k, m: loop.init(k, pop.plant, pop.geometric, variables, m, params), in_axes=(0, pop.axes)))
     return fn(jax.random.split(jax.random.key(seed), n_arms), pop.model)
+
+
+def malloc_trim() -> bool:
+    """Hand the C heap's free pages back to the OS (glibc ``malloc_trim(0)``; impure).
+
+    RSS counts pages that ``free`` kept for reuse; after a trim it is closer to the
+    memory actually held. False where there is no glibc (the call is then skipped)."""
+    try:
+        return bool(ctypes.CDLL("libc.so.6").malloc_trim(0))
+    except (OSError, AttributeError):
+        return False
 
 
 def memory_bytes() -> dict:

@@ -34,7 +34,7 @@ def rss_mib() -> float:
     raise RuntimeError("no VmRSS in /proc/self/status")
 
 
-def run(mode: str, leaves: int, saves: int, every: int) -> dict:
+def run(mode: str, leaves: int, saves: int, every: int, fresh: bool = False) -> dict:
     rng = np.random.default_rng(0)
     tree = {f"k{j}": jnp.asarray(rng.random((64, 50), np.float32)) for j in range(leaves)}
     d = tempfile.mkdtemp()
@@ -42,6 +42,8 @@ def run(mode: str, leaves: int, saves: int, every: int) -> dict:
     trace = []
     try:
         for i in range(saves):
+            if fresh:  # new buffers every save, as a run's state is after every window
+                tree = jax.tree.map(lambda x: x + 1.0, tree)
             if mode == "dan_jax":
                 checkpoint.save(d, i, tree)
             else:
@@ -60,7 +62,7 @@ def run(mode: str, leaves: int, saves: int, every: int) -> dict:
         shutil.rmtree(d, ignore_errors=True)
     first, last = trace[0], trace[-1]
     per_save = (last["rss_mib"] - first["rss_mib"]) / max(last["saves"] - first["saves"], 1)
-    return {"mode": mode, "leaves": leaves, "bytes": leaves * 64 * 50 * 4, "trace": trace,
+    return {"mode": mode, "fresh": fresh, "leaves": leaves, "bytes": leaves * 64 * 50 * 4, "trace": trace,
             "mib_per_save_after_first_point": per_save}
 
 
@@ -72,11 +74,13 @@ def main():
     p.add_argument("--modes", nargs="+", default=["dan_jax"], choices=["dan_jax", "raw", "reuse"],
                    help="several share one process (later ones start from the earlier ones' memory): "
                         "for comparable figures run one per process, as RESULTS.md does")
+    p.add_argument("--fresh", action="store_true", help="new arrays before every save (a run's state is new "
+                   "after every window); without it the same arrays are saved again")
     p.add_argument("--out", default=None)
     args = p.parse_args()
     results = []
     for mode in args.modes:
-        r = run(mode, args.leaves, args.saves, args.every)
+        r = run(mode, args.leaves, args.saves, args.every, args.fresh)
         results.append(r)
         print(f"{mode:8s}: {' '.join(str(round(t['rss_mib'])) for t in r['trace'])} MiB; "
               f"{r['mib_per_save_after_first_point']:.3f} MiB per save")

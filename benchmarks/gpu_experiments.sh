@@ -26,10 +26,12 @@
 # runs/long_run_cpu64/ckpt: same config, so the hour can be finished in pieces on either device;
 # it then runs JAX physics, as the CPU did; LONG_IMPL overrides). The examples pick their
 # physics backend with --impl (default auto: MuJoCo Warp when warp-lang is installed on a GPU).
+# determinism runs benchmarks/determinism.py (DET_ARMS 256 x DET_STEPS 5000) in four processes:
+# two as they are, two with XLA_FLAGS=--xla_gpu_deterministic_ops=true; compare their digests.
 set -u
 OUT=${1:?usage: gpu_experiments.sh OUT [JOB ...]}
 shift
-JOBS=${*:-online_learning online_learning_balanced muscle_modification modification_approach prioritized_ik sweep calibration soak long_run}
+JOBS=${*:-online_learning online_learning_balanced muscle_modification modification_approach prioritized_ik sweep calibration soak long_run determinism}
 T=${JOB_TIMEOUT:-560}
 DAN_ARGS=()
 [ -n "${DAN:-}" ] && DAN_ARGS=(--dan "$DAN")
@@ -70,8 +72,16 @@ for job in $JOBS; do
     long_run) [ -n "${LONG_CKPT:-}" ] && mkdir -p "$OUT/$job" && cp -r "$LONG_CKPT" "$OUT/$job/ckpt"
               # a carried CPU checkpoint is JAX physics: a run resumes only on its own backend
               LI=${LONG_IMPL:-auto}; [ -n "${LONG_CKPT:-}" ] && LI=${LONG_IMPL:-jax}
-              run "$job" python benchmarks/long_run.py --arms 64 --seconds 3600 --max-wall $((T - 60)) --impl "$LI" \
+              run "$job" python benchmarks/long_run.py --arms 64 --seconds 3600 --max-wall $((T - 15)) --impl "$LI" --malloc-trim \
                        --checkpoint-dir "$OUT/$job/ckpt" --no-progress --out "$OUT/$job" ;;
+    # two processes without and two with XLA's deterministic GPU ops, side by side (each compiles its own)
+    determinism) for tag in default deterministic; do
+                   f=${XLA_FLAGS:-}; [ $tag = deterministic ] && f="${XLA_FLAGS:-} --xla_gpu_deterministic_ops=true"
+                   for i in 1 2; do
+                     run "determinism_${tag}_$i" env XLA_FLAGS="$f" JAX_COMPILATION_CACHE_DIR= python benchmarks/determinism.py \
+                       --arms "${DET_ARMS:-256}" --steps "${DET_STEPS:-5000}" --chunk 500 --out "$OUT/determinism_${tag}_$i"
+                   done
+                 done ;;
     *) echo "unknown job $job" >&2 ;;
   esac
 done

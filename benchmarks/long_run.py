@@ -9,8 +9,10 @@ statistics' bounds, and memory (JAX device ``memory_stats`` where reported, and 
 process's resident set size). ``long_run.json`` is rewritten after every window.
 
 With ``--checkpoint-dir`` the state is saved after every window (with the history so
-far) and a rerun resumes from the last one; ``--max-wall`` stops cleanly after that
-many seconds of wall time, so an hour of robot time can be run in pieces.
+far) and a rerun resumes from the last one; ``--max-wall`` stops cleanly before a window
+that would end past that many seconds of wall time (judged by the process's last window),
+so an hour of robot time can be run in pieces, on either device: each window records the
+process and the device that ran it.
 
     python benchmarks/long_run.py --quick --out benchmarks/results/long_run_cpu_quick   # CPU, minutes
     python benchmarks/long_run.py --arms 256 --seconds 3600 --window 60 --update-every 8 \\
@@ -93,6 +95,10 @@ def overall(history) -> dict:
         # (windows after its first), for the windows that record their process
         "memory_growth_within_processes_bytes": {
             proc: ws[-1][mem_key] - ws[0][mem_key] for proc, ws in _by_process(history).items() if len(ws) > 1},
+        # with --malloc-trim: the same after each window's trim (memory held, less the heap's free pages)
+        "rss_after_trim_growth_within_processes_bytes": {
+            proc: t[-1] - t[0] for proc, ws in _by_process(history).items()
+            if len(t := [h["rss_after_trim_bytes"] for h in ws if "rss_after_trim_bytes" in h]) > 1},
     }
 
 
@@ -121,7 +127,11 @@ def main():
     p.add_argument("--checkpoint-dir", default=None, help="save after every window; resume from the last")
     p.add_argument("--keep", type=int, default=2, help="checkpoints kept in --checkpoint-dir (older ones are "
                    "deleted after a newer one is complete, so the folder stays small enough to carry between machines)")
-    p.add_argument("--max-wall", type=float, default=None, help="[s] stop (cleanly, after a window) past this wall time")
+    p.add_argument("--max-wall", type=float, default=None,
+                   help="[s] stop cleanly, before a window that would end past this wall time (judged by the last one)")
+    p.add_argument("--malloc-trim", action="store_true",
+                   help="after every window (and its save) return the C heap's free pages to the OS (glibc) "
+                        "and record the resident memory after it too: tells retained free memory from a leak")
     p.add_argument("--out", default=None, help="folder for long_run.json")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args()
@@ -170,8 +180,9 @@ def main():
                "windows": history, **facts}
         return _common.write(args.out, "long_run.json", out)
 
+    last_wall = 0.0  # [s] this process's last window: a window that would end past --max-wall is not begun
     while len(history) < n_windows:
-        if args.max_wall and time.perf_counter() - t_start > args.max_wall:
+        if args.max_wall and time.perf_counter() - t_start + last_wall > args.max_wall:
             print(f"stopping after {len(history)} windows (--max-wall); rerun with the same --checkpoint-dir to resume")
             break
         t0 = time.perf_counter()
@@ -179,12 +190,17 @@ def main():
                                  reduce=lambda r: jax.device_get(reduce(r)), progress=not args.no_progress,
                                  desc=f"window {len(history) + 1}/{n_windows}")
         h = window_summary(sums, state, (len(history) + 1) * args.window, time.perf_counter() - t0)
+        last_wall = h["wall_s"]
         h["process"] = facts["date"]  # which process ran the window (a resumed run is several)
+        h["device"] = facts["device"]  # and on which device (the pieces may run on CPU or GPU)
         history.append(h)
         if args.checkpoint_dir:
             checkpoint.save(args.checkpoint_dir, len(history) * w_steps, state, {"config": cfg, "history": history})
             for old in checkpoint.steps(args.checkpoint_dir)[:-max(args.keep, 1)]:
                 shutil.rmtree(Path(args.checkpoint_dir) / f"step_{old}")
+        if args.malloc_trim:  # after the save, so the trim sees what the save freed
+            rel.malloc_trim()
+            h["rss_after_trim_bytes"] = rel.memory_bytes()["rss_bytes"]
         write()
         print(f"  t={h['t_robot_s']:6.0f} s  agreement {h['agreement']:.3f}  balanced {h['balanced_accuracy']:.3f}  "
               f"updates {h['updates']}  loss {h['loss_mean'] or float('nan'):.3f}  bn |mean|<={h['bn']['max_abs_mean']:.3g} "

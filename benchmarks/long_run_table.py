@@ -56,6 +56,8 @@ def summary(history: list, labels: list) -> dict:
     out = {}
     for lab, ws in procs.items():
         out[lab] = {"windows": f"{history.index(ws[0]) + 1}-{history.index(ws[-1]) + 1}",
+                    # windows written before session 8 do not record it (those were all run on the CPU)
+                    "device": ws[0].get("device", "not recorded"),
                     "rss_first_MiB": round(ws[0]["rss_bytes"] / 2**20),
                     "rss_last_MiB": round(ws[-1]["rss_bytes"] / 2**20),
                     "rss_growth_MiB": round((ws[-1]["rss_bytes"] - ws[0]["rss_bytes"]) / 2**20),

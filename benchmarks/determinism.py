@@ -1,0 +1,102 @@
+"""Is the closed loop bit-identical run to run on this device? (impure: timing, files)
+
+    python benchmarks/determinism.py --arms 4 --steps 500 --out DIR      # CPU, a minute
+    python benchmarks/determinism.py --arms 256 --steps 5000 --out DIR   # GPU; run it in two
+        processes (and with XLA_FLAGS=--xla_gpu_deterministic_ops=true) and compare digests
+
+One process builds the ``sims`` population (randomized arms, one initially trained DAN),
+runs the whole loop (safety mechanism, DAN, modification, online learning) for
+``--steps`` control steps twice from the same seed with the same compiled program, and
+once from the state rebuilt afresh, and writes the SHA-256 of every run's final state
+and records, plus the first step at which two runs' records part (if they do). The
+same digest in two processes means bit-identical across processes; the ``XLA_FLAGS``
+in effect are recorded with it. Tests cover the CPU (``tests/test_determinism.py``);
+this is for the device the tests never see.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import os
+import time
+
+import jax
+import numpy as np
+
+import _common
+import _reliability as rel
+from dan_jax import CommandParams, OnlineParams, SafetyParams, loop, runner
+from dan_jax.loop import LoopConfig, LoopParams
+from sims.config import IMPLS
+
+
+def digest(tree) -> str:
+    """SHA-256 over every leaf's shape, dtype and bytes (PRNG keys as their key data)."""
+    h = hashlib.sha256()
+    for x in jax.tree.leaves(tree):
+        if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
+            x = jax.random.key_data(x)
+        a = np.ascontiguousarray(np.asarray(x))
+        h.update(f"{a.shape}{a.dtype.str};".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def first_divergence(a, b) -> int | None:
+    """The first control step at which two runs' records differ (None: identical)."""
+    steps = None
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        x, y = np.asarray(x), np.asarray(y)
+        if x.shape != y.shape:
+            return 0
+        differ = ~((x == y) | (np.isnan(x) & np.isnan(y))) if np.issubdtype(x.dtype, np.floating) else x != y
+        if differ.any():
+            s = int(np.argwhere(differ.reshape(differ.shape[0], differ.shape[1], -1).any(-1))[:, 1].min())
+            steps = s if steps is None else min(steps, s)
+    return steps
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--arms", type=int, default=4)
+    p.add_argument("--steps", type=int, default=500, help="control steps per run")
+    p.add_argument("--chunk", type=int, default=250)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--impl", choices=IMPLS, default="jax", help="physics backend")
+    p.add_argument("--out", default=None)
+    args = p.parse_args()
+    if args.steps % args.chunk:
+        p.error(f"--steps ({args.steps}) must be a multiple of --chunk ({args.chunk})")
+    facts = _common.facts()
+    t0 = time.perf_counter()
+    pop = rel.population("sims", args.arms, args.seed, impl=args.impl)
+    params = LoopParams(safety=SafetyParams(), online=OnlineParams(), commands=CommandParams())
+    v = rel.initial_dan(pop, args.seed, True)
+    fn = loop.batched_rollout(pop.plant, pop.geometric, LoopConfig(update_slots=loop.auto_update_slots(args.arms)),
+                              model_axes=pop.axes)
+
+    def one_run():
+        state = rel.init_states(pop, v, params, args.seed + 1, args.arms)
+        state, recs = runner.run(fn, state, pop.model, params, args.steps, chunk=args.chunk, progress=False)
+        return jax.device_get(state), runner.concat(recs)
+
+    runs = [one_run() for _ in range(3)]
+    digests = [{"state": digest(s), "records": digest(r)} for s, r in runs]
+    out = {
+        "benchmark": "determinism", "config": vars(args), "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "digests": digests, "within_process_identical": len({d["state"] + d["records"] for d in digests}) == 1,
+        "first_divergent_step": [first_divergence(runs[0][1], r[1]) for r in runs[1:]],
+        "updates": int(np.asarray(runs[0][0].learner.n_updates).sum()), "wall_s": time.perf_counter() - t0, **facts,
+    }
+    print(f"device {facts['device']} XLA_FLAGS={out['xla_flags']!r}: {args.arms} arms x {args.steps} steps, "
+          f"{out['updates']} learner updates; identical within the process: {out['within_process_identical']} "
+          f"(first divergent step {out['first_divergent_step']}); state {digests[0]['state'][:16]} "
+          f"records {digests[0]['records'][:16]}")
+    path = _common.write(args.out, "determinism.json", out)
+    if path:
+        print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()
