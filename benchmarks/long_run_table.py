@@ -37,15 +37,16 @@ def fmt(x, spec):
 
 def table(history: list) -> str:
     rows = ["| t [s] | wall [s] | agreement | balanced acc. | data kept | updates | loss mean / max | BN max \\|mean\\| "
-            "| BN var range | median arm's max var | RSS [MiB] |",
-            "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+            "| BN var range | median arm's max var | RSS [MiB] | RSS after trim [MiB] |",
+            "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for h in history:
         bn = h["bn"]
         loss = f"{fmt(h['loss_mean'], '.3f')} / {fmt(h['loss_max'], '.3f')}"
         rows.append(f"| {h['t_robot_s']:.0f} | {h['wall_s']:.0f} | {h['agreement']:.3f} | {h['balanced_accuracy']:.3f} "
                     f"| {h['data_kept']} | {h['updates']} | {loss} | {bn['max_abs_mean']:.2f} "
                     f"| {bn['min_var']:.3f}–{bn['max_var']:.2f} | {fmt(bn.get('median_arm_max_var'), '.2f')} "
-                    f"| {h['rss_bytes'] / 2**20:.0f} |")
+                    f"| {h['rss_bytes'] / 2**20:.0f} "
+                    f"| {fmt(h['rss_after_trim_bytes'] / 2**20 if 'rss_after_trim_bytes' in h else None, '.0f')} |")
     return "\n".join(rows)
 
 
@@ -61,6 +62,8 @@ def summary(history: list, labels: list) -> dict:
                     "rss_first_MiB": round(ws[0]["rss_bytes"] / 2**20),
                     "rss_last_MiB": round(ws[-1]["rss_bytes"] / 2**20),
                     "rss_growth_MiB": round((ws[-1]["rss_bytes"] - ws[0]["rss_bytes"]) / 2**20),
+                    **({"rss_after_trim_first_last_MiB": [round(t[0] / 2**20), round(t[-1] / 2**20)]}
+                       if (t := [h["rss_after_trim_bytes"] for h in ws if "rss_after_trim_bytes" in h]) else {}),
                     "wall_s": round(sum(h["wall_s"] for h in ws))}
     late = [h for h in history if h["t_robot_s"] > 120]
     out["since t > 120 s"] = {
