@@ -72,7 +72,7 @@ for job in $JOBS; do
     long_run) [ -n "${LONG_CKPT:-}" ] && mkdir -p "$OUT/$job" && cp -r "$LONG_CKPT" "$OUT/$job/ckpt"
               # a carried CPU checkpoint is JAX physics: a run resumes only on its own backend
               LI=${LONG_IMPL:-auto}; [ -n "${LONG_CKPT:-}" ] && LI=${LONG_IMPL:-jax}
-              run "$job" python benchmarks/long_run.py --arms 64 --seconds 3600 --max-wall $((T - 15)) --impl "$LI" --malloc-trim \
+              run "$job" env MALLOC_ARENA_MAX="${LONG_ARENAS:-1}" python benchmarks/long_run.py --arms 64 --seconds 3600 --max-wall $((T - 15)) --impl "$LI" --malloc-trim \
                        --checkpoint-dir "$OUT/$job/ckpt" --no-progress --out "$OUT/$job" ;;
     # two processes without and two with XLA's deterministic GPU ops, side by side (each compiles its own)
     determinism) for tag in default deterministic; do

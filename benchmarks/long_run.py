@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import time
 from pathlib import Path
@@ -193,6 +194,7 @@ def main():
         last_wall = h["wall_s"]
         h["process"] = facts["date"]  # which process ran the window (a resumed run is several)
         h["device"] = facts["device"]  # and on which device (the pieces may run on CPU or GPU)
+        h["malloc_arena_max"] = os.environ.get("MALLOC_ARENA_MAX")  # glibc heap arenas (None: its default)
         history.append(h)
         if args.checkpoint_dir:
             checkpoint.save(args.checkpoint_dir, len(history) * w_steps, state, {"config": cfg, "history": history})
