@@ -12,7 +12,9 @@ With ``--checkpoint-dir`` the state is saved after every window (with the histor
 far) and a rerun resumes from the last one; ``--max-wall`` stops cleanly before a window
 that would end past that many seconds of wall time (judged by the process's last window),
 so an hour of robot time can be run in pieces, on either device: each window records the
-process and the device that ran it.
+process and the device that ran it. On the CPU, start a long run with ``MALLOC_ARENA_MAX=1``:
+with glibc's default heap arena per thread the memory held grows with every save
+(fragmentation, RESULTS.md section 6); ``--malloc-trim`` records it.
 
     python benchmarks/long_run.py --quick --out benchmarks/results/long_run_cpu_quick   # CPU, minutes
     python benchmarks/long_run.py --arms 256 --seconds 3600 --window 60 --update-every 8 \\
