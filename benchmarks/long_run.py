@@ -133,7 +133,7 @@ def main():
     p.add_argument("--max-wall", type=float, default=None,
                    help="[s] stop cleanly, before a window that would end past this wall time (judged by the last one)")
     p.add_argument("--malloc-trim", action="store_true",
-                   help="after every window (and its save) return the C heap's free pages to the OS (glibc) "
+                   help="after every window (before its save) return the C heap's free pages to the OS (glibc) "
                         "and record the resident memory after it too: tells retained free memory from a leak")
     p.add_argument("--out", default=None, help="folder for long_run.json")
     p.add_argument("--no-progress", action="store_true")
@@ -198,13 +198,13 @@ def main():
         h["device"] = facts["device"]  # and on which device (the pieces may run on CPU or GPU)
         h["malloc_arena_max"] = os.environ.get("MALLOC_ARENA_MAX")  # glibc heap arenas (None: its default)
         history.append(h)
+        if args.malloc_trim:  # before the save, so the checkpoint's history has it (the save's pages: next window)
+            rel.malloc_trim()
+            h["rss_after_trim_bytes"] = rel.memory_bytes()["rss_bytes"]
         if args.checkpoint_dir:
             checkpoint.save(args.checkpoint_dir, len(history) * w_steps, state, {"config": cfg, "history": history})
             for old in checkpoint.steps(args.checkpoint_dir)[:-max(args.keep, 1)]:
                 shutil.rmtree(Path(args.checkpoint_dir) / f"step_{old}")
-        if args.malloc_trim:  # after the save, so the trim sees what the save freed
-            rel.malloc_trim()
-            h["rss_after_trim_bytes"] = rel.memory_bytes()["rss_bytes"]
         write()
         print(f"  t={h['t_robot_s']:6.0f} s  agreement {h['agreement']:.3f}  balanced {h['balanced_accuracy']:.3f}  "
               f"updates {h['updates']}  loss {h['loss_mean'] or float('nan'):.3f}  bn |mean|<={h['bn']['max_abs_mean']:.3g} "
