@@ -39,9 +39,8 @@ def main():
                               model_axes=pop.axes)
     trace = []
     for _ in range(args.calls // args.every):
-        state, _kept = runner.run(fn, state, pop.model, params, args.every * args.chunk, chunk=args.chunk,
-                                  reduce=lambda r: jax.device_get(long_run.reduce(r)), progress=False)
-        del _kept
+        state = runner.run(fn, state, pop.model, params, args.every * args.chunk, chunk=args.chunk,
+                           reduce=lambda r: jax.device_get(long_run.reduce(r)), progress=False)[0]
         trimmed = rel.malloc_trim()
         trace.append(rel.memory_bytes()["rss_bytes"])
     # from the second point on: the first includes compilation and first allocations

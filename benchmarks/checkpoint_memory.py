@@ -7,7 +7,7 @@ The long run's memory grows by a few MiB per window, and only when it checkpoint
 isolates the save: ``--saves`` saves of a tree of ``--leaves`` (64, 50) float32 leaves,
 keeping the last two as ``long_run.py`` does, with ``dan_jax.checkpoint.save``, with a
 fresh ``orbax.checkpoint.StandardCheckpointer`` per save (``raw``), or with one reused
-(``reuse``). RSS is read from ``/proc/self/status`` (Linux).
+(``reuse``). RSS as the long run reads it (``_reliability.memory_bytes``).
 """
 
 from __future__ import annotations
@@ -23,15 +23,8 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 import _common
+import _reliability as rel
 from dan_jax import checkpoint
-
-
-def rss_mib() -> float:
-    with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith("VmRSS"):
-                return int(line.split()[1]) / 1024
-    raise RuntimeError("no VmRSS in /proc/self/status")
 
 
 def run(mode: str, leaves: int, saves: int, every: int, fresh: bool = False) -> dict:
@@ -55,7 +48,7 @@ def run(mode: str, leaves: int, saves: int, every: int, fresh: bool = False) -> 
             for old in sorted(os.listdir(d), key=lambda n: int(n.split("_")[-1]))[:-2]:
                 shutil.rmtree(os.path.join(d, old))
             if (i + 1) % every == 0:
-                trace.append({"saves": i + 1, "rss_mib": rss_mib()})
+                trace.append({"saves": i + 1, "rss_mib": rel.memory_bytes()["rss_bytes"] / 2**20})
     finally:
         if reused is not None:
             reused.close()

@@ -51,11 +51,12 @@ def first_divergence(a, b) -> int | None:
         if x.shape != y.shape:
             return 0
         differ = ~((x == y) | (np.isnan(x) & np.isnan(y))) if np.issubdtype(x.dtype, np.floating) else x != y
-        if differ.any() and x.ndim < 2:  # not a per-arm, per-step record: no step to name
+        if not differ.any():
+            continue
+        if x.ndim < 2:  # not a per-arm, per-step record: no step to name
             return 0
-        if differ.any():
-            s = int(np.argwhere(differ.reshape(differ.shape[0], differ.shape[1], -1).any(-1))[:, 1].min())
-            steps = s if steps is None else min(steps, s)
+        s = int(np.argwhere(differ.reshape(differ.shape[0], differ.shape[1], -1).any(-1))[:, 1].min())
+        steps = s if steps is None else min(steps, s)
     return steps
 
 
