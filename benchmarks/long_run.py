@@ -14,7 +14,10 @@ that would end past that many seconds of wall time (judged by the process's last
 so an hour of robot time can be run in pieces, on either device: each window records the
 process and the device that ran it. On the CPU, start a long run with ``MALLOC_ARENA_MAX=1``:
 with glibc's default heap arena per thread the memory held grows with every save
-(fragmentation, RESULTS.md section 6); ``--malloc-trim`` records it.
+(fragmentation, RESULTS.md section 6); ``--malloc-trim`` records it. On a CPU of several
+cores, ``--shard`` with ``XLA_FLAGS=--xla_force_host_platform_device_count=<cores>`` splits
+the arms over one host device per core: 64 arms ran 3.6x faster on the 2-core box (a
+compiled program of one device runs its loop on one core).
 
     python benchmarks/long_run.py --quick --out benchmarks/results/long_run_cpu_quick   # CPU, minutes
     python benchmarks/long_run.py --arms 256 --seconds 3600 --window 60 --update-every 8 \\
@@ -36,7 +39,7 @@ import numpy as np
 
 import _common
 import _reliability as rel
-from dan_jax import CommandParams, OnlineParams, SafetyParams, checkpoint, loop, metrics, runner
+from dan_jax import CommandParams, OnlineParams, SafetyParams, checkpoint, loop, metrics, runner, shard
 from dan_jax.loop import LoopConfig, LoopParams
 from sims.config import IMPLS
 
@@ -75,7 +78,7 @@ def overall(history) -> dict:
     """The run's verdicts from its windows."""
     if not history:
         return {}
-    mem_key = "device_bytes_in_use" if "device_bytes_in_use" in history[0] else "rss_bytes"
+    mem_key = _mem_key(history)
     mem = [h[mem_key] for h in history]
     agree = [h["agreement"] for h in history]
     return {
@@ -95,14 +98,22 @@ def overall(history) -> dict:
         # growth after the first window (which includes compilation and first allocations)
         "memory_growth_after_first_window_bytes": mem[-1] - mem[0],
         # a resumed run is several processes, each with its own baseline: growth within each
-        # (windows after its first), for the windows that record their process
+        # (windows after its first), for the windows that record their process; device memory where
+        # that process's windows record it (a GPU piece), RSS otherwise
         "memory_growth_within_processes_bytes": {
-            proc: ws[-1][mem_key] - ws[0][mem_key] for proc, ws in _by_process(history).items() if len(ws) > 1},
+            proc: ws[-1][_mem_key(ws)] - ws[0][_mem_key(ws)] for proc, ws in _by_process(history).items() if len(ws) > 1},
+        "memory_key_per_process": {proc: _mem_key(ws) for proc, ws in _by_process(history).items()},
         # with --malloc-trim: the same after each window's trim (memory held, less the heap's free pages)
         "rss_after_trim_growth_within_processes_bytes": {
             proc: t[-1] - t[0] for proc, ws in _by_process(history).items()
             if len(t := [h["rss_after_trim_bytes"] for h in ws if "rss_after_trim_bytes" in h]) > 1},
     }
+
+
+def _mem_key(windows) -> str:
+    """JAX device memory if every window records it, else the process RSS (which every window has):
+    a run finished in pieces on a GPU and a CPU has device memory for the GPU's windows only."""
+    return "device_bytes_in_use" if all("device_bytes_in_use" in h for h in windows) else "rss_bytes"
 
 
 def _by_process(history) -> dict:
@@ -135,6 +146,10 @@ def main():
     p.add_argument("--malloc-trim", action="store_true",
                    help="after every window (before its save) return the C heap's free pages to the OS (glibc) "
                         "and record the resident memory after it too: tells retained free memory from a leak")
+    p.add_argument("--shard", action="store_true",
+                   help="split the arms over every device jax.devices() lists, each looping over its own "
+                        "(loop.batched_rollout(mesh=...): --update-slots per device); on the CPU, "
+                        "XLA_FLAGS=--xla_force_host_platform_device_count=N makes N host devices (one per core)")
     p.add_argument("--out", default=None, help="folder for long_run.json")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args()
@@ -170,8 +185,14 @@ def main():
         state = jax.device_put(state)
         history = meta["history"]
         print(f"resumed at step {step} ({step * dt:.0f} s robot time)")
+    model, mesh = pop.model, None
+    if args.shard:  # an execution layout, not a config: a run may be resumed with or without it
+        mesh = shard.arm_mesh()
+        state, model = shard.put(state, mesh), shard.put(model, mesh, pop.axes)
+    n_dev = len(jax.tree.leaves(state)[0].sharding.device_set)
+    print(f"arms on {n_dev} device(s)" + (f", {slots} update slot(s) on each" if mesh is not None else ""))
     fn = loop.batched_rollout(pop.plant, pop.geometric, LoopConfig(update_every=args.update_every, update_slots=slots),
-                              model_axes=pop.axes)
+                              model_axes=pop.axes, mesh=mesh)
 
     def write():
         walls = [h["wall_s"] for h in history]
@@ -189,13 +210,14 @@ def main():
             print(f"stopping after {len(history)} windows (--max-wall); rerun with the same --checkpoint-dir to resume")
             break
         t0 = time.perf_counter()
-        state, sums = runner.run(fn, state, pop.model, params, w_steps, chunk=args.chunk,
+        state, sums = runner.run(fn, state, model, params, w_steps, chunk=args.chunk,
                                  reduce=lambda r: jax.device_get(reduce(r)), progress=not args.no_progress,
                                  desc=f"window {len(history) + 1}/{n_windows}")
         h = window_summary(sums, state, (len(history) + 1) * args.window, time.perf_counter() - t0)
         last_wall = h["wall_s"]
         h["process"] = facts["date"]  # which process ran the window (a resumed run is several)
         h["device"] = facts["device"]  # and on which device (the pieces may run on CPU or GPU)
+        h["n_devices"] = n_dev  # the arms split over this many devices (--shard)
         h["malloc_arena_max"] = os.environ.get("MALLOC_ARENA_MAX")  # glibc heap arenas (None: its default)
         history.append(h)
         if args.malloc_trim:  # before the save, so the checkpoint's history has it (the save's pages: next window)

@@ -64,7 +64,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from dan_jax.plant import Measurement, Plant
+from dan_jax.plant import Plant
 
 KINDS = ("SENSOR_STUCK", "SENSOR_ZERO", "SENSOR_SPIKE", "SENSOR_NAN", "SENSOR_INF",
          "MOTOR_STUCK", "MOTOR_SLOW", "WIRE_SLACK", "PAYLOAD")

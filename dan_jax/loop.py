@@ -45,8 +45,9 @@ from typing import Any, Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 from flax import struct
+from jax.sharding import NamedSharding, PartitionSpec
 
-from dan_jax import commands, faults, labels, modify, network, online, safety
+from dan_jax import commands, faults, labels, modify, network, online, safety, shard
 from dan_jax.params import CommandParams, DANConfig, ModifyParams, OnlineParams, SafetyParams
 from dan_jax.plant import GeometricModel, Plant
 
@@ -334,10 +335,20 @@ class Batched:
     ``(n_steps, tree structure, shapes, dtypes)`` and then calls the executable.
     """
 
-    def __init__(self, rollout, model_axes=0, params_axes=None, prebatched: bool = False):
-        fn = rollout if prebatched else jax.vmap(rollout, in_axes=(0, model_axes, params_axes, None))
-        self._jit = jax.jit(fn, static_argnums=3)
+    def __init__(self, rollout, model_axes=0, params_axes=None, prebatched: bool = False, mesh=None):
+        self._fn = rollout if prebatched else jax.vmap(rollout, in_axes=(0, model_axes, params_axes, None))
+        self._jit = jax.jit(self._fn, static_argnums=3)
+        self._mesh = mesh
         self._compiled = {}
+
+    def _lower(self, state, model, params, n_steps):
+        if self._mesh is None:
+            return self._jit.lower(state, model, params, n_steps)
+        # on a mesh the state keeps the layout it came in (its zero-size leaves replicated, as
+        # shard.put places them), so the state a call returns has the signature it was given
+        keep = jax.tree.map(lambda x: x.sharding, state)
+        arms = NamedSharding(self._mesh, PartitionSpec(shard.AXIS))
+        return jax.jit(self._fn, static_argnums=3, out_shardings=(keep, arms)).lower(state, model, params, n_steps)
 
     @staticmethod
     def _signature(tree):
@@ -348,7 +359,7 @@ class Batched:
         key = (int(n_steps), self._signature((state, model, params)))
         exe = self._compiled.get(key)
         if exe is None:
-            exe = self._compiled[key] = self._jit.lower(state, model, params, int(n_steps)).compile()
+            exe = self._compiled[key] = self._lower(state, model, params, int(n_steps)).compile()
         return exe(state, model, params)
 
     @property
@@ -369,9 +380,20 @@ def auto_update_slots(n_arms: int) -> int:
 
 
 def batched_rollout(plant: Plant, geometric: GeometricModel, config: LoopConfig = LoopConfig(), model_axes=0,
-                    params_axes=None) -> Batched:
+                    params_axes=None, mesh=None) -> Batched:
     """The compiled batched closed loop for ``config``: ``batched(make_rollout(...))``,
-    or, when ``config.update_slots`` is set, :func:`make_batched_rollout`."""
+    or, when ``config.update_slots`` is set, :func:`make_batched_rollout`.
+
+    With a ``mesh`` (:func:`dan_jax.shard.arm_mesh`) every device runs the loop on its
+    own arms (:func:`dan_jax.shard.local`); ``update_slots`` are then per device. Place
+    the inputs with :func:`dan_jax.shard.put`.
+    """
+    if mesh is not None:
+        if config.learn and config.update_slots:
+            inner = make_batched_rollout(plant, geometric, config, model_axes, params_axes)
+        else:
+            inner = jax.vmap(make_rollout(plant, geometric, config), in_axes=(0, model_axes, params_axes, None))
+        return Batched(shard.local(inner, mesh, model_axes, params_axes), prebatched=True, mesh=mesh)
     if config.learn and config.update_slots:
         return Batched(make_batched_rollout(plant, geometric, config, model_axes, params_axes), prebatched=True)
     return Batched(make_rollout(plant, geometric, config), model_axes, params_axes)

@@ -14,7 +14,7 @@ SCRIPT = textwrap.dedent(
     import sys; sys.path.insert(0, "tests")
     import jax, jax.numpy as jnp, numpy as np
     import toy_plant as tp
-    from dan_jax import loop, network, shard, stack
+    from dan_jax import PretrainParams, loop, network, pretrain, shard, stack
     from dan_jax.loop import LoopConfig, LoopParams
     assert jax.device_count() == 4, jax.devices()
     v = network.init(jax.random.key(0), tp.M)
@@ -30,6 +30,27 @@ SCRIPT = textwrap.dedent(
     assert len(out.tension_max.sharding.device_set) == 4, out.tension_max.sharding
     np.testing.assert_allclose(np.asarray(out.tension_max), np.asarray(ref.tension_max), rtol=1e-5, atol=1e-4)
     np.testing.assert_array_equal(np.asarray(out.label), np.asarray(ref.label))
+    fn(out_state, s_models, params, 20)  # a state the program produced keeps its layout: no second compile
+    assert fn.n_compiled == 2, fn.n_compiled  # the unsharded and the sharded signature
+    # zero-size leaves (MJX data has several) are placed as XLA returns them, replicated
+    z = shard.put(jnp.zeros((8, 0)), mesh)
+    assert jax.jit(lambda x: x + 1)(z).sharding.is_equivalent_to(z.sharding, 2) and z.sharding.spec == jax.sharding.PartitionSpec()
+    # every device loops over its own arms (shard_map): with as many update slots as it has arms,
+    # its compacted updates equal every arm's masked one
+    lp = params.replace(online=params.online.replace(c_diff=5.0, n_thre=2), commands=params.commands.replace(period=0.4))
+    lm = dict(models, limit=jnp.tile(jnp.array([0.75, 1.3]), (8, 1)))  # the model's limits are wrong: data kept
+    vp = jax.jit(lambda k: pretrain.pretrain(k, tp.GEOMETRIC, PretrainParams(n_samples=2000, epochs=20))[0])(jax.random.key(0))
+    ls = jax.vmap(lambda k, m: loop.init(k, tp.PLANT, tp.GEOMETRIC, vp, m, lp))(keys, lm)
+    ref_l, ref_lr = fn(ls, lm, lp, 300)
+    loc = loop.batched_rollout(tp.PLANT, tp.GEOMETRIC, LoopConfig(update_slots=2), mesh=mesh)
+    l_state, l_rec = loc(shard.put(ls, mesh), shard.put(lm, mesh), lp, 300)
+    assert int(ref_lr.updated.sum()) > 0, "no learner update in the window: the check would be empty"
+    np.testing.assert_array_equal(np.asarray(l_rec.updated), np.asarray(ref_lr.updated))
+    np.testing.assert_allclose(np.asarray(l_rec.loss), np.asarray(ref_lr.loss), rtol=1e-4, atol=1e-5)
+    np.testing.assert_array_equal(np.asarray(l_rec.label), np.asarray(ref_lr.label))
+    assert len(l_rec.label.sharding.device_set) == 4
+    loc(l_state, shard.put(lm, mesh), lp, 300)
+    assert loc.n_compiled == 1, loc.n_compiled  # the returned state keeps its layout
     # a sweep: configs x arms with params split over devices too
     grid = jax.tree.map(lambda x: jnp.repeat(x, 4, axis=0), stack([params, params.replace(safety=params.safety.replace(f_thre=50.0))]))
     sweep = loop.batched(loop.make_rollout(tp.PLANT, tp.GEOMETRIC, LoopConfig()), params_axes=0)

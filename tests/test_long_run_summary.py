@@ -1,0 +1,33 @@
+"""benchmarks/long_run.py's verdicts over a run finished in pieces on different devices."""
+
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).parents[1] / "benchmarks"))
+import long_run  # noqa: E402
+
+
+def window(t, process, rss, device_bytes=None):
+    h = {"t_robot_s": t, "agreement": 0.9, "loss_nonfinite": 0, "learner_nonfinite_arms": 0,
+         "bn": {"finite": True, "max_abs_mean": 1.0, "max_var": 2.0, "min_var": 0.5, "median_arm_max_var": 1.5},
+         "rss_bytes": rss, "process": process}
+    if device_bytes is not None:
+        h["device_bytes_in_use"] = device_bytes
+    return h
+
+
+def test_overall_mixes_gpu_and_cpu_pieces():
+    """A GPU piece (device memory) then a CPU piece (RSS only): each process's growth uses its own key."""
+    history = [window(60, "gpu", 900, 100), window(120, "gpu", 950, 104),
+               window(180, "cpu", 2000), window(240, "cpu", 2030)]
+    o = long_run.overall(history)
+    assert o["memory_key"] == "rss_bytes"  # the only key every window has
+    assert o["memory_key_per_process"] == {"gpu": "device_bytes_in_use", "cpu": "rss_bytes"}
+    assert o["memory_growth_within_processes_bytes"] == {"gpu": 4, "cpu": 30}
+    assert o["windows"] == 4 and o["t_robot_s"] == 240
+
+
+def test_overall_device_memory_when_every_window_has_it():
+    """A run wholly on a GPU is judged by device memory."""
+    o = long_run.overall([window(60, "gpu", 900, 100), window(120, "gpu", 990, 101)])
+    assert o["memory_key"] == "device_bytes_in_use" and o["memory_growth_after_first_window_bytes"] == 1
