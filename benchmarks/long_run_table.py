@@ -35,14 +35,24 @@ def fmt(x, spec):
     return "–" if x is None else format(x, spec)
 
 
+def ran_on(h: dict) -> str:
+    """Where a window ran: 'H100', 'CPU', 'CPU x2' (arms split over 2 host devices); '–' before session 8."""
+    dev = h.get("device")
+    if dev is None:
+        return "–"
+    name = dev.split(":", 1)[-1]
+    name = "CPU" if name == "cpu" else next((w for w in name.split() if w[:1] in "ABHLV" and w[1:2].isdigit()), name)
+    return name + (f" x{h['n_devices']}" if h.get("n_devices", 1) > 1 else "")
+
+
 def table(history: list) -> str:
-    rows = ["| t [s] | wall [s] | agreement | balanced acc. | data kept | updates | loss mean / max | BN max \\|mean\\| "
+    rows = ["| t [s] | ran on | wall [s] | agreement | balanced acc. | data kept | updates | loss mean / max | BN max \\|mean\\| "
             "| BN var range | median arm's max var | RSS [MiB] | RSS after trim [MiB] |",
-            "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+            "|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for h in history:
         bn = h["bn"]
         loss = f"{fmt(h['loss_mean'], '.3f')} / {fmt(h['loss_max'], '.3f')}"
-        rows.append(f"| {h['t_robot_s']:.0f} | {h['wall_s']:.0f} | {h['agreement']:.3f} | {h['balanced_accuracy']:.3f} "
+        rows.append(f"| {h['t_robot_s']:.0f} | {ran_on(h)} | {h['wall_s']:.0f} | {h['agreement']:.3f} | {h['balanced_accuracy']:.3f} "
                     f"| {h['data_kept']} | {h['updates']} | {loss} | {bn['max_abs_mean']:.2f} "
                     f"| {bn['min_var']:.3f}–{bn['max_var']:.2f} | {fmt(bn.get('median_arm_max_var'), '.2f')} "
                     f"| {h['rss_bytes'] / 2**20:.0f} "
