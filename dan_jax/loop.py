@@ -356,6 +356,13 @@ class Batched:
         return treedef, tuple((jnp.shape(x), jnp.result_type(x), getattr(x, "sharding", None)) for x in leaves)
 
     def __call__(self, state, model, params, n_steps: int):
+        if self._mesh is not None:
+            mesh_devices = set(self._mesh.devices.flat)
+            for name, tree in (("state", state), ("model", model)):
+                if any(getattr(x, "sharding", None) is None or x.sharding.device_set != mesh_devices
+                       for x in jax.tree.leaves(tree)):
+                    raise ValueError(f"{name} is not on the rollout's mesh of {len(mesh_devices)} devices: "
+                                     f"place it with dan_jax.shard.put({name}, mesh)")
         key = (int(n_steps), self._signature((state, model, params)))
         exe = self._compiled.get(key)
         if exe is None:

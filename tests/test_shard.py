@@ -50,6 +50,11 @@ SCRIPT = textwrap.dedent(
     np.testing.assert_array_equal(np.asarray(l_rec.label), np.asarray(ref_lr.label))
     assert len(l_rec.label.sharding.device_set) == 4
     loc(l_state, shard.put(lm, mesh), lp, 300)
+    try:
+        loc(ls, shard.put(lm, mesh), lp, 300)  # a state left on one device
+        raise AssertionError("an unplaced state was accepted")
+    except ValueError as e:
+        assert "shard.put(state, mesh)" in str(e), e
     assert loc.n_compiled == 1, loc.n_compiled  # the returned state keeps its layout
     # a sweep: configs x arms with params split over devices too
     grid = jax.tree.map(lambda x: jnp.repeat(x, 4, axis=0), stack([params, params.replace(safety=params.safety.replace(f_thre=50.0))]))
