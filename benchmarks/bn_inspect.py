@@ -6,7 +6,7 @@ step and layer, the largest running variance, the median arm's largest, the arm 
 holds the maximum, and the Dense kernel norms (max and median over arms) as JSON.
 Impure: reads files, prints.
 
-    python benchmarks/bn_inspect.py runs/long_run_cpu64/ckpt --arms 64
+    python benchmarks/bn_inspect.py runs/long_run_hour/ckpt --arms 64
 """
 
 from __future__ import annotations

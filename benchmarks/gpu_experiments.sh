@@ -22,9 +22,11 @@
 # the same warm machine skips most of its compile.
 # The sweep is 3 c_diff x 3 lr x 2 n_thre x 2 f_thre x 2 buffer rules = 72 configs x 8 arms
 # (SWEEP_EVAL [s], 60). online_learning_balanced is online_learning with the class-balanced buffer.
-# LONG_CKPT=DIR resumes the long run from a carried checkpoint folder (e.g. the CPU run's
-# runs/long_run_cpu64/ckpt: same config, so the hour can be finished in pieces on either device;
-# it then runs JAX physics, as the CPU did; LONG_IMPL overrides). The examples pick their
+# LONG_CKPT=DIR resumes the long run from a carried checkpoint folder (e.g. the hour run's
+# runs/long_run_hour/ckpt, unpacked from benchmarks/results/long_run_hour/ckpt.tar: same config,
+# so the hour can be finished in pieces on either device; it then runs JAX physics, as the CPU
+# did; LONG_IMPL overrides). Bring $OUT/long_run/ckpt back as one tar file (a call returns at
+# most 8 files, 2 folders down). The examples pick their
 # physics backend with --impl (default auto: MuJoCo Warp when warp-lang is installed on a GPU).
 # determinism runs benchmarks/determinism.py (DET_ARMS 256 x DET_STEPS 5000) in four processes:
 # two as they are, two with XLA_FLAGS=--xla_gpu_deterministic_ops=true; compare their digests.
