@@ -31,3 +31,13 @@ def test_overall_device_memory_when_every_window_has_it():
     """A run wholly on a GPU is judged by device memory."""
     o = long_run.overall([window(60, "gpu", 900, 100), window(120, "gpu", 990, 101)])
     assert o["memory_key"] == "device_bytes_in_use" and o["memory_growth_after_first_window_bytes"] == 1
+
+
+def test_table_names_where_each_window_ran():
+    """The table's 'ran on' column: the GPU model, the CPU, and the host devices the arms were split over."""
+    import long_run_table as lt
+    assert lt.ran_on({"device": "gpu:NVIDIA H100 80GB HBM3"}) == "H100"
+    assert lt.ran_on({"device": "gpu:NVIDIA H200"}) == "H200"
+    assert lt.ran_on({"device": "cpu:cpu", "n_devices": 2}) == "CPU x2"
+    assert lt.ran_on({"device": "cpu:cpu", "n_devices": 1}) == "CPU"
+    assert lt.ran_on({}) == "–"  # windows from before devices were recorded
