@@ -16,8 +16,8 @@ process and the device that ran it. On the CPU, start a long run with ``MALLOC_A
 with glibc's default heap arena per thread the memory held grows with every save
 (fragmentation, RESULTS.md section 6); ``--malloc-trim`` records it. On a CPU of several
 cores, ``--shard`` with ``XLA_FLAGS=--xla_force_host_platform_device_count=<cores>`` splits
-the arms over one host device per core: 64 arms ran 3.6x faster on the 2-core box (a
-compiled program of one device runs its loop on one core).
+the arms over one host device per core (a compiled program of one device runs its loop on
+one core): a 64-arm window took 550 s on one device, 219 s on two (RESULTS.md section 6).
 
     python benchmarks/long_run.py --quick --out benchmarks/results/long_run_cpu_quick   # CPU, minutes
     python benchmarks/long_run.py --arms 256 --seconds 3600 --window 60 --update-every 8 \\
@@ -189,7 +189,7 @@ def main():
     if args.shard:  # an execution layout, not a config: a run may be resumed with or without it
         mesh = shard.arm_mesh()
         state, model = shard.put(state, mesh), shard.put(model, mesh, pop.axes)
-    n_dev = len(jax.tree.leaves(state)[0].sharding.device_set)
+    n_dev = mesh.devices.size if mesh is not None else 1
     print(f"arms on {n_dev} device(s)" + (f", {slots} update slot(s) on each" if mesh is not None else ""))
     fn = loop.batched_rollout(pop.plant, pop.geometric, LoopConfig(update_every=args.update_every, update_slots=slots),
                               model_axes=pop.axes, mesh=mesh)

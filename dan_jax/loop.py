@@ -355,17 +355,20 @@ class Batched:
         leaves, treedef = jax.tree.flatten(tree)
         return treedef, tuple((jnp.shape(x), jnp.result_type(x), getattr(x, "sharding", None)) for x in leaves)
 
+    def _check_placed(self, state, model):
+        mesh_devices = set(self._mesh.devices.flat)
+        for name, tree in (("state", state), ("model", model)):
+            if any(getattr(x, "sharding", None) is None or x.sharding.device_set != mesh_devices
+                   for x in jax.tree.leaves(tree)):
+                raise ValueError(f"{name} is not on the rollout's mesh of {len(mesh_devices)} devices: "
+                                 f"place it with dan_jax.shard.put({name}, mesh)")
+
     def __call__(self, state, model, params, n_steps: int):
-        if self._mesh is not None:
-            mesh_devices = set(self._mesh.devices.flat)
-            for name, tree in (("state", state), ("model", model)):
-                if any(getattr(x, "sharding", None) is None or x.sharding.device_set != mesh_devices
-                       for x in jax.tree.leaves(tree)):
-                    raise ValueError(f"{name} is not on the rollout's mesh of {len(mesh_devices)} devices: "
-                                     f"place it with dan_jax.shard.put({name}, mesh)")
         key = (int(n_steps), self._signature((state, model, params)))
         exe = self._compiled.get(key)
         if exe is None:
+            if self._mesh is not None:  # placement is part of the signature: checked once per new one
+                self._check_placed(state, model)
             exe = self._compiled[key] = self._lower(state, model, params, int(n_steps)).compile()
         return exe(state, model, params)
 

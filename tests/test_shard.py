@@ -41,7 +41,7 @@ SCRIPT = textwrap.dedent(
     lm = dict(models, limit=jnp.tile(jnp.array([0.75, 1.3]), (8, 1)))  # the model's limits are wrong: data kept
     vp = jax.jit(lambda k: pretrain.pretrain(k, tp.GEOMETRIC, PretrainParams(n_samples=2000, epochs=20))[0])(jax.random.key(0))
     ls = jax.vmap(lambda k, m: loop.init(k, tp.PLANT, tp.GEOMETRIC, vp, m, lp))(keys, lm)
-    ref_l, ref_lr = fn(ls, lm, lp, 300)
+    _, ref_lr = fn(ls, lm, lp, 300)
     loc = loop.batched_rollout(tp.PLANT, tp.GEOMETRIC, LoopConfig(update_slots=2), mesh=mesh)
     l_state, l_rec = loc(shard.put(ls, mesh), shard.put(lm, mesh), lp, 300)
     assert int(ref_lr.updated.sum()) > 0, "no learner update in the window: the check would be empty"
