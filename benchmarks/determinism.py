@@ -17,7 +17,6 @@ this is for the device the tests never see.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import os
 import time
 
@@ -26,21 +25,9 @@ import numpy as np
 
 import _common
 import _reliability as rel
-from dan_jax import CommandParams, OnlineParams, SafetyParams, loop, runner
+from dan_jax import CommandParams, checkpoint, OnlineParams, SafetyParams, loop, runner
 from dan_jax.loop import LoopConfig, LoopParams
 from sims.config import IMPLS
-
-
-def digest(tree) -> str:
-    """SHA-256 over every leaf's shape, dtype and bytes (PRNG keys as their key data)."""
-    h = hashlib.sha256()
-    for x in jax.tree.leaves(tree):
-        if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
-            x = jax.random.key_data(x)
-        a = np.ascontiguousarray(np.asarray(x))
-        h.update(f"{a.shape}{a.dtype.str};".encode())
-        h.update(a.tobytes())
-    return h.hexdigest()
 
 
 def first_divergence(a, b) -> int | None:
@@ -85,7 +72,7 @@ def main():
         return jax.device_get(state), runner.concat(recs)
 
     runs = [one_run() for _ in range(3)]
-    digests = [{"state": digest(s), "records": digest(r)} for s, r in runs]
+    digests = [{"state": checkpoint.digest(s), "records": checkpoint.digest(r)} for s, r in runs]
     out = {
         "benchmark": "determinism", "config": vars(args), "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "digests": digests, "within_process_identical": len({d["state"] + d["records"] for d in digests}) == 1,

@@ -64,10 +64,21 @@ def _fingerprint(tree) -> list[list]:
     return [[list(np.shape(x)), str(np.asarray(x).dtype if not hasattr(x, "dtype") else x.dtype)] for x in leaves]
 
 
-def _digest(tree) -> str:
-    """SHA-256 over every leaf's shape, dtype and bytes, in tree order (host copies)."""
+def digest(tree) -> str:
+    """SHA-256 over every leaf's shape, dtype and bytes, in tree order (host copies).
+
+    Typed PRNG keys count as their key data. Two trees with the same digest are
+    bit-identical; it is what a checkpoint stores to catch corruption, and what
+    ``benchmarks/determinism.py`` compares across processes.
+
+    >>> digest({"a": jnp.zeros(3)}) == digest({"a": jnp.zeros(3)})
+    True
+    """
     h = hashlib.sha256()
     for x in jax.tree.leaves(tree):
+        dtype = getattr(x, "dtype", None)
+        if dtype is not None and jax.dtypes.issubdtype(dtype, jax.dtypes.prng_key):
+            x = jax.random.key_data(x)
         a = np.ascontiguousarray(np.asarray(x))
         h.update(f"{a.shape}{a.dtype.str};".encode())
         h.update(a.tobytes())
@@ -118,7 +129,7 @@ def save(directory, step: int, tree: Any, metadata: dict | None = None) -> Path:
         ckpt.wait_until_finished()
     finally:
         ckpt.close()
-    meta = {"step": int(step), "format": 2, "leaves": _fingerprint(tree), "sha256": _digest(saveable),
+    meta = {"step": int(step), "format": 2, "leaves": _fingerprint(tree), "sha256": digest(saveable),
             "user": metadata or {}}
     tmp = path / (_META + ".tmp")
     tmp.write_text(json.dumps(meta))
@@ -163,7 +174,7 @@ def restore(directory, like: Any, step: int | None = None) -> tuple[int, Any]:
         raise ValueError(f"checkpoint {path} could not be read (truncated or corrupted?): {e}") from e
     finally:
         ckpt.close()
-    if "sha256" in meta and _digest(raw) != meta["sha256"]:
+    if "sha256" in meta and digest(raw) != meta["sha256"]:
         raise ValueError(f"checkpoint {path} is corrupted: its data does not match the SHA-256 digest saved with it")
     if flat:
         leaves, treedef = jax.tree.flatten(_to_saveable(like))

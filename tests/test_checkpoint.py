@@ -61,6 +61,17 @@ def test_zero_size_leaves_roundtrip(tmp_path):
     R.assert_trees_equal(checkpoint.restore(tmp_path, s)[1], s)
 
 
+
+def test_digest_tells_one_flipped_bit_and_reads_prng_keys():
+    """digest is equal for equal trees (keys included) and changes with one flipped bit."""
+    s = learner_state(seed=5)
+    assert checkpoint.digest(s) == checkpoint.digest(learner_state(seed=5))
+    assert checkpoint.digest(s) != checkpoint.digest(learner_state(seed=6))
+    x = jnp.arange(4.0)
+    flipped = jax.lax.bitcast_convert_type(jax.lax.bitcast_convert_type(x, jnp.int32).at[2].add(1), jnp.float32)
+    assert checkpoint.digest({"x": x}) != checkpoint.digest({"x": flipped})
+    assert checkpoint.digest({"k": jax.random.key(0)}) == checkpoint.digest({"k": jax.random.key_data(jax.random.key(0))})
+
 @pytest.mark.parametrize("like,what", [(dict(m=M + 1), "muscle count"), (dict(n_max=30), "buffer size")])
 def test_mismatched_state_is_refused_and_untouched(saved, like, what):
     """A checkpoint of another muscle count or buffer size is refused by its fingerprint; files unchanged."""
@@ -135,7 +146,7 @@ def test_crash_after_data_before_fingerprint(saved, monkeypatch):
     d, s = saved
     before = files(d)
     with monkeypatch.context() as mp:
-        mp.setattr(checkpoint, "_digest", lambda tree: (_ for _ in ()).throw(RuntimeError("power cut")))
+        mp.setattr(checkpoint, "digest", lambda tree: (_ for _ in ()).throw(RuntimeError("power cut")))
         with pytest.raises(RuntimeError):
             checkpoint.save(d, 8, learner_state(seed=1))
     assert checkpoint.steps(d) == [7]
