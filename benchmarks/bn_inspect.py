@@ -6,13 +6,17 @@ step and layer, the largest running variance, the median arm's largest, the arm 
 holds the maximum, and the Dense kernel norms (max and median over arms) as JSON.
 Impure: reads files, prints.
 
-    python benchmarks/bn_inspect.py runs/long_run_hour/ckpt --arms 64
+    python benchmarks/bn_inspect.py runs/long_run_hour/ckpt --arms 64 [--out FILE.json]
+
+With ``--out`` the JSON goes to a file (never over an existing one) instead of stdout,
+which MJX shares with its import messages ("Failed to import warp" without warp-lang).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -27,7 +31,10 @@ def main():
     p.add_argument("checkpoint_dir")
     p.add_argument("--arms", type=int, default=64)
     p.add_argument("--impl", default="jax", help="physics backend the run used (its state tree)")
+    p.add_argument("--out", type=Path, default=None, help="write the JSON here (refused if the file exists)")
     args = p.parse_args()
+    if args.out is not None and args.out.exists():
+        p.error(f"--out {args.out} exists; not overwriting it")
     pop = rel.population("sims", args.arms, 0, impl=args.impl)
     v = network.init(jax.random.key(0), pop.geometric.n_muscles)  # a template: values are replaced
     params = LoopParams(safety=SafetyParams(), online=OnlineParams(), commands=CommandParams())
@@ -47,7 +54,13 @@ def main():
                 norm = np.linalg.norm(np.asarray(leaf["kernel"]).reshape(args.arms, -1), axis=1)
                 row[f"{name}_kernel_norm"] = {"max": float(norm.max()), "median": float(np.median(norm))}
         out[step] = row
-    print(json.dumps(out, indent=1))
+    text = json.dumps(out, indent=1)
+    if args.out is None:
+        print(text)
+    else:  # impure: file I/O; exclusive create, so a file made meanwhile is not replaced either
+        with open(args.out, "x") as f:
+            f.write(text + "\n")
+        print(f"wrote {args.out}")
 
 
 if __name__ == "__main__":
