@@ -25,7 +25,7 @@ import numpy as np
 
 import _common
 import _reliability as rel
-from dan_jax import CommandParams, checkpoint, OnlineParams, SafetyParams, loop, runner
+from dan_jax import CommandParams, OnlineParams, SafetyParams, checkpoint, loop, runner
 from dan_jax.loop import LoopConfig, LoopParams
 from sims.config import IMPLS
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import re
+import statistics
 from pathlib import Path
 
 
@@ -74,7 +75,10 @@ def summary(history: list, labels: list) -> dict:
                     "rss_growth_MiB": round((ws[-1]["rss_bytes"] - ws[0]["rss_bytes"]) / 2**20),
                     **({"rss_after_trim_first_last_MiB": [round(t[0] / 2**20), round(t[-1] / 2**20)]}
                        if (t := [h["rss_after_trim_bytes"] for h in ws if "rss_after_trim_bytes" in h]) else {}),
-                    "wall_s": round(sum(h["wall_s"] for h in ws))}
+                    "wall_s": round(sum(h["wall_s"] for h in ws)),
+                    # a process's first window includes its compile
+                    "wall_s_first": round(ws[0]["wall_s"]),
+                    "wall_s_median_after_first": round(statistics.median(h["wall_s"] for h in ws[1:])) if ws[1:] else None}
     late = [h for h in history if h["t_robot_s"] > 120]
     out["since t > 120 s"] = {
         "agreement": [min(h["agreement"] for h in late), max(h["agreement"] for h in late)] if late else None,

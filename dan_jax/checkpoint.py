@@ -75,10 +75,7 @@ def digest(tree) -> str:
     True
     """
     h = hashlib.sha256()
-    for x in jax.tree.leaves(tree):
-        dtype = getattr(x, "dtype", None)
-        if dtype is not None and jax.dtypes.issubdtype(dtype, jax.dtypes.prng_key):
-            x = jax.random.key_data(x)
+    for x in jax.tree.leaves(_to_saveable(tree)):
         a = np.ascontiguousarray(np.asarray(x))
         h.update(f"{a.shape}{a.dtype.str};".encode())
         h.update(a.tobytes())

@@ -41,3 +41,13 @@ def test_table_names_where_each_window_ran():
     assert lt.ran_on({"device": "cpu:cpu", "n_devices": 2}) == "CPU x2"
     assert lt.ran_on({"device": "cpu:cpu", "n_devices": 1}) == "CPU"
     assert lt.ran_on({}) == "–"  # windows from before devices were recorded
+
+
+def test_summary_separates_each_process_first_window():
+    """Per process: the first window's wall time (its compile) apart from the median of the rest."""
+    import long_run_table as lt
+    ws = [dict(window(60 * i, p, 1000), wall_s=w, balanced_accuracy=0.8) for i, (p, w) in
+          enumerate([("a", 500), ("a", 200), ("a", 300), ("a", 250), ("b", 90)], 1)]
+    out = lt.summary(ws, [h["process"] for h in ws])
+    assert (out["a"]["wall_s_first"], out["a"]["wall_s_median_after_first"]) == (500, 250)
+    assert out["a"]["windows"] == "1-4" and out["b"]["wall_s_median_after_first"] is None
