@@ -3,7 +3,7 @@
 The paper's loop (random motion, safety mechanism, online learning) runs for
 ``--seconds`` of robot time; after every ``--window`` seconds it records, over all
 arms: the online agreement of ``p_pred > 0.1`` with the label (and balanced
-accuracy), danger fraction, data kept, updates, the mean and largest update loss and
+accuracy, ROC-AUC and PR-AUC, pooled over arms), danger fraction, data kept, updates, the mean and largest update loss and
 whether every loss and every learner leaf stayed finite, the BatchNorm running
 statistics' bounds, and memory (JAX device ``memory_stats`` where reported, and the
 process's resident set size). ``long_run.json`` is rewritten after every window.
@@ -48,16 +48,20 @@ from sims.config import IMPLS
 def reduce(rec):
     """A chunk's records -> a few sums (on device)."""
     c = metrics.counts(rec.p_pred, rec.label)
+    h_pos, h_neg = metrics.histogram(rec.p_pred.ravel(), rec.label.ravel())  # pooled over arms
     up = rec.updated
     loss = jnp.where(up, rec.loss, 0.0)
     return dict(tp=c.tp.sum(), fp=c.fp.sum(), tn=c.tn.sum(), fn=c.fn.sum(), danger=jnp.sum(rec.label > 0.5),
                 added=jnp.sum(rec.added), updates=jnp.sum(up), loss_sum=jnp.sum(loss),
                 loss_max=jnp.max(jnp.where(up, rec.loss, -jnp.inf)), loss_nonfinite=jnp.sum(up & ~jnp.isfinite(rec.loss)),
-                tension_max=jnp.max(rec.tension_max), nonfinite_physics=jnp.sum(~rec.finite), steps=jnp.asarray(rec.label.size))
+                tension_max=jnp.max(rec.tension_max), nonfinite_physics=jnp.sum(~rec.finite), steps=jnp.asarray(rec.label.size),
+                hist_pos=h_pos, hist_neg=h_neg)
 
 
 def window_summary(sums, state, t_robot, wall) -> dict:
-    s = {k: float(sum(np.asarray(x[k], np.float64) for x in sums)) for k in sums[0] if k not in ("loss_max", "tension_max")}
+    hist = {k: sum(np.asarray(x[k], np.float64) for x in sums) for k in ("hist_pos", "hist_neg")}
+    s = {k: float(sum(np.asarray(x[k], np.float64) for x in sums)) for k in sums[0]
+         if k not in ("loss_max", "tension_max", "hist_pos", "hist_neg")}
     s["loss_max"] = float(max(np.asarray(x["loss_max"]) for x in sums))
     s["tension_max"] = float(max(np.asarray(x["tension_max"]) for x in sums))
     sc = metrics.from_counts(metrics.Counts(*(np.asarray(s[k]) for k in ("tp", "fp", "tn", "fn"))))
@@ -65,6 +69,8 @@ def window_summary(sums, state, t_robot, wall) -> dict:
     return {
         "t_robot_s": t_robot, "wall_s": wall,
         "agreement": float(sc.agreement), "balanced_accuracy": float(sc.balanced_accuracy),
+        "roc_auc": float(metrics.auc_from_histogram(hist["hist_pos"], hist["hist_neg"])),
+        "pr_auc": float(metrics.ap_from_histogram(hist["hist_pos"], hist["hist_neg"])),
         "danger_fraction": s["danger"] / s["steps"], "data_kept": int(s["added"]), "updates": int(s["updates"]),
         "loss_mean": s["loss_sum"] / s["updates"] if s["updates"] else None,
         "loss_max": s["loss_max"] if s["updates"] else None, "loss_nonfinite": int(s["loss_nonfinite"]),

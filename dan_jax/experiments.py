@@ -41,11 +41,14 @@ class Tally(NamedTuple):
     mod_dist_safe: np.ndarray  # [mm] sum of ||l_target - l_ref|| on unmodified steps
     mod_dist_mod: np.ndarray  # [mm] sum on modified steps
     mod_dist_max: np.ndarray  # [mm]
+    hist_pos: np.ndarray  # (arms, bins) dangerous steps per p_pred bin (metrics.histogram)
+    hist_neg: np.ndarray  # (arms, bins) safe steps per p_pred bin
 
     @staticmethod
-    def zeros(n_arms: int) -> "Tally":
+    def zeros(n_arms: int, n_bins: int = 1024) -> "Tally":
         z = np.zeros(n_arms)
-        return Tally(*([z.copy() for _ in range(len(Tally._fields))]))
+        h = np.zeros((n_arms, n_bins))
+        return Tally(*([z.copy() for _ in range(len(Tally._fields) - 2)]), h.copy(), h.copy())
 
     def add(self, rec, prev_label: np.ndarray) -> tuple["Tally", np.ndarray]:
         label = np.asarray(rec.label) > 0.5
@@ -53,6 +56,7 @@ class Tally(NamedTuple):
         prev = np.concatenate([prev_label[:, None], label[:, :-1]], axis=1)
         mod = np.asarray(rec.modified)
         dist = np.nan_to_num(np.asarray(rec.mod_dist))
+        h_pos, h_neg = metrics.histogram(rec.p_pred, rec.label, n_bins=self.hist_pos.shape[-1])
         new = Tally(
             steps=self.steps + label.shape[1],
             danger=self.danger + label.sum(1),
@@ -67,11 +71,20 @@ class Tally(NamedTuple):
             mod_dist_safe=self.mod_dist_safe + (dist * ~mod).sum(1),
             mod_dist_mod=self.mod_dist_mod + (dist * mod).sum(1),
             mod_dist_max=np.maximum(self.mod_dist_max, dist.max(1)),
+            hist_pos=self.hist_pos + np.asarray(h_pos), hist_neg=self.hist_neg + np.asarray(h_neg),
         )
         return new, label[:, -1]
 
     def scores(self) -> metrics.Scores:
         return metrics.from_counts(metrics.Counts(tp=self.tp, fp=self.fp, tn=self.tn, fn=self.fn))
+
+    def roc_auc(self) -> np.ndarray:
+        """Per-arm ROC-AUC of ``p_pred`` (from the binned counts; NaN where a class is absent)."""
+        return np.asarray(metrics.auc_from_histogram(self.hist_pos, self.hist_neg))
+
+    def pr_auc(self) -> np.ndarray:
+        """Per-arm average precision of ``p_pred`` (NaN where no step was dangerous)."""
+        return np.asarray(metrics.ap_from_histogram(self.hist_pos, self.hist_neg))
 
 
 class Tallier:
@@ -217,6 +230,8 @@ def summarize(tally: Tally, seconds: float) -> dict[str, Any]:
         "balanced_accuracy": spread(s.balanced_accuracy),
         "precision": spread(s.precision),
         "recall": spread(s.recall),
+        "roc_auc": spread(tally.roc_auc()),
+        "pr_auc": spread(tally.pr_auc()),
         "predicted_fraction": spread(s.predicted_fraction),
         "danger_fraction": spread(tally.danger / np.maximum(tally.steps, 1)),
         "episodes_per_300s": spread(tally.episodes * 300.0 / seconds),
@@ -254,6 +269,8 @@ def online_learning_metrics(results: dict, learn_tally: Tally, seconds: float) -
         "balanced_accuracy": per("balanced_accuracy"),
         "precision": per("precision"),
         "recall": per("recall"),
+        "roc_auc": per("roc_auc"),
+        "pr_auc": per("pr_auc"),
         "never_danger": per("never_danger"),
         "eval_danger_fraction": per("danger_fraction"),
         **learning_metrics(learn_tally, seconds),

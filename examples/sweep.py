@@ -84,6 +84,7 @@ def main():
     tally, _ = experiments.evaluate(eval_fn, eval_state, models, params, snaps[args.seconds], eval_s, dt, args.chunk,
                                     progress=not args.no_progress)
     s = tally.scores()
+    auc, ap = tally.roc_auc(), tally.pr_auc()
     rows = []
     for i, nm in enumerate(names):
         sl = slice(i * A, (i + 1) * A)
@@ -93,6 +94,8 @@ def main():
             "balanced_accuracy": float(np.nanmean(s.balanced_accuracy[sl])),
             "recall": float(np.nanmean(s.recall[sl])),
             "precision": float(np.nanmean(s.precision[sl])),
+            "roc_auc": float(np.nanmean(auc[sl])),
+            "pr_auc": float(np.nanmean(ap[sl])),
             "danger_fraction": float(np.mean(tally.danger[sl] / tally.steps[sl])),
             "data_kept": float(kept[i]),
         })
@@ -101,12 +104,12 @@ def main():
               "learn_wall_s": t_learn, "arm_steps_per_s": C * A * args.seconds / dt / t_learn, **facts}
     common.write_json(out / "sweep.json", result)
     head = ("| c_diff [mm] | n_thre | lr | f_thre [N] | balance | agreement | balanced acc. | precision | recall "
-            "| danger frac. | data kept |")
-    lines = [head, "|" + "---|" * 11]
+            "| ROC-AUC | danger frac. | data kept |")
+    lines = [head, "|" + "---|" * 12]
     for r in rows:
         lines.append(f"| {r['c_diff']:g} | {r['n_thre']:g} | {r['learning_rate']:g} | {r['f_thre']:g} | {r['balance']:g} "
                      f"| {r['agreement']:.3f} | "
-                     f"{r['balanced_accuracy']:.3f} | {r['precision']:.3f} | {r['recall']:.3f} | {r['danger_fraction']:.3f} | {r['data_kept']:.1f} |")
+                     f"{r['balanced_accuracy']:.3f} | {r['precision']:.3f} | {r['recall']:.3f} | {r['roc_auc']:.3f} | {r['danger_fraction']:.3f} | {r['data_kept']:.1f} |")
     (out / "sweep.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines[:12]))
     heatmap(out, rows, args)
