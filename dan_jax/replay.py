@@ -1,0 +1,172 @@
+"""Online learning replayed on a recorded stream, event by event [ours].
+
+With muscle-length modification off, the closed loop's commands do not depend on the
+DAN: the learner's whole history is a function of the stream of commands and labels
+it sees, ``(x_t, p_t)``. So learners can be compared on *one* recorded stream without
+physics, as a real robot's log would be replayed.
+
+Replaying step by step would pay an update (or, under ``vmap``, every arm's masked
+update) on every step. But an online learner of this kind only changes at the steps
+where it keeps a datum; between them its predictions are those of a fixed network.
+:func:`replay` therefore scores a window of upcoming steps at once, jumps to the first
+step the learner keeps, applies it, and goes on from the next step. It visits each kept
+datum once, and each window once, so ``T`` steps cost about ``T / window + kept``
+iterations instead of ``T``.
+
+For the paper's learner (:func:`dan`) the result is the closed loop's own learner
+(``LoopConfig(learn=True)``, ``update_every=1``) on the same stream: the same rule
+(:func:`dan_jax.online.should_keep`), the same update (:func:`dan_jax.online.update_pending`),
+with the key the loop's learner holds at that step (:func:`key_chain`), so the same
+shuffles. Only the forward passes run in windows instead of one by one (tested equal on
+a toy plant). Any learner with the three functions of :class:`Learner` replays the same
+way (:mod:`dan_jax.kernel`'s kernel perceptron does).
+
+Snapshots: ``snapshot_steps`` (static) are the step counts after which the learner's
+model is copied out, as :func:`dan_jax.experiments.learn` snapshots the loop's DAN.
+
+Example::
+
+    >>> import jax, jax.numpy as jnp
+    >>> from dan_jax import network, online, replay, OnlineParams
+    >>> v = network.init(jax.random.key(0), 3)
+    >>> s0 = online.init(jax.random.key(1), v, OnlineParams())
+    >>> x = jnp.linspace(0.0, 200.0, 300)[:, None] * jnp.ones(3)  # [mm]
+    >>> p = (x[:, 0] > 150.0).astype(jnp.float32)
+    >>> res = replay.replay(replay.dan(), s0, x, p, (0, 300), OnlineParams())
+    >>> int(res.kept.sum()) > 0, res.snapshots["norm"]["mean"].shape
+    (True, (2, 3))
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from dan_jax import network, online
+from dan_jax.params import DANConfig
+
+
+class Learner(NamedTuple):
+    """What :func:`replay` needs of an online learner (all pure, one arm).
+
+    Attributes:
+      score: ``(state, x (W, m)) -> (W,)`` the learner's prediction for each row.
+      keep: ``(state, x (W, m), p (W,), score (W,), params) -> (W,) bool``: would it
+        keep each row, were it the next one (its state unchanged until it keeps one)?
+      apply: ``(state, x (m,), p (), score (), key, params) -> state``: keep one datum
+        and learn from it; ``key`` is the learner's key before this step.
+      model: ``state -> pytree`` copied out at each snapshot.
+      finish: ``(state, key) -> state``, given the key after the last step.
+    """
+
+    score: Callable
+    keep: Callable
+    apply: Callable
+    model: Callable
+    finish: Callable
+
+
+class Replayed(NamedTuple):
+    state: Any  # the learner after the whole stream
+    snapshots: Any  # model(state) after each of snapshot_steps, stacked on a leading axis
+    kept: jax.Array  # (T,) bool, steps whose datum was kept
+    iterations: jax.Array  # () int32 while-loop iterations (windows + kept data + snapshots)
+
+
+def key_chain(key: jax.Array, n: int) -> tuple[jax.Array, jax.Array]:
+    """``(keys, last)``: the key an :class:`~dan_jax.online.OnlineState` holds before each
+    of ``n`` closed-loop steps (``online.update_pending`` splits it once per step), and after."""
+
+    def body(k, _):
+        return jax.random.split(k)[0], k
+
+    last, keys = jax.lax.scan(body, key, None, length=n)
+    return keys, last
+
+
+def dan(config: DANConfig = DANConfig()) -> Learner:
+    """The paper's online learner (:mod:`dan_jax.online`) as a :class:`Learner`."""
+
+    def score(state, x):
+        return network.predict(state.variables, x, config)
+
+    def keep(state, x, p, s, params):
+        return jax.vmap(lambda xi, pi, si: online.should_keep(xi, pi, si, state, params))(x, p, s)
+
+    def apply(state, x, p, s, key, params):
+        state, _ = online.accumulate(x, p, state._replace(key=key), params, s)
+        state, *_ = online.update_pending(state, params, config)
+        return state
+
+    return Learner(score=score, keep=keep, apply=apply, model=lambda s: s.variables,
+                   finish=lambda s, key: s._replace(key=key))
+
+
+def replay(learner: Learner, state, x, p, snapshot_steps, params, window: int = 256) -> Replayed:
+    """Run ``learner`` over the stream ``(x, p)`` of one arm, event by event.
+
+    Args:
+      learner: e.g. :func:`dan` or :func:`dan_jax.kernel.learner`.
+      state: the learner's initial state (its ``key`` field, if any, seeds :func:`key_chain`).
+      x: (T, m) inputs in stream order (the loop's ``l_target`` [mm]).
+      p: (T,) labels; NaN where the learner is given no datum (faults).
+      snapshot_steps: static, sorted step counts in ``[0, T]``.
+      params: the learner's params (traced; vmap over them for a sweep).
+      window: static, steps scored per iteration.
+
+    Returns a :class:`Replayed`. ``jax.vmap`` over arms (and params) as usual.
+    """
+    x = jnp.asarray(x, jnp.float32)
+    p = jnp.asarray(p, jnp.float32)
+    T, m = x.shape
+    if p.shape != (T,):
+        raise ValueError(f"p must have shape ({T},) to match x {x.shape}, got {p.shape}")
+    snaps = tuple(int(s) for s in snapshot_steps)
+    if list(snaps) != sorted(snaps) or any(not 0 <= s <= T for s in snaps):
+        raise ValueError(f"snapshot_steps must be sorted within [0, {T}], got {snapshot_steps}")
+    if not isinstance(window, int) or window < 1:
+        raise ValueError(f"window must be a positive int, got {window!r}")
+    W, n_snap = window, len(snaps)
+    has_key = hasattr(state, "key")
+    keys, last_key = key_chain(state.key, T) if has_key else (None, None)
+    # padding: windows near the end read rows that are never kept (NaN label)
+    xp = jnp.concatenate([x, jnp.zeros((W, m), x.dtype)])
+    pp = jnp.concatenate([p, jnp.full((W,), jnp.nan, p.dtype)])
+    snap_at = jnp.asarray(snaps + (T + 1,), jnp.int32)  # sentinel past the end
+    model0 = learner.model(state)
+    # one scratch slot past the end takes the writes of iterations that record nothing
+    stack = jax.tree.map(lambda a: jnp.zeros((n_snap + 1,) + jnp.shape(a), jnp.result_type(a)), model0)
+
+    def cond(c):
+        _, t, i, *_ = c
+        return (t < T) | (i < n_snap)
+
+    def body(c):
+        st, t, i, stack, kept, n_it = c
+        nxt = snap_at[i]
+        at_snap = t == nxt
+        stack = jax.tree.map(lambda s, a: jax.lax.dynamic_update_index_in_dim(s, a, jnp.where(at_snap, i, n_snap), 0),
+                             stack, learner.model(st))
+        end = jnp.minimum(jnp.minimum(t + W, nxt), T)
+        xw = jax.lax.dynamic_slice_in_dim(xp, t, W)
+        pw = jax.lax.dynamic_slice_in_dim(pp, t, W)
+        sw = learner.score(st, xw)
+        live = (t + jnp.arange(W)) < end
+        k = learner.keep(st, xw, pw, sw, params) & live & ~at_snap
+        hit = jnp.any(k)
+        j = jnp.argmax(k)
+        s = t + j
+        key = keys[jnp.minimum(s, T - 1)] if has_key else None
+        new = learner.apply(st, xw[j], pw[j], sw[j], key, params)
+        st = jax.tree.map(lambda a, b: jnp.where(hit, a, b), new, st)
+        kept = kept.at[jnp.where(hit, s, T)].set(True)
+        t = jnp.where(at_snap, t, jnp.where(hit, s + 1, end))
+        return st, t, i + at_snap.astype(jnp.int32), stack, kept, n_it + 1
+
+    init = (state, jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32), stack, jnp.zeros((T + 1,), bool),
+            jnp.zeros((), jnp.int32))
+    st, _, _, stack, kept, n_it = jax.lax.while_loop(cond, body, init)
+    st = learner.finish(st, last_key)
+    return Replayed(state=st, snapshots=jax.tree.map(lambda s: s[:n_snap], stack), kept=kept[:T], iterations=n_it)
