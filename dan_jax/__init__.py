@@ -8,9 +8,11 @@ for Complex Structures of Musculoskeletal Humanoids and Its Applications":
 * :mod:`dan_jax.network`  — the Danger Avoidance Network (Flax, BatchNorm MLP)
 * :mod:`dan_jax.pretrain` — initial training on the geometric model
 * :mod:`dan_jax.online`   — online learning with a fixed-shape ring buffer
+* :mod:`dan_jax.replay`   — online learners replayed on a recorded stream, event by event
+* :mod:`dan_jax.kernel`   — a peer learner: Fastron-style online kernel perceptron
 * :mod:`dan_jax.modify`   — muscle-length modification by line-search descent
 * :mod:`dan_jax.commands` — the paper's random-motion protocol
-* :mod:`dan_jax.metrics`  — agreement, balanced accuracy, precision, recall
+* :mod:`dan_jax.metrics`  — agreement, balanced accuracy, precision, recall, ROC-AUC, PR-AUC
 * :mod:`dan_jax.ik`       — prioritized inverse kinematics avoiding predicted danger
 * :mod:`dan_jax.plant`    — the plant / geometric-model contract
 * :mod:`dan_jax.faults`   — fault injection around any plant (sensors, motors, wires, payload)
@@ -18,10 +20,13 @@ for Complex Structures of Musculoskeletal Humanoids and Its Applications":
 Every hyperparameter lives in :mod:`dan_jax.params` with the paper's default.
 """
 
-from dan_jax import commands, faults, ik, labels, metrics, modify, network, online, params, plant, pretrain, qp, safety
+from dan_jax import (
+    commands, faults, ik, kernel, labels, metrics, modify, network, online, params, plant, pretrain, qp, replay, safety,
+)
 from dan_jax.params import (
     CommandParams,
     DANConfig,
+    FitParams,
     ModifyParams,
     OnlineParams,
     PretrainParams,
@@ -33,7 +38,7 @@ from dan_jax.plant import GeometricModel, Measurement, Plant
 __version__ = "0.1.0"
 
 __all__ = [
-    "commands", "faults", "ik", "qp", "labels", "metrics", "modify", "network", "online", "params", "plant", "pretrain", "safety",
-    "CommandParams", "DANConfig", "ModifyParams", "OnlineParams", "PretrainParams", "SafetyParams", "stack",
+    "commands", "faults", "ik", "kernel", "qp", "replay", "labels", "metrics", "modify", "network", "online", "params", "plant", "pretrain", "safety",
+    "CommandParams", "DANConfig", "FitParams", "ModifyParams", "OnlineParams", "PretrainParams", "SafetyParams", "stack",
     "GeometricModel", "Measurement", "Plant",
 ]

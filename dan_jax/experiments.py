@@ -275,3 +275,44 @@ def online_learning_metrics(results: dict, learn_tally: Tally, seconds: float) -
         "eval_danger_fraction": per("danger_fraction"),
         **learning_metrics(learn_tally, seconds),
     }
+
+
+def record(fn, state, model, params, seconds: float, dt: float, chunk: int, select, progress=True) -> dict:
+    """Run ``fn`` and keep, per step, what ``select(records) -> {name: (arms, T, ...)}`` picks.
+
+    ``select`` runs on the device (jitted) before the copy to the host, so only the
+    fields asked for cross; the chunks are joined on the time axis. For streams a
+    replay or an offline fit will read (:mod:`dan_jax.replay`, :func:`dan_jax.pretrain.fit`).
+    """
+    pick = jax.jit(select)
+    _, kept = runner.run(fn, state, model, params, int(round(seconds / dt)), chunk=chunk,
+                         reduce=lambda rec: runner.to_host(pick(rec)), progress=progress, desc="record")
+    return runner.concat(kept)
+
+
+def fleet_folds(n_arms: int, n_folds: int = 2) -> list[tuple[np.ndarray, np.ndarray]]:
+    """``[(prior_arms, eval_arms)]``: disjoint folds of arm indices [ours].
+
+    Every arm is evaluated in exactly one fold, with a fleet prior trained only on the
+    arms of the *other* folds, so no arm's own motion (learning or evaluation) is in
+    the prior it starts from.
+    """
+    if not (isinstance(n_folds, int) and 2 <= n_folds <= n_arms):
+        raise ValueError(f"n_folds must be an int in [2, n_arms={n_arms}], got {n_folds!r}")
+    fold = np.arange(n_arms) % n_folds
+    return [(np.flatnonzero(fold != k), np.flatnonzero(fold == k)) for k in range(n_folds)]
+
+
+def stream_rows(x, p, arms, segments, stride: int = 1):
+    """Rows ``(x, p)`` of the chosen arms and segments, every ``stride``-th step, labelled only.
+
+    ``x``: (A, S, T, m), ``p``: (A, S, T) with NaN where no label was given. Returns
+    ``(rows_x (N, m), rows_p (N,))`` as NumPy.
+    """
+    x, p = np.asarray(x), np.asarray(p)
+    if x.ndim != 4 or p.shape != x.shape[:3]:
+        raise ValueError(f"x must be (arms, segments, T, m) and p (arms, segments, T), got {x.shape}, {p.shape}")
+    sub_x = x[np.asarray(arms)][:, np.asarray(segments), ::stride]
+    sub_p = p[np.asarray(arms)][:, np.asarray(segments), ::stride]
+    ok = np.isfinite(sub_p)
+    return sub_x[ok], sub_p[ok]

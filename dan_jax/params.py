@@ -171,6 +171,26 @@ class PretrainParams:
 
 
 @struct.dataclass
+class FitParams:
+    """Supervised training of a DAN on labelled commands [ours]: the offline ceiling
+    (:func:`dan_jax.pretrain.fit`) and the fleet prior (:func:`dan_jax.pretrain.fleet_prior`).
+
+    Attributes:
+      learning_rate: Adam step size, cosine-decayed to 0 over the run.
+      batch_size, epochs: static.
+    """
+
+    learning_rate: Any = 3e-3
+    batch_size: int = static(256)
+    epochs: int = static(30)
+
+    def __post_init__(self):
+        _positive(self, "learning_rate")
+        for f in ("batch_size", "epochs"):
+            _static_int(self, f)
+
+
+@struct.dataclass
 class OnlineParams:
     """Online learning of DAN (paper Sec. III-D).
 

@@ -11,6 +11,11 @@
 Everything is one jittable function of ``(key, params)``; ``jax.vmap`` over keys
 gives every arm its own initial network.
 
+Beyond the paper [ours]: :func:`fit` trains a DAN on any labelled commands (the
+offline ceiling of what a DAN can learn from a stream), and :func:`fleet_prior` trains
+the initial DAN on the geometric model's samples *and* the labelled streams of other
+arms, for a new arm to start its online learning from.
+
 Example::
 
     >>> import jax, jax.numpy as jnp
@@ -29,10 +34,11 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 
 from dan_jax import network
-from dan_jax.params import DANConfig, PretrainParams
+from dan_jax.params import DANConfig, FitParams, PretrainParams
 from dan_jax.plant import GeometricModel
 
 
@@ -99,3 +105,82 @@ def pretrain(
     )
     acc = jnp.mean((network.predict(variables, data.l, config) > 0.5) == (data.p > 0.5))
     return variables, PretrainInfo(loss=losses, accuracy=acc)
+
+
+def fit(
+    key: jax.Array,
+    variables: network.Variables,
+    l: jax.Array,
+    p: jax.Array,
+    params: FitParams = FitParams(),
+    config: DANConfig = DANConfig(),
+    noise_std: jax.Array | float = 0.0,
+) -> tuple[network.Variables, jax.Array]:
+    """Train ``variables`` on rows ``(l, p)`` with Adam (cosine-decayed), pure and vmappable.
+
+    Args:
+      variables: the starting network (its ``"norm"`` collection is kept).
+      l: (N, m) [mm] commands; p: (N,) labels in [0, 1] (finite: drop unlabelled rows first).
+      noise_std: [mm] std of Gaussian noise added at every use, scalar or (N,) per row
+        (the geometric samples' ``C_st``; recorded commands need none).
+
+    Returns ``(variables, loss)`` with ``loss`` (epochs,) the mean training loss per epoch.
+    """
+    n, m = jnp.shape(l)
+    bs = min(params.batch_size, n)
+    n_batches = n // bs
+    steps = n_batches * params.epochs
+    tx = optax.adam(optax.cosine_decay_schedule(params.learning_rate, max(steps, 1)))
+    opt_state = tx.init(variables["params"])
+    sigma = jnp.broadcast_to(jnp.asarray(noise_std, jnp.float32), (n,))
+
+    def epoch(carry, k):
+        k_perm, k_noise = jax.random.split(k)
+        idx = jax.random.permutation(k_perm, n)[: n_batches * bs].reshape(n_batches, bs)
+        eps = jax.random.normal(k_noise, (n_batches, bs, m))
+
+        def batch(carry, xs):
+            variables, opt_state = carry
+            i, e = xs
+            variables, opt_state, loss = network.train_step(
+                variables, opt_state, l[i] + sigma[i, None] * e, p[i], tx, config)
+            return (variables, opt_state), loss
+
+        carry, losses = jax.lax.scan(batch, carry, (idx, eps))
+        return carry, jnp.mean(losses)
+
+    (variables, _), losses = jax.lax.scan(epoch, (variables, opt_state), jax.random.split(key, params.epochs))
+    return variables, losses
+
+
+def fleet_prior(
+    key: jax.Array,
+    geometric: GeometricModel,
+    l: jax.Array,
+    p: jax.Array,
+    params: PretrainParams = PretrainParams(),
+    fit_params: FitParams = FitParams(),
+    config: DANConfig = DANConfig(),
+) -> tuple[network.Variables, jax.Array]:
+    """Initial DAN from the geometric model plus other arms' labelled streams [ours].
+
+    The paper's initial training set (joint-limit labels, ``C_st`` noise) is joined by
+    ``(l, p)``: commands [mm] and danger labels recorded on *other* arms (never the arm
+    that will start from this prior). Input normalisation comes from the geometric
+    samples, as in :func:`pretrain`, so the prior is a drop-in initial DAN.
+
+    Returns ``(variables, loss)`` (loss per epoch of :func:`fit`).
+    """
+    if jnp.ndim(l) != 2 or jnp.shape(l)[1] != geometric.n_muscles or jnp.shape(p) != (jnp.shape(l)[0],):
+        raise ValueError(f"l must be (N, {geometric.n_muscles}) [mm] and p (N,), got {jnp.shape(l)}, {jnp.shape(p)}")
+    if not isinstance(p, jax.core.Tracer) and not np.all(np.isfinite(np.asarray(p))):
+        raise ValueError("p must be finite: drop steps without a label (faults) before fleet_prior")
+    l = jnp.asarray(l, jnp.float32)
+    p = jnp.asarray(p, jnp.float32)
+    k_data, k_init, k_fit = jax.random.split(key, 3)
+    geo = make_dataset(k_data, geometric, params)
+    variables = network.init(k_init, geometric.n_muscles, config, l_mean=jnp.mean(geo.l, 0), l_scale=jnp.std(geo.l, 0))
+    rows_l = jnp.concatenate([geo.l, l])
+    rows_p = jnp.concatenate([geo.p, p])
+    noise = jnp.concatenate([jnp.full((geo.l.shape[0],), params.noise_std, jnp.float32), jnp.zeros((l.shape[0],))])
+    return fit(k_fit, variables, rows_l, rows_p, fit_params, config, noise_std=noise)

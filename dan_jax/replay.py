@@ -52,7 +52,7 @@ class Learner(NamedTuple):
     """What :func:`replay` needs of an online learner (all pure, one arm).
 
     Attributes:
-      score: ``(state, x (W, m)) -> (W,)`` the learner's prediction for each row.
+      score: ``(state, x (W, m), params) -> (W,)`` the learner's prediction for each row.
       keep: ``(state, x (W, m), p (W,), score (W,), params) -> (W,) bool``: would it
         keep each row, were it the next one (its state unchanged until it keeps one)?
       apply: ``(state, x (m,), p (), score (), key, params) -> state``: keep one datum
@@ -89,7 +89,7 @@ def key_chain(key: jax.Array, n: int) -> tuple[jax.Array, jax.Array]:
 def dan(config: DANConfig = DANConfig()) -> Learner:
     """The paper's online learner (:mod:`dan_jax.online`) as a :class:`Learner`."""
 
-    def score(state, x):
+    def score(state, x, params):
         return network.predict(state.variables, x, config)
 
     def keep(state, x, p, s, params):
@@ -152,7 +152,7 @@ def replay(learner: Learner, state, x, p, snapshot_steps, params, window: int = 
         end = jnp.minimum(jnp.minimum(t + W, nxt), T)
         xw = jax.lax.dynamic_slice_in_dim(xp, t, W)
         pw = jax.lax.dynamic_slice_in_dim(pp, t, W)
-        sw = learner.score(st, xw)
+        sw = learner.score(st, xw, params)
         live = (t + jnp.arange(W)) < end
         k = learner.keep(st, xw, pw, sw, params) & live & ~at_snap
         hit = jnp.any(k)

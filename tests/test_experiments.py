@@ -57,3 +57,25 @@ def test_tile_state_keeps_shared_leaves_once():
     np.testing.assert_array_equal(np.asarray(tiled.t), np.concatenate([np.asarray(state.t)] * 2))
     for a, b in zip(jax.tree.leaves(tiled.learner), jax.tree.leaves(state.learner)):
         assert a.shape[0] == 2 * b.shape[0]
+
+
+def test_fleet_folds_never_put_an_arm_in_its_own_prior():
+    """Every arm is evaluated once, by a fold whose prior arms exclude it."""
+    folds = experiments.fleet_folds(7, 2)
+    evaluated = np.concatenate([e for _, e in folds])
+    assert sorted(evaluated.tolist()) == list(range(7))
+    for prior, ev in folds:
+        assert not set(prior.tolist()) & set(ev.tolist()) and len(prior) > 0
+
+
+def test_stream_rows_take_only_the_chosen_arms_segments_and_labels():
+    """Rows come from the given arms and segments only; unlabelled (NaN) steps are dropped."""
+    A, S, T = 3, 4, 6
+    x = np.zeros((A, S, T, 2), np.float32)
+    x[..., 0] = np.arange(A)[:, None, None]  # arm id
+    x[..., 1] = np.arange(S)[None, :, None]  # segment id
+    p = np.ones((A, S, T), np.float32)
+    p[0, 1, 2] = np.nan
+    rows_x, rows_p = experiments.stream_rows(x, p, arms=[0, 2], segments=[1, 3], stride=2)
+    assert set(rows_x[:, 0].tolist()) == {0.0, 2.0} and set(rows_x[:, 1].tolist()) == {1.0, 3.0}
+    assert len(rows_p) == 2 * 2 * 3 - 1 and np.all(np.isfinite(rows_p))

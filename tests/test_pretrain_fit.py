@@ -1,0 +1,47 @@
+"""Offline fit and the fleet prior [ours]: supervised training on recorded streams."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dan_jax import FitParams, PretrainParams, metrics, network, pretrain
+from dan_jax.plant import GeometricModel
+
+GEO = GeometricModel(jnp.full(2, -1.0), jnp.full(2, 1.0), lambda th, f: 300.0 + 20.0 * jnp.concatenate([th, -th]), 4, 2)
+
+
+def _stream(key, n=2000):
+    l = 300.0 + 20.0 * jax.random.uniform(key, (n, 4), minval=-1.0, maxval=1.0)
+    return l, (l[:, 0] - l[:, 1] > 15.0).astype(jnp.float32)  # a danger region the geometric model does not know
+
+
+def test_fit_learns_a_stream():
+    """fit() ranks a learnable danger almost perfectly on held-out rows."""
+    l, p = _stream(jax.random.key(0))
+    v0 = network.init(jax.random.key(1), 4, l_mean=jnp.mean(l, 0), l_scale=jnp.std(l, 0))
+    v, loss = jax.jit(lambda k: pretrain.fit(k, v0, l, p, FitParams(batch_size=100, epochs=20)))(jax.random.key(2))
+    assert loss[-1] < 0.5 * loss[0]
+    lt, pt = _stream(jax.random.key(3), 1000)
+    assert float(metrics.roc_auc(network.predict(v, lt), pt)) > 0.97
+
+
+def test_fleet_prior_knows_the_geometric_model_and_the_streams():
+    """The prior flags joint-limit postures (geometric samples) and the other arms' danger."""
+    l, p = _stream(jax.random.key(0))
+    v, _ = jax.jit(lambda k: pretrain.fleet_prior(k, GEO, l, p, PretrainParams(n_samples=2000),
+                                                  FitParams(batch_size=100, epochs=15)))(jax.random.key(1))
+    lt, pt = _stream(jax.random.key(3), 1000)
+    assert float(metrics.roc_auc(network.predict(v, lt), pt)) > 0.9
+    outside = GEO.muscle_length(jnp.array([1.3, 0.0]), jnp.full(4, 10.0))
+    inside = GEO.muscle_length(jnp.array([0.0, -0.1]), jnp.full(4, 10.0))
+    assert float(network.predict(v, outside)) > 0.5 > float(network.predict(v, inside))
+
+
+def test_fleet_prior_refuses_unlabelled_rows():
+    """A NaN label (a fault step) must be dropped by the caller, not trained on."""
+    l, p = _stream(jax.random.key(0), 10)
+    with pytest.raises(ValueError, match="finite"):
+        pretrain.fleet_prior(jax.random.key(1), GEO, l, p.at[3].set(jnp.nan))
+    with pytest.raises(ValueError, match=r"\(N, 4\)"):
+        pretrain.fleet_prior(jax.random.key(1), GEO, l[:, :3], p)
