@@ -30,6 +30,7 @@
 # physics backend with --impl (default auto: MuJoCo Warp when warp-lang is installed on a GPU).
 # determinism runs benchmarks/determinism.py (DET_ARMS 256 x DET_STEPS 5000) in four processes:
 # two as they are, two with XLA_FLAGS=--xla_gpu_deterministic_ops=true; compare their digests.
+# learnability_ceilings + learnability_online: benchmarks/learnability.py (LEARN_ARMS, 256).
 set -u
 OUT=${1:?usage: gpu_experiments.sh OUT [JOB ...]}
 shift
@@ -84,6 +85,11 @@ for job in $JOBS; do
                        --arms "${DET_ARMS:-256}" --steps "${DET_STEPS:-5000}" --chunk 500 --out "$OUT/determinism_${tag}_$i"
                    done
                  done ;;
+    # the learnability run of record: one recording (256 arms x 7 x 300 s), its ceilings and its
+    # online learners in two processes side by side; merge with learnability.py --merge
+    learnability_ceilings|learnability_online)
+                    run "$job" python benchmarks/learnability.py --arms "${LEARN_ARMS:-256}" --phases "${job#learnability_}" \
+                       --chunk 500 --no-progress --out "$OUT/$job" ;;
     *) echo "unknown job $job" >&2 ;;
   esac
 done

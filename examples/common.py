@@ -171,6 +171,55 @@ def initial_dan(arm, seed: int, n_arms: int | None = None, joint: bool = False):
     return v, time.perf_counter() - t
 
 
+#: The fleet prior's arms are those of seed ``--seed + PRIOR_SEED_OFFSET``: never the arms learning.
+PRIOR_SEED_OFFSET = 7919
+
+
+def add_prior_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--fleet-prior", action="store_true",
+                   help="[ours] start every arm from a DAN trained on the geometric model plus the labelled streams "
+                        "of another population of arms (other seed), recorded first")
+    p.add_argument("--prior-arms", type=int, default=None, help="arms of the prior's population (default: --arms)")
+    p.add_argument("--prior-seconds", type=float, default=None,
+                   help="robot time each prior arm records [s] (default: --seconds)")
+
+
+def fleet_prior(args, arm, params, chunk: int):
+    """The fleet prior [ours]: record another population's labelled motion, then
+    :func:`dan_jax.pretrain.fleet_prior` (impure: runs the loop, prints). Returns
+    ``(variables, facts)``."""
+    from dan_jax import experiments, pretrain
+    from dan_jax.loop import LoopConfig
+
+    n = args.prior_arms or args.arms
+    seconds = args.prior_seconds or args.seconds
+    if n < 1 or not seconds > 0:
+        raise ValueError(f"--prior-arms must be >= 1 and --prior-seconds > 0, got {n}, {seconds}")
+    t0 = time.perf_counter()
+    other = argparse.Namespace(**{**vars(args), "arms": n, "seed": args.seed + PRIOR_SEED_OFFSET})
+    other.__dict__.pop("population", None)
+    _, models, axes = make_arms(other)
+    geometric_dan, _ = initial_dan(arm, other.seed)
+    state = init_states(arm, broadcast(geometric_dan, n), models, axes, params, other.seed + 1, n)
+    stride = 25  # 0.2 s apart: consecutive 8-ms commands are nearly the same datum
+    fn = loop.batched(loop.make_rollout(arm.plant, arm.geometric, LoopConfig(learn=False, record_vectors=True)),
+                      model_axes=axes)
+    rec = experiments.record(fn, state, models, params, seconds, arm.plant.dt, chunk,
+                             lambda r: dict(l=r.vectors["l_target"][:, ::stride], p=r.label[:, ::stride],
+                                            ok=((r.fault == 0) & r.finite)[:, ::stride]),
+                             progress=not args.no_progress)
+    ok = rec["ok"]
+    l, p = rec["l"][ok], rec["p"][ok]
+    v, loss = jax.jit(lambda k: pretrain.fleet_prior(k, arm.geometric, l, p))(jax.random.key(other.seed + 1000))
+    jax.block_until_ready(v)
+    facts = {"prior_arms": n, "prior_seconds": seconds, "prior_seed": other.seed, "prior_rows": int(ok.sum()),
+             "prior_danger_fraction": float(p.mean()) if p.size else None, "prior_loss_last": float(loss[-1]),
+             "prior_wall_s": time.perf_counter() - t0}
+    print(f"fleet prior: {n} other arms x {seconds:g} s, {facts['prior_rows']} rows, "
+          f"{facts['prior_wall_s']:.0f} s")
+    return v, facts
+
+
 def broadcast(tree, n: int):
     return jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), tree)
 

@@ -10,6 +10,7 @@ the never-danger baseline.
 
     python examples/online_learning.py                       # CPU default, a few minutes
     python examples/online_learning.py --arms 256 --seconds 300   # the paper's protocol, GPU
+    python examples/online_learning.py --fleet-prior              # [ours] start from other arms' experience
 
 Writes ``OUT/metrics.json``, ``OUT/timeline.png``, ``OUT/accuracy.png`` and the
 learned networks (``OUT/dan/step_*``, orbax).
@@ -36,9 +37,12 @@ def main():
     p.add_argument("--c-diff", type=float, default=OnlineParams().c_diff)
     p.add_argument("--n-max", type=int, default=OnlineParams().n_max)
     p.add_argument("--f-thre", type=float, default=SafetyParams().f_thre)
+    common.add_prior_args(p)
     p.add_argument("--balance", type=float, default=OnlineParams().balance,
                    help="buffer replacement once full: 0 = FIFO (paper), 1 = drop the majority class's oldest row [ours]")
     args = p.parse_args()
+    if args.fleet_prior and (args.own_dan or args.dan_input == "joint"):
+        p.error("--fleet-prior is one initial DAN for all arms on muscle lengths: not with --own-dan or --dan-input joint")
     out = common.out_dir(args, "online_learning")
     eval_s = args.eval_seconds or args.seconds / 4
     facts = common.device_facts()
@@ -50,16 +54,22 @@ def main():
     # the snapshots at 1/3 and 2/3 of the run fall on chunk boundaries too
     common.check_durations(p, dt, args.chunk, {"--seconds / 3 (snapshot spacing)": args.seconds / 3,
                                                "--eval-seconds": eval_s})
-    variables, t_pre = common.initial_dan(arm, args.seed, args.arms if args.own_dan else None, joint=args.dan_input == "joint")
-    print(f"initial training: {t_pre:.1f} s")
-    if not args.own_dan:
-        variables = common.broadcast(variables, args.arms)
     params = LoopParams(
         safety=SafetyParams(f_thre=args.f_thre, f_fault=max(400.0, 2 * args.f_thre)),
         online=OnlineParams(learning_rate=args.learning_rate, c_diff=args.c_diff, n_max=args.n_max,
                             balance=args.balance),
         commands=CommandParams(),
     )
+    prior_facts = {}
+    if args.fleet_prior:
+        variables, prior_facts = common.fleet_prior(args, arm, params, args.chunk)
+        t_pre = prior_facts["prior_wall_s"]
+    else:
+        variables, t_pre = common.initial_dan(arm, args.seed, args.arms if args.own_dan else None,
+                                              joint=args.dan_input == "joint")
+    print(f"initial training: {t_pre:.1f} s")
+    if not args.own_dan:
+        variables = common.broadcast(variables, args.arms)
     cfg = LoopConfig(learn=not args.no_online, dan_input=args.dan_input)
     learn_fn = common.learn_rollout(arm, cfg, axes, args)
     eval_fn = loop.batched(loop.make_rollout(arm.plant, arm.geometric, LoopConfig(learn=False, dan_input=args.dan_input)), model_axes=axes)
@@ -85,7 +95,8 @@ def main():
               "update_slots": common.update_slots(args),
               "online": not args.no_online, "dan_input": args.dan_input, "own_dan": args.own_dan,
               "learning_rate": args.learning_rate, "c_diff": args.c_diff, "n_max": args.n_max, "f_thre": args.f_thre,
-              "balance": args.balance, "model": args.model or "built-in"}
+              "balance": args.balance, "model": args.model or "built-in", "fleet_prior": args.fleet_prior,
+              **prior_facts}
     timing = {"pretrain_s": t_pre, "learn_wall_s": t_learn, "arm_steps_per_s": steps / t_learn}
     common.write_json(out / "metrics.json", {**experiments.learning_metrics(tally, args.seconds), "complete": False,
                                              "config": config, "timing": timing, **facts})
