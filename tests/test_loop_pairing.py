@@ -37,11 +37,7 @@ PARAMS = LoopParams(
 
 @pytest.fixture(scope="module")
 def dan():
-    return jax.jit(
-        lambda k: pretrain.pretrain(k, GEO, PretrainParams(n_samples=2000, epochs=20))[
-            0
-        ]
-    )(jax.random.key(0))
+    return jax.jit(lambda k: pretrain.pretrain(k, GEO, PretrainParams(n_samples=2000, epochs=20))[0])(jax.random.key(0))
 
 
 @pytest.fixture(scope="module", params=[False, True], ids=["no-modify", "modify"])
@@ -59,22 +55,16 @@ def run(request, dan):
             "p_target": network.predict(state.learner.variables, v["l_target"]),
             "p_sent": network.predict(state.learner.variables, v["sent"]),
             "p_ref": network.predict(state.learner.variables, v["l_ref"]),
-            "label": labels.safety_active(
-                safety.step(state.safety, v["tension"], PARAMS.safety)[1]
-            ),
+            "label": labels.safety_active(safety.step(state.safety, v["tension"], PARAMS.safety)[1]),
             "sent": safety.command(v["l_target"], state.safety),
         }
         return new, (rec, seen)
 
     state0 = loop.init(jax.random.key(2), tp.PLANT, GEO, dan, model, PARAMS)
-    final, (rec, seen) = jax.jit(lambda s: jax.lax.scan(body, s, None, length=N_STEPS))(
-        state0
-    )
+    final, (rec, seen) = jax.jit(lambda s: jax.lax.scan(body, s, None, length=N_STEPS))(state0)
     rec, seen = jax.tree.map(np.asarray, (rec, seen))
     relaxed = np.any(rec.vectors["sent"] != rec.vectors["l_target"], axis=-1)
-    assert relaxed.sum() > 10, (
-        "the test needs steps where relaxation changes the command"
-    )
+    assert relaxed.sum() > 10, "the test needs steps where relaxation changes the command"
     return request.param, final, rec, seen, relaxed
 
 
@@ -103,14 +93,8 @@ def test_learner_buffers_l_target_with_its_label(run):
     _, final, rec, _, relaxed = run
     added = rec.added.astype(bool)
     n = int(final.learner.count)
-    assert (
-        n == added.sum() and 3 <= n < PARAMS.online.n_max
-    )  # FIFO never wrapped: rows in time order
-    np.testing.assert_array_equal(
-        np.asarray(final.learner.buffer_l[:n]), rec.vectors["l_target"][added]
-    )
-    np.testing.assert_array_equal(
-        np.asarray(final.learner.buffer_p[:n]), rec.label[added]
-    )
+    assert n == added.sum() and 3 <= n < PARAMS.online.n_max  # FIFO never wrapped: rows in time order
+    np.testing.assert_array_equal(np.asarray(final.learner.buffer_l[:n]), rec.vectors["l_target"][added])
+    np.testing.assert_array_equal(np.asarray(final.learner.buffer_p[:n]), rec.label[added])
     # Some kept data were relaxed when sent, so buffering `sent` would have differed.
     assert (added & relaxed).any()
