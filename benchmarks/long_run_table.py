@@ -4,8 +4,8 @@
     python benchmarks/long_run_table.py runs/long_run_hour --summary  # and the per-process facts
 
 A run finished in pieces is several processes, each with its own memory baseline
-and first-window compile. Windows written since session 7 record their process; for
-older ones the boundaries come from the ``resumed at step N`` lines of the folder's
+and first-window compile. Windows that record their ``process`` give the boundaries; for
+windows without it they come from the ``resumed at step N`` lines of the folder's
 ``log*.txt`` files (window ``N / steps-per-window`` is the last one before a restart).
 """
 
@@ -37,7 +37,7 @@ def fmt(x, spec):
 
 
 def ran_on(h: dict) -> str:
-    """Where a window ran: 'H100', 'CPU', 'CPU x2' (arms split over 2 host devices); '–' before session 8."""
+    """Where a window ran: 'H100', 'CPU', 'CPU x2' (arms split over 2 host devices); '–' for a window that does not record its device."""
     dev = h.get("device")
     if dev is None:
         return "–"
@@ -68,7 +68,7 @@ def summary(history: list, labels: list) -> dict:
     out = {}
     for lab, ws in procs.items():
         out[lab] = {"windows": f"{history.index(ws[0]) + 1}-{history.index(ws[-1]) + 1}",
-                    # windows written before session 8 do not record it (those were all run on the CPU)
+                    # older windows do not record it (in long_run_hour those all ran on the CPU)
                     "device": ws[0].get("device", "not recorded"),
                     "rss_first_MiB": round(ws[0]["rss_bytes"] / 2**20),
                     "rss_last_MiB": round(ws[-1]["rss_bytes"] / 2**20),

@@ -1,4 +1,4 @@
-"""A sequential peer, as a researcher would first write it (issue 6, items 2 and 3).
+"""A sequential peer, as a researcher would first write it.
 
 What is compared
 ----------------

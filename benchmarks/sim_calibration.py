@@ -1,4 +1,4 @@
-"""Calibrate the simulated arms against the paper's danger statistics (issue 3).
+"""Calibrate the simulated arms against the paper's danger statistics.
 
 Protocol (the paper's online-learning motion, Sec. IV-B, with no DAN): random joint targets
 uniform within the geometric model's limits, reached along minimum-jerk profiles
