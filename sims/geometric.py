@@ -37,12 +37,12 @@ Array = jax.Array
 class GeometricFns(NamedTuple):
   """The geometric model's building blocks (all pure, jittable, differentiable).
 
-  path_length: theta[n] -> L[m] [mm] nominal muscle path lengths.
-  moment_arms: theta[n] -> dL/dtheta [m, n] [mm/rad].
-  holding_tension: (theta[n], f_target[m]) -> f[m] [N] tensions that hold theta against
+  path_length: ``theta[n] -> L[m]`` [mm] nominal muscle path lengths.
+  moment_arms: ``theta[n] -> dL/dtheta[m, n]`` [mm/rad].
+  holding_tension: ``(theta[n], f_target[m]) -> f[m]`` [N] tensions that hold theta against
     gravity (equals f_target, floored, when gravity compensation is off).
-  muscle_length: (theta[n], f_target[m]) -> l[m] [mm]; the paper's g.
-  forward_kinematics: theta[n] -> x[3] [m] end-effector position.
+  muscle_length: ``(theta[n], f_target[m]) -> l[m]`` [mm]; the paper's g.
+  forward_kinematics: ``theta[n] -> x[3]`` [m] end-effector position.
   """
 
   path_length: Callable[[Array], Array]
