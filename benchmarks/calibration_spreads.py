@@ -1,8 +1,8 @@
 """Compare randomization spreads side by side: groups of arms, one `RandomizeParams` each,
 in one batch of the calibration protocol (`sim_calibration.py`), one compile.
 
-The two sets below are the exploratory runs behind RESULTS.md, "Simulator calibration"
-(group ``i`` of a set draws its arms from ``fold_in(key(0), offset + i)``):
+The two sets below are the exploratory runs behind docs/experiments/calibration.md,
+"Choosing the default spreads" (group ``i`` of a set draws its arms from ``fold_in(key(0), offset + i)``):
 
     python benchmarks/calibration_spreads.py --set first            # 8 arms per group
     python benchmarks/calibration_spreads.py --set second --arms 12 # 12 arms per group

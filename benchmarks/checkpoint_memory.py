@@ -3,7 +3,7 @@
     for m in dan_jax raw reuse; do python benchmarks/checkpoint_memory.py --modes $m --out results/checkpoint_memory_cpu_$m; done
 
 The long run's memory grows by a few MiB per window, and only when it checkpoints
-(``long_run.py --quick`` with and without ``--checkpoint-dir``: RESULTS.md § 6). This
+(``long_run.py --quick`` with and without ``--checkpoint-dir``: docs/reliability.md, "Memory"). This
 isolates the save: ``--saves`` saves of a tree of ``--leaves`` (64, 50) float32 leaves,
 keeping the last two as ``long_run.py`` does, with ``dan_jax.checkpoint.save``, with a
 fresh ``orbax.checkpoint.StandardCheckpointer`` per save (``raw``), or with one reused
@@ -66,7 +66,7 @@ def main():
     p.add_argument("--every", type=int, default=20, help="record RSS every this many saves")
     p.add_argument("--modes", nargs="+", default=["dan_jax"], choices=["dan_jax", "raw", "reuse"],
                    help="several share one process (later ones start from the earlier ones' memory): "
-                        "for comparable figures run one per process, as RESULTS.md does")
+                        "for comparable figures run one per process, as docs/reliability.md does")
     p.add_argument("--fresh", action="store_true", help="new arrays before every save (a run's state is new "
                    "after every window); without it the same arrays are saved again")
     p.add_argument("--out", default=None)

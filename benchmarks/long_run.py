@@ -14,10 +14,10 @@ that would end past that many seconds of wall time (judged by the process's last
 so an hour of robot time can be run in pieces, on either device: each window records the
 process and the device that ran it. On the CPU, start a long run with ``MALLOC_ARENA_MAX=1``:
 with glibc's default heap arena per thread the memory held grows with every save
-(fragmentation, RESULTS.md section 6); ``--malloc-trim`` records it. On a CPU of several
+(fragmentation, docs/reliability.md, "Memory"); ``--malloc-trim`` records it. On a CPU of several
 cores, ``--shard`` with ``XLA_FLAGS=--xla_force_host_platform_device_count=<cores>`` splits
 the arms over one host device per core (a compiled program of one device runs its loop on
-one core): a 64-arm window took 550 s on one device, 219 s on two (RESULTS.md section 6).
+one core): a 64-arm window took 550 s on one device, 219 s on two (docs/scaling.md).
 
     python benchmarks/long_run.py --quick --out benchmarks/results/long_run_cpu_quick   # CPU, minutes
     python benchmarks/long_run.py --arms 256 --seconds 3600 --window 60 --update-every 8 \\

@@ -1,4 +1,4 @@
-"""RESULTS.md's long-run table from a ``long_run.py`` output folder (impure: reads files, prints).
+"""The long-run table of docs/reliability.md from a ``long_run.py`` output folder (impure: reads files, prints).
 
     python benchmarks/long_run_table.py runs/long_run_hour            # the markdown table
     python benchmarks/long_run_table.py runs/long_run_hour --summary  # and the per-process facts

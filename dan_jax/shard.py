@@ -18,7 +18,7 @@ Example::
 With compacted learner updates (``LoopConfig.update_slots``) the batch-level gather of
 pending arms spans every arm, so XLA's partitioner moves learner state between devices
 on every block (64 arms learning on 2 CPU host devices: 319 s per 7,500-step window, against
-219 s idle for the per-device loop, RESULTS.md § 6). ``loop.batched_rollout(..., mesh=mesh)`` runs the rollout under
+219 s idle for the per-device loop, docs/scaling.md). ``loop.batched_rollout(..., mesh=mesh)`` runs the rollout under
 ``jax.shard_map`` instead (:func:`local`): each device loops over its own arms with
 ``update_slots`` slots of its own, and nothing crosses devices.
 """

@@ -57,7 +57,7 @@ class RandomizeParams:
   """
 
   site_std: float = 0.0015
-  wire_std: float = 1.5  # calibrated (benchmarks/RESULTS.md, "Simulator calibration"): 1.0 gave 3 % danger
+  wire_std: float = 1.5  # calibrated (docs/experiments/calibration.md): 1.0 gave 3 % danger
   stiffness_log_std: float = 0.3
   foam_lo: float = 0.8
   foam_hi: float = 1.5
