@@ -25,16 +25,16 @@ from dan_jax.params import CommandParams, SafetyParams  # noqa: E402
 from sims.arm import make_arm  # noqa: E402
 from sims.randomize import RandomizeParams, randomize  # noqa: E402
 
-OLD = dict(wire_std=1.0)  # the defaults before the calibration (wire std 1.0 mm)
+WIRE1 = dict(wire_std=1.0)  # [mm] wire offsets of 1.0 mm, other spreads at their defaults
 #: name -> (RandomizeParams overrides, scale of the actual arms' stiffness), key offset
 SETS = {
-    "first": (0, {"old default": (OLD, 1.0),
+    "first": (0, {"wire1": (WIRE1, 1.0),
                   "wire2_site2.5": (dict(wire_std=2.0, site_std=0.0025), 1.0),
                   "wire3_site3": (dict(wire_std=3.0, site_std=0.003), 1.0),
-                  "old default, stiffness x1.25": (OLD, 1.25)}),
-    "second": (10, {"wire1.5 (new default)": (dict(wire_std=1.5), 1.0),
+                  "wire1, stiffness x1.25": (WIRE1, 1.25)}),
+    "second": (10, {"wire1.5 (default)": (dict(wire_std=1.5), 1.0),
                     "wire1.25_site2": (dict(wire_std=1.25, site_std=0.002), 1.0),
-                    "old default, stiffness log-std 0.45": (dict(OLD, stiffness_log_std=0.45), 1.0)}),
+                    "wire1, stiffness log-std 0.45": (dict(WIRE1, stiffness_log_std=0.45), 1.0)}),
 }
 
 

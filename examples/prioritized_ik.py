@@ -401,7 +401,7 @@ def main():
     n_steps = int(round(args.hold / dt))
     n_ramp = max(1, int(round(args.ramp / dt)))
     executor = make_executor(arm, axes, f_t, sp, n_ramp, n_steps, n_ramp)
-    # Noise keys per group of postures, fixed by name (the first three as in earlier versions).
+    # Noise keys per group of postures, fixed by name, so adding a variant leaves the others' draws unchanged.
     k3 = jax.random.split(k_exec, A * 3 * T).reshape(A, 3, T)
     keys = {"first": k3[:, 0], "posture": k3[:, 1], "gradient": k3[:, 2],
             "posture_restarts": jax.random.split(jax.random.fold_in(k_exec, 3), A * T).reshape(A, T)}
