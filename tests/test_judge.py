@@ -1,0 +1,79 @@
+"""Judges of danger: the DAN, a user's own, and the simulation-only look-ahead, all through one code path."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import toy_plant as tp
+from dan_jax import ModifyParams, ik, judge, loop, modify, network
+from dan_jax.loop import LoopParams
+
+GEO = tp.GEOMETRIC
+PARAMS = LoopParams()
+
+
+@pytest.fixture(scope="module")
+def pressed():
+    """A toy arm at rest whose actual joint-0 limit (0.3 rad) is far inside the model's (1 rad)."""
+    model = {"offset": jnp.zeros(tp.M), "limit": jnp.array([0.3, 1.3]), "noise": jnp.zeros(())}
+    variables = network.init(jax.random.key(0), tp.M)
+    state = loop.init(jax.random.key(1), tp.PLANT, GEO, variables, model, PARAMS)
+    f = jnp.full((tp.M,), 10.0)
+    safe = GEO.muscle_length(jnp.array([0.0, 0.0]), f)
+    into_wall = GEO.muscle_length(jnp.array([0.9, 0.0]), f)  # commands joint 0 far past the actual limit
+    return model, state, safe, into_wall
+
+
+def test_lookahead_flags_a_command_into_the_wall(pressed):
+    """Holding a command past the actual joint limit raises tension above f_thre; rest does not."""
+    model, state, safe, into_wall = pressed
+    h = judge.lookahead(tp.PLANT, horizon=20)(state, model, PARAMS, jax.random.key(2))
+    h = jax.jit(h)
+    assert float(h(into_wall)) == 1.0 and float(h(safe)) == 0.0
+
+
+def test_lookahead_leaves_the_arm_state_untouched(pressed):
+    """The judge steps a copy: the loop state's leaves are bit-identical after any number of calls."""
+    model, state, safe, into_wall = pressed
+    host = lambda t: [np.array(jax.random.key_data(x) if jnp.issubdtype(x.dtype, jax.dtypes.prng_key) else x)  # noqa: E731
+                      for x in jax.tree.leaves(t)]
+    before = host(state)
+    h = jax.jit(judge.lookahead(tp.PLANT, horizon=5)(state, model, PARAMS, jax.random.key(2)))
+    for l in (safe, into_wall, into_wall):
+        h(l)
+    for a, b in zip(before, host(state)):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_every_judge_plugs_into_modification(pressed):
+    """The same modify() takes the DAN, a user's function and the look-ahead; approach stops before danger."""
+    model, state, safe, into_wall = pressed
+    mp = ModifyParams(method="approach", n_iter=10)
+    wall = lambda l: (l[0] > 300.0 + 30.0 * 0.5).astype(jnp.float32)  # noqa: E731  user's rule: theta_0 > 0.5 rad
+    for name, build in (("dan", judge.dan()), ("user", judge.constant(wall)),
+                        ("lookahead", judge.lookahead(tp.PLANT, horizon=20))):
+        h = build(state, model, PARAMS, jax.random.key(3))
+        out, info = jax.jit(lambda a, b: modify.modify(h, a, b, mp))(into_wall, safe)
+        assert out.shape == safe.shape and bool(jnp.all(jnp.isfinite(out)))
+        if name != "dan":  # an untrained DAN may or may not flag it
+            assert bool(info.modified) and float(info.p_safe) == 0.0  # stopped on the safe side
+            assert float(jnp.linalg.norm(out - safe)) > 0.0  # and moved toward the target
+
+
+def test_every_judge_plugs_into_ik(pressed):
+    """solve_avoiding takes the look-ahead and a user's judge as its danger function."""
+    model, state, _, _ = pressed
+    f = jnp.full((tp.M,), 10.0)
+    x_ref = GEO.forward_kinematics(jnp.array([0.9, 0.2]))  # reached first at a posture past the actual limit
+    for build in (judge.constant(lambda l: (l[0] > 300.0 + 30.0 * 0.5).astype(jnp.float32)),
+                  judge.lookahead(tp.PLANT, horizon=20)):
+        h = build(state, model, PARAMS, jax.random.key(4))
+        theta, info = ik.solve_avoiding(jnp.zeros(2), x_ref, GEO, h, f, ik.IKParams())
+        assert bool(jnp.all(jnp.isfinite(theta))) and float(info.p_history[0]) == 1.0
+
+
+def test_lookahead_horizon_is_checked():
+    """A horizon that is not a positive int is refused when the judge is made."""
+    with pytest.raises(ValueError, match="horizon"):
+        judge.lookahead(tp.PLANT, horizon=0)
