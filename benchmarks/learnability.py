@@ -263,7 +263,10 @@ def ceilings(args, rec, labels, over, key):
         v, loss, cfg = fit_per_arm(k, xs, ys, hidden, fp)
         pv, pt = predict_arms(v, xva, cfg), predict_arms(v, xte, cfg)
         name = f"per_arm/{i}/{lab}/{'x'.join(map(str, hidden))}"
-        rows[name] = {**score(pt, labels[lab][:, test], pv, labels[lab][:, val]),
+        thr = best_thresholds(pv, labels[lab][:, val])
+        rows[name] = {**score(pt, labels[lab][:, test], thresholds=thr),
+                      "onset_recall@0.1": onset_recall(pt, labels[lab][:, test], 0.1),
+                      "onset_recall@best": onset_recall(pt, labels[lab][:, test], thr),
                       "train_loss_first_last": [float(np.mean(loss[:, 0])), float(np.mean(loss[:, -1]))],
                       "train_loss_half": float(np.mean(loss[:, loss.shape[1] // 2])),
                       "wall_s": time.perf_counter() - t0}
@@ -280,10 +283,24 @@ def ceilings(args, rec, labels, over, key):
         fpp = FitParams(batch_size=4 * args.batch, epochs=_epochs_for(xs.shape[0] * xs.shape[1], 4 * args.batch, args.epochs))
         v, loss, cfg = fit_pooled(k, xs.reshape(-1, xs.shape[-1]), ys.reshape(-1), (64, 64), fpp)
         pv, pt = predict_arms(v, xva, cfg, shared=True), predict_arms(v, xte, cfg, shared=True)
-        rows[f"pooled/l/{lab}/64x64"] = {**score(pt, labels[lab][:, test], pv, labels[lab][:, val]),
+        thr = best_thresholds(pv, labels[lab][:, val])
+        rows[f"pooled/l/{lab}/64x64"] = {**score(pt, labels[lab][:, test], thresholds=thr),
+                                         "onset_recall@0.1": onset_recall(pt, labels[lab][:, test], 0.1),
+                                         "onset_recall@best": onset_recall(pt, labels[lab][:, test], thr),
                                          "wall_s": time.perf_counter() - t0}
         print(f"  pooled/l/{lab}: ROC-AUC {_fmt(rows[f'pooled/l/{lab}/64x64']['roc_auc'])}", flush=True)
     return rows, causes
+
+
+def onset_recall(p_test, y_test, threshold) -> float | None:
+    """Share of the test episodes (runs of label 1) whose first step is flagged: predicting the
+    command that *starts* a danger, not its continuation (which a tension input sees for free)."""
+    y = np.nan_to_num(y_test) > 0.5
+    prev = np.concatenate([np.zeros((y.shape[0], 1), bool), y[:, :-1]], 1)
+    onset = y & ~prev
+    thr = np.broadcast_to(np.asarray(threshold, np.float32), (p_test.shape[0],))[:, None]
+    n = int(onset.sum())
+    return float(((p_test > thr) & onset).sum() / n) if n else None
 
 
 def cause_table(rec, label, over, p_test, thr_best, test):
@@ -504,12 +521,14 @@ def table(result) -> str:
                  f"{_fmt(ceil['agreement@0.1'])} | {_fmt(ceil['balanced_accuracy@0.1'])} | {_fmt(ceil['recall@0.1'])} | "
                  f"{_fmt(ceil['precision@0.1'])} | {_fmt(ceil['roc_auc'])} | {_fmt(ceil['pr_auc'])} |")
     lines += ["", "Ceilings by input and label (offline per arm unless named; best threshold chosen on the validation motion):", "",
-              "| model | ROC-AUC | PR-AUC | agreement @0.1 | balanced @0.1 | agreement @best | balanced @best | danger frac. |",
-              "|---|---:|---:|---:|---:|---:|---:|---:|"]
+              "| model | ROC-AUC | PR-AUC | agreement @0.1 | balanced @0.1 | agreement @best | balanced @best "
+              "| onset recall @best | danger frac. |",
+              "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for n, r in result["ceilings"].items():
         lab = n.split("/")[2]
         lines.append(f"| {n} | {_fmt(r['roc_auc'])} | {_fmt(r['pr_auc'])} | {_fmt(r['agreement@0.1'])} | "
                      f"{_fmt(r['balanced_accuracy@0.1'])} | {_fmt(r.get('agreement@best'))} | {_fmt(r.get('balanced_accuracy@best'))} | "
+                     f"{_fmt(r.get('onset_recall@best'))} | "
                      f"{_fmt(result['baseline_test'][lab]['danger_fraction'])} |")
     lines += ["", "Online learning curves (test motion; balanced accuracy at the learner's threshold / ROC-AUC):", "",
               "| learner | label | " + " | ".join(f"{x:g} s" for x in t) + " |", "|---|---|" + "---:|" * len(t)]
