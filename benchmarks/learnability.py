@@ -56,6 +56,7 @@ import numpy as np
 
 from dan_jax import (FitParams, OnlineParams, PretrainParams, SafetyParams, experiments, kernel, loop, metrics,
                      network, online, pretrain, replay, runner)
+from dan_jax import labels as dj_labels
 from dan_jax.loop import LoopConfig, LoopParams
 from dan_jax.params import DANConfig
 
@@ -98,10 +99,7 @@ def record(args, arm, models, axes, variables):
 def derived_labels(rec, f_thre: float, horizon: int):
     """The three labels, NaN where the learner is given none (a fault step)."""
     over = np.any(rec["f"] > f_thre, axis=-1)  # tension measured after the command
-    cs = np.concatenate([np.zeros(over.shape[:-1] + (1,)), np.cumsum(over, -1)], -1)
-    T = over.shape[-1]
-    ends = np.minimum(np.arange(T) + horizon, T)
-    within = (cs[..., ends] - cs[..., :T]) > 0  # any over in [t, t + horizon)
+    within = np.stack([np.asarray(dj_labels.ahead(over[a], horizon)) for a in range(over.shape[0])])
     out = {}
     for name, y in (("paper", rec["p"] > 0.5), ("tension", over), ("within", within)):
         out[name] = np.where(rec["valid"], y.astype(np.float32), np.nan).astype(np.float32)

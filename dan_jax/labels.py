@@ -49,3 +49,24 @@ def any_of(*fns: LabelFn) -> LabelFn:
         return jnp.max(jnp.stack([jnp.asarray(fn(safety_info, measurement), jnp.float32) for fn in fns]))
 
     return label
+
+
+def ahead(over, horizon: int) -> jax.Array:
+    """Hindsight label of a recorded stream [ours]: 1 at step ``t`` if ``over`` is true at any
+    of steps ``t .. t + horizon - 1`` ("this command leads to danger within the horizon").
+
+    ``over`` (..., T) bool, e.g. "some tension above f_thre after the command of step t";
+    the last steps look only as far as the stream goes. Not a per-step label function:
+    it needs the future, so it serves offline fits and replays (:mod:`dan_jax.replay`)
+    of recorded streams, and a learner that may wait ``horizon`` steps for its label.
+
+    >>> ahead(jnp.array([0, 0, 0, 1, 0, 0], bool), 2).astype(int).tolist()
+    [0, 0, 1, 1, 0, 0]
+    """
+    if not isinstance(horizon, int) or horizon < 1:
+        raise ValueError(f"horizon must be an int >= 1 (steps), got {horizon!r}")
+    over = jnp.asarray(over, bool)
+    T = over.shape[-1]
+    cs = jnp.concatenate([jnp.zeros(over.shape[:-1] + (1,), jnp.int32), jnp.cumsum(over, -1, dtype=jnp.int32)], -1)
+    ends = jnp.minimum(jnp.arange(T) + horizon, T)
+    return (cs[..., ends] - cs[..., :T]) > 0

@@ -1,4 +1,4 @@
-"""``labels.safety_active``, the paper's danger label (eq. 2): 1 while any muscle is relaxed."""
+"""Danger labels: the paper's (eq. 2, 1 while any muscle is relaxed) and the hindsight label `ahead`."""
 
 import jax
 import jax.numpy as jnp
@@ -46,3 +46,17 @@ def test_float32_scalar_and_ignores_the_measurement():
     p = labels.safety_active(info, measurement=object())
     assert p.shape == () and p.dtype == jnp.float32 and float(p) == 1.0
     assert float(labels.safety_active(info._replace(active=jnp.zeros(3, bool)))) == 0.0
+
+
+def test_ahead_looks_forward_within_the_horizon_only():
+    """ahead() is 1 where danger follows within `horizon` steps (per stream row), and checks the horizon."""
+    import jax.numpy as jnp
+    import numpy as np
+    import pytest
+
+    over = jnp.array([[0, 0, 0, 0, 1, 0, 0, 1], [1, 0, 0, 0, 0, 0, 0, 0]], bool)
+    np.testing.assert_array_equal(np.asarray(labels.ahead(over, 3)).astype(int),
+                                  [[0, 0, 1, 1, 1, 1, 1, 1], [1, 0, 0, 0, 0, 0, 0, 0]])
+    np.testing.assert_array_equal(np.asarray(labels.ahead(over, 1)), np.asarray(over))
+    with pytest.raises(ValueError, match="horizon"):
+        labels.ahead(over, 0)
