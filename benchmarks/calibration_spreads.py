@@ -11,17 +11,13 @@ The two sets below are the exploratory runs behind RESULTS.md, "Simulator calibr
 from __future__ import annotations
 
 import argparse
-import os
-import sys
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-import sim_calibration as sc  # noqa: E402
 from dan_jax.params import CommandParams, SafetyParams  # noqa: E402
+from sims import calibration as sc  # noqa: E402
 from sims.arm import make_arm  # noqa: E402
 from sims.randomize import RandomizeParams, randomize  # noqa: E402
 

@@ -23,10 +23,9 @@ import time
 import jax
 import numpy as np
 
-import _common
-import _reliability as rel
 from dan_jax import CommandParams, OnlineParams, SafetyParams, checkpoint, loop, runner
 from dan_jax.loop import LoopConfig, LoopParams
+from sims import bench
 from sims.config import IMPLS
 
 
@@ -58,16 +57,16 @@ def main():
     args = p.parse_args()
     if args.steps % args.chunk:
         p.error(f"--steps ({args.steps}) must be a multiple of --chunk ({args.chunk})")
-    facts = _common.facts()
+    facts = bench.facts()
     t0 = time.perf_counter()
-    pop = rel.population("sims", args.arms, args.seed, impl=args.impl)
+    pop = bench.population("sims", args.arms, args.seed, impl=args.impl)
     params = LoopParams(safety=SafetyParams(), online=OnlineParams(), commands=CommandParams())
-    v = rel.initial_dan(pop, args.seed, True)
+    v = bench.initial_dan(pop, args.seed, True)
     fn = loop.batched_rollout(pop.plant, pop.geometric, LoopConfig(update_slots=loop.auto_update_slots(args.arms)),
                               model_axes=pop.axes)
 
     def one_run():
-        state = rel.init_states(pop, v, params, args.seed + 1, args.arms)
+        state = bench.init_states(pop, v, params, args.seed + 1, args.arms)
         state, recs = runner.run(fn, state, pop.model, params, args.steps, chunk=args.chunk, progress=False)
         return jax.device_get(state), runner.concat(recs)
 
@@ -83,7 +82,7 @@ def main():
           f"{out['updates']} learner updates; identical within the process: {out['within_process_identical']} "
           f"(first divergent step {out['first_divergent_step']}); state {digests[0]['state'][:16]} "
           f"records {digests[0]['records'][:16]}")
-    path = _common.write(args.out, "determinism.json", out)
+    path = bench.write(args.out, "determinism.json", out)
     if path:
         print(f"wrote {path}")
 

@@ -19,8 +19,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-import _common
-from dan_jax import ModifyParams, OnlineParams, SafetyParams, commands, CommandParams, modify, network, online, pretrain, safety
+from dan_jax import CommandParams, ModifyParams, OnlineParams, SafetyParams, commands, modify, network, online, pretrain, safety
+from sims import bench
 
 
 def main():
@@ -33,7 +33,7 @@ def main():
         args.steps = 1000
     from sims import arm as arm_lib
 
-    info = _common.facts()
+    info = bench.facts()
     arm = arm_lib.make_arm()
     geo = arm.geometric
     v = jax.jit(lambda k: pretrain.pretrain(k, geo)[0])(jax.random.key(0))
@@ -95,7 +95,7 @@ def main():
     for kind, st in res["by_kind"].items():
         if st["steps"]:
             print(f"  {kind:8s} {st['steps']:6d} steps: median {st['median_ms']:.3f} ms, p99 {st['p99_ms']:.3f} ms")
-    path = _common.write(args.out, "latency.json", res)
+    path = bench.write(args.out, "latency.json", res)
     if path:
         print(f"wrote {path}")
 

@@ -34,26 +34,12 @@ import time
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
-import _common
-import _reliability as rel
 from dan_jax import CommandParams, OnlineParams, SafetyParams, checkpoint, loop, metrics, runner, shard
 from dan_jax.loop import LoopConfig, LoopParams
+from sims import bench
 from sims.config import IMPLS
-
-
-@jax.jit
-def reduce(rec):
-    """A chunk's records -> a few sums (on device)."""
-    c = metrics.counts(rec.p_pred, rec.label)
-    up = rec.updated
-    loss = jnp.where(up, rec.loss, 0.0)
-    return dict(tp=c.tp.sum(), fp=c.fp.sum(), tn=c.tn.sum(), fn=c.fn.sum(), danger=jnp.sum(rec.label > 0.5),
-                added=jnp.sum(rec.added), updates=jnp.sum(up), loss_sum=jnp.sum(loss),
-                loss_max=jnp.max(jnp.where(up, rec.loss, -jnp.inf)), loss_nonfinite=jnp.sum(up & ~jnp.isfinite(rec.loss)),
-                tension_max=jnp.max(rec.tension_max), nonfinite_physics=jnp.sum(~rec.finite), steps=jnp.asarray(rec.label.size))
 
 
 def window_summary(sums, state, t_robot, wall) -> dict:
@@ -68,9 +54,9 @@ def window_summary(sums, state, t_robot, wall) -> dict:
         "danger_fraction": s["danger"] / s["steps"], "data_kept": int(s["added"]), "updates": int(s["updates"]),
         "loss_mean": s["loss_sum"] / s["updates"] if s["updates"] else None,
         "loss_max": s["loss_max"] if s["updates"] else None, "loss_nonfinite": int(s["loss_nonfinite"]),
-        "learner_nonfinite_arms": int((~rel.all_finite((learner.variables, learner.opt_state, learner.buffer_l))).sum()),
-        "bn": rel.bn_stats(learner.variables), "tension_max_N": s["tension_max"],
-        "nonfinite_physics_arm_steps": int(s["nonfinite_physics"]), **rel.memory_bytes(),
+        "learner_nonfinite_arms": int((~bench.all_finite((learner.variables, learner.opt_state, learner.buffer_l))).sum()),
+        "bn": bench.bn_stats(learner.variables), "tension_max_N": s["tension_max"],
+        "nonfinite_physics_arm_steps": int(s["nonfinite_physics"]), **bench.memory_bytes(),
     }
 
 
@@ -156,8 +142,8 @@ def main():
     if args.quick:
         args.arms, args.seconds, args.window, args.update_every = 16, 60.0, 10.0, 10
     t_start = time.perf_counter()
-    facts = _common.facts()
-    pop = rel.population(args.plant, args.arms, args.seed, impl=args.impl)
+    facts = bench.facts()
+    pop = bench.population(args.plant, args.arms, args.seed, impl=args.impl)
     dt = pop.plant.dt
     w_steps = int(round(args.window / dt))
     n_windows = int(round(args.seconds / args.window))
@@ -173,8 +159,8 @@ def main():
           f"{n_windows} windows of {args.window:.0f} s, update every {args.update_every} step(s), "
           f"{slots or 'all'} update slot(s), {pop.impl} physics")
 
-    v = rel.initial_dan(pop, args.seed, args.quick)
-    state = rel.init_states(pop, v, params, args.seed + 1, args.arms)
+    v = bench.initial_dan(pop, args.seed, args.quick)
+    state = bench.init_states(pop, v, params, args.seed + 1, args.arms)
     history = []
     if args.checkpoint_dir and checkpoint.steps(args.checkpoint_dir):
         meta = checkpoint.metadata(args.checkpoint_dir)
@@ -202,7 +188,7 @@ def main():
                   if len(walls) > 1 else None}
         out = {"benchmark": "long_run", "config": vars(args), "overall": overall(history), "timing": timing,
                "windows": history, **facts}
-        return _common.write(args.out, "long_run.json", out)
+        return bench.write(args.out, "long_run.json", out)
 
     last_wall = 0.0  # [s] this process's last window: a window that would end past --max-wall is not begun
     while len(history) < n_windows:
@@ -211,7 +197,7 @@ def main():
             break
         t0 = time.perf_counter()
         state, sums = runner.run(fn, state, model, params, w_steps, chunk=args.chunk,
-                                 reduce=lambda r: jax.device_get(reduce(r)), progress=not args.no_progress,
+                                 reduce=lambda r: jax.device_get(bench.chunk_sums(r)), progress=not args.no_progress,
                                  desc=f"window {len(history) + 1}/{n_windows}")
         h = window_summary(sums, state, (len(history) + 1) * args.window, time.perf_counter() - t0)
         last_wall = h["wall_s"]
@@ -221,8 +207,8 @@ def main():
         h["malloc_arena_max"] = os.environ.get("MALLOC_ARENA_MAX")  # glibc heap arenas (None: its default)
         history.append(h)
         if args.malloc_trim:  # before the save, so the checkpoint's history has it (the save's pages: next window)
-            rel.malloc_trim()
-            h["rss_after_trim_bytes"] = rel.memory_bytes()["rss_bytes"]
+            bench.malloc_trim()
+            h["rss_after_trim_bytes"] = bench.memory_bytes()["rss_bytes"]
         if args.checkpoint_dir:
             checkpoint.save(args.checkpoint_dir, len(history) * w_steps, state, {"config": cfg, "history": history})
             for old in checkpoint.steps(args.checkpoint_dir)[:-max(args.keep, 1)]:

@@ -56,15 +56,12 @@ import contextlib
 import itertools
 import json
 import math
-import os
 import sys
 import time
 import types
 from pathlib import Path
 from typing import Any
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "examples"))
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -72,10 +69,10 @@ import numpy as np  # noqa: E402
 import optax  # noqa: E402
 from flax import struct  # noqa: E402
 
-import common  # noqa: E402  (examples/common.py)
 from dan_jax import ModifyParams, SafetyParams, checkpoint, experiments, loop, modify, network, runner  # noqa: E402
 from dan_jax.loop import LoopConfig, LoopParams  # noqa: E402
 from dan_jax.modify import ModifyInfo  # noqa: E402
+from sims import scripts as common  # noqa: E402  (the examples' shared setup)
 
 static = lambda default: struct.field(pytree_node=False, default=default)  # noqa: E731
 

@@ -76,7 +76,6 @@ import time
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import jax  # noqa: E402  (setup only: commands and the initial DAN)
 import jax.numpy as jnp  # noqa: E402

@@ -29,21 +29,20 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-import _common
-import _reliability as rel
 from dan_jax import CommandParams, OnlineParams, SafetyParams, faults, loop, runner
 from dan_jax.loop import LoopConfig, LoopParams
+from sims import bench
 from sims.config import IMPLS
 
 
 def make_reduce(pop, f_thre):
-    bins = rel.OVERSHOOT_MAX + 1
+    bins = bench.OVERSHOOT_MAX + 1
 
     @jax.jit
     def reduce(rec):
         e = rec.extras
         over = jnp.maximum(pop.peak(e) - f_thre, 0.0)
-        idx = jnp.clip(jnp.floor(over), 0, rel.OVERSHOOT_MAX).astype(jnp.int32).ravel()
+        idx = jnp.clip(jnp.floor(over), 0, bench.OVERSHOOT_MAX).astype(jnp.int32).ravel()
         faulted = rec.fault != 0
         hist = lambda mask: jnp.zeros(bins, jnp.int32).at[idx].add(mask.ravel().astype(jnp.int32))  # noqa: E731
         above = over > 0
@@ -70,7 +69,7 @@ def make_reduce(pop, f_thre):
 
 def summarize_overshoot(hist, n, peak):
     return {"fraction_of_steps_above_f_thre": float(hist.sum() / max(n, 1)), "steps_above": int(hist.sum()),
-            "percentiles_N": rel.percentiles_from_hist(hist, peak), "max_N": float(peak)}
+            "percentiles_N": bench.percentiles_from_hist(hist, peak), "max_N": float(peak)}
 
 
 def main():
@@ -100,18 +99,18 @@ def main():
     if args.steps % args.chunk or args.chunk % args.update_every:
         p.error("--steps must be a multiple of --chunk, and --chunk of --update-every")
     payload = args.payload if args.payload is not None else (2.0 if args.plant == "sims" else 6000.0)
-    facts = _common.facts()
+    facts = bench.facts()
     print(f"device {facts['device']}: soak {args.arms} {args.plant} arms x {args.steps} steps = "
           f"{args.arms * args.steps:.3g} arm-steps, fault rate {args.rate}/kind/step, {args.duration}-step episodes")
 
     fault_params = lambda m: faults.random(args.rate, args.duration, {"PAYLOAD": payload}, n_arms=args.arms)  # noqa: E731
-    pop = rel.population(args.plant, args.arms, args.seed, fault_params, impl=args.impl)
+    pop = bench.population(args.plant, args.arms, args.seed, fault_params, impl=args.impl)
     params = LoopParams(safety=SafetyParams(), online=OnlineParams(n_thre=args.n_thre), commands=CommandParams())
     t = time.perf_counter()
-    v = rel.initial_dan(pop, args.seed, args.quick)
+    v = bench.initial_dan(pop, args.seed, args.quick)
     jax.block_until_ready(v)
     t_pre = time.perf_counter() - t
-    state = rel.init_states(pop, v, params, args.seed + 1, args.arms)
+    state = bench.init_states(pop, v, params, args.seed + 1, args.arms)
     fn = loop.batched(loop.make_rollout(pop.plant, pop.geometric,
                                         LoopConfig(modify=not args.no_modify, update_every=args.update_every, record_extras=True)), model_axes=pop.axes)
     reduce = make_reduce(pop, params.safety.f_thre)
@@ -131,7 +130,7 @@ def main():
     wall = time.perf_counter() - t0
     first = marks[0] - t0  # includes the compile
     steady = (marks[-1] - marks[0]) / max(len(marks) - 1, 1)
-    learner_ok = rel.all_finite((state.learner.variables, state.learner.buffer_l, state.learner.buffer_p))
+    learner_ok = bench.all_finite((state.learner.variables, state.learner.buffer_l, state.learner.buffer_p))
     sp = params.safety
     n = int(totals["arm_steps"])
     result = {
@@ -148,17 +147,17 @@ def main():
         "data_kept_on_faulted_steps": int(totals["added_on_faulted"]),
         "updates": int(totals["updates"]),
         "learner_nonfinite_arms": int((~learner_ok).sum()),
-        "bn_stats": rel.bn_stats(state.learner.variables),
+        "bn_stats": bench.bn_stats(state.learner.variables),
         "nonfinite_physics_arm_steps": int(totals["nonfinite_physics"]),
         "overshoot_healthy": summarize_overshoot(totals["hist_healthy"], n - int(totals["faulted_steps"]), totals["max_over_healthy"]),
         "overshoot_faulted": summarize_overshoot(totals["hist_faulted"], int(totals["faulted_steps"]), totals["max_over_faulted"]),
     }
     timing = {"pretrain_s": t_pre, "wall_s": wall, "first_chunk_incl_compile_s": first,
               "steady_arm_steps_per_s": args.arms * args.chunk / steady if len(marks) > 1 else None,
-              "peak_memory_bytes": _common.peak_memory_bytes(), **rel.memory_bytes()}
+              "peak_memory_bytes": bench.peak_memory_bytes(), **bench.memory_bytes()}
     out = {"benchmark": "soak", "config": vars(args), "f_thre": float(sp.f_thre), "result": result, "timing": timing,
            "physics": pop.impl, **facts}
-    path = _common.write(args.out, "soak.json", out)
+    path = bench.write(args.out, "soak.json", out)
     print(f"{n:,} arm-steps, {result['faulted_fraction']:.1%} faulted; non-finite commands {result['nonfinite_commands']}; "
           f"dl max {result['dl_max_mm']:.1f} mm (bound {result['dl_bound_mm']:.0f}); kept on faulted steps "
           f"{result['data_kept_on_faulted_steps']}; non-finite learners {result['learner_nonfinite_arms']}")

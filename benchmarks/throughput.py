@@ -36,9 +36,9 @@ import time
 import jax
 import jax.numpy as jnp
 
-import _common
 from dan_jax import loop, pretrain, stack
 from dan_jax.loop import LoopConfig, LoopParams
+from sims import bench
 
 VARIANTS = {
     "loop_nolearn": LoopConfig(learn=False),
@@ -81,7 +81,7 @@ def main():
     from sims import randomize
     from sims.config import ArmConfig
 
-    info = _common.facts()
+    info = bench.facts()
     if "warp" in args.backend:
         try:
             import warp
@@ -115,7 +115,7 @@ def main():
             t = time.perf_counter()
             pc = pf.lower(pstate, models, cmd, args.steps).compile()
             t_comp = time.perf_counter() - t
-            t_phys, _ = _common.timed(lambda: pc(pstate, models, cmd), repeats=args.repeats)
+            t_phys, _ = bench.timed(lambda: pc(pstate, models, cmd), repeats=args.repeats)
             rows.append(dict(arms=n, backend=backend, variant="physics", compile_s=t_comp, seconds=t_phys,
                              arm_steps_per_s=n * args.steps / t_phys, ratio=1.0))
             print(f"{n:>6} {backend:>7} {'physics':>14} {t_comp:>10.1f} {n * args.steps / t_phys:>13,.0f} "
@@ -128,13 +128,13 @@ def main():
                 t = time.perf_counter()
                 jax.block_until_ready(fn(state, models, params, args.steps))
                 t_comp = time.perf_counter() - t
-                t_loop, _ = _common.timed(lambda: fn(state, models, params, args.steps), repeats=args.repeats)
+                t_loop, _ = bench.timed(lambda: fn(state, models, params, args.steps), repeats=args.repeats)
                 rows.append(dict(arms=n, backend=backend, variant=name, compile_s=t_comp, seconds=t_loop,
                                  arm_steps_per_s=n * args.steps / t_loop, ratio=t_loop / t_phys))
                 print(f"{n:>6} {backend:>7} {name:>14} {t_comp:>10.1f} {n * args.steps / t_loop:>13,.0f} "
                       f"{t_loop / t_phys:>15.2f}", flush=True)
             # process peak so far (covers the backends timed before this one)
-            rows[-1]["peak_memory_bytes"] = _common.peak_memory_bytes()
+            rows[-1]["peak_memory_bytes"] = bench.peak_memory_bytes()
     arm = arms[args.backend[0]]
 
     sweep = None
@@ -152,12 +152,12 @@ def main():
         cfg = VARIANTS["loop_full_u8"]
         one = loop.batched(loop.make_rollout(arm.plant, arm.geometric, cfg), model_axes=axes)
         many = loop.batched(loop.make_rollout(arm.plant, arm.geometric, cfg), model_axes=axes, params_axes=0)
-        t_one, _ = _common.timed(lambda: one(state, models, params, args.steps), repeats=args.repeats)
-        t_many, _ = _common.timed(lambda: many(state, models, grid, args.steps), repeats=args.repeats)
+        t_one, _ = bench.timed(lambda: one(state, models, params, args.steps), repeats=args.repeats)
+        t_many, _ = bench.timed(lambda: many(state, models, grid, args.steps), repeats=args.repeats)
         sweep = dict(arms=n, configs=c, arms_per_config=n // c, one_config_s=t_one, sweep_s=t_many,
                      efficiency=t_one / t_many, backend=args.backend[0])
         print(f"sweep: {c} configs x {n // c} arms vs {n} arms of one config: efficiency {t_one / t_many:.2f}")
-    path = _common.write(args.out, "throughput.json", {"rows": rows, "sweep": sweep, "steps_per_call": args.steps,
+    path = bench.write(args.out, "throughput.json", {"rows": rows, "sweep": sweep, "steps_per_call": args.steps,
                                                         "backends": args.backend, **info})
     if path:
         print(f"wrote {path}")

@@ -19,9 +19,9 @@ from pathlib import Path
 import jax
 import numpy as np
 
-import common
 from dan_jax import ModifyParams, SafetyParams, experiments, loop, runner
 from dan_jax.loop import LoopConfig, LoopParams
+from sims import scripts as common
 
 
 def main():

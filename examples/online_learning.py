@@ -21,9 +21,9 @@ import time
 
 import numpy as np
 
-import common
 from dan_jax import CommandParams, OnlineParams, SafetyParams, checkpoint, experiments, loop
 from dan_jax.loop import LoopConfig, LoopParams
+from sims import scripts as common
 
 
 def main():

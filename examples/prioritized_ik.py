@@ -61,9 +61,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-import common
 from dan_jax import CommandParams, OnlineParams, SafetyParams, checkpoint, experiments, ik, labels, network, safety
 from dan_jax.loop import LoopConfig, LoopParams
+from sims import scripts as common
 
 
 # --------------------------------------------------------------------------- DAN per arm

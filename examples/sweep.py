@@ -21,9 +21,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-import common
 from dan_jax import OnlineParams, SafetyParams, experiments, loop, stack
 from dan_jax.loop import LoopConfig, LoopParams
+from sims import scripts as common
 
 
 def main():

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import orbax.checkpoint as ocp
 import pytest
 
-import reliability as R
+from dan_jax import testing as R
 from dan_jax import OnlineParams, checkpoint, network, online, runner
 
 M = 4
@@ -176,7 +176,7 @@ def child(tmp_path_factory):
     """A run in another process, started when the module starts (it compiles while the other tests run)."""
     d = tmp_path_factory.mktemp("killed")
     script = d / "child.py"
-    script.write_text(CHILD.format(tests=str(Path(__file__).parent), ckpt=str(d / "ckpt"), config=CONFIG))
+    script.write_text(CHILD.format(ckpt=str(d / "ckpt"), config=CONFIG))
     proc = subprocess.Popen([sys.executable, str(script)], env={**os.environ, "JAX_PLATFORMS": "cpu"},
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     yield proc, d / "ckpt"
@@ -235,9 +235,8 @@ def test_run_stopped_by_an_exception_resumes_bit_exactly(toy, tmp_path):
 # The child naps after each chunk's checkpoint to leave the CPU to the other tests; the
 # kill can still land anywhere: computing, saving, or napping.
 CHILD = """
-import sys, time
-sys.path.insert(0, {tests!r})
-import reliability as R
+import time
+from dan_jax import testing as R
 from dan_jax import runner
 fn, models = R.toy_loop()
 runner.run(fn, R.toy_states(11), models, R.TOY_PARAMS, R.TOY_CHUNK * 100000, chunk=R.TOY_CHUNK,

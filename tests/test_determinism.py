@@ -4,8 +4,8 @@ import jax
 import numpy as np
 import pytest
 
-import reliability as R
-import toy_plant as tp
+from dan_jax import testing as R
+from dan_jax import testing as tp
 from dan_jax import PretrainParams, pretrain
 
 

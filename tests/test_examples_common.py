@@ -1,15 +1,12 @@
 """The examples' shared setup: a slice of a saved DAN population is the same arms."""
 
 import argparse
-import sys
-from pathlib import Path
 
 import jax
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
-import common  # noqa: E402
+from sims import scripts as common
 
 
 def _args(**kw):

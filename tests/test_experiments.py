@@ -3,7 +3,7 @@
 import jax
 import numpy as np
 
-import toy_plant as tp
+from dan_jax import testing as tp
 from dan_jax import CommandParams, OnlineParams, experiments, loop, network
 from dan_jax.loop import LoopConfig, LoopParams
 

@@ -9,8 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import toy_plant as tp
-from reliability import assert_trees_equal, untrained_dan
+from dan_jax import testing as tp
+from dan_jax.testing import assert_trees_equal, untrained_dan
 from dan_jax import CommandParams, OnlineParams, faults, loop
 from dan_jax.faults import Event
 from dan_jax.loop import LoopConfig, LoopParams

@@ -1,10 +1,11 @@
 """benchmarks/long_run.py's verdicts over a run finished in pieces on different devices."""
 
-import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).parents[1] / "benchmarks"))
-import long_run  # noqa: E402
+from dan_jax.testing import load_script
+
+BENCH = Path(__file__).parents[1] / "benchmarks"
+long_run = load_script(BENCH / "long_run.py")
 
 
 def window(t, process, rss, device_bytes=None):
@@ -35,7 +36,7 @@ def test_overall_device_memory_when_every_window_has_it():
 
 def test_table_names_where_each_window_ran():
     """The table's 'ran on' column: the GPU model, the CPU, and the host devices the arms were split over."""
-    import long_run_table as lt
+    lt = load_script(BENCH / "tools" / "long_run_table.py")
     assert lt.ran_on({"device": "gpu:NVIDIA H100 80GB HBM3"}) == "H100"
     assert lt.ran_on({"device": "gpu:NVIDIA H200"}) == "H200"
     assert lt.ran_on({"device": "cpu:cpu", "n_devices": 2}) == "CPU x2"
@@ -45,7 +46,7 @@ def test_table_names_where_each_window_ran():
 
 def test_summary_separates_each_process_first_window():
     """Per process: the first window's wall time (its compile) apart from the median of the rest."""
-    import long_run_table as lt
+    lt = load_script(BENCH / "tools" / "long_run_table.py")
     ws = [dict(window(60 * i, p, 1000), wall_s=w, balanced_accuracy=0.8) for i, (p, w) in
           enumerate([("a", 500), ("a", 200), ("a", 300), ("a", 250), ("b", 90)], 1)]
     out = lt.summary(ws, [h["process"] for h in ws])

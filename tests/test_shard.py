@@ -11,9 +11,8 @@ SCRIPT = textwrap.dedent(
     import os
     os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4"
     os.environ["JAX_PLATFORMS"] = "cpu"
-    import sys; sys.path.insert(0, "tests")
     import jax, jax.numpy as jnp, numpy as np
-    import toy_plant as tp
+    from dan_jax import testing as tp
     from dan_jax import PretrainParams, loop, network, pretrain, shard, stack
     from dan_jax.loop import LoopConfig, LoopParams
     assert jax.device_count() == 4, jax.devices()

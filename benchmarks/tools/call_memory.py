@@ -1,6 +1,6 @@
 """Memory held per compiled chunk call, after returning free heap pages (impure: process memory, files).
 
-    python benchmarks/call_memory.py --arms 4 --chunk 50 --calls 300 --out results/call_memory_cpu
+    python benchmarks/tools/call_memory.py --arms 4 --chunk 50 --calls 300 --out results/call_memory_cpu
 
 The long run's resident memory grows by a few MiB per window on the CPU. This runs the
 same closed loop (``sims`` arms, the long run's per-chunk reduction) for ``--calls``
@@ -15,11 +15,9 @@ import argparse
 
 import jax
 
-import _common
-import _reliability as rel
-import long_run
 from dan_jax import CommandParams, OnlineParams, SafetyParams, loop, runner
 from dan_jax.loop import LoopConfig, LoopParams
+from sims import bench
 
 
 def main():
@@ -32,25 +30,25 @@ def main():
     args = p.parse_args()
     if args.calls % args.every or args.calls < 3 * args.every:
         p.error("--calls must be a multiple of --every and at least 3 of them")
-    pop = rel.population("sims", args.arms, 0, impl="jax")
+    pop = bench.population("sims", args.arms, 0, impl="jax")
     params = LoopParams(safety=SafetyParams(), online=OnlineParams(), commands=CommandParams())
-    state = rel.init_states(pop, rel.initial_dan(pop, 0, True), params, 1, args.arms)
+    state = bench.init_states(pop, bench.initial_dan(pop, 0, True), params, 1, args.arms)
     fn = loop.batched_rollout(pop.plant, pop.geometric, LoopConfig(update_slots=loop.auto_update_slots(args.arms)),
                               model_axes=pop.axes)
     trace = []
     for _ in range(args.calls // args.every):
         state = runner.run(fn, state, pop.model, params, args.every * args.chunk, chunk=args.chunk,
-                           reduce=lambda r: jax.device_get(long_run.reduce(r)), progress=False)[0]
-        trimmed = rel.malloc_trim()
-        trace.append(rel.memory_bytes()["rss_bytes"])
+                           reduce=lambda r: jax.device_get(bench.chunk_sums(r)), progress=False)[0]
+        trimmed = bench.malloc_trim()
+        trace.append(bench.memory_bytes()["rss_bytes"])
     # from the second point on: the first includes compilation and first allocations
     per_call = (trace[-1] - trace[1]) / (args.every * (len(trace) - 2))
     out = {"benchmark": "call_memory", "config": vars(args), "trimmed": trimmed,
            "rss_after_trim_MiB": [round(t / 2**20, 2) for t in trace], "held_bytes_per_call": per_call,
-           **_common.facts()}
+           **bench.facts()}
     print(f"RSS after trim every {args.every} calls: {' '.join(f'{t / 2**20:.1f}' for t in trace)} MiB; "
           f"{per_call / 1024:.1f} KiB held per call of {args.chunk} steps x {args.arms} arms")
-    path = _common.write(args.out, "call_memory.json", out)
+    path = bench.write(args.out, "call_memory.json", out)
     if path:
         print(f"wrote {path}")
 

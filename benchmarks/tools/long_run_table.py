@@ -1,7 +1,7 @@
 """RESULTS.md's long-run table from a ``long_run.py`` output folder (impure: reads files, prints).
 
-    python benchmarks/long_run_table.py runs/long_run_hour            # the markdown table
-    python benchmarks/long_run_table.py runs/long_run_hour --summary  # and the per-process facts
+    python benchmarks/tools/long_run_table.py runs/long_run_hour            # the markdown table
+    python benchmarks/tools/long_run_table.py runs/long_run_hour --summary  # and the per-process facts
 
 A run finished in pieces is several processes, each with its own memory baseline
 and first-window compile. Windows written since session 7 record their process; for

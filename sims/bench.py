@@ -1,15 +1,19 @@
-"""Shared setup of the reliability benchmarks (soak.py, long_run.py): arms, faults, DAN, reductions.
+"""Shared plumbing of the benchmark scripts (benchmarks/): device facts, timing, JSON output,
+and the reliability benchmarks' population of arms, faults, DAN and on-device reductions.
 
-Impure helpers (argument parsing, building the population) plus jitted on-device
-reductions of one chunk's records, so only a few numbers per chunk reach the host.
+Impure helpers (timing, printing, files, building the population) plus jitted on-device
+reductions of one chunk's records, so only a few numbers per chunk reach the host. Lives
+in the package (not in benchmarks/) so every script, wherever it sits, imports it the
+same way.
 """
 
 from __future__ import annotations
 
 import ctypes
+import json
 import os
 import resource
-import sys
+import time
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -17,11 +21,49 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dan_jax import PretrainParams, faults, loop, pretrain
+from dan_jax import PretrainParams, faults, loop, metrics, pretrain
 
 #: overshoot histogram: 1 N bins from 0 to OVERSHOOT_MAX N (anything above lands in the last bin)
 OVERSHOOT_MAX = 5000
 
+
+def facts() -> dict:
+    import mujoco
+
+    from dan_jax.runner import environment
+
+    return environment(mujoco=mujoco.__version__)
+
+
+def timed(fn, *args, repeats: int = 3):
+    """Median wall time [s] of ``fn(*args)`` (blocked), after one warm-up call."""
+    jax.block_until_ready(fn(*args))
+    ts = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        ts.append(time.perf_counter() - t)
+    return float(np.median(ts)), ts
+
+
+def peak_memory_bytes():
+    try:
+        stats = jax.devices()[0].memory_stats()
+    except Exception:  # CPU backends may not report
+        return None
+    return None if not stats else stats.get("peak_bytes_in_use")
+
+
+def write(out: str | None, name: str, obj) -> Path | None:
+    if out is None:
+        return None
+    d = Path(out)
+    d.mkdir(parents=True, exist_ok=True)
+    p = d / name
+    tmp = p.with_suffix(".tmp")
+    tmp.write_text(json.dumps(obj, indent=2, default=lambda o: o.item() if hasattr(o, "item") else str(o)))
+    os.replace(tmp, p)
+    return p
 
 class Population(NamedTuple):
     plant: Any  # dan_jax.plant.Plant (wrapped by faults.with_faults when faults are on)
@@ -58,8 +100,7 @@ def population(kind: str, n_arms: int, seed: int, fault_params=None, impl: str =
         payload = sims_payload
         inner_peak = lambda e: e.peak_tension  # noqa: E731  noise-free max over substeps and muscles
     elif kind == "toy":
-        sys.path.insert(0, str(Path(__file__).parents[1] / "tests"))
-        import toy_plant as tp
+        from dan_jax import testing as tp
 
         plant, geo = tp.PLANT, tp.GEOMETRIC
         model, axes = tp.models(jax.random.key(seed), n_arms), 0
@@ -150,3 +191,15 @@ def all_finite(tree) -> np.ndarray:
     """Per arm (leading axis): every leaf finite."""
     leaves = [np.asarray(x).reshape(np.shape(x)[0], -1) for x in jax.tree.leaves(tree)]
     return np.all(np.stack([np.all(np.isfinite(x), axis=1) for x in leaves]), axis=0)
+
+
+@jax.jit
+def chunk_sums(rec):
+    """A chunk's records -> a few sums (on device): what the long run keeps per window."""
+    c = metrics.counts(rec.p_pred, rec.label)
+    up = rec.updated
+    loss = jnp.where(up, rec.loss, 0.0)
+    return dict(tp=c.tp.sum(), fp=c.fp.sum(), tn=c.tn.sum(), fn=c.fn.sum(), danger=jnp.sum(rec.label > 0.5),
+                added=jnp.sum(rec.added), updates=jnp.sum(up), loss_sum=jnp.sum(loss),
+                loss_max=jnp.max(jnp.where(up, rec.loss, -jnp.inf)), loss_nonfinite=jnp.sum(up & ~jnp.isfinite(rec.loss)),
+                tension_max=jnp.max(rec.tension_max), nonfinite_physics=jnp.sum(~rec.finite), steps=jnp.asarray(rec.label.size))

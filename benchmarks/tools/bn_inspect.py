@@ -6,7 +6,7 @@ step and layer, the largest running variance, the median arm's largest, the arm 
 holds the maximum, and the Dense kernel norms (max and median over arms) as JSON.
 Impure: reads files, prints.
 
-    python benchmarks/bn_inspect.py runs/long_run_hour/ckpt --arms 64 [--out FILE.json]
+    python benchmarks/tools/bn_inspect.py runs/long_run_hour/ckpt --arms 64 [--out FILE.json]
 
 With ``--out`` the JSON goes to a file (never over an existing one) instead of stdout,
 which MJX shares with its import messages ("Failed to import warp" without warp-lang).
@@ -21,9 +21,9 @@ from pathlib import Path
 import jax
 import numpy as np
 
-import _reliability as rel
 from dan_jax import CommandParams, OnlineParams, SafetyParams, checkpoint, network
 from dan_jax.loop import LoopParams
+from sims import bench
 
 
 def main():
@@ -35,10 +35,10 @@ def main():
     args = p.parse_args()
     if args.out is not None and args.out.exists():
         p.error(f"--out {args.out} exists; not overwriting it")
-    pop = rel.population("sims", args.arms, 0, impl=args.impl)
+    pop = bench.population("sims", args.arms, 0, impl=args.impl)
     v = network.init(jax.random.key(0), pop.geometric.n_muscles)  # a template: values are replaced
     params = LoopParams(safety=SafetyParams(), online=OnlineParams(), commands=CommandParams())
-    like = rel.init_states(pop, v, params, 1, args.arms)
+    like = bench.init_states(pop, v, params, 1, args.arms)
     out = {}
     for step in checkpoint.steps(args.checkpoint_dir):
         variables = checkpoint.restore(args.checkpoint_dir, like, step)[1].learner.variables

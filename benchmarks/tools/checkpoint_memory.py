@@ -1,13 +1,13 @@
 """Resident memory per checkpoint save (impure: files, process memory).
 
-    for m in dan_jax raw reuse; do python benchmarks/checkpoint_memory.py --modes $m --out results/checkpoint_memory_cpu_$m; done
+    for m in dan_jax raw reuse; do python benchmarks/tools/checkpoint_memory.py --modes $m --out results/checkpoint_memory_cpu_$m; done
 
 The long run's memory grows by a few MiB per window, and only when it checkpoints
 (``long_run.py --quick`` with and without ``--checkpoint-dir``: RESULTS.md § 6). This
 isolates the save: ``--saves`` saves of a tree of ``--leaves`` (64, 50) float32 leaves,
 keeping the last two as ``long_run.py`` does, with ``dan_jax.checkpoint.save``, with a
 fresh ``orbax.checkpoint.StandardCheckpointer`` per save (``raw``), or with one reused
-(``reuse``). RSS as the long run reads it (``_reliability.memory_bytes``).
+(``reuse``). RSS as the long run reads it (``sims.bench.memory_bytes``).
 """
 
 from __future__ import annotations
@@ -22,9 +22,8 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
-import _common
-import _reliability as rel
 from dan_jax import checkpoint
+from sims import bench
 
 
 def run(mode: str, leaves: int, saves: int, every: int, fresh: bool = False) -> dict:
@@ -48,7 +47,7 @@ def run(mode: str, leaves: int, saves: int, every: int, fresh: bool = False) -> 
             for old in sorted(os.listdir(d), key=lambda n: int(n.split("_")[-1]))[:-2]:
                 shutil.rmtree(os.path.join(d, old))
             if (i + 1) % every == 0:
-                trace.append({"saves": i + 1, "rss_mib": rel.memory_bytes()["rss_bytes"] / 2**20})
+                trace.append({"saves": i + 1, "rss_mib": bench.memory_bytes()["rss_bytes"] / 2**20})
     finally:
         if reused is not None:
             reused.close()
@@ -77,8 +76,8 @@ def main():
         results.append(r)
         print(f"{mode:8s}: {' '.join(str(round(t['rss_mib'])) for t in r['trace'])} MiB; "
               f"{r['mib_per_save_after_first_point']:.3f} MiB per save")
-    _common.write(args.out, "checkpoint_memory.json", {"benchmark": "checkpoint_memory", "config": vars(args),
-                                                      "results": results, **_common.facts()})
+    bench.write(args.out, "checkpoint_memory.json", {"benchmark": "checkpoint_memory", "config": vars(args),
+                                                      "results": results, **bench.facts()})
 
 
 if __name__ == "__main__":
