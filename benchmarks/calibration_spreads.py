@@ -10,12 +10,12 @@ The two sets below are the exploratory runs behind RESULTS.md, "Simulator calibr
 
 from __future__ import annotations
 
-import argparse
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dan_jax import cli
 from dan_jax.params import CommandParams, SafetyParams  # noqa: E402
 from sims import calibration as sc  # noqa: E402
 from sims.arm import make_arm  # noqa: E402
@@ -34,12 +34,23 @@ SETS = {
 }
 
 
-def main(argv=None):
-  ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+def build_parser():
+  ap = cli.ArgumentParser(description=__doc__.split("\n")[0])
   ap.add_argument("--set", choices=sorted(SETS), default="first")
-  ap.add_argument("--arms", type=int, default=8, help="arms per group")
-  ap.add_argument("--seconds", type=float, default=40.0)
+  ap.add_argument("--arms", type=cli.arms, default=8, help="arms per group")
+  ap.add_argument("--seconds", type=cli.seconds, default=40.0)
+  return ap
+
+
+def parse_args(argv=None):
+  """Every flag checked before anything is built or compiled."""
+  ap = build_parser()
   args = ap.parse_args(argv)
+  return args
+
+
+def main(argv=None):
+  args = parse_args(argv)
   offset, groups = SETS[args.set]
   arm = make_arm()
   dt = arm.plant.dt

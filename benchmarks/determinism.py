@@ -16,14 +16,13 @@ this is for the device the tests never see.
 
 from __future__ import annotations
 
-import argparse
 import os
 import time
 
 import jax
 import numpy as np
 
-from dan_jax import CommandParams, OnlineParams, SafetyParams, checkpoint, loop, runner
+from dan_jax import CommandParams, OnlineParams, SafetyParams, checkpoint, cli, loop, runner
 from dan_jax.loop import LoopConfig, LoopParams
 from sims import bench
 from sims.config import IMPLS
@@ -46,17 +45,28 @@ def first_divergence(a, b) -> int | None:
     return steps
 
 
-def main():
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--arms", type=int, default=4)
-    p.add_argument("--steps", type=int, default=500, help="control steps per run")
-    p.add_argument("--chunk", type=int, default=250)
-    p.add_argument("--seed", type=int, default=0)
+def build_parser():
+    p = cli.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--arms", type=cli.arms, default=4)
+    p.add_argument("--steps", type=cli.count(), default=500, help="control steps per run")
+    p.add_argument("--chunk", type=cli.count(), default=250)
+    p.add_argument("--seed", type=cli.seed, default=0)
     p.add_argument("--impl", choices=IMPLS, default="jax", help="physics backend")
-    p.add_argument("--out", default=None)
-    args = p.parse_args()
+    p.add_argument("--out", type=cli.out_dir(), default=None)
+    return p
+
+
+def parse_args(argv=None):
+    """Every flag checked before anything is built or compiled."""
+    p = build_parser()
+    args = p.parse_args(argv)
     if args.steps % args.chunk:
         p.error(f"--steps ({args.steps}) must be a multiple of --chunk ({args.chunk})")
+    return args
+
+
+def main(argv=None):
+    args = parse_args(argv)
     facts = bench.facts()
     t0 = time.perf_counter()
     pop = bench.population("sims", args.arms, args.seed, impl=args.impl)

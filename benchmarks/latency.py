@@ -12,25 +12,47 @@ median <= 1 ms, p99 <= 2 ms; the paper's period is 8 ms).
 
 from __future__ import annotations
 
-import argparse
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dan_jax import CommandParams, ModifyParams, OnlineParams, SafetyParams, commands, modify, network, online, pretrain, safety
+from dan_jax import (
+    CommandParams,
+    ModifyParams,
+    OnlineParams,
+    SafetyParams,
+    cli,
+    commands,
+    modify,
+    network,
+    online,
+    pretrain,
+    safety,
+)
 from sims import bench
 
 
-def main():
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--steps", type=int, default=10000)
+def build_parser():
+    p = cli.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--steps", type=cli.count(1, 10**7), default=10000)
     p.add_argument("--quick", action="store_true")
-    p.add_argument("--out", default=None)
-    args = p.parse_args()
+    p.add_argument("--out", type=cli.out_dir(), default=None)
+    return p
+
+
+def parse_args(argv=None):
+    """Every flag checked before anything is built or compiled."""
+    p = build_parser()
+    args = p.parse_args(argv)
     if args.quick:
         args.steps = 1000
+    return args
+
+
+def main(argv=None):
+    args = parse_args(argv)
     from sims import arm as arm_lib
 
     info = bench.facts()

@@ -26,7 +26,6 @@ one core): a 64-arm window took 550 s on one device, 219 s on two (RESULTS.md se
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import shutil
@@ -36,9 +35,9 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from dan_jax import CommandParams, OnlineParams, SafetyParams, checkpoint, loop, metrics, runner, shard
+from dan_jax import CommandParams, OnlineParams, SafetyParams, checkpoint, cli, loop, metrics, runner, shard, testing
 from dan_jax.loop import LoopConfig, LoopParams
-from sims import bench
+from sims import bench, scripts
 from sims.config import IMPLS
 
 
@@ -110,24 +109,24 @@ def _by_process(history) -> dict:
     return groups
 
 
-def main():
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def build_parser():
+    p = cli.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--plant", choices=["sims", "toy"], default="sims")
-    p.add_argument("--arms", type=int, default=64)
-    p.add_argument("--seconds", type=float, default=3600.0, help="robot time [s]")
-    p.add_argument("--window", type=float, default=60.0, help="[s] robot time per recorded window")
-    p.add_argument("--chunk", type=int, default=250, help="steps per compiled call")
-    p.add_argument("--update-every", type=int, default=1, help="learner update amortised over this many steps (1: paper)")
-    p.add_argument("--update-slots", type=int, default=-1,
+    p.add_argument("--arms", type=cli.arms, default=64)
+    p.add_argument("--seconds", type=cli.seconds, default=3600.0, help="robot time [s]")
+    p.add_argument("--window", type=cli.seconds, default=60.0, help="[s] robot time per recorded window")
+    p.add_argument("--chunk", type=cli.count(), default=250, help="steps per compiled call")
+    p.add_argument("--update-every", type=cli.count(), default=1, help="learner update amortised over this many steps (1: paper)")
+    p.add_argument("--update-slots", type=cli.integer(-1, cli.MAX_ARMS), default=-1,
                    help="learner updates computed per step (-1: ceil(arms/64), as the examples; 0: every arm, masked)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=cli.seed, default=0)
     p.add_argument("--impl", choices=IMPLS, default="auto",
                    help="physics backend (auto: MuJoCo Warp on a GPU with warp-lang); a run resumes only on its own")
     p.add_argument("--quick", action="store_true", help="small CPU run: 16 arms, 60 s, 10 s windows, update every 10 steps")
-    p.add_argument("--checkpoint-dir", default=None, help="save after every window; resume from the last")
-    p.add_argument("--keep", type=int, default=2, help="checkpoints kept in --checkpoint-dir (older ones are "
+    p.add_argument("--checkpoint-dir", type=cli.out_dir(), default=None, help="save after every window; resume from the last")
+    p.add_argument("--keep", type=cli.count(1, 1000), default=2, help="checkpoints kept in --checkpoint-dir (older ones are "
                    "deleted after a newer one is complete, so the folder stays small enough to carry between machines)")
-    p.add_argument("--max-wall", type=float, default=None,
+    p.add_argument("--max-wall", type=cli.positive(), default=None,
                    help="[s] stop cleanly, before a window that would end past this wall time (judged by the last one)")
     p.add_argument("--malloc-trim", action="store_true",
                    help="after every window (before its save) return the C heap's free pages to the OS (glibc) "
@@ -136,23 +135,38 @@ def main():
                    help="split the arms over every device jax.devices() lists, each looping over its own "
                         "(loop.batched_rollout(mesh=...): --update-slots per device); on the CPU, "
                         "XLA_FLAGS=--xla_force_host_platform_device_count=N makes N host devices (one per core)")
-    p.add_argument("--out", default=None, help="folder for long_run.json")
+    p.add_argument("--out", type=cli.out_dir(), default=None, help="folder for long_run.json")
     p.add_argument("--no-progress", action="store_true")
-    args = p.parse_args()
+    return p
+
+
+def parse_args(argv=None):
+    """Every flag checked before anything is built or compiled."""
+    p = build_parser()
+    args = p.parse_args(argv)
     if args.quick:
         args.arms, args.seconds, args.window, args.update_every = 16, 60.0, 10.0, 10
+    dt = scripts.CONTROL_DT if args.plant == "sims" else testing.PLANT.dt
+    w_steps = cli.steps(args.window, dt)
+    if w_steps % args.chunk or args.chunk % args.update_every:
+        p.error(f"--window ({w_steps} steps) must be a multiple of --chunk, and --chunk of --update-every")
+    if abs(args.window / dt - w_steps) > 1e-6 or args.seconds < args.window:
+        p.error(f"--window {args.window:g} s must be whole {dt * 1e3:g} ms steps and <= --seconds")
+    if args.update_slots > args.arms:
+        p.error(f"--update-slots must be -1 (auto), 0 or 1..{args.arms}, got {args.update_slots}")
+    return args
+
+
+def main(argv=None):
+    args = parse_args(argv)
     t_start = time.perf_counter()
     facts = bench.facts()
     pop = bench.population(args.plant, args.arms, args.seed, impl=args.impl)
     dt = pop.plant.dt
     w_steps = int(round(args.window / dt))
     n_windows = int(round(args.seconds / args.window))
-    if w_steps % args.chunk or args.chunk % args.update_every:
-        p.error(f"--window ({w_steps} steps) must be a multiple of --chunk, and --chunk of --update-every")
     params = LoopParams(safety=SafetyParams(), online=OnlineParams(), commands=CommandParams())
     slots = loop.auto_update_slots(args.arms) if args.update_slots == -1 else args.update_slots
-    if slots < 0 or slots > args.arms:
-        p.error(f"--update-slots must be -1 (auto), 0 or 1..{args.arms}, got {args.update_slots}")
     cfg = {**{k: getattr(args, k) for k in ("plant", "arms", "seconds", "window", "chunk", "update_every", "seed")},
            "update_slots": slots, "impl": pop.impl}
     print(f"device {facts['device']}: {args.arms} {args.plant} arms, {args.seconds:.0f} s robot time in "

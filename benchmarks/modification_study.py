@@ -53,6 +53,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import itertools
 import json
 import math
@@ -62,14 +63,13 @@ import types
 from pathlib import Path
 from typing import Any
 
-
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import optax  # noqa: E402
 from flax import struct  # noqa: E402
 
-from dan_jax import ModifyParams, SafetyParams, checkpoint, experiments, loop, modify, network, runner  # noqa: E402
+from dan_jax import ModifyParams, SafetyParams, checkpoint, cli, experiments, loop, modify, network, runner  # noqa: E402
 from dan_jax.loop import LoopConfig, LoopParams  # noqa: E402
 from dan_jax.modify import ModifyInfo  # noqa: E402
 from sims import scripts as common  # noqa: E402  (the examples' shared setup)
@@ -435,31 +435,66 @@ def merge(paths: list[str], out: str, md: str | None):
 
 # --------------------------------------------------------------------------- main
 
-def main():
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--arms", type=int, default=8)
-    p.add_argument("--seed", type=int, default=0, help="as examples/muscle_modification.py (motion from seed + 3)")
-    p.add_argument("--dan", type=str, default=None, help="checkpoint folder of learned DANs (latest step)")
-    p.add_argument("--motion-seed", type=int, default=None,
+def _settings(text: str) -> list[dict]:
+    fields = {f.name for f in dataclasses.fields(StudyParams)}
+    obj = json.loads(text)
+    if not isinstance(obj, list) or not obj or not all(isinstance(d, dict) for d in obj):
+        raise ValueError("not a non-empty JSON list of objects")
+    for d in obj:
+        unknown = set(d) - fields
+        if unknown:
+            raise ValueError(f"unknown StudyParams field(s) {sorted(unknown)}")
+        bad = [k for k, v in d.items() if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v))]
+        if bad:
+            raise ValueError(f"{bad} must be finite numbers")
+    return obj
+
+
+#: ``--settings``: a JSON list of StudyParams dicts
+SETTINGS = cli.ArgType(_settings, "a JSON list of StudyParams dicts", ["abc", "[]", '[{"bogus": 1}]', '[{"c_loss": "x"}]'],
+                       '[{"c_loss": 0.1}]')
+
+
+def build_parser():
+    p = cli.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--arms", type=cli.arms, default=8)
+    p.add_argument("--seed", type=cli.seed, default=0, help="as examples/muscle_modification.py (motion from seed + 3)")
+    p.add_argument("--dan", type=cli.checkpoint_dir(), default=None, help="checkpoint folder of learned DANs (latest step)")
+    p.add_argument("--motion-seed", type=cli.seed, default=None,
                    help="seed of the compared random motion (default: seed + 3, as the example); arms stay those of --seed")
-    p.add_argument("--eval-seconds", type=float, default=60.0)
-    p.add_argument("--grid", type=str, default="main", help="main | factorial | structural | smoke")
-    p.add_argument("--settings", type=str, default=None, help="JSON list of StudyParams dicts (replaces --grid)")
-    p.add_argument("--f-thre", type=float, default=SafetyParams().f_thre)
-    p.add_argument("--chunk", type=int, default=250)
-    p.add_argument("--out", type=str, required=True, help="JSON file to write")
-    p.add_argument("--max-wall", type=float, default=None, help="stop after this many seconds (partial results)")
-    p.add_argument("--cache", type=str, default="out/jax_cache_modification_study",
+    p.add_argument("--eval-seconds", type=cli.seconds, default=60.0)
+    p.add_argument("--grid", type=cli.choice("main", "factorial", "structural", "smoke"), default="main", help="main | factorial | structural | smoke")
+    p.add_argument("--settings", type=SETTINGS, default=None, help="JSON list of StudyParams dicts (replaces --grid)")
+    p.add_argument("--f-thre", type=cli.positive(1e5), default=SafetyParams().f_thre)
+    p.add_argument("--chunk", type=cli.count(1, 10**6), default=250)
+    p.add_argument("--out", type=cli.out_file(), required=True, help="JSON file to write")
+    p.add_argument("--max-wall", type=cli.positive(), default=None, help="stop after this many seconds (partial results)")
+    p.add_argument("--cache", type=cli.out_dir(), default="out/jax_cache_modification_study",
                    help="persistent compilation cache (equal-sized runs compile once)")
-    p.add_argument("--merge", nargs="+", default=None, help="batch JSONs to combine into --out (and --md); runs nothing")
-    p.add_argument("--md", type=str, default=None, help="with --merge: markdown table to write")
-    args = p.parse_args()
+    p.add_argument("--merge", type=cli.json_file(), nargs="+", default=None, help="batch JSONs to combine into --out (and --md); runs nothing")
+    p.add_argument("--md", type=cli.out_file(), default=None, help="with --merge: markdown table to write")
+    return p
+
+
+def parse_args(argv=None):
+    """Every flag checked before anything is built or compiled."""
+    p = build_parser()
+    args = p.parse_args(argv)
+    if args.merge:
+        return args
+    if not args.dan:
+        p.error("--dan is required (unless --merge)")
+    if args.eval_seconds < args.chunk * 0.008:
+        p.error(f"--eval-seconds {args.eval_seconds:g} is less than one --chunk ({args.chunk} steps of 8 ms)")
+    return args
+
+
+def main(argv=None):
+    args = parse_args(argv)
     if args.merge:
         merge(args.merge, args.out, args.md)
         print(f"wrote {args.out}" + (f" and {args.md}" if args.md else ""))
         return
-    if not args.dan:
-        p.error("--dan is required (unless --merge)")
     t_start = time.perf_counter()
     if args.cache:
         jax.config.update("jax_compilation_cache_dir", args.cache)
@@ -468,7 +503,7 @@ def main():
     facts = common.device_facts()
     print(f"study_modify == dan_jax.modify.modify at defaults: max |diff| {check_equivalence():.2e} mm", flush=True)
 
-    settings = [dict(enabled=0.0)] + (json.loads(args.settings) if args.settings else grid(args.grid))
+    settings = [dict(enabled=0.0)] + (args.settings if args.settings else grid(args.grid))
     S, N = len(settings), args.arms
     print(f"{S} settings x {N} arms = {S * N} arms in one program", flush=True)
 

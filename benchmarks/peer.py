@@ -65,7 +65,6 @@ Writes ``DIR/peer.json``. Needs ``torch`` (benchmark-only extra: ``pip install t
 
 from __future__ import annotations
 
-import argparse
 import copy
 import datetime
 import json
@@ -74,22 +73,22 @@ import platform
 import sys
 import time
 
-import numpy as np
-
-
 import jax  # noqa: E402  (setup only: commands and the initial DAN)
 import jax.numpy as jnp  # noqa: E402
 import mujoco  # noqa: E402
-import torch  # noqa: E402
-from torch import nn  # noqa: E402
+import numpy as np
 
-from dan_jax import commands, pretrain  # noqa: E402
-from dan_jax.params import (CommandParams, ModifyParams, OnlineParams,  # noqa: E402
-                            PretrainParams, SafetyParams)
+try:
+    import torch
+    from torch import nn
+except ImportError:  # the peer is an optional extra: one line, not a traceback
+    sys.exit("benchmarks/peer.py needs PyTorch: pip install -e '.[peer]'")
+
+from dan_jax import cli, commands, pretrain  # noqa: E402
+from dan_jax.params import CommandParams, ModifyParams, OnlineParams, PretrainParams, SafetyParams  # noqa: E402
 from sims.arm import make_arm  # noqa: E402
 from sims.config import ArmConfig  # noqa: E402
 from sims.mjcf import prepare  # noqa: E402
-
 
 # ----------------------------------------------------------------------------- setup (JAX)
 
@@ -420,21 +419,32 @@ def ms(x):
     return float(np.median(x) * 1e3), float(np.percentile(x, 99) * 1e3)
 
 
-def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+def build_parser():
+    ap = cli.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="300 steps, 1000 latency steps, short pretraining")
-    ap.add_argument("--steps", type=int, default=None, help="closed-loop steps (default 2000; quick 300)")
-    ap.add_argument("--latency-steps", type=int, default=None, help="latency steps (default 10000; quick 1000)")
-    ap.add_argument("--warmup", type=int, default=50, help="untimed warm-up steps (throw-away state)")
-    ap.add_argument("--physics-repeats", type=int, default=3, help="physics-only repeats (median)")
-    ap.add_argument("--pretrain-epochs", type=int, default=None,
+    ap.add_argument("--steps", type=cli.count(1, 10**7), default=None, help="closed-loop steps (default 2000; quick 300)")
+    ap.add_argument("--latency-steps", type=cli.count(1, 10**7), default=None, help="latency steps (default 10000; quick 1000)")
+    ap.add_argument("--warmup", type=cli.count(0, 10**6), default=50, help="untimed warm-up steps (throw-away state)")
+    ap.add_argument("--physics-repeats", type=cli.count(1, 1000), default=3, help="physics-only repeats (median)")
+    ap.add_argument("--pretrain-epochs", type=cli.count(1, 10**5), default=None,
                     help="epochs of the initial training on the geometric model (default 100; quick 5)")
-    ap.add_argument("--threads", type=int, default=1,
+    ap.add_argument("--threads", type=cli.count(0, 1024), default=1,
                     help="torch.set_num_threads (default 1: a tiny MLP gains nothing from more "
                          "threads, and on oversubscribed cores 2 threads ran 5-30x slower; 0: torch default)")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", default=None, help="directory for peer.json")
+    ap.add_argument("--seed", type=cli.seed, default=0)
+    ap.add_argument("--out", type=cli.out_dir(), default=None, help="directory for peer.json")
+    return ap
+
+
+def parse_args(argv=None):
+    """Every flag checked before anything is built or compiled."""
+    ap = build_parser()
     args = ap.parse_args(argv)
+    return args
+
+
+def main(argv=None):
+    args = parse_args(argv)
     n_steps = args.steps or (300 if args.quick else 2000)
     n_lat = args.latency_steps or (1000 if args.quick else 10000)
     epochs = args.pretrain_epochs or (5 if args.quick else 100)

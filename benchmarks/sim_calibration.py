@@ -26,7 +26,6 @@ Usage::
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import platform
@@ -36,38 +35,48 @@ import time
 import jax
 import numpy as np
 
+from dan_jax import cli
 from dan_jax.params import CommandParams, SafetyParams
 from sims.arm import make_arm
 from sims.calibration import analyse, init_carry, make_runner
 from sims.randomize import RandomizeParams, randomize
 
 
-def main(argv=None):
-  ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-  ap.add_argument("--arms", type=int, default=256)
-  ap.add_argument("--seconds", type=float, default=300.0)
-  ap.add_argument("--seed", type=int, default=0)
-  ap.add_argument("--out", default="runs/sim_calibration")
+def build_parser():
+  ap = cli.ArgumentParser(description=__doc__.split("\n")[0])
+  ap.add_argument("--arms", type=cli.arms, default=256)
+  ap.add_argument("--seconds", type=cli.seconds, default=300.0)
+  ap.add_argument("--seed", type=cli.seed, default=0)
+  ap.add_argument("--out", type=cli.out_dir(), default="runs/sim_calibration")
   ap.add_argument("--quick", action="store_true",
                   help="small smoke run: at most 8 arms and 20 s")
-  ap.add_argument("--chunk-seconds", type=float, default=5.0)
-  ap.add_argument("--max-wall", type=float, default=None,
+  ap.add_argument("--chunk-seconds", type=cli.positive(3600.0), default=5.0)
+  ap.add_argument("--max-wall", type=cli.positive(), default=None,
                   help="[s] stop after this much wall time and write what was simulated "
                        "(the JSON says complete: false)")
-  ap.add_argument("--write-every", type=int, default=6,
+  ap.add_argument("--write-every", type=cli.count(), default=6,
                   help="rewrite calibration.json (complete: false) every this many chunks, so a "
                        "killed run still leaves its statistics so far")
   ap.add_argument("--nominal", action="store_true",
                   help="ablation: every arm is the nominal arm (no model error)")
-  ap.add_argument("--wire-std", type=float, default=None, help="[mm] override RandomizeParams.wire_std")
-  ap.add_argument("--site-std", type=float, default=None, help="[mm] override RandomizeParams.site_std")
-  ap.add_argument("--stiffness-log-std", type=float, default=None,
+  ap.add_argument("--wire-std", type=cli.nonnegative(1e3), default=None, help="[mm] override RandomizeParams.wire_std")
+  ap.add_argument("--site-std", type=cli.nonnegative(1e3), default=None, help="[mm] override RandomizeParams.site_std")
+  ap.add_argument("--stiffness-log-std", type=cli.nonnegative(10.0), default=None,
                   help="override RandomizeParams.stiffness_log_std")
+  return ap
+
+
+def parse_args(argv=None):
+  """Every flag checked before anything is built or compiled."""
+  ap = build_parser()
   args = ap.parse_args(argv)
   if args.quick:
     args.arms, args.seconds = min(args.arms, 8), min(args.seconds, 20.0)
-  if args.arms < 1 or args.seconds <= 0:
-    raise ValueError("--arms must be >= 1 and --seconds > 0")
+  return args
+
+
+def main(argv=None):
+  args = parse_args(argv)
 
   t0 = time.time()
   arm = make_arm()

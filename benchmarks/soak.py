@@ -22,14 +22,13 @@ fraction of arm-steps above, percentiles, max), on healthy and on faulted steps.
 
 from __future__ import annotations
 
-import argparse
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dan_jax import CommandParams, OnlineParams, SafetyParams, faults, loop, runner
+from dan_jax import CommandParams, OnlineParams, SafetyParams, cli, faults, loop, runner
 from dan_jax.loop import LoopConfig, LoopParams
 from sims import bench
 from sims.config import IMPLS
@@ -72,32 +71,43 @@ def summarize_overshoot(hist, n, peak):
             "percentiles_N": bench.percentiles_from_hist(hist, peak), "max_N": float(peak)}
 
 
-def main():
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def build_parser():
+    p = cli.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--plant", choices=["sims", "toy"], default="sims")
-    p.add_argument("--arms", type=int, default=4096)
-    p.add_argument("--steps", type=int, default=2500, help="control steps (8 ms each)")
-    p.add_argument("--chunk", type=int, default=250, help="steps per compiled call")
-    p.add_argument("--update-every", type=int, default=10, help="learner update amortised over this many steps")
-    p.add_argument("--n-thre", type=int, default=5,
+    p.add_argument("--arms", type=cli.arms, default=4096)
+    p.add_argument("--steps", type=cli.count(), default=2500, help="control steps (8 ms each)")
+    p.add_argument("--chunk", type=cli.count(), default=250, help="steps per compiled call")
+    p.add_argument("--update-every", type=cli.count(), default=10, help="learner update amortised over this many steps")
+    p.add_argument("--n-thre", type=cli.count(0, 10**6), default=5,
                    help="learner updates once its buffer holds more than this [ours: the paper's 30 is rarely reached "
                         "in a soak's few seconds of robot time, and the point is to train while faults happen]")
-    p.add_argument("--rate", type=float, default=2e-4, help="per kind, per step probability that an episode starts")
-    p.add_argument("--duration", type=int, default=100, help="[steps] length of a fault episode")
-    p.add_argument("--payload", type=float, default=None, help="payload magnitude (sims: kg, default 2; toy: N mm, default 6000)")
+    p.add_argument("--rate", type=cli.real(0.0, 1.0), default=2e-4, help="per kind, per step probability that an episode starts")
+    p.add_argument("--duration", type=cli.count(), default=100, help="[steps] length of a fault episode")
+    p.add_argument("--payload", type=cli.nonnegative(1e7), default=None, help="payload magnitude (sims: kg, default 2; toy: N mm, default 6000)")
     p.add_argument("--no-modify", action="store_true", help="leave muscle-length modification off (on by default: "
                    "every part of the loop runs while faults happen)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=cli.seed, default=0)
     p.add_argument("--impl", choices=IMPLS, default="auto",
                    help="physics backend of the sims arms (auto: MuJoCo Warp on a GPU with warp-lang)")
     p.add_argument("--quick", action="store_true", help="small CPU run: 32 arms x 500 steps (toy: 256 x 2000)")
-    p.add_argument("--out", default=None, help="folder for soak.json")
+    p.add_argument("--out", type=cli.out_dir(), default=None, help="folder for soak.json")
     p.add_argument("--no-progress", action="store_true")
-    args = p.parse_args()
+    return p
+
+
+def parse_args(argv=None):
+    """Every flag checked before anything is built or compiled."""
+    p = build_parser()
+    args = p.parse_args(argv)
     if args.quick:
         args.arms, args.steps = (32, 500) if args.plant == "sims" else (256, 2000)
     if args.steps % args.chunk or args.chunk % args.update_every:
         p.error("--steps must be a multiple of --chunk, and --chunk of --update-every")
+    return args
+
+
+def main(argv=None):
+    args = parse_args(argv)
     payload = args.payload if args.payload is not None else (2.0 if args.plant == "sims" else 6000.0)
     facts = bench.facts()
     print(f"device {facts['device']}: soak {args.arms} {args.plant} arms x {args.steps} steps = "

@@ -29,14 +29,13 @@ The sweep runs on the first backend named.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import time
 
 import jax
 import jax.numpy as jnp
 
-from dan_jax import loop, pretrain, stack
+from dan_jax import cli, loop, pretrain, stack
 from dan_jax.loop import LoopConfig, LoopParams
 from sims import bench
 
@@ -59,23 +58,39 @@ def variant(name: str, n_arms: int) -> LoopConfig:
     return cfg
 
 
-def main():
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--arms", type=int, nargs="+", default=[1, 8, 32])
-    p.add_argument("--steps", type=int, default=200, help="control steps per timed call")
-    p.add_argument("--repeats", type=int, default=3)
+def build_parser():
+    p = cli.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--arms", type=cli.arms, nargs="+", default=[1, 8, 32])
+    p.add_argument("--steps", type=cli.count(), default=200, help="control steps per timed call")
+    p.add_argument("--repeats", type=cli.count(1, 10**4), default=3)
     p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=["physics", *VARIANTS],
                    help="closed-loop variants to time (the physics floor is always timed)")
     p.add_argument("--backend", nargs="+", default=["jax"], choices=["jax", "warp"],
                    help="physics backends of the plant, timed in this order in one process")
     p.add_argument("--sweep", action="store_true", help="also time configs x arms against arms of one config")
     p.add_argument("--quick", action="store_true", help="small CPU run (arms 1 4, 80 steps)")
-    p.add_argument("--out", default=None)
-    args = p.parse_args()
+    p.add_argument("--out", type=cli.out_dir(), default=None)
+    return p
+
+
+def parse_args(argv=None):
+    """Every flag checked before anything is built or compiled."""
+    p = build_parser()
+    args = p.parse_args(argv)
     if args.quick:
         args.arms, args.steps, args.repeats = [1, 4], 80, 2
     if args.steps % 8 and "loop_full_u8" in args.variants:
         p.error("--steps must be a multiple of 8 (loop_full_u8 updates every 8 steps)")
+    if "warp" in args.backend:
+        try:
+            import warp  # noqa: F401
+        except ImportError:
+            p.error("--backend warp needs warp-lang (pip install warp-lang)")
+    return args
+
+
+def main(argv=None):
+    args = parse_args(argv)
     loop_variants = [v for v in args.variants if v != "physics"]
     from sims import arm as arm_lib
     from sims import randomize
@@ -87,8 +102,8 @@ def main():
             import warp
 
             info["warp"] = warp.__version__
-        except ImportError:
-            p.error("--backend warp needs warp-lang (pip install warp-lang)")
+        except ImportError:  # refused by parse_args already; kept for the record's version
+            pass
     # one arm per backend; warp's contact buffer is shared by the arms of a batch
     arms = {b: arm_lib.make_arm(config=ArmConfig(impl=b, warp_max_arms=max(args.arms))) for b in args.backend}
     arm = arms[args.backend[0]]

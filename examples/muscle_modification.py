@@ -19,38 +19,52 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from dan_jax import ModifyParams, SafetyParams, experiments, loop, runner
+from dan_jax import ModifyParams, SafetyParams, cli, experiments, loop, runner
 from dan_jax.loop import LoopConfig, LoopParams
 from sims import scripts as common
 
 
-def main():
+def build_parser():
     p = common.parser(__doc__.splitlines()[0], arms=8, seconds=120.0)
     common.add_dan_args(p)
-    p.add_argument("--eval-seconds", type=float, default=None, help="length of the compared motion [s] (default: --seconds / 2)")
-    p.add_argument("--c-loss", type=float, default=None, help="override ModifyParams.c_loss")
-    p.add_argument("--f-thre", type=float, default=SafetyParams().f_thre)
+    p.add_argument("--eval-seconds", type=cli.seconds, default=None,
+                   help="length of the compared motion [s] (default: --seconds / 2, in whole chunks)")
+    p.add_argument("--c-loss", type=cli.positive(1e6), default=None, help="override ModifyParams.c_loss")
+    p.add_argument("--f-thre", type=cli.positive(1e5), default=SafetyParams().f_thre, help="[N]")
     p.add_argument("--method", choices=["gradient", "approach", "hold"], default="gradient",
                    help="ModifyParams.method: the paper's line search, or [ours] approach / hold")
-    p.add_argument("--slew", type=float, default=float("inf"),
+    p.add_argument("--slew", type=cli.positive(inf=True), default=float("inf"),
                    help="ModifyParams.slew [mm per step]: bound on the sent command's move (inf: the paper)")
     p.add_argument("--modify-space", choices=["length", "joint"], default="length",
                    help="search muscle lengths (the paper) or the posture behind l_ref [ours]")
-    args = p.parse_args()
-    saved = common.adopt_dan_population(args)
+    return p
+
+
+def parse_args(argv=None):
+    """Flags checked, the --dan population adopted and durations fitted, before anything is built."""
+    p = build_parser()
+    args = p.parse_args(argv)
+    args.saved = common.adopt(p, args)
+    # with --dan nothing is learned here: --seconds only sets the default --eval-seconds
+    common.fit_durations(p, args, eval_fraction=0.5, snapshot_fractions=(1.0,), learn=args.saved is None)
+    common.auto_scale(p, args, argv, {"f_thre": "tension"})
+    return args
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    saved = args.saved
     out = common.out_dir(args, "muscle_modification")
-    eval_s = args.eval_seconds or args.seconds / 2
+    eval_s = args.eval_seconds
     facts = common.device_facts()
     arm, models, axes = common.make_arms(args)
     facts["physics"] = arm.impl
     dt = arm.plant.dt
-    common.check_durations(p, dt, args.chunk, {"--eval-seconds": eval_s,
-                                               **({} if saved is not None else {"--seconds": args.seconds})})
     params = LoopParams(safety=SafetyParams(f_thre=args.f_thre, f_fault=max(400.0, 2 * args.f_thre)))
     c_loss = ModifyParams().c_loss if args.c_loss is None else args.c_loss
     params = params.replace(modify=ModifyParams(c_loss=c_loss, slew=args.slew, method=args.method))
 
-    v_one, _ = common.initial_dan(arm, args.seed)
+    v_one, _ = common.initial_dan(arm, args.seed, noise_std=args.pretrain_noise)
     v0 = common.broadcast(v_one, args.arms)
     if saved is not None:
         step, variables = common.restore_dans(args, v_one, saved)
@@ -104,7 +118,7 @@ def main():
                    "dan": source, "c_loss": float(params.modify.c_loss), "f_thre": args.f_thre,
                    "modify_space": args.modify_space, "method": args.method,
                    "slew_mm_per_step": args.slew if np.isfinite(args.slew) else None,
-                   "model": args.model or "built-in"},
+                   "model": args.model or "built-in", "chunk": args.chunk, "auto_scale": args.auto_scale},
         **facts,
     }
     common.write_json(out / "metrics.json", metrics)

@@ -21,36 +21,49 @@ import time
 
 import numpy as np
 
-from dan_jax import CommandParams, OnlineParams, SafetyParams, checkpoint, experiments, loop
+from dan_jax import CommandParams, OnlineParams, SafetyParams, checkpoint, cli, experiments, loop
 from dan_jax.loop import LoopConfig, LoopParams
 from sims import scripts as common
 
 
-def main():
+def build_parser():
     p = common.parser(__doc__.splitlines()[0], arms=8, seconds=120.0)
-    p.add_argument("--eval-seconds", type=float, default=None, help="evaluation run per snapshot [s] (default: --seconds / 4)")
+    p.add_argument("--eval-seconds", type=cli.seconds, default=None,
+                   help="evaluation run per snapshot [s] (default: --seconds / 4, in whole chunks)")
     p.add_argument("--no-online", action="store_true", help="ablation: no online learning (initial training only)")
     p.add_argument("--dan-input", choices=["length", "joint"], default="length", help="ablation: DAN on joint targets")
     p.add_argument("--own-dan", action="store_true", help="each arm pretrains its own initial DAN")
-    p.add_argument("--learning-rate", type=float, default=OnlineParams().learning_rate)
-    p.add_argument("--c-diff", type=float, default=OnlineParams().c_diff)
-    p.add_argument("--n-max", type=int, default=OnlineParams().n_max)
-    p.add_argument("--f-thre", type=float, default=SafetyParams().f_thre)
-    p.add_argument("--balance", type=float, default=OnlineParams().balance,
+    p.add_argument("--learning-rate", type=cli.positive(10.0), default=OnlineParams().learning_rate)
+    p.add_argument("--c-diff", type=cli.nonnegative(1e4), default=OnlineParams().c_diff, help="[mm]")
+    p.add_argument("--n-max", type=cli.count(1, 10**6), default=OnlineParams().n_max)
+    p.add_argument("--f-thre", type=cli.positive(1e5), default=SafetyParams().f_thre, help="[N]")
+    p.add_argument("--balance", type=cli.real(0.0, 1.0), default=OnlineParams().balance,
                    help="buffer replacement once full: 0 = FIFO (paper), 1 = drop the majority class's oldest row [ours]")
-    args = p.parse_args()
+    return p
+
+
+def parse_args(argv=None):
+    """Flags checked and durations fitted to whole chunks, before anything is built."""
+    p = build_parser()
+    args = p.parse_args(argv)
+    # the snapshots at 1/3 and 2/3 of the run fall on chunk boundaries too
+    common.fit_durations(p, args, eval_fraction=0.25, snapshot_fractions=(0.0, 1 / 3, 2 / 3, 1.0))
+    common.auto_scale(p, args, argv, {"f_thre": "tension", "c_diff": "length"})
+    return args
+
+
+def main(argv=None):
+    args = parse_args(argv)
     out = common.out_dir(args, "online_learning")
-    eval_s = args.eval_seconds or args.seconds / 4
+    eval_s = args.eval_seconds
     facts = common.device_facts()
-    print(f"device {facts['device']}, {args.arms} arms, learn {args.seconds:.0f} s, evaluate {eval_s:.0f} s per snapshot")
+    print(f"device {facts['device']}, {args.arms} arms, learn {args.seconds:g} s, evaluate {eval_s:g} s per snapshot")
 
     arm, models, axes = common.make_arms(args)
     facts["physics"] = arm.impl
     dt = arm.plant.dt
-    # the snapshots at 1/3 and 2/3 of the run fall on chunk boundaries too
-    common.check_durations(p, dt, args.chunk, {"--seconds / 3 (snapshot spacing)": args.seconds / 3,
-                                               "--eval-seconds": eval_s})
-    variables, t_pre = common.initial_dan(arm, args.seed, args.arms if args.own_dan else None, joint=args.dan_input == "joint")
+    variables, t_pre = common.initial_dan(arm, args.seed, args.arms if args.own_dan else None, joint=args.dan_input == "joint",
+                                           noise_std=args.pretrain_noise)
     print(f"initial training: {t_pre:.1f} s")
     if not args.own_dan:
         variables = common.broadcast(variables, args.arms)
@@ -66,7 +79,7 @@ def main():
 
     state = common.init_states(arm, variables, models, axes, params, args.seed + 1, args.arms)
     t0 = time.perf_counter()
-    snaps = [0.0, args.seconds / 3, 2 * args.seconds / 3, args.seconds]
+    snaps = args.snapshots
     state, snapshots, tally, timeline = experiments.learn(
         learn_fn, state, models, params, args.seconds, snaps, dt, args.chunk, progress=not args.no_progress)
     t_learn = time.perf_counter() - t0
@@ -85,7 +98,8 @@ def main():
               "update_slots": common.update_slots(args),
               "online": not args.no_online, "dan_input": args.dan_input, "own_dan": args.own_dan,
               "learning_rate": args.learning_rate, "c_diff": args.c_diff, "n_max": args.n_max, "f_thre": args.f_thre,
-              "balance": args.balance, "model": args.model or "built-in"}
+              "balance": args.balance, "model": args.model or "built-in", "chunk": args.chunk,
+              "auto_scale": args.auto_scale, "pretrain_noise_mm": args.pretrain_noise}
     timing = {"pretrain_s": t_pre, "learn_wall_s": t_learn, "arm_steps_per_s": steps / t_learn}
     common.write_json(out / "metrics.json", {**experiments.learning_metrics(tally, args.seconds), "complete": False,
                                              "config": config, "timing": timing, **facts})

@@ -61,10 +61,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dan_jax import CommandParams, OnlineParams, SafetyParams, checkpoint, experiments, ik, labels, network, safety
+from dan_jax import CommandParams, OnlineParams, SafetyParams, checkpoint, cli, experiments, ik, labels, network, safety
 from dan_jax.loop import LoopConfig, LoopParams
 from sims import scripts as common
-
 
 # --------------------------------------------------------------------------- DAN per arm
 
@@ -76,7 +75,7 @@ def get_dan(args, arm, models, axes, safety_params, saved):
         step, v = common.restore_dans(args, network.init(jax.random.key(0), m), saved)
         return v, {"source": str(args.dan), "step": step, "used_arms": args.arms,
                    **checkpoint.metadata(args.dan, step)}
-    variables, t_pre = common.initial_dan(arm, args.seed)
+    variables, t_pre = common.initial_dan(arm, args.seed, noise_std=args.pretrain_noise)
     print(f"initial training: {t_pre:.1f} s")
     variables = common.broadcast(variables, args.arms)
     params = LoopParams(safety=safety_params, online=OnlineParams(), commands=CommandParams())
@@ -320,38 +319,53 @@ def pick_paper_case(info, dang_first, dang_final, p_thre):
 # --------------------------------------------------------------------------- main
 
 
-def main():
+def build_parser():
     p = common.parser(__doc__.splitlines()[0], arms=4, seconds=60.0)
     common.add_dan_args(p)
-    p.add_argument("--targets", type=int, default=16, help="random reachable targets per arm")
-    p.add_argument("--f-thre", type=float, default=150.0, help="safety threshold [N] (the paper's IK experiment: 150)")
-    p.add_argument("--f-target", type=float, default=20.0, help="target tension of the joint -> muscle mapping [N]")
-    p.add_argument("--max-tries", type=int, default=6, help="solves per target (1 + re-solves)")
-    p.add_argument("--ramp", type=float, default=0.5, help="execution: linear move in muscle length [s]")
-    p.add_argument("--hold", type=float, default=1.5, help="execution: total time incl. the ramp [s]")
-    p.add_argument("--exec-resolves", type=int, default=3,
+    p.add_argument("--targets", type=cli.count(1, 10**5), default=16, help="random reachable targets per arm")
+    p.add_argument("--f-thre", type=cli.positive(1e5), default=150.0, help="safety threshold [N] (the paper's IK experiment: 150)")
+    p.add_argument("--f-target", type=cli.nonnegative(1e5), default=20.0, help="target tension of the joint -> muscle mapping [N]")
+    p.add_argument("--max-tries", type=cli.count(1, 1000), default=6, help="solves per target (1 + re-solves)")
+    p.add_argument("--ramp", type=cli.positive(3600.0), default=0.5, help="execution: linear move in muscle length [s]")
+    p.add_argument("--hold", type=cli.positive(3600.0), default=1.5, help="execution: total time incl. the ramp [s]")
+    p.add_argument("--exec-resolves", type=cli.count(0, 1000), default=3,
                    help="[ours] executed-feedback variant: re-solves after executed danger (0: skip it)")
-    p.add_argument("--d", type=float, default=0.2, help="distance kept from avoidance postures [rad] (paper: 0.2)")
-    p.add_argument("--target-slack", type=float, default=0.0,
+    p.add_argument("--d", type=cli.nonnegative(10.0), default=0.2, help="distance kept from avoidance postures [rad] (paper: 0.2)")
+    p.add_argument("--target-slack", type=cli.nonnegative(10.0), default=0.0,
                    help="[m] reach within this distance of the target (IKParams level1='box') so level 2 can use it; "
                         "0: exact, the paper [ours]")
     p.add_argument("--no-gradient", action="store_true", help="skip the gradient level-2 variant [ours]")
     p.add_argument("--no-restarts", action="store_true",
                    help="skip the restart variants [ours] (re-solves from random starts: posture_restarts, "
                         "executed_restarts)")
-    p.add_argument("--search-starts", type=int, default=0,
+    p.add_argument("--search-starts", type=cli.count(0, 10**4), default=0,
                    help="[ours] also search for any safe posture reaching each target: the target's own joint "
                         "angles and plain IK from this many random starts, each executed (an upper bound for "
                         "posture-choosing methods; 0: skip)")
     p.add_argument("--render", action="store_true", help="also render the two postures offscreen (MuJoCo)")
-    args = p.parse_args()
-    if not (np.isfinite(args.target_slack) and args.target_slack >= 0):
-        p.error(f"--target-slack must be a finite distance >= 0 [m], got {args.target_slack}")
-    if args.search_starts < 0 or args.exec_resolves < 0:
-        p.error("--search-starts and --exec-resolves must be >= 0")
+    return p
+
+
+def parse_args(argv=None):
+    """Flags checked, the --dan population adopted and durations fitted, before anything is built."""
+    p = build_parser()
+    args = p.parse_args(argv)
+    if args.ramp > args.hold:
+        p.error(f"--ramp {args.ramp:g} s must be <= --hold {args.hold:g} s (the hold includes the ramp)")
+    args.saved = common.adopt(p, args)  # the DANs belong to the arms they learned on
+    if args.saved is None:
+        common.fit_durations(p, args, snapshot_fractions=(1.0,))
+    elif args.chunk is None:
+        args.chunk = common.DEFAULT_CHUNK
+    common.auto_scale(p, args, argv, {"f_thre": "tension"})
+    return args
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    saved = args.saved
     out = common.out_dir(args, "prioritized_ik")
     facts = common.device_facts()
-    saved = common.adopt_dan_population(args)  # the DANs belong to the arms they learned on
     print(f"device {facts['device']}, {args.arms} arms x {args.targets} targets, f_thre {args.f_thre:g} N")
 
     arm, models, axes = common.make_arms(args, max_batch=3 * args.arms * args.targets)  # postures executed at once

@@ -9,19 +9,30 @@ on differs by a few mm in attachments and sizes). Offscreen MuJoCo rendering
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 from pathlib import Path
 
 import numpy as np
 
+from dan_jax import cli
 
-def main():
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("metrics", type=Path, help="prioritized_ik.py's metrics.json")
-    p.add_argument("out", type=Path, help="folder for ik_first.png and ik_resolved.png")
-    args = p.parse_args()
+
+def build_parser():
+    p = cli.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("metrics", type=cli.json_file("paper_case"), help="prioritized_ik.py's metrics.json")
+    p.add_argument("out", type=cli.out_dir(), help="folder for ik_first.png and ik_resolved.png")
+    return p
+
+
+def parse_args(argv=None):
+    args = build_parser().parse_args(argv)
+    args.metrics, args.out = Path(args.metrics), Path(args.out)
+    return args
+
+
+def main(argv=None):
+    args = parse_args(argv)
     case = json.loads(args.metrics.read_text())["paper_case"]
     os.environ.setdefault("MUJOCO_GL", "egl")
     from sims import render

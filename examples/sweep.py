@@ -21,24 +21,39 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dan_jax import OnlineParams, SafetyParams, experiments, loop, stack
+from dan_jax import OnlineParams, SafetyParams, cli, experiments, loop, stack
 from dan_jax.loop import LoopConfig, LoopParams
 from sims import scripts as common
 
 
-def main():
+def build_parser():
     p = common.parser(__doc__.splitlines()[0], arms=2, seconds=60.0)
-    p.add_argument("--eval-seconds", type=float, default=None)
-    p.add_argument("--c-diff", type=float, nargs="+", default=[10.0, 20.0])
-    p.add_argument("--n-thre", type=float, nargs="+", default=[10.0, 30.0])
-    p.add_argument("--lr", type=float, nargs="+", default=[0.01, 0.03])
-    p.add_argument("--f-thre", type=float, nargs="+", default=[150.0, 200.0])
-    p.add_argument("--balance", type=float, nargs="+", default=[0.0],
+    p.add_argument("--eval-seconds", type=cli.seconds, default=None,
+                   help="evaluation run [s] (default: --seconds / 2, in whole chunks)")
+    p.add_argument("--c-diff", type=cli.nonnegative(1e4), nargs="+", default=[10.0, 20.0], help="[mm]")
+    p.add_argument("--n-thre", type=cli.nonnegative(1e6), nargs="+", default=[10.0, 30.0])
+    p.add_argument("--lr", type=cli.positive(10.0), nargs="+", default=[0.01, 0.03])
+    p.add_argument("--f-thre", type=cli.positive(1e5), nargs="+", default=[150.0, 200.0], help="[N]")
+    p.add_argument("--balance", type=cli.real(0.0, 1.0), nargs="+", default=[0.0],
                    help="buffer replacement: 0 = FIFO (paper), 1 = drop the majority class's oldest row [ours]")
-    p.add_argument("--update-every", type=int, default=1)
-    args = p.parse_args()
+    p.add_argument("--update-every", type=cli.count(1, 10**6), default=1)
+    return p
+
+
+def parse_args(argv=None):
+    """Flags checked and durations fitted to whole chunks, before anything is built."""
+    p = build_parser()
+    args = p.parse_args(argv)
+    common.fit_durations(p, args, eval_fraction=0.5, snapshot_fractions=(1.0,),
+                         multiple_of=("--update-every", args.update_every))
+    common.auto_scale(p, args, argv, {"f_thre": "tension", "c_diff": "length"})
+    return args
+
+
+def main(argv=None):
+    args = parse_args(argv)
     out = common.out_dir(args, "sweep")
-    eval_s = args.eval_seconds or args.seconds / 2
+    eval_s = args.eval_seconds
     facts = common.device_facts()
 
     grid = list(itertools.product(args.c_diff, args.n_thre, args.lr, args.f_thre, args.balance))
@@ -53,12 +68,11 @@ def main():
     arm, models_a, axes = common.make_arms(args, max_batch=C * A)
     facts["physics"] = arm.impl
     dt = arm.plant.dt
-    common.check_durations(p, dt, args.chunk, {"--seconds": args.seconds, "--eval-seconds": eval_s})
     # configs x arms flattened into one batch axis: config-major.
     tile = lambda x, ax: x if ax is None else jnp.tile(x, (C,) + (1,) * (x.ndim - 1))  # noqa: E731
     models = jax.tree.map(tile, models_a, axes)
     params = jax.tree.map(lambda x: jnp.repeat(x, A, axis=0), stack(configs))
-    v0, _ = common.initial_dan(arm, args.seed)
+    v0, _ = common.initial_dan(arm, args.seed, noise_std=args.pretrain_noise)
     v0 = common.broadcast(v0, C * A)
     state = common.init_states(arm, v0, models, axes, configs[0], args.seed + 1, C * A, repeat=C)
     # Paired runs: arm j of every config gets the same keys (motions, noise), so configs differ only in params.

@@ -1,7 +1,7 @@
 """Shared setup of the example scripts: arms, initial DAN, device facts, JSON output.
 
 Impure helpers (argument parsing, files, printing) live here, outside every jitted
-function.
+function. In the package (not in examples/) so benchmarks reuse it without path tricks.
 """
 
 from __future__ import annotations
@@ -17,35 +17,114 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dan_jax import loop
+from dan_jax import cli, loop
+from sims import cli as sims_cli
+from sims.config import ArmConfig
+
+#: [s] control period of the simulated arms (``ArmConfig.control_dt``, whatever the MJCF's
+#: own timestep); known before any model is built, so durations are fitted while the
+#: command line is read
+CONTROL_DT = ArmConfig().control_dt
+#: control steps per compiled call unless ``--chunk`` is given or the durations need another
+DEFAULT_CHUNK = 250
 
 
 def parser(description: str, arms: int, seconds: float) -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(description=description, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--arms", type=int, default=arms, help="randomized arms run in parallel")
-    p.add_argument("--seconds", type=float, default=seconds, help="robot time of the learning run [s]")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--model", type=str, default=None, help="MJCF of a tendon-driven arm (default: built-in Musashi-like arm)")
-    p.add_argument("--out", type=str, required=False, default=None, help="output folder (default: out/<script>)")
-    p.add_argument("--chunk", type=int, default=250, help="control steps per compiled call")
+    p = cli.ArgumentParser(description=description)
+    p.add_argument("--arms", type=cli.arms, default=arms, help="randomized arms run in parallel")
+    p.add_argument("--seconds", type=cli.seconds, default=seconds, help="robot time of the learning run [s]")
+    p.add_argument("--seed", type=cli.seed, default=0)
+    p.add_argument("--model", type=sims_cli.model, default=None,
+                   help="MJCF of a tendon-driven arm (default: built-in Musashi-like arm); see python -m sims.inspect")
+    p.add_argument("--auto-scale", action="store_true",
+                   help="scale f_thre, C_diff and the noise to --model's muscles (python -m sims.inspect MODEL "
+                        "shows the suggestion); an explicitly typed value wins")
+    p.add_argument("--out", type=cli.out_dir(), required=False, default=None, help="output folder (default: out/<script>)")
+    p.add_argument("--chunk", type=cli.count(1, 10**6), default=None,
+                   help=f"control steps per compiled call (default: {DEFAULT_CHUNK}, or the largest <= {DEFAULT_CHUNK} "
+                        "that fits the durations)")
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
     from sims.config import IMPLS
 
     p.add_argument("--impl", choices=IMPLS, default="auto",
                    help="physics backend (sims.config.ArmConfig.impl): auto = MuJoCo Warp on a GPU with "
                         "warp-lang, else MJX's JAX implementation")
-    p.add_argument("--update-slots", type=int, default=-1,
+    p.add_argument("--update-slots", type=cli.integer(-1, cli.MAX_ARMS), default=-1,
                    help="learner updates computed per step across the batch: -1 = ceil(arms/64), "
                         "0 = every arm's masked update (the paper's timing exactly; slower)")
     return p
+
+
+def fit_durations(p: argparse.ArgumentParser, args, *, eval_fraction: float | None = None,
+                  snapshot_fractions=(), learn: bool = True, multiple_of=None) -> cli.Durations:
+    """Fit ``--seconds`` / ``--eval-seconds`` / ``--chunk`` to whole chunks, print what was
+    chosen (one line) and store it in ``args`` (``chunk``, ``seconds``, ``eval_seconds``,
+    ``snapshots``); a combination the user typed that cannot fit is a usage error
+    (``dan_jax.cli.fit_durations``)."""
+    try:
+        d = cli.fit_durations(args.seconds, CONTROL_DT, chunk=args.chunk, eval_seconds=getattr(args, "eval_seconds", None),
+                              eval_fraction=eval_fraction, snapshot_fractions=snapshot_fractions, learn=learn,
+                              default_chunk=DEFAULT_CHUNK, multiple_of=multiple_of)
+    except ValueError as e:
+        p.error(str(e))
+    args.chunk, args.snapshots = d.chunk, list(d.snapshots)
+    if learn:
+        args.seconds = d.seconds
+    if hasattr(args, "eval_seconds"):
+        args.eval_seconds = d.eval_seconds
+    print(d.describe(CONTROL_DT))
+    return d
+
+
+def auto_scale(p: argparse.ArgumentParser, args, argv, scaled: dict[str, str]) -> dict | None:
+    """Apply ``--auto-scale``: ``sims.inspect``'s suggestion for ``--model`` (impure: prints).
+
+    ``scaled`` maps an ``args`` field to the scale it follows (``"tension"``: f_thre-like
+    [N], ``"length"``: C_diff-like [mm]); each is multiplied by the model's scale over the
+    built-in arm's (the rule: `sims.inspect`), unless the user typed it. Sets
+    ``args.pretrain_noise`` [mm] (the initial training's ``C_st``). Returns the
+    suggestion, or None without ``--auto-scale``.
+    """
+    args.pretrain_noise = None
+    if not args.auto_scale:
+        return None
+    from sims import inspect
+
+    try:
+        s = inspect.suggest(inspect.measure(args.model))
+    except ValueError as e:
+        p.error(f"argument --model: {e}")
+    given = cli.typed(p, argv)
+    factor = {"tension": s["tension_scale"], "length": s["length_scale"]}
+    done = []
+    for dest, kind in scaled.items():
+        flag = "--" + dest.replace("_", "-")
+        if dest in given:
+            done.append(f"{flag} as typed")
+            continue
+        v = getattr(args, dest)
+        new = [x * factor[kind] for x in v] if isinstance(v, list) else v * factor[kind]
+        setattr(args, dest, new)
+        done.append(f"{flag} {' '.join(f'{x:.3g}' for x in new) if isinstance(new, list) else f'{new:.3g}'}")
+    args.pretrain_noise = s["noise_std"]
+    done.append(f"noise C_st {s['noise_std']:.3g} mm")
+    print(f"auto-scale ({args.model or 'built-in arm'}: lengths x{s['length_scale']:.3g}, "
+          f"tensions x{s['tension_scale']:.3g}): " + ", ".join(done))
+    return s
+
+
+def adopt(p: argparse.ArgumentParser, args) -> int | None:
+    """:func:`adopt_dan_population` with its refusals as usage errors (one line, exit 2)."""
+    try:
+        return adopt_dan_population(args)
+    except (ValueError, OSError, KeyError) as e:
+        p.error(str(e))
 
 
 def update_slots(args, n_arms: int | None = None) -> int:
     """``LoopConfig.update_slots`` from ``--update-slots`` [ours]: only arms with a pending
     datum are trained, at most this many per step; another pending arm waits a step."""
     n = args.arms if n_arms is None else n_arms
-    if args.update_slots < -1:
-        raise ValueError(f"--update-slots must be -1 (auto), 0 or a positive count, got {args.update_slots}")
     return loop.auto_update_slots(n) if args.update_slots == -1 else args.update_slots
 
 
@@ -54,22 +133,6 @@ def learn_rollout(arm, config, axes, args, params_axes=None, n_arms: int | None 
     if config.learn:
         config = dataclasses.replace(config, update_slots=update_slots(args, n_arms))
     return loop.batched_rollout(arm.plant, arm.geometric, config, model_axes=axes, params_axes=params_axes)
-
-
-def check_durations(p: argparse.ArgumentParser, dt: float, chunk: int, durations: dict[str, float]) -> None:
-    """Refuse, before anything runs, a duration that is not whole chunks of control steps.
-
-    ``durations`` maps what the user set (``"--eval-seconds"``, or e.g. ``"--seconds / 3"``
-    for snapshot times) to its value [s]. The runner needs whole chunks; checking here
-    spares a GPU run that would learn for minutes and then stop at the evaluation.
-    """
-    if chunk < 1:
-        p.error(f"--chunk must be >= 1, got {chunk}")
-    for label, s in durations.items():
-        n = s / dt
-        if not (n > 0 and abs(n - round(n)) < 1e-6 and round(n) % chunk == 0):
-            p.error(f"{label} {s:g} s is {n:g} control steps of {dt * 1e3:g} ms, not a multiple of "
-                    f"--chunk {chunk} ({chunk * dt:g} s): use a multiple of {chunk * dt:g} s or another --chunk")
 
 
 def out_dir(args, name: str) -> Path:
@@ -87,9 +150,9 @@ def device_facts() -> dict:
 
 
 def add_dan_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--dan", type=str, default=None,
+    p.add_argument("--dan", type=cli.checkpoint_dir(), default=None,
                    help="orbax folder of per-arm DANs (online_learning.py's OUT/dan); the arms are those they learned on")
-    p.add_argument("--dan-arms", type=int, default=None,
+    p.add_argument("--dan-arms", type=cli.arms, default=None,
                    help="use only the first K arms of the --dan population (e.g. a GPU run's DANs on the CPU)")
 
 
@@ -153,20 +216,22 @@ def make_arms(args, randomize_params=None, max_batch: int | None = None):
     return arm, models, axes
 
 
-def initial_dan(arm, seed: int, n_arms: int | None = None, joint: bool = False):
-    """Initial training on the geometric model (one network, or one per arm)."""
-    from dan_jax import pretrain
+def initial_dan(arm, seed: int, n_arms: int | None = None, joint: bool = False, noise_std: float | None = None):
+    """Initial training on the geometric model (one network, or one per arm); ``noise_std``
+    [mm] overrides ``PretrainParams.noise_std`` (``C_st``, e.g. from ``--auto-scale``)."""
+    from dan_jax import PretrainParams, pretrain
     from dan_jax.plant import GeometricModel
 
     geo = arm.geometric
     if joint:  # ablation: the DAN sees joint angles, so "muscle length" is the identity
         geo = GeometricModel(geo.joint_lower, geo.joint_upper, lambda th, f: th, geo.n_joints, geo.n_joints)
-    fn = jax.jit(lambda k: pretrain.pretrain(k, geo)[0])
+    pp = PretrainParams() if noise_std is None else PretrainParams(noise_std=noise_std)
+    fn = jax.jit(lambda k: pretrain.pretrain(k, geo, pp)[0])
     t = time.perf_counter()
     if n_arms is None:
         v = fn(jax.random.key(seed + 1000))
     else:
-        v = jax.jit(jax.vmap(lambda k: pretrain.pretrain(k, geo)[0]))(jax.random.split(jax.random.key(seed + 1000), n_arms))
+        v = jax.jit(jax.vmap(lambda k: pretrain.pretrain(k, geo, pp)[0]))(jax.random.split(jax.random.key(seed + 1000), n_arms))
     jax.block_until_ready(v)
     return v, time.perf_counter() - t
 

@@ -14,27 +14,38 @@ which MJX shares with its import messages ("Failed to import warp" without warp-
 
 from __future__ import annotations
 
-import argparse
 import json
 from pathlib import Path
 
 import jax
 import numpy as np
 
-from dan_jax import CommandParams, OnlineParams, SafetyParams, checkpoint, network
+from dan_jax import CommandParams, OnlineParams, SafetyParams, checkpoint, cli, network
 from dan_jax.loop import LoopParams
 from sims import bench
 
 
-def main():
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("checkpoint_dir")
-    p.add_argument("--arms", type=int, default=64)
+def build_parser():
+    p = cli.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("checkpoint_dir", type=cli.checkpoint_dir(), help="the long run's --checkpoint-dir")
+    p.add_argument("--arms", type=cli.arms, default=64)
     p.add_argument("--impl", default="jax", help="physics backend the run used (its state tree)")
-    p.add_argument("--out", type=Path, default=None, help="write the JSON here (refused if the file exists)")
-    args = p.parse_args()
+    p.add_argument("--out", type=cli.out_file(new=True), default=None, help="write the JSON here (refused if the file exists)")
+    return p
+
+
+def parse_args(argv=None):
+    """Every flag checked before anything is built or compiled."""
+    p = build_parser()
+    args = p.parse_args(argv)
     if args.out is not None and args.out.exists():
         p.error(f"--out {args.out} exists; not overwriting it")
+    args.out = None if args.out is None else Path(args.out)
+    return args
+
+
+def main(argv=None):
+    args = parse_args(argv)
     pop = bench.population("sims", args.arms, 0, impl=args.impl)
     v = network.init(jax.random.key(0), pop.geometric.n_muscles)  # a template: values are replaced
     params = LoopParams(safety=SafetyParams(), online=OnlineParams(), commands=CommandParams())

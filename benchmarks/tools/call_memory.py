@@ -11,25 +11,34 @@ then is memory held, per call, rather than pages ``free`` kept for reuse.
 
 from __future__ import annotations
 
-import argparse
-
 import jax
 
-from dan_jax import CommandParams, OnlineParams, SafetyParams, loop, runner
+from dan_jax import CommandParams, OnlineParams, SafetyParams, cli, loop, runner
 from dan_jax.loop import LoopConfig, LoopParams
 from sims import bench
 
 
-def main():
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--arms", type=int, default=4)
-    p.add_argument("--chunk", type=int, default=50, help="steps per compiled call")
-    p.add_argument("--calls", type=int, default=300)
-    p.add_argument("--every", type=int, default=10, help="trim and read the RSS every this many calls")
-    p.add_argument("--out", default=None)
-    args = p.parse_args()
+def build_parser():
+    p = cli.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--arms", type=cli.arms, default=4)
+    p.add_argument("--chunk", type=cli.count(), default=50, help="steps per compiled call")
+    p.add_argument("--calls", type=cli.count(), default=300)
+    p.add_argument("--every", type=cli.count(), default=10, help="trim and read the RSS every this many calls")
+    p.add_argument("--out", type=cli.out_dir(), default=None)
+    return p
+
+
+def parse_args(argv=None):
+    """Every flag checked before anything is built or compiled."""
+    p = build_parser()
+    args = p.parse_args(argv)
     if args.calls % args.every or args.calls < 3 * args.every:
         p.error("--calls must be a multiple of --every and at least 3 of them")
+    return args
+
+
+def main(argv=None):
+    args = parse_args(argv)
     pop = bench.population("sims", args.arms, 0, impl="jax")
     params = LoopParams(safety=SafetyParams(), online=OnlineParams(), commands=CommandParams())
     state = bench.init_states(pop, bench.initial_dan(pop, 0, True), params, 1, args.arms)

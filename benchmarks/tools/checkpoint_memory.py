@@ -12,7 +12,6 @@ fresh ``orbax.checkpoint.StandardCheckpointer`` per save (``raw``), or with one 
 
 from __future__ import annotations
 
-import argparse
 import os
 import shutil
 import tempfile
@@ -22,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
-from dan_jax import checkpoint
+from dan_jax import checkpoint, cli
 from sims import bench
 
 
@@ -58,18 +57,31 @@ def run(mode: str, leaves: int, saves: int, every: int, fresh: bool = False) -> 
             "mib_per_save_after_first_point": per_save}
 
 
-def main():
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--leaves", type=int, default=400)
-    p.add_argument("--saves", type=int, default=160)
-    p.add_argument("--every", type=int, default=20, help="record RSS every this many saves")
+def build_parser():
+    p = cli.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--leaves", type=cli.count(1, 10**6), default=400)
+    p.add_argument("--saves", type=cli.count(1, 10**6), default=160)
+    p.add_argument("--every", type=cli.count(), default=20, help="record RSS every this many saves")
     p.add_argument("--modes", nargs="+", default=["dan_jax"], choices=["dan_jax", "raw", "reuse"],
                    help="several share one process (later ones start from the earlier ones' memory): "
                         "for comparable figures run one per process, as RESULTS.md does")
     p.add_argument("--fresh", action="store_true", help="new arrays before every save (a run's state is new "
                    "after every window); without it the same arrays are saved again")
-    p.add_argument("--out", default=None)
-    args = p.parse_args()
+    p.add_argument("--out", type=cli.out_dir(), default=None)
+    return p
+
+
+def parse_args(argv=None):
+    """Every flag checked before anything is built or compiled."""
+    p = build_parser()
+    args = p.parse_args(argv)
+    if args.saves < args.every:
+        p.error(f"--saves {args.saves} must be >= --every {args.every}")
+    return args
+
+
+def main(argv=None):
+    args = parse_args(argv)
     results = []
     for mode in args.modes:
         r = run(mode, args.leaves, args.saves, args.every, args.fresh)

@@ -11,11 +11,12 @@ older ones the boundaries come from the ``resumed at step N`` lines of the folde
 
 from __future__ import annotations
 
-import argparse
 import json
 import re
 import statistics
 from pathlib import Path
+
+from dan_jax import cli
 
 
 def process_of_windows(run: Path, history: list, dt: float, window_s: float) -> list:
@@ -90,11 +91,23 @@ def summary(history: list, labels: list) -> dict:
     return out
 
 
-def main():
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("run", type=Path, help="long_run.py --out folder (long_run.json, log*.txt)")
+def build_parser():
+    p = cli.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("run", type=cli.directory(containing="long_run.json"), help="long_run.py --out folder (long_run.json, log*.txt)")
     p.add_argument("--summary", action="store_true", help="also print per-process memory and wall time")
-    args = p.parse_args()
+    return p
+
+
+def parse_args(argv=None):
+    """Every flag checked before anything is built or compiled."""
+    p = build_parser()
+    args = p.parse_args(argv)
+    args.run = Path(args.run)
+    return args
+
+
+def main(argv=None):
+    args = parse_args(argv)
     d = json.loads((args.run / "long_run.json").read_text())
     history = d["windows"]
     steps_per_window = None
