@@ -224,7 +224,7 @@ def directory(containing: str | None = None) -> ArgType:
 
     what = "a directory" + (f" holding {containing}" if containing else "")
     return ArgType(parse, what, ["{missing}", "{file}", ""] + (["{dir}"] if containing else []),
-                   "{dir_" + containing + "}" if containing else "{dir}")
+                   "{dir_" + re.sub(r"\W", "_", containing) + "}" if containing else "{dir}")
 
 
 def checkpoint_dir() -> ArgType:

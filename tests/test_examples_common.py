@@ -39,18 +39,21 @@ def test_dan_arms_without_dan_is_refused():
         common.adopt_dan_population(_args(dan_arms=2))
 
 
-def test_durations_off_the_chunk_grid_are_refused_before_running():
-    """check_durations names the flag whose seconds are not whole chunks (the sweep once learned 4 min, then failed)."""
+def test_durations_off_a_typed_chunk_are_refused_before_running():
+    """A typed --chunk that the typed durations do not fill is refused (the sweep once learned 4 min, then failed)."""
     p = argparse.ArgumentParser()
-    common.check_durations(p, 0.008, 500, {"--seconds": 300.0, "--eval-seconds": 40.0})  # 37500 and 5000 steps
+    ok = argparse.Namespace(seconds=300.0, eval_seconds=40.0, chunk=500)  # 37500 and 5000 steps
+    common.fit_durations(p, ok, eval_fraction=0.5, snapshot_fractions=(1.0,))
+    assert ok.chunk == 500 and ok.eval_seconds == 40.0
     with pytest.raises(SystemExit):
-        common.check_durations(p, 0.008, 500, {"--seconds": 300.0, "--eval-seconds": 30.0})  # 3750 steps
+        common.fit_durations(p, argparse.Namespace(seconds=300.0, eval_seconds=30.0, chunk=500),  # 3750 steps
+                             eval_fraction=0.5, snapshot_fractions=(1.0,))
 
 
 def test_duration_error_message_names_the_flag(capsys):
     """The error says which flag, its steps and the chunk."""
     p = argparse.ArgumentParser()
     with pytest.raises(SystemExit):
-        common.check_durations(p, 0.008, 500, {"--eval-seconds": 30.0})
+        common.fit_durations(p, argparse.Namespace(seconds=300.0, eval_seconds=30.0, chunk=500), eval_fraction=0.5)
     err = capsys.readouterr().err
     assert "--eval-seconds 30 s is 3750 control steps" in err and "--chunk 500" in err

@@ -29,7 +29,7 @@ def build_parser():
     p = cli.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("checkpoint_dir", type=cli.checkpoint_dir(), help="the long run's --checkpoint-dir")
     p.add_argument("--arms", type=cli.arms, default=64)
-    p.add_argument("--impl", default="jax", help="physics backend the run used (its state tree)")
+    p.add_argument("--impl", choices=["jax", "warp"], default="jax", help="physics backend the run used (its state tree)")
     p.add_argument("--out", type=cli.out_file(new=True), default=None, help="write the JSON here (refused if the file exists)")
     return p
 

@@ -1,0 +1,198 @@
+"""Every flag of every example and benchmark script: a bad value ends in one line naming the
+flag, exit status 2, no traceback, before anything is built; the defaults work together.
+
+The flags are discovered from each script's ``build_parser()``; bad values come from each
+flag's argument type (`dan_jax.cli.ArgType.invalid`), so a new flag is covered as soon as it
+exists, and a flag without a checked type fails ``test_every_flag_has_a_checked_type``.
+Nothing here compiles: ``parse_args`` returns (or exits) before any model is built.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from dan_jax import cli
+from dan_jax.testing import load_script
+
+ROOT = Path(__file__).resolve().parents[1]
+SCRIPTS = sorted(str(p.relative_to(ROOT)) for d in ("examples", "benchmarks", "benchmarks/tools")
+                 for p in (ROOT / d).glob("*.py"))
+MODULES = ["sims/inspect.py"]  # run as python -m sims.inspect
+#: flags a script needs beyond its parser's required ones (checked after parsing)
+EXTRA = {"benchmarks/modification_study.py": ["--dan", "{checkpoint}"]}
+
+NO_TENDONS = """<mujoco><worldbody><body><joint type="hinge" range="-1 1" limited="true"/>
+<geom type="capsule" fromto="0 0 0 0 0 -0.2" size="0.02"/></body></worldbody></mujoco>"""
+
+
+def _load(path: str):
+    if path in MODULES:
+        return importlib.import_module(path[:-3].replace("/", "."))
+    if path.endswith("peer.py"):
+        pytest.importorskip("torch")
+    return load_script(ROOT / path)
+
+
+@pytest.fixture(scope="module")
+def paths(tmp_path_factory) -> dict[str, str]:
+    """The kinds of path the argument types' samples name (``{missing}``, ``{file}``, ...)."""
+    d = tmp_path_factory.mktemp("cli")
+    (d / "file.txt").write_text("text\n")
+    (d / "empty").mkdir()
+    (d / "notjson.json").write_text("{not json")
+    (d / "plain.json").write_text('{"a": 1}')
+    (d / "metrics.json").write_text('{"paper_case": {}}')
+    (d / "run").mkdir()
+    (d / "run" / "long_run.json").write_text("{}")
+    (d / "ckpt" / "step_250").mkdir(parents=True)
+    (d / "noxml.xml").write_text("hello")
+    (d / "notendon.xml").write_text(NO_TENDONS)
+    return {"missing": str(d / "missing"), "file": str(d / "file.txt"), "dir": str(d / "empty"),
+            "notjson": str(d / "notjson.json"), "json": str(d / "plain.json"), "json_paper_case": str(d / "metrics.json"),
+            "dir_long_run_json": str(d / "run"), "checkpoint": str(d / "ckpt"), "notxml": str(d / "noxml.xml"),
+            "notendon": str(d / "notendon.xml"), "model": str(ROOT / "sims" / "assets" / "two_link_arm.xml"),
+            "new": str(d / "new")}
+
+
+def _fill(text: str, paths) -> str:
+    return text.format(**paths) if "{" in text and not text.lstrip().startswith("[") else text
+
+
+def _name(action) -> str:
+    return action.option_strings[0] if action.option_strings else (action.metavar or action.dest)
+
+
+def _actions(path):
+    return [a for a in _load(path).build_parser()._actions if not isinstance(a, argparse._HelpAction)]
+
+
+def _base(path, paths) -> list[str]:
+    """The smallest valid command line: required arguments from their types' valid samples."""
+    pos, opt = [], []
+    for a in _actions(path):
+        if a.required and isinstance(a.type, cli.ArgType):
+            v = _fill(a.type.valid, paths)
+            (opt.extend([a.option_strings[0], v]) if a.option_strings else pos.append(v))
+    return pos + opt + [_fill(x, paths) for x in EXTRA.get(path, [])]
+
+
+def _cases():
+    out = []
+    for path in SCRIPTS + MODULES:
+        if path.endswith("peer.py") and importlib.util.find_spec("torch") is None:
+            out.append(pytest.param(path, None, None, marks=pytest.mark.skip("needs PyTorch (.[peer])")))
+            continue
+        for a in _actions(path):
+            if isinstance(a, (argparse._StoreTrueAction, argparse._StoreFalseAction)):
+                out.append(pytest.param(path, _name(a), "=x", id=f"{path}:{_name(a)}=x"))
+            elif a.choices is not None:
+                out.append(pytest.param(path, _name(a), "bogus", id=f"{path}:{_name(a)}:bogus"))
+            elif isinstance(a.type, cli.ArgType):
+                for bad in a.type.invalid:
+                    out.append(pytest.param(path, _name(a), bad, id=f"{path}:{_name(a)}:{bad!r}"))
+    return out
+
+
+def _refused(mod, argv, capsys) -> str:
+    """Parse ``argv``; assert a usage error: exit 2 and exactly one line on stderr."""
+    with pytest.raises(SystemExit) as e:
+        mod.parse_args(argv)
+    err = capsys.readouterr().err
+    assert e.value.code == 2, err
+    assert len(err.strip().splitlines()) == 1, err
+    assert "Traceback" not in err
+    return err
+
+
+@pytest.mark.parametrize("path", SCRIPTS + MODULES)
+def test_every_flag_has_a_checked_type(path):
+    """No option takes a value that nothing checks (a plain ``type=int`` accepts 0 and -5)."""
+    if path.endswith("peer.py"):
+        pytest.importorskip("torch")
+    loose = [_name(a) for a in _actions(path) if a.nargs != 0 and a.choices is None and not isinstance(a.type, cli.ArgType)]
+    assert not loose, f"{path}: {loose} have no dan_jax.cli type"
+
+
+@pytest.mark.parametrize("path", SCRIPTS + MODULES)
+def test_defaults_work_together(path, paths, capsys):
+    """The smallest command line parses: no two defaults conflict."""
+    mod = _load(path)
+    args = mod.parse_args(_base(path, paths))
+    assert args is not None
+    assert not capsys.readouterr().err
+
+
+@pytest.mark.parametrize("path, flag, bad", _cases())
+def test_bad_value_is_one_line_naming_the_flag(path, flag, bad, paths, capsys):
+    mod = _load(path)
+    base = _base(path, paths)
+    if bad == "=x":
+        argv = base + [flag + "=x"]
+    elif flag.startswith("-"):
+        argv = base + [flag, _fill(bad, paths)]
+    else:  # a positional: replace its valid sample
+        action = next(a for a in _actions(path) if _name(a) == flag)
+        argv = [_fill(bad, paths) if x == _fill(action.type.valid, paths) else x for x in base]
+    err = _refused(mod, argv, capsys)
+    assert flag in err, err
+
+
+def test_model_without_tendons_says_so(paths, capsys):
+    ol = _load("examples/online_learning.py")
+    err = _refused(ol, ["--model", paths["notendon"]], capsys)
+    assert "--model" in err and "tendons" in err
+
+
+def test_huge_and_negative_counts_are_refused(capsys):
+    ol = _load("examples/online_learning.py")
+    for argv in (["--arms", "10000000000"], ["--arms", "-3"], ["--seconds", "1e300"], ["--seconds", "inf"]):
+        assert argv[0] in _refused(ol, argv, capsys)
+
+
+@pytest.mark.parametrize("seconds", ["30", "60", "7", "100", "0.5", "300", "1234.5", "8.072"])
+@pytest.mark.parametrize("path, evals, snaps", [("examples/online_learning.py", 0.25, 4),
+                                                ("examples/sweep.py", 0.5, 1), ("examples/muscle_modification.py", 0.5, 1)])
+def test_any_seconds_works_with_the_defaults(path, evals, snaps, seconds, capsys):
+    """Every length is whole chunks, the evaluation is near its fraction, and one line says so."""
+    args = _load(path).parse_args(["--seconds", seconds])
+    out = capsys.readouterr().out
+    assert len([line for line in out.splitlines() if line.startswith("durations:")]) == 1, out
+    dt, c = 0.008, args.chunk
+    assert 1 <= c <= 250
+    for s in [args.seconds, args.eval_seconds, *args.snapshots]:
+        n = s / dt
+        assert abs(n - round(n)) < 1e-6 and round(n) % c == 0, (s, c)
+    assert abs(args.seconds - float(seconds)) <= c * dt  # what was typed, to within a chunk
+    assert abs(args.eval_seconds - evals * args.seconds) <= c * dt or args.eval_seconds == c * dt
+    if snaps > 1:
+        assert args.snapshots[0] == 0.0 and args.snapshots[-1] == args.seconds
+
+
+def test_typed_lengths_that_cannot_fit_a_typed_chunk_are_refused(capsys):
+    ol = _load("examples/online_learning.py")
+    err = _refused(ol, ["--seconds", "30", "--chunk", "500"], capsys)
+    assert "--seconds" in err and "--chunk 500" in err
+    err = _refused(ol, ["--seconds", "60", "--eval-seconds", "7", "--chunk", "250"], capsys)
+    assert "--eval-seconds" in err
+
+
+def test_typed_lengths_are_kept_exactly_when_they_fit():
+    args = _load("examples/online_learning.py").parse_args(["--seconds", "60", "--eval-seconds", "7"])
+    assert args.seconds == 60 and args.eval_seconds == 7 and round(7 / 0.008) % args.chunk == 0
+
+
+def test_a_script_run_exits_at_the_flag_without_a_traceback():
+    """The real entry point, in its own process: ``--arms 0`` is refused before any compile."""
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": str(ROOT)}
+    r = subprocess.run([sys.executable, "examples/online_learning.py", "--arms", "0"], cwd=ROOT, env=env,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2, r.stderr
+    lines = [x for x in r.stderr.splitlines() if "warp" not in x.lower()]  # MJX's import notice
+    assert len(lines) == 1 and "--arms" in lines[0] and "Traceback" not in r.stderr, r.stderr
