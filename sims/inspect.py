@@ -109,7 +109,7 @@ def _postures(lower, upper, n: int, seed: int):
     return th
 
 
-def measure(model: Any = None, config: ArmConfig = ArmConfig(), n_samples: int = N_SAMPLES, seed: int = 0) -> dict:
+def measure(model: Any = None, config: ArmConfig | None = None, n_samples: int = N_SAMPLES, seed: int = 0) -> dict:
     """Muscles, joints, length ranges and tensions of an MJCF arm (None: the built-in one).
 
     Raises:
@@ -118,6 +118,7 @@ def measure(model: Any = None, config: ArmConfig = ArmConfig(), n_samples: int =
     from sims import geometric as geo
     from sims.arm import default_posture
 
+    config = ArmConfig() if config is None else config
     mj_model, info = mjcf.prepare(model, config)
     lower, upper = geo.joint_limits(mj_model, config.limit_margin)
     g = _Geometric(mj_model, info, config)
@@ -140,7 +141,8 @@ def measure(model: Any = None, config: ArmConfig = ArmConfig(), n_samples: int =
                for k, n in enumerate(info.muscle_names)]
     joints = [{"name": n, "lower_rad": float(lo), "upper_rad": float(hi)}
               for n, lo, hi in zip(info.joint_names, lower, upper)]
-    return {"model": "built-in" if model is None else str(model), "muscles": muscles, "joints": joints,
+    name = "built-in" if model is None else "MJCF string" if str(model).lstrip().startswith("<") else str(model)
+    return {"model": name, "muscles": muscles, "joints": joints,
             "postures_sampled": len(lengths),
             "length_scale_mm": float(np.median([m["length_range_mm"] for m in muscles])),
             "tension_scale_N": float(np.median([m["motion_tension_median_N"] for m in muscles]))}
@@ -165,7 +167,7 @@ def suggest(report: dict, reference: dict | None = None) -> dict:
 
 
 def inspect(model: Any = None, n_samples: int = N_SAMPLES, seed: int = 0) -> dict:
-    """The report of :func:`measure` with the :func:`suggest` ion under ``"suggestion"``."""
+    """The report of :func:`measure`, with what :func:`suggest` makes of it under ``"suggestion"``."""
     r = measure(model, n_samples=n_samples, seed=seed)
     r["suggestion"] = suggest(r)
     return r
@@ -174,8 +176,8 @@ def inspect(model: Any = None, n_samples: int = N_SAMPLES, seed: int = 0) -> dic
 def table(r: dict) -> str:
     """The report as aligned text."""
     w = max(len(m["name"]) for m in r["muscles"])
-    lines = [f"{r['model']}: {len(r['muscles'])} muscles, {len(r['joints'])} joints "
-             f"({r['postures_sampled']} postures within the joint limits)", "",
+    lines = [(f"{r['model']}: {len(r['muscles'])} muscles, {len(r['joints'])} joints "
+             f"({r['postures_sampled']} postures within the joint limits)"), "",
              f"{'muscle':<{w}}  {'length min':>10}  {'max':>7}  {'range':>7}  {'rest':>7}  {'motion':>7}  {'p99':>7}",
              f"{'':<{w}}  {'[mm]':>10}  {'[mm]':>7}  {'[mm]':>7}  {'[N]':>7}  {'[N]':>7}  {'[N]':>7}"]
     for m in r["muscles"]:
@@ -187,13 +189,13 @@ def table(r: dict) -> str:
     s = r.get("suggestion")
     if s:
         ref = s["reference"]
-        lines += ["", f"length scale {r['length_scale_mm']:.1f} mm (built-in {ref['length_scale_mm']:.1f} mm): "
+        lines += ["", (f"length scale {r['length_scale_mm']:.1f} mm (built-in {ref['length_scale_mm']:.1f} mm): "
                       f"x{s['length_scale']:.3g}; tension scale {r['tension_scale_N']:.1f} N "
-                      f"(built-in {ref['tension_scale_N']:.1f} N): x{s['tension_scale']:.3g}",
-                  f"suggested: --f-thre {s['f_thre']:.3g}  (paper {ref['f_thre']:g} N)   "
+                      f"(built-in {ref['tension_scale_N']:.1f} N): x{s['tension_scale']:.3g}"),
+                  (f"suggested: --f-thre {s['f_thre']:.3g}  (paper {ref['f_thre']:g} N)   "
                   f"--c-diff {s['c_diff']:.3g}  (paper {ref['c_diff']:g} mm)   "
                   f"noise C_st {s['noise_std']:.3g} mm (paper {ref['noise_std']:g} mm); "
-                  "the examples apply them with --auto-scale"]
+                  "the examples apply them with --auto-scale")]
     return "\n".join(lines)
 
 

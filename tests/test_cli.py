@@ -191,7 +191,7 @@ def test_typed_lengths_are_kept_exactly_when_they_fit():
 def test_a_script_run_exits_at_the_flag_without_a_traceback():
     """The real entry point, in its own process: ``--arms 0`` is refused before any compile."""
     env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": str(ROOT)}
-    r = subprocess.run([sys.executable, "examples/online_learning.py", "--arms", "0"], cwd=ROOT, env=env,
+    r = subprocess.run([sys.executable, "examples/online_learning.py", "--arms", "0"], check=False, cwd=ROOT, env=env,
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2, r.stderr
     lines = [x for x in r.stderr.splitlines() if "warp" not in x.lower()]  # MJX's import notice
