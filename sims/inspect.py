@@ -27,9 +27,14 @@ measurements on it are the reference, and
   the length range, this model's over the built-in arm's. ``C_diff`` is a distance between
   muscle-length vectors and ``C_st`` a noise on them; on an arm whose muscles move a tenth
   as far, 20 mm keeps almost no data and 3 mm noise hides the posture.
-* ``f_thre`` scales with the tension scale ``s_f``: the median over muscles of the
-  motion tension's median, this model's over the built-in arm's. An arm that needs more
-  tension to hold itself up would otherwise be labelled dangerous most of the time.
+* ``f_thre`` keeps the built-in arm's margin above normal tensions: the tension scale
+  ``T`` is the largest 99th-percentile motion tension of any muscle, and
+  ``f_thre = T + (200 N - T_built-in)``. Danger in the paper's sense is a tension
+  excess from model error, contact or jam (a few mm of stretch error times the
+  stiffness), which does not grow with the arm's load; what grows is the tension needed
+  to merely hold a posture. Scaling 200 N by a ratio would lift the margin too (a heavy
+  arm then never sees danger); not moving it labels a heavy arm dangerous whenever it
+  holds itself up.
 
 A suggestion is a starting point, not a calibration: danger also comes from contacts and
 model error, which this does not simulate. The examples apply it with ``--auto-scale``
@@ -145,7 +150,7 @@ def measure(model: Any = None, config: ArmConfig | None = None, n_samples: int =
     return {"model": name, "muscles": muscles, "joints": joints,
             "postures_sampled": len(lengths),
             "length_scale_mm": float(np.median([m["length_range_mm"] for m in muscles])),
-            "tension_scale_N": float(np.median([m["motion_tension_median_N"] for m in muscles]))}
+            "tension_scale_N": float(max(m["motion_tension_p99_N"] for m in muscles))}
 
 
 @functools.lru_cache(maxsize=1)
@@ -157,9 +162,9 @@ def suggest(report: dict, reference: dict | None = None) -> dict:
     """``f_thre`` / ``C_diff`` / ``C_st`` for the measured model (the rule: module docstring)."""
     ref = _reference() if reference is None else reference
     s_l = report["length_scale_mm"] / ref["length_scale_mm"]
-    s_f = report["tension_scale_N"] / ref["tension_scale_N"]
-    return {"length_scale": s_l, "tension_scale": s_f,
-            "f_thre": SafetyParams().f_thre * s_f, "c_diff": OnlineParams().c_diff * s_l,
+    shift = report["tension_scale_N"] - ref["tension_scale_N"]
+    return {"length_scale": s_l, "tension_shift_N": shift,
+            "f_thre": SafetyParams().f_thre + shift, "c_diff": OnlineParams().c_diff * s_l,
             "noise_std": PretrainParams().noise_std * s_l,
             "reference": {"length_scale_mm": ref["length_scale_mm"], "tension_scale_N": ref["tension_scale_N"],
                           "f_thre": SafetyParams().f_thre, "c_diff": OnlineParams().c_diff,
@@ -191,9 +196,9 @@ def table(r: dict) -> str:
         ref = s["reference"]
         lines += ["", (f"length scale {r['length_scale_mm']:.1f} mm (built-in {ref['length_scale_mm']:.1f} mm): "
                       f"x{s['length_scale']:.3g}; tension scale {r['tension_scale_N']:.1f} N "
-                      f"(built-in {ref['tension_scale_N']:.1f} N): x{s['tension_scale']:.3g}"),
-                  (f"suggested: --f-thre {s['f_thre']:.3g}  (paper {ref['f_thre']:g} N)   "
-                  f"--c-diff {s['c_diff']:.3g}  (paper {ref['c_diff']:g} mm)   "
+                      f"(built-in {ref['tension_scale_N']:.1f} N): {s['tension_shift_N']:+.1f} N"),
+                  (f"suggested: --f-thre {s['f_thre']:.4g}  (paper {ref['f_thre']:g} N)   "
+                  f"--c-diff {s['c_diff']:.4g}  (paper {ref['c_diff']:g} mm)   "
                   f"noise C_st {s['noise_std']:.3g} mm (paper {ref['noise_std']:g} mm); "
                   "the examples apply them with --auto-scale")]
     return "\n".join(lines)

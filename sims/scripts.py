@@ -37,8 +37,8 @@ def parser(description: str, arms: int, seconds: float) -> argparse.ArgumentPars
     p.add_argument("--model", type=sims_cli.model, default=None,
                    help="MJCF of a tendon-driven arm (default: built-in Musashi-like arm); see python -m sims.inspect")
     p.add_argument("--auto-scale", action="store_true",
-                   help="scale f_thre, C_diff and the noise to --model's muscles (python -m sims.inspect MODEL "
-                        "shows the suggestion); an explicitly typed value wins")
+                   help="fit f_thre, C_diff and the noise C_st to --model's muscles (python -m sims.inspect MODEL "
+                        "shows the suggestion and the rule); a typed value wins")
     p.add_argument("--out", type=cli.out_dir(), required=False, default=None, help="output folder (default: out/<script>)")
     p.add_argument("--chunk", type=cli.count(1, 10**6), default=None,
                    help=f"control steps per compiled call (default: {DEFAULT_CHUNK}, or the largest <= {DEFAULT_CHUNK} "
@@ -79,11 +79,12 @@ def fit_durations(p: argparse.ArgumentParser, args, *, eval_fraction: float | No
 def auto_scale(p: argparse.ArgumentParser, args, argv, scaled: dict[str, str]) -> dict | None:
     """Apply ``--auto-scale``: ``sims.inspect``'s suggestion for ``--model`` (impure: prints).
 
-    ``scaled`` maps an ``args`` field to the scale it follows (``"tension"``: f_thre-like
-    [N], ``"length"``: C_diff-like [mm]); each is multiplied by the model's scale over the
-    built-in arm's (the rule: `sims.inspect`), unless the user typed it. Sets
-    ``args.pretrain_noise`` [mm] (the initial training's ``C_st``). Returns the
-    suggestion, or None without ``--auto-scale``.
+    ``scaled`` maps an ``args`` field to what it follows: ``"tension"`` (f_thre-like [N]:
+    shifted by the model's tension scale minus the built-in arm's, so it keeps its margin
+    above the tensions that hold a posture) or ``"length"`` (C_diff-like [mm]: multiplied
+    by the model's length scale over the built-in arm's); the rule: `sims.inspect`. A
+    value the user typed is kept. Sets ``args.pretrain_noise`` [mm] (the initial
+    training's ``C_st``). Returns the suggestion, or None without ``--auto-scale``.
     """
     args.pretrain_noise = None
     if not args.auto_scale:
@@ -95,7 +96,7 @@ def auto_scale(p: argparse.ArgumentParser, args, argv, scaled: dict[str, str]) -
     except ValueError as e:
         p.error(f"argument --model: {e}")
     given = cli.typed(p, argv)
-    factor = {"tension": s["tension_scale"], "length": s["length_scale"]}
+    change = {"tension": lambda x: x + s["tension_shift_N"], "length": lambda x: x * s["length_scale"]}
     done = []
     for dest, kind in scaled.items():
         flag = "--" + dest.replace("_", "-")
@@ -103,13 +104,15 @@ def auto_scale(p: argparse.ArgumentParser, args, argv, scaled: dict[str, str]) -
             done.append(f"{flag} as typed")
             continue
         v = getattr(args, dest)
-        new = [x * factor[kind] for x in v] if isinstance(v, list) else v * factor[kind]
+        new = [change[kind](x) for x in v] if isinstance(v, list) else change[kind](v)
+        if any(x <= 0 for x in (new if isinstance(new, list) else [new])):
+            p.error(f"--auto-scale makes {flag} {new} (not > 0) on this model: type {flag}")
         setattr(args, dest, new)
-        done.append(f"{flag} {' '.join(f'{x:.3g}' for x in new) if isinstance(new, list) else f'{new:.3g}'}")
+        done.append(f"{flag} {' '.join(f'{x:.4g}' for x in new) if isinstance(new, list) else f'{new:.4g}'}")
     args.pretrain_noise = s["noise_std"]
     done.append(f"noise C_st {s['noise_std']:.3g} mm")
     print(f"auto-scale ({args.model or 'built-in arm'}: lengths x{s['length_scale']:.3g}, "
-          f"tensions x{s['tension_scale']:.3g}): " + ", ".join(done))
+          f"tensions {s['tension_shift_N']:+.1f} N): " + ", ".join(done))
     return s
 
 

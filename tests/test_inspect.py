@@ -73,15 +73,20 @@ def test_suggestions_follow_the_models_lengths(reports):
 
 
 def test_suggestions_follow_the_models_tensions(reports):
-    """Heavier links need more tension to hold: f_thre rises with them."""
-    a, c = reports[(1.0, 1.0)]["suggestion"], reports[(1.0, 4.0)]["suggestion"]
-    assert c["tension_scale"] > 1.3 * a["tension_scale"]
-    assert c["f_thre"] > 1.3 * a["f_thre"]
+    """Heavier links need more tension to hold: f_thre rises with it, keeping its margin above it."""
+    ra, rc = reports[(1.0, 1.0)], reports[(1.0, 4.0)]
+    a, c = ra["suggestion"], rc["suggestion"]
+    assert rc["tension_scale_N"] > 1.3 * ra["tension_scale_N"]
+    assert c["f_thre"] - a["f_thre"] == pytest.approx(rc["tension_scale_N"] - ra["tension_scale_N"])
+    margin = a["reference"]["f_thre"] - a["reference"]["tension_scale_N"]
+    for r in (ra, rc):
+        assert r["suggestion"]["f_thre"] == pytest.approx(r["tension_scale_N"] + margin)
+        assert max(m["motion_tension_p99_N"] for m in r["muscles"]) < r["suggestion"]["f_thre"]
 
 
 def test_the_built_in_arm_is_its_own_reference():
     s = inspect.suggest(inspect.measure(None))
-    assert s["length_scale"] == pytest.approx(1.0) and s["tension_scale"] == pytest.approx(1.0)
+    assert s["length_scale"] == pytest.approx(1.0) and s["tension_shift_N"] == pytest.approx(0.0)
     assert (s["f_thre"], s["c_diff"], s["noise_std"]) == pytest.approx((200.0, 20.0, 3.0))
 
 
@@ -135,7 +140,7 @@ def test_auto_scale_applies_the_suggestion_unless_a_value_is_typed(capsys):
     ol = load_script(root / "examples" / "online_learning.py")
     s = inspect.suggest(inspect.measure(MODEL))
     args = ol.parse_args(["--model", MODEL, "--auto-scale"])
-    assert args.f_thre == pytest.approx(200.0 * s["tension_scale"]) and args.c_diff == pytest.approx(20.0 * s["length_scale"])
+    assert args.f_thre == pytest.approx(200.0 + s["tension_shift_N"]) and args.c_diff == pytest.approx(20.0 * s["length_scale"])
     assert args.pretrain_noise == pytest.approx(s["noise_std"])
     assert "auto-scale" in capsys.readouterr().out
     typed = ol.parse_args(["--model", MODEL, "--auto-scale", "--f-thre", "200"])  # typed, though equal to the default
@@ -143,4 +148,4 @@ def test_auto_scale_applies_the_suggestion_unless_a_value_is_typed(capsys):
     plain = ol.parse_args(["--model", MODEL])
     assert plain.f_thre == 200.0 and plain.c_diff == 20.0 and plain.pretrain_noise is None
     sweep = load_script(root / "examples" / "sweep.py").parse_args(["--model", MODEL, "--auto-scale"])
-    assert sweep.f_thre == pytest.approx([150.0 * s["tension_scale"], 200.0 * s["tension_scale"]])
+    assert sweep.f_thre == pytest.approx([150.0 + s["tension_shift_N"], 200.0 + s["tension_shift_N"]])
