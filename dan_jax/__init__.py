@@ -16,6 +16,9 @@ for Complex Structures of Musculoskeletal Humanoids and Its Applications":
 * :mod:`dan_jax.faults`   — fault injection around any plant (sensors, motors, wires, payload)
 
 Every hyperparameter lives in :mod:`dan_jax.params` with the paper's default.
+
+Not imported here: :mod:`dan_jax.cli` (the scripts' argument types and chunk fitting)
+and :mod:`dan_jax.testing` (the toy plant and helpers of the tests and benchmarks).
 """
 
 from dan_jax import commands, faults, ik, labels, metrics, modify, network, online, params, plant, pretrain, qp, safety

@@ -8,6 +8,12 @@
 * `sims.scenarios`: scripted commands producing each danger cause.
 * `sims.controllability`: can positive tensions produce any joint torque?
 * `sims.render`: offscreen pictures.
+* `sims.inspect`: a user's MJCF -> muscles, length ranges, tensions and the constants
+  scaled to it (``python -m sims.inspect MODEL.xml``).
+
+Shared by the scripts (impure: arguments, files, printing): `sims.scripts` (the
+examples' setup), `sims.bench` (benchmark plumbing), `sims.calibration` (the
+calibration protocol), `sims.cli` (the ``--model`` argument type).
 
 `sims` imports `dan_jax`; `dan_jax` never imports `sims` or MuJoCo.
 """
