@@ -196,3 +196,33 @@ def test_a_script_run_exits_at_the_flag_without_a_traceback():
     assert r.returncode == 2, r.stderr
     lines = [x for x in r.stderr.splitlines() if "warp" not in x.lower()]  # MJX's import notice
     assert len(lines) == 1 and "--arms" in lines[0] and "Traceback" not in r.stderr, r.stderr
+
+
+def test_fitted_durations_are_whole_chunks_for_any_lengths():
+    """Property: any typed run (and evaluation) gives whole chunks of at most 250 steps, within a
+    chunk of what was typed, snapshots within the run; a typed chunk is kept or refused."""
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+
+    dt = 0.008
+    lengths = st.floats(0.008, 1e4, allow_nan=False)
+
+    @settings(max_examples=300, deadline=None, database=None, derandomize=True)
+    @given(lengths, st.none() | lengths, st.none() | st.integers(1, 600), st.sampled_from([1, 1, 8, 10]))
+    def check(seconds, eval_seconds, chunk, every):
+        try:
+            d = cli.fit_durations(seconds, dt, chunk=chunk, eval_seconds=eval_seconds, eval_fraction=0.25,
+                                  snapshot_fractions=(0.0, 1 / 3, 2 / 3, 1.0), multiple_of=("--update-every", every))
+        except ValueError as e:
+            assert chunk is not None and "--" in str(e)  # only a typed chunk can conflict
+            return
+        c = d.chunk
+        assert c % every == 0 and (c == chunk if chunk is not None else 1 <= c <= 250)
+        for s in (d.seconds, d.eval_seconds, *d.snapshots):
+            assert abs(s / dt - round(s / dt)) < 1e-6 and round(s / dt) % c == 0
+        assert abs(d.seconds - seconds) <= c * dt + 1e-9
+        if eval_seconds is not None:
+            assert abs(d.eval_seconds - eval_seconds) <= c * dt + 1e-9
+        assert d.snapshots[0] == 0.0 and d.snapshots[-1] == d.seconds
+
+    check()
