@@ -10,18 +10,14 @@ The two sets below are the exploratory runs behind docs/experiments/calibration.
 
 from __future__ import annotations
 
-import argparse
-import os
-import sys
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-import sim_calibration as sc  # noqa: E402
+from dan_jax import cli
 from dan_jax.params import CommandParams, SafetyParams  # noqa: E402
+from sims import calibration as sc  # noqa: E402
 from sims.arm import make_arm  # noqa: E402
 from sims.randomize import RandomizeParams, randomize  # noqa: E402
 
@@ -38,12 +34,23 @@ SETS = {
 }
 
 
-def main(argv=None):
-  ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+def build_parser():
+  ap = cli.ArgumentParser(description=__doc__.split("\n")[0])
   ap.add_argument("--set", choices=sorted(SETS), default="first")
-  ap.add_argument("--arms", type=int, default=8, help="arms per group")
-  ap.add_argument("--seconds", type=float, default=40.0)
+  ap.add_argument("--arms", type=cli.arms, default=8, help="arms per group")
+  ap.add_argument("--seconds", type=cli.seconds, default=40.0)
+  return ap
+
+
+def parse_args(argv=None):
+  """Every flag checked before anything is built or compiled."""
+  ap = build_parser()
   args = ap.parse_args(argv)
+  return args
+
+
+def main(argv=None):
+  args = parse_args(argv)
   offset, groups = SETS[args.set]
   arm = make_arm()
   dt = arm.plant.dt

@@ -16,17 +16,15 @@ this is for the device the tests never see.
 
 from __future__ import annotations
 
-import argparse
 import os
 import time
 
 import jax
 import numpy as np
 
-import _common
-import _reliability as rel
-from dan_jax import CommandParams, OnlineParams, SafetyParams, checkpoint, loop, runner
+from dan_jax import CommandParams, OnlineParams, SafetyParams, checkpoint, cli, loop, runner
 from dan_jax.loop import LoopConfig, LoopParams
+from sims import bench
 from sims.config import IMPLS
 
 
@@ -47,27 +45,38 @@ def first_divergence(a, b) -> int | None:
     return steps
 
 
-def main():
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--arms", type=int, default=4)
-    p.add_argument("--steps", type=int, default=500, help="control steps per run")
-    p.add_argument("--chunk", type=int, default=250)
-    p.add_argument("--seed", type=int, default=0)
+def build_parser():
+    p = cli.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--arms", type=cli.arms, default=4)
+    p.add_argument("--steps", type=cli.count(), default=500, help="control steps per run")
+    p.add_argument("--chunk", type=cli.count(), default=250)
+    p.add_argument("--seed", type=cli.seed, default=0)
     p.add_argument("--impl", choices=IMPLS, default="jax", help="physics backend")
-    p.add_argument("--out", default=None)
-    args = p.parse_args()
+    p.add_argument("--out", type=cli.out_dir(), default=None)
+    return p
+
+
+def parse_args(argv=None):
+    """Every flag checked before anything is built or compiled."""
+    p = build_parser()
+    args = p.parse_args(argv)
     if args.steps % args.chunk:
         p.error(f"--steps ({args.steps}) must be a multiple of --chunk ({args.chunk})")
-    facts = _common.facts()
+    return args
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    facts = bench.facts()
     t0 = time.perf_counter()
-    pop = rel.population("sims", args.arms, args.seed, impl=args.impl)
+    pop = bench.population("sims", args.arms, args.seed, impl=args.impl)
     params = LoopParams(safety=SafetyParams(), online=OnlineParams(), commands=CommandParams())
-    v = rel.initial_dan(pop, args.seed, True)
+    v = bench.initial_dan(pop, args.seed, True)
     fn = loop.batched_rollout(pop.plant, pop.geometric, LoopConfig(update_slots=loop.auto_update_slots(args.arms)),
                               model_axes=pop.axes)
 
     def one_run():
-        state = rel.init_states(pop, v, params, args.seed + 1, args.arms)
+        state = bench.init_states(pop, v, params, args.seed + 1, args.arms)
         state, recs = runner.run(fn, state, pop.model, params, args.steps, chunk=args.chunk, progress=False)
         return jax.device_get(state), runner.concat(recs)
 
@@ -83,7 +92,7 @@ def main():
           f"{out['updates']} learner updates; identical within the process: {out['within_process_identical']} "
           f"(first divergent step {out['first_divergent_step']}); state {digests[0]['state'][:16]} "
           f"records {digests[0]['records'][:16]}")
-    path = _common.write(args.out, "determinism.json", out)
+    path = bench.write(args.out, "determinism.json", out)
     if path:
         print(f"wrote {path}")
 

@@ -12,28 +12,50 @@ median <= 1 ms, p99 <= 2 ms; the paper's period is 8 ms).
 
 from __future__ import annotations
 
-import argparse
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-import _common
-from dan_jax import ModifyParams, OnlineParams, SafetyParams, commands, CommandParams, modify, network, online, pretrain, safety
+from dan_jax import (
+    CommandParams,
+    ModifyParams,
+    OnlineParams,
+    SafetyParams,
+    cli,
+    commands,
+    modify,
+    network,
+    online,
+    pretrain,
+    safety,
+)
+from sims import bench
 
 
-def main():
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--steps", type=int, default=10000)
+def build_parser():
+    p = cli.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--steps", type=cli.count(1, 10**7), default=10000)
     p.add_argument("--quick", action="store_true")
-    p.add_argument("--out", default=None)
-    args = p.parse_args()
+    p.add_argument("--out", type=cli.out_dir(), default=None)
+    return p
+
+
+def parse_args(argv=None):
+    """Every flag checked before anything is built or compiled."""
+    p = build_parser()
+    args = p.parse_args(argv)
     if args.quick:
         args.steps = 1000
+    return args
+
+
+def main(argv=None):
+    args = parse_args(argv)
     from sims import arm as arm_lib
 
-    info = _common.facts()
+    info = bench.facts()
     arm = arm_lib.make_arm()
     geo = arm.geometric
     v = jax.jit(lambda k: pretrain.pretrain(k, geo)[0])(jax.random.key(0))
@@ -95,7 +117,7 @@ def main():
     for kind, st in res["by_kind"].items():
         if st["steps"]:
             print(f"  {kind:8s} {st['steps']:6d} steps: median {st['median_ms']:.3f} ms, p99 {st['p99_ms']:.3f} ms")
-    path = _common.write(args.out, "latency.json", res)
+    path = bench.write(args.out, "latency.json", res)
     if path:
         print(f"wrote {path}")
 

@@ -29,16 +29,15 @@ The sweep runs on the first backend named.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import time
 
 import jax
 import jax.numpy as jnp
 
-import _common
-from dan_jax import loop, pretrain, stack
+from dan_jax import cli, loop, pretrain, stack
 from dan_jax.loop import LoopConfig, LoopParams
+from sims import bench
 
 VARIANTS = {
     "loop_nolearn": LoopConfig(learn=False),
@@ -59,36 +58,52 @@ def variant(name: str, n_arms: int) -> LoopConfig:
     return cfg
 
 
-def main():
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--arms", type=int, nargs="+", default=[1, 8, 32])
-    p.add_argument("--steps", type=int, default=200, help="control steps per timed call")
-    p.add_argument("--repeats", type=int, default=3)
+def build_parser():
+    p = cli.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--arms", type=cli.arms, nargs="+", default=[1, 8, 32])
+    p.add_argument("--steps", type=cli.count(), default=200, help="control steps per timed call")
+    p.add_argument("--repeats", type=cli.count(1, 10**4), default=3)
     p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=["physics", *VARIANTS],
                    help="closed-loop variants to time (the physics floor is always timed)")
     p.add_argument("--backend", nargs="+", default=["jax"], choices=["jax", "warp"],
                    help="physics backends of the plant, timed in this order in one process")
     p.add_argument("--sweep", action="store_true", help="also time configs x arms against arms of one config")
     p.add_argument("--quick", action="store_true", help="small CPU run (arms 1 4, 80 steps)")
-    p.add_argument("--out", default=None)
-    args = p.parse_args()
+    p.add_argument("--out", type=cli.out_dir(), default=None)
+    return p
+
+
+def parse_args(argv=None):
+    """Every flag checked before anything is built or compiled."""
+    p = build_parser()
+    args = p.parse_args(argv)
     if args.quick:
         args.arms, args.steps, args.repeats = [1, 4], 80, 2
     if args.steps % 8 and "loop_full_u8" in args.variants:
         p.error("--steps must be a multiple of 8 (loop_full_u8 updates every 8 steps)")
+    if "warp" in args.backend:
+        try:
+            import warp  # noqa: F401
+        except ImportError:
+            p.error("--backend warp needs warp-lang (pip install warp-lang)")
+    return args
+
+
+def main(argv=None):
+    args = parse_args(argv)
     loop_variants = [v for v in args.variants if v != "physics"]
     from sims import arm as arm_lib
     from sims import randomize
     from sims.config import ArmConfig
 
-    info = _common.facts()
+    info = bench.facts()
     if "warp" in args.backend:
         try:
             import warp
 
             info["warp"] = warp.__version__
-        except ImportError:
-            p.error("--backend warp needs warp-lang (pip install warp-lang)")
+        except ImportError:  # refused by parse_args already; kept for the record's version
+            pass
     # one arm per backend; warp's contact buffer is shared by the arms of a batch
     arms = {b: arm_lib.make_arm(config=ArmConfig(impl=b, warp_max_arms=max(args.arms))) for b in args.backend}
     arm = arms[args.backend[0]]
@@ -115,7 +130,7 @@ def main():
             t = time.perf_counter()
             pc = pf.lower(pstate, models, cmd, args.steps).compile()
             t_comp = time.perf_counter() - t
-            t_phys, _ = _common.timed(lambda: pc(pstate, models, cmd), repeats=args.repeats)
+            t_phys, _ = bench.timed(lambda: pc(pstate, models, cmd), repeats=args.repeats)
             rows.append(dict(arms=n, backend=backend, variant="physics", compile_s=t_comp, seconds=t_phys,
                              arm_steps_per_s=n * args.steps / t_phys, ratio=1.0))
             print(f"{n:>6} {backend:>7} {'physics':>14} {t_comp:>10.1f} {n * args.steps / t_phys:>13,.0f} "
@@ -128,13 +143,13 @@ def main():
                 t = time.perf_counter()
                 jax.block_until_ready(fn(state, models, params, args.steps))
                 t_comp = time.perf_counter() - t
-                t_loop, _ = _common.timed(lambda: fn(state, models, params, args.steps), repeats=args.repeats)
+                t_loop, _ = bench.timed(lambda: fn(state, models, params, args.steps), repeats=args.repeats)
                 rows.append(dict(arms=n, backend=backend, variant=name, compile_s=t_comp, seconds=t_loop,
                                  arm_steps_per_s=n * args.steps / t_loop, ratio=t_loop / t_phys))
                 print(f"{n:>6} {backend:>7} {name:>14} {t_comp:>10.1f} {n * args.steps / t_loop:>13,.0f} "
                       f"{t_loop / t_phys:>15.2f}", flush=True)
             # process peak so far (covers the backends timed before this one)
-            rows[-1]["peak_memory_bytes"] = _common.peak_memory_bytes()
+            rows[-1]["peak_memory_bytes"] = bench.peak_memory_bytes()
     arm = arms[args.backend[0]]
 
     sweep = None
@@ -152,12 +167,12 @@ def main():
         cfg = VARIANTS["loop_full_u8"]
         one = loop.batched(loop.make_rollout(arm.plant, arm.geometric, cfg), model_axes=axes)
         many = loop.batched(loop.make_rollout(arm.plant, arm.geometric, cfg), model_axes=axes, params_axes=0)
-        t_one, _ = _common.timed(lambda: one(state, models, params, args.steps), repeats=args.repeats)
-        t_many, _ = _common.timed(lambda: many(state, models, grid, args.steps), repeats=args.repeats)
+        t_one, _ = bench.timed(lambda: one(state, models, params, args.steps), repeats=args.repeats)
+        t_many, _ = bench.timed(lambda: many(state, models, grid, args.steps), repeats=args.repeats)
         sweep = dict(arms=n, configs=c, arms_per_config=n // c, one_config_s=t_one, sweep_s=t_many,
                      efficiency=t_one / t_many, backend=args.backend[0])
         print(f"sweep: {c} configs x {n // c} arms vs {n} arms of one config: efficiency {t_one / t_many:.2f}")
-    path = _common.write(args.out, "throughput.json", {"rows": rows, "sweep": sweep, "steps_per_call": args.steps,
+    path = bench.write(args.out, "throughput.json", {"rows": rows, "sweep": sweep, "steps_per_call": args.steps,
                                                         "backends": args.backend, **info})
     if path:
         print(f"wrote {path}")

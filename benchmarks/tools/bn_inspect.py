@@ -6,7 +6,7 @@ step and layer, the largest running variance, the median arm's largest, the arm 
 holds the maximum, and the Dense kernel norms (max and median over arms) as JSON.
 Impure: reads files, prints.
 
-    python benchmarks/bn_inspect.py runs/long_run_hour/ckpt --arms 64 [--out FILE.json]
+    python benchmarks/tools/bn_inspect.py runs/long_run_hour/ckpt --arms 64 [--out FILE.json]
 
 With ``--out`` the JSON goes to a file (never over an existing one) instead of stdout,
 which MJX shares with its import messages ("Failed to import warp" without warp-lang).
@@ -14,31 +14,42 @@ which MJX shares with its import messages ("Failed to import warp" without warp-
 
 from __future__ import annotations
 
-import argparse
 import json
 from pathlib import Path
 
 import jax
 import numpy as np
 
-import _reliability as rel
-from dan_jax import CommandParams, OnlineParams, SafetyParams, checkpoint, network
+from dan_jax import CommandParams, OnlineParams, SafetyParams, checkpoint, cli, network
 from dan_jax.loop import LoopParams
+from sims import bench
 
 
-def main():
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("checkpoint_dir")
-    p.add_argument("--arms", type=int, default=64)
-    p.add_argument("--impl", default="jax", help="physics backend the run used (its state tree)")
-    p.add_argument("--out", type=Path, default=None, help="write the JSON here (refused if the file exists)")
-    args = p.parse_args()
+def build_parser():
+    p = cli.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("checkpoint_dir", type=cli.checkpoint_dir(), help="the long run's --checkpoint-dir")
+    p.add_argument("--arms", type=cli.arms, default=64)
+    p.add_argument("--impl", choices=["jax", "warp"], default="jax", help="physics backend the run used (its state tree)")
+    p.add_argument("--out", type=cli.out_file(new=True), default=None, help="write the JSON here (refused if the file exists)")
+    return p
+
+
+def parse_args(argv=None):
+    """Every flag checked before anything is built or compiled."""
+    p = build_parser()
+    args = p.parse_args(argv)
     if args.out is not None and args.out.exists():
         p.error(f"--out {args.out} exists; not overwriting it")
-    pop = rel.population("sims", args.arms, 0, impl=args.impl)
+    args.out = None if args.out is None else Path(args.out)
+    return args
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    pop = bench.population("sims", args.arms, 0, impl=args.impl)
     v = network.init(jax.random.key(0), pop.geometric.n_muscles)  # a template: values are replaced
     params = LoopParams(safety=SafetyParams(), online=OnlineParams(), commands=CommandParams())
-    like = rel.init_states(pop, v, params, 1, args.arms)
+    like = bench.init_states(pop, v, params, 1, args.arms)
     out = {}
     for step in checkpoint.steps(args.checkpoint_dir):
         variables = checkpoint.restore(args.checkpoint_dir, like, step)[1].learner.variables
