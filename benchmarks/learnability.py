@@ -54,7 +54,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dan_jax import (FitParams, OnlineParams, PretrainParams, SafetyParams, experiments, kernel, loop, metrics,
+from dan_jax import (FitParams, OnlineParams, PretrainParams, SafetyParams, cli, experiments, kernel, loop, metrics,
                      network, online, pretrain, replay, runner)
 from dan_jax import labels as dj_labels
 from dan_jax.loop import LoopConfig, LoopParams
@@ -63,6 +63,7 @@ from dan_jax.params import DANConfig
 LABELS = ("paper", "tension", "within")
 INPUTS = ("l", "l+f", "l+dl")
 CAUSES = ("pulley_jam", "foam", "torso", "joint_limit", "antagonist")
+CONTROL_DT = 0.008  # [s] the built-in arm's control period (checked against the plant in main)
 THRESHOLDS = np.concatenate([[0.005, 0.01, 0.02, 0.03], np.arange(0.05, 0.96, 0.05), [0.97, 0.98, 0.99, 0.995]])
 
 
@@ -535,47 +536,54 @@ def table(result) -> str:
     return "\n".join(lines) + "\n"
 
 
-def parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--arms", type=int, default=256)
-    p.add_argument("--segments", type=int, default=7, help="motions per arm: training..., validation, test")
-    p.add_argument("--segment-seconds", type=float, default=300.0, help="robot time of each motion [s]")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--f-thre", type=float, default=SafetyParams().f_thre, help="[N]")
-    p.add_argument("--horizon", type=int, default=25, help="steps of the 'within' label (25 x 8 ms = 0.2 s)")
-    p.add_argument("--stride", type=int, default=5, help="offline fits use every stride-th step of the training part")
-    p.add_argument("--pool-stride", type=int, default=4, help="the pooled fit thins its rows by this much more")
-    p.add_argument("--prior-stride", type=int, default=25, help="the fleet prior uses every this-th step of the other arms")
-    p.add_argument("--epochs", type=int, default=30, help="offline fit epochs")
-    p.add_argument("--batch", type=int, default=256, help="offline fit batch size")
-    p.add_argument("--window", type=int, default=256, help="replay: steps scored per iteration")
-    p.add_argument("--kernel-gamma", type=float, nargs="+", default=[1.0, 10.0, 100.0])
-    p.add_argument("--chunk", type=int, default=250)
+def build_parser() -> argparse.ArgumentParser:
+    p = cli.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--arms", type=cli.count(2), default=256, help="randomized arms (>= 2: the fleet prior needs others)")
+    p.add_argument("--segments", type=cli.count(3, 1000), default=7, help="motions per arm: training..., validation, test")
+    p.add_argument("--segment-seconds", type=cli.seconds, default=300.0, help="robot time of each motion [s]")
+    p.add_argument("--seed", type=cli.integer(0), default=0)
+    p.add_argument("--f-thre", type=cli.positive(1e5), default=SafetyParams().f_thre, help="[N]")
+    p.add_argument("--horizon", type=cli.count(1, 10**5), default=25, help="steps of the 'within' label (25 x 8 ms = 0.2 s)")
+    p.add_argument("--stride", type=cli.count(1, 10**5), default=5,
+                   help="offline fits use every stride-th step of the training part")
+    p.add_argument("--pool-stride", type=cli.count(1, 10**5), default=4, help="the pooled fit thins its rows by this much more")
+    p.add_argument("--prior-stride", type=cli.count(1, 10**5), default=25,
+                   help="the fleet prior uses every this-th step of the other arms")
+    p.add_argument("--epochs", type=cli.count(1, 10**5), default=30, help="offline fit epochs")
+    p.add_argument("--batch", type=cli.count(1, 10**6), default=256, help="offline fit batch size")
+    p.add_argument("--window", type=cli.count(1, 10**6), default=256, help="replay: steps scored per iteration")
+    p.add_argument("--kernel-gamma", type=cli.positive(1e6), nargs="+", default=[1.0, 10.0, 100.0],
+                   help="kernel peer RBF widths tried [1 / normalised unit^2]")
+    p.add_argument("--chunk", type=cli.count(1, 10**6), default=250, help="control steps per compiled call")
     p.add_argument("--quick", action="store_true", help="CPU check: 6 arms, 7 x 20 s, 8 epochs")
-    p.add_argument("--phases", choices=["all", "ceilings", "online"], default="all",
+    p.add_argument("--phases", type=cli.choice("all", "ceilings", "online"), default="all",
                    help="after recording: the offline ceilings, the online learners, or both")
-    p.add_argument("--merge", type=str, nargs="+", default=None, metavar="JSON",
+    p.add_argument("--merge", type=cli.json_file(), nargs="+", default=None, metavar="JSON",
                    help="no run: merge learnability.json files of one recording (e.g. --phases ceilings and "
                         "--phases online run side by side) into OUT")
-    p.add_argument("--out", type=str, default="out/learnability")
+    p.add_argument("--out", type=cli.out_dir(), default="out/learnability", help="output folder")
     p.add_argument("--no-progress", action="store_true")
     return p
 
 
-def main():
-    p = parser()
-    args = p.parse_args()
+def parse_args(argv=None):
+    """Flags checked and the motion fitted to whole chunks, before anything is built."""
+    p = build_parser()
+    args = p.parse_args(argv)
     if args.quick:
         args.arms, args.segment_seconds, args.epochs = 6, 20.0, 8
-    for name in ("arms", "epochs", "batch", "window", "chunk", "stride", "pool_stride", "prior_stride", "horizon"):
-        if getattr(args, name) < 1:
-            p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    if args.segments < 3:
-        p.error(f"--segments must be >= 3 (training, validation, test), got {args.segments}")
-    if args.arms < 2:
-        p.error("--arms must be >= 2 (the fleet prior needs another arm)")
-    if not (np.isfinite(args.segment_seconds) and args.segment_seconds > 0):
-        p.error(f"--segment-seconds must be a positive number, got {args.segment_seconds}")
+    n = args.segment_seconds / CONTROL_DT
+    if abs(n - round(n)) > 1e-6 or round(n) % args.chunk:
+        p.error(f"--segment-seconds {args.segment_seconds:g} is not whole chunks of --chunk {args.chunk} steps "
+                f"of {CONTROL_DT * 1e3:g} ms")
+    if args.merge is None and args.horizon > n:
+        p.error(f"--horizon {args.horizon} is longer than one motion ({round(n)} steps)")
+    return args
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    p = build_parser()  # for the usage errors found while merging
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     if args.merge:
@@ -589,9 +597,7 @@ def main():
     facts = runner.environment(mujoco=mujoco.__version__)
     arm = arm_lib.make_arm()
     dt = arm.plant.dt
-    n = args.segment_seconds / dt
-    if abs(n - round(n)) > 1e-6 or round(n) % args.chunk:
-        p.error(f"--segment-seconds {args.segment_seconds:g} is not whole chunks of {args.chunk} steps of {dt * 1e3:g} ms")
+    assert abs(dt - CONTROL_DT) < 1e-12, dt
     print(f"device {facts['device']}: {args.arms} arms x {args.segments} motions x {args.segment_seconds:g} s", flush=True)
     models, axes = rnd.randomize(arm.nominal, jax.random.split(jax.random.key(args.seed), args.arms))
     key = jax.random.key(args.seed + 1000)

@@ -22,8 +22,10 @@ from dan_jax import cli
 from dan_jax.testing import load_script
 
 ROOT = Path(__file__).resolve().parents[1]
+#: scripts that take no command line at all (checked: they never build a parser)
+NO_FLAGS = {"examples/quickstart.py"}
 SCRIPTS = sorted(str(p.relative_to(ROOT)) for d in ("examples", "benchmarks", "benchmarks/tools")
-                 for p in (ROOT / d).glob("*.py"))
+                 for p in (ROOT / d).glob("*.py") if str(p.relative_to(ROOT)) not in NO_FLAGS)
 MODULES = ["sims/inspect.py"]  # run as python -m sims.inspect
 #: flags a script needs beyond its parser's required ones (checked after parsing)
 EXTRA = {"benchmarks/modification_study.py": ["--dan", "{checkpoint}"]}
@@ -109,6 +111,13 @@ def _refused(mod, argv, capsys) -> str:
     assert len(err.strip().splitlines()) == 1, err
     assert "Traceback" not in err
     return err
+
+
+@pytest.mark.parametrize("path", sorted(NO_FLAGS))
+def test_scripts_without_flags_read_no_command_line(path):
+    """A script left out of the flag checks parses no arguments at all."""
+    text = (ROOT / path).read_text()
+    assert "argparse" not in text and "sys.argv" not in text and "parse_args" not in text
 
 
 @pytest.mark.parametrize("path", SCRIPTS + MODULES)

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import toy_plant as tp
+from dan_jax import testing as tp
 from dan_jax import ModifyParams, ik, judge, loop, modify, network
 from dan_jax.loop import LoopParams
 

@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-import toy_plant as tp
+from dan_jax import testing as tp
 
 from dan_jax import (
     CommandParams,

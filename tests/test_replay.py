@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import toy_plant as tp
+from dan_jax import testing as tp
 from dan_jax import CommandParams, OnlineParams, PretrainParams, loop, online, pretrain, replay
 from dan_jax.loop import LoopConfig, LoopParams
 
