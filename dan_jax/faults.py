@@ -75,6 +75,9 @@ SENSOR_KINDS = SENSOR_STUCK | SENSOR_ZERO | SENSOR_SPIKE | SENSOR_NAN | SENSOR_I
 #: Set by the closed loop itself (not by a plant): a reading was non-finite or beyond
 #: the sensor's full scale (``SafetyParams.f_clip``).
 READING_INVALID = 1 << 15
+#: Set by :mod:`dan_jax.controller`: the driver's ``l_ref`` was non-finite; the previous
+#: target was held instead.
+COMMAND_INVALID = 1 << 14
 
 #: Magnitude of random episodes per kind when none is given: spike [N], inf sign,
 #: slow motor [mm/step] (6 mm/s), slack [mm]; payload has no plant-free default.
@@ -85,6 +88,7 @@ def names(code) -> list[str]:
     """The kinds set in a fault code, e.g. ``['SENSOR_NAN']`` (host side)."""
     code = int(code)
     out = [k for i, k in enumerate(KINDS) if code & (1 << i)]
+    out += ["COMMAND_INVALID"] if code & COMMAND_INVALID else []
     return out + (["READING_INVALID"] if code & READING_INVALID else [])
 
 

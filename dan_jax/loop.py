@@ -170,64 +170,108 @@ def init(
     )
 
 
+def propose(config: LoopConfig, variables, l_ref, l_prev, params: LoopParams, theta=None, f_target=None,
+            geometric: GeometricModel | None = None):
+    """Steps 2 of the loop: the target command ``l_target`` for ``l_ref`` (modified or not).
+
+    Shared by :func:`make_step` and :mod:`dan_jax.controller`. ``theta``/``f_target``
+    (the posture and tension behind ``l_ref``) are needed by ``dan_input="joint"`` and
+    ``modify_space="joint"`` only. Returns ``(l_target, p_ref, p_pred, modified)`` with
+    ``p_pred`` the DAN's prediction for ``l_target`` before this step's update.
+    """
+    dan = lambda x: network.predict(variables, x, config.dan)  # noqa: E731
+    if config.modify and config.modify_space == "joint":
+        l_target, minfo = modify.modify_joint(dan, geometric.muscle_length, l_ref, theta, f_target,
+                                              geometric.joint_lower, geometric.joint_upper, params.modify)
+        return l_target, minfo.p_ref, minfo.p_safe, minfo.modified
+    if config.modify:
+        l_target, minfo = modify.modify(dan, l_ref, l_prev, params.modify)
+        return l_target, minfo.p_ref, minfo.p_safe, minfo.modified
+    p = dan(_dan_x(config, l_ref, theta))
+    return l_ref, p, p, jnp.zeros((), bool)
+
+
+class Sensed(NamedTuple):
+    """What steps 5 of the loop make of one measured tension (see :func:`sense`)."""
+
+    safety: safety.SafetyState  # relaxation after this reading
+    info: safety.SafetyInfo
+    label: jax.Array  # () the danger label p
+    label_learn: jax.Array  # () p, or NaN when the step is faulty (the learner keeps no NaN)
+    fault: jax.Array  # () int32 fault bitmask (dan_jax.faults kinds | READING_INVALID)
+    finite: jax.Array  # () bool, the plant reported finite physics
+
+
+def sense(config: LoopConfig, safety_state: safety.SafetyState, meas, params: LoopParams) -> Sensed:
+    """Steps 5 of the loop: the safety mechanism reacts to a measurement; the danger label.
+
+    ``meas`` needs ``.tension`` (m,) [N] and ``.extras`` (optional ``sensor_fault``,
+    ``fault``, ``finite``; see the module docstring). Shared by :func:`make_step` and
+    :mod:`dan_jax.controller`.
+    """
+    # readings the plant flags as invalid count as non-finite, so the mechanism relaxes those muscles
+    tension = meas.tension
+    flagged = getattr(meas.extras, "sensor_fault", None)
+    if flagged is not None:
+        tension = jnp.where(flagged, jnp.nan, tension)
+    safety_state, sinfo = safety.step(safety_state, tension, params.safety)
+    p = jnp.asarray(config.label(sinfo, meas), jnp.float32)
+    finite = jnp.asarray(getattr(meas.extras, "finite", True), bool)
+    plausible = jnp.all(jnp.abs(meas.tension) <= params.safety.f_clip)  # False for NaN
+    fault = jnp.asarray(getattr(meas.extras, "fault", 0), jnp.int32) | jnp.where(
+        plausible, 0, faults.READING_INVALID).astype(jnp.int32)
+    # A label measured during a fault is not evidence about the arm: give the
+    # learner NaN, which it never buffers.
+    p_learn = jnp.where((fault == 0) & finite, p, jnp.nan)
+    return Sensed(safety=safety_state, info=sinfo, label=p, label_learn=p_learn, fault=fault, finite=finite)
+
+
+def learn(config: LoopConfig, x, p_learn, learner: online.OnlineState, params: LoopParams, p_pred,
+          update: bool | None = None):
+    """Step 6 of the loop: the learner sees ``(x, p)``; returns ``(learner, added, updated, loss)``.
+
+    ``update`` (default: ``update_every == 1`` and no ``update_slots``, the paper) runs
+    the update in the same step (:func:`dan_jax.online.step`); otherwise the datum is
+    only accumulated and the update runs elsewhere (end of a block, or an
+    asynchronous learner). Shared by :func:`make_step` and :mod:`dan_jax.controller`.
+    """
+    if update is None:
+        update = config.update_every == 1 and not config.update_slots
+    if config.learn and update:
+        learner, linfo = online.step(x, p_learn, learner, params.online, config.dan, p_pred=p_pred)
+        return learner, linfo.added, linfo.updated, linfo.loss
+    if config.learn:
+        learner, added = online.accumulate(x, p_learn, learner, params.online, p_pred)
+        return learner, added, jnp.zeros((), bool), jnp.full((), jnp.nan)
+    z = jnp.zeros((), bool)
+    return learner, z, z, jnp.full((), jnp.nan)
+
+
 def make_step(plant: Plant, geometric: GeometricModel, config: LoopConfig = LoopConfig()):
     """``step(state, model, params) -> (state, StepRecord)`` for one arm."""
 
     def step(state: LoopState, model, params: LoopParams):
         key, k_cmd, k_plant = jax.random.split(state.key, 3)
-        dan = lambda x: network.predict(state.learner.variables, x, config.dan)  # noqa: E731
 
         # 1. command
         cmd_state, cmd = commands.step(k_cmd, state.command, geometric, params.commands, plant.dt)
         l_ref = cmd.l_ref
 
         # 2. modify
-        if config.modify and config.modify_space == "joint":
-            l_target, minfo = modify.modify_joint(dan, geometric.muscle_length, l_ref, cmd.theta, cmd.f_target,
-                                                  geometric.joint_lower, geometric.joint_upper, params.modify)
-            p_ref, p_pred, modified = minfo.p_ref, minfo.p_safe, minfo.modified
-        elif config.modify:
-            l_target, minfo = modify.modify(dan, l_ref, state.l_sent, params.modify)
-            p_ref, p_pred, modified = minfo.p_ref, minfo.p_safe, minfo.modified
-        else:
-            l_target = l_ref
-            p_ref = p_pred = dan(_dan_x(config, l_ref, cmd.theta))
-            modified = jnp.zeros((), bool)
+        l_target, p_ref, p_pred, modified = propose(config, state.learner.variables, l_ref, state.l_sent, params,
+                                                    cmd.theta, cmd.f_target, geometric)
 
         # 3. safety: relaxation from the last tension, 4. physics
         sent = safety.command(l_target, state.safety)
         plant_state, meas = plant.step(k_plant, sent, state.plant, model)
 
-        # 5. label: the safety mechanism reacts to the new tension; readings the plant
-        # flags as invalid count as non-finite, so the mechanism relaxes those muscles.
-        tension = meas.tension
-        flagged = getattr(meas.extras, "sensor_fault", None)
-        if flagged is not None:
-            tension = jnp.where(flagged, jnp.nan, tension)
-        safety_state, sinfo = safety.step(state.safety, tension, params.safety)
-        p = jnp.asarray(config.label(sinfo, meas), jnp.float32)
-        finite = jnp.asarray(getattr(meas.extras, "finite", True), bool)
-        plausible = jnp.all(jnp.abs(meas.tension) <= params.safety.f_clip)  # False for NaN
-        fault = jnp.asarray(getattr(meas.extras, "fault", 0), jnp.int32) | jnp.where(
-            plausible, 0, faults.READING_INVALID).astype(jnp.int32)
-        # A label measured during a fault is not evidence about the arm: give the
-        # learner NaN, which it never buffers.
-        p_learn = jnp.where((fault == 0) & finite, p, jnp.nan)
+        # 5. label: the safety mechanism reacts to the new tension
+        sensed = sense(config, state.safety, meas, params)
+        safety_state, sinfo, p = sensed.safety, sensed.info, sensed.label
 
         # 6. learn
-        learner = state.learner
-        if config.learn and config.update_every == 1 and not config.update_slots:
-            learner, linfo = online.step(
-                _dan_x(config, l_target, cmd.theta), p_learn, learner, params.online, config.dan, p_pred=p_pred
-            )
-            added, updated, loss = linfo.added, linfo.updated, linfo.loss
-        elif config.learn:  # the update runs at the end of the block (make_rollout, batched_rollout)
-            learner, added = online.accumulate(_dan_x(config, l_target, cmd.theta), p_learn, learner, params.online, p_pred)
-            updated = jnp.zeros((), bool)
-            loss = jnp.full((), jnp.nan)
-        else:
-            added = updated = jnp.zeros((), bool)
-            loss = jnp.full((), jnp.nan)
+        learner, added, updated, loss = learn(config, _dan_x(config, l_target, cmd.theta), sensed.label_learn,
+                                              state.learner, params, p_pred)
 
         # 7. metrics
         vectors = ()
@@ -245,8 +289,8 @@ def make_step(plant: Plant, geometric: GeometricModel, config: LoopConfig = Loop
             loss=loss,
             tension_max=jnp.max(sinfo.tension),
             dl_max=jnp.max(safety_state.dl),
-            finite=finite,
-            fault=fault,
+            finite=sensed.finite,
+            fault=sensed.fault,
             vectors=vectors,
             extras=meas.extras if config.record_extras else (),
         )

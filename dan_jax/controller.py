@@ -1,0 +1,323 @@
+"""The controller a robot's driver calls once per control period (8 ms), for one arm.
+
+:mod:`dan_jax.loop` runs the whole system with the plant *inside* ``jit``; a real
+robot's driver does I/O and cannot be traced. This module is the other half: a pure,
+jitted ``step(state, l_ref, tension, params) -> (state, sent, info)`` that the driver
+calls with the newest measured tension, built from the same pieces as
+:func:`dan_jax.loop.make_step` (:func:`dan_jax.loop.propose`, :func:`~dan_jax.loop.sense`,
+:func:`~dan_jax.loop.learn`), so that both send the same commands for the same
+measurements (tested bit for bit on a replayed toy plant).
+
+One call, with the tension ``f`` measured after the previous command was applied:
+
+1. **sense** — the safety mechanism reacts to ``f``; the danger label ``p`` it gives
+   belongs to the *previous* command;
+2. **learn** — the learner sees ``(l_target_prev, p)`` with the prediction made when
+   ``l_target_prev`` was chosen (``schedule="sync"``: the update runs here, the paper;
+   ``"async"``: the datum is only buffered and :class:`dan_jax.driver.AsyncLearner`
+   trains beside the loop);
+3. **modify** — the new target ``l_target`` for ``l_ref`` (if ``modify``), searched from
+   the previous target, with the network after step 2;
+4. **send** — ``sent = l_target + dl``, the relaxation from ``f``.
+
+This is the order of :func:`dan_jax.loop.make_step`, which interleaves the same pieces
+around its physics call: there the relaxation sent at step ``t`` comes from the tension
+measured at the end of step ``t - 1``, and the label of step ``t`` from the tension
+measured after command ``t``; here that label arrives with the next call, so the state
+keeps the previous target and its prediction to pair with it. The first call labels
+nothing (no command has been sent yet) but still runs the safety mechanism on its
+reading.
+
+Fail-safe: a non-finite or out-of-range tension relaxes that muscle and gives the
+learner no datum (as in the closed loop); a non-finite ``l_ref`` holds the previous
+target (fault bit :data:`dan_jax.faults.COMMAND_INVALID`), so ``sent`` is finite
+whenever one finite target has been seen (give :func:`init` the robot's current
+lengths as ``l_current`` and it always is).
+
+Example::
+
+    >>> import jax, jax.numpy as jnp
+    >>> from dan_jax import controller, network
+    >>> v = network.init(jax.random.key(0), 3, l_mean=jnp.full(3, 300.0), l_scale=jnp.full(3, 20.0))
+    >>> s = controller.init(jax.random.key(1), v, 3, l_current=jnp.full(3, 300.0))
+    >>> s, sent, info = controller.step(s, jnp.full(3, 301.0), jnp.array([10.0, 250.0, 10.0]))
+    >>> [round(x, 2) for x in sent.tolist()]  # 0.003 mm/N * 50 N on the loaded muscle
+    [301.0, 301.15, 301.0]
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from dan_jax import checkpoint, faults, labels, loop, online, safety
+from dan_jax.loop import LoopConfig, LoopParams
+from dan_jax.params import DANConfig
+
+#: The controller's sweepable numbers are the loop's (``commands`` is unused here).
+ControllerParams = LoopParams
+
+SCHEDULES = ("sync", "async")
+
+
+@dataclasses.dataclass(frozen=True)
+class ControllerConfig:
+    """Static switches of the controller (changing one recompiles).
+
+    Attributes:
+      learn: buffer the robot's danger labels and train the DAN online.
+      modify: muscle-length modification (the paper's, in length space) before sending.
+      label: ``(safety_info, reading) -> p`` danger label; ``reading`` has ``.tension``
+        (m,) [N] and ``.extras`` (``fault``, ``sensor_fault``), no joint angles: a robot's
+        controller does not know them.
+      dan: network shape.
+      schedule: ``"sync"``: the online update runs inside the step that keeps the datum
+        (the paper; its worst case is the latency tail); ``"async"`` [ours]: the step only
+        buffers and marks ``learner.pending``; :class:`dan_jax.driver.AsyncLearner` trains
+        on a snapshot in a worker thread and swaps the weights in between periods.
+    """
+
+    learn: bool = True
+    modify: bool = False
+    label: Callable = labels.safety_active
+    dan: DANConfig = DANConfig()
+    schedule: str = "sync"
+
+    def __post_init__(self):
+        if self.schedule not in SCHEDULES:
+            raise ValueError(f"ControllerConfig.schedule must be one of {SCHEDULES}, got {self.schedule!r}")
+        if not callable(self.label):
+            raise ValueError(f"ControllerConfig.label must be a function (safety_info, reading) -> p, "
+                             f"got {self.label!r}")
+
+    def loop_config(self) -> LoopConfig:
+        """The :class:`dan_jax.loop.LoopConfig` whose step this controller reproduces."""
+        return LoopConfig(learn=self.learn, modify=self.modify, label=self.label, dan=self.dan)
+
+
+class ControllerState(NamedTuple):
+    safety: safety.SafetyState  # relaxation from the newest reading
+    learner: online.OnlineState  # DAN, optimizer state, buffer
+    l_target: jax.Array  # (m,) [mm] target of the previous command (before relaxation); NaN if unknown
+    p_pred: jax.Array  # () the DAN's prediction for l_target when it was chosen
+    has_prev: jax.Array  # () bool, a command was sent: the next reading labels it
+    t: jax.Array  # () int32 steps taken
+
+
+class Extras(NamedTuple):
+    """What the driver knows about a reading beyond its value (see :mod:`dan_jax.loop`)."""
+
+    fault: jax.Array  # () int32 the driver's own error bits (dan_jax.faults kinds), 0 healthy
+    sensor_fault: jax.Array  # (m,) bool, readings the driver knows to be invalid
+
+
+class Reading(NamedTuple):
+    """The measurement a label function sees."""
+
+    tension: jax.Array  # (m,) [N] as measured
+    extras: Extras
+
+
+class StepInfo(NamedTuple):
+    label: jax.Array  # () danger label of the PREVIOUS command (NaN on the first call)
+    fault: jax.Array  # () int32 fault bits of this call (faults kinds | READING_INVALID | COMMAND_INVALID)
+    added: jax.Array  # () bool, the learner kept the previous command's datum
+    updated: jax.Array  # () bool, the network was updated in this step (sync schedule)
+    loss: jax.Array  # () update loss (NaN when none)
+    pending: jax.Array  # () bool, a kept datum awaits an update (async schedule)
+    p_ref: jax.Array  # () DAN's prediction for l_ref
+    p_pred: jax.Array  # () DAN's prediction for l_target
+    modified: jax.Array  # () bool, modification ran
+    l_target: jax.Array  # (m,) [mm] the command before relaxation
+    dl_max: jax.Array  # () [mm] largest relaxation
+    tension_max: jax.Array  # () [N] largest tension used (after the fail-safe)
+    ok: jax.Array  # () bool, sent is finite
+
+
+def init(key: jax.Array, variables, n_muscles: int, params: ControllerParams = ControllerParams(),
+         l_current=None) -> ControllerState:
+    """Initial state: no relaxation, empty buffer, the given (e.g. pretrained) DAN.
+
+    Args:
+      key: PRNG key of the learner (shuffling).
+      variables: DAN variables (:func:`dan_jax.pretrain.pretrain`, or a DAN learned in
+        simulation: see docs/robot.md).
+      n_muscles: ``m``; must match the network's input.
+      params: controller parameters (only ``online`` is read here).
+      l_current: (m,) [mm] the robot's current commanded lengths: where the first
+        modification search starts, and what a non-finite first ``l_ref`` holds.
+    """
+    if not isinstance(n_muscles, int) or isinstance(n_muscles, bool) or n_muscles < 1:
+        raise ValueError(f"n_muscles must be a positive int, got {n_muscles!r}")
+    m_net = int(variables["norm"]["mean"].shape[-1])
+    if m_net != n_muscles:
+        raise ValueError(f"the DAN takes {m_net} muscle lengths, but n_muscles={n_muscles}")
+    if l_current is None:
+        l0 = jnp.full((n_muscles,), jnp.nan, jnp.float32)
+    else:
+        l0 = jnp.asarray(l_current, jnp.float32)
+        if l0.shape != (n_muscles,):
+            raise ValueError(f"l_current must have shape ({n_muscles},) [mm], got {l0.shape}")
+    return ControllerState(
+        safety=safety.init(n_muscles),
+        learner=online.init(key, variables, params.online),
+        l_target=l0,
+        p_pred=jnp.full((), jnp.nan, jnp.float32),
+        has_prev=jnp.zeros((), bool),
+        t=jnp.zeros((), jnp.int32),
+    )
+
+
+def make_step(config: ControllerConfig = ControllerConfig()):
+    """The pure, unjitted ``step(state, l_ref, tension, params, fault=None, sensor_fault=None)``
+    for ``config``; :func:`step` is it jitted. Wrap it yourself to count traces or vmap it."""
+    lc = config.loop_config()
+    sync = config.schedule == "sync"
+
+    def step_fn(state: ControllerState, l_ref, tension, params: ControllerParams = ControllerParams(),
+                fault=None, sensor_fault=None):
+        m = state.l_target.shape[0]
+        l_ref = jnp.asarray(l_ref, jnp.float32)
+        tension = jnp.asarray(tension, jnp.float32)
+        if l_ref.shape != (m,):
+            raise ValueError(f"l_ref must have shape ({m},) [mm], one length per muscle, got {l_ref.shape}")
+        if tension.shape != (m,):
+            raise ValueError(f"tension must have shape ({m},) [N], one reading per muscle, got {tension.shape}")
+        flags = jnp.zeros((m,), bool) if sensor_fault is None else jnp.asarray(sensor_fault, bool)
+        if flags.shape != (m,):
+            raise ValueError(f"sensor_fault must have shape ({m},) (bool per muscle), got {flags.shape}")
+        code = jnp.zeros((), jnp.int32) if fault is None else jnp.asarray(fault, jnp.int32)
+        if code.shape != ():
+            raise ValueError(f"fault must be a scalar int bitmask, got shape {code.shape}")
+
+        # 1. sense: the label belongs to the previous command
+        sensed = loop.sense(lc, state.safety, Reading(tension, Extras(code, flags)), params)
+
+        # 2. learn from (previous target, its label); nothing to pair on the first call,
+        # and the learner is left untouched then (its key included), as the closed loop's
+        p_learn = jnp.where(state.has_prev, sensed.label_learn, jnp.nan)
+        learner, added, updated, loss = loop.learn(lc, state.l_target, p_learn, state.learner, params,
+                                                   state.p_pred, update=sync)
+        if config.learn:
+            learner = jax.tree.map(lambda a, b: jnp.where(state.has_prev, a, b), learner, state.learner)
+            updated = updated & state.has_prev
+
+        # 3. modify, with the network after this step's update; a non-finite l_ref holds the last target
+        ref_ok = jnp.all(jnp.isfinite(l_ref))
+        l_ref_used = jnp.where(ref_ok, l_ref, state.l_target)
+        l_target, p_ref, p_pred, modified = loop.propose(lc, learner.variables, l_ref_used, state.l_target, params)
+
+        # 4. send with the relaxation from this reading
+        sent = safety.command(l_target, sensed.safety)
+        fault_code = sensed.fault | jnp.where(ref_ok, 0, faults.COMMAND_INVALID).astype(jnp.int32)
+        info = StepInfo(
+            label=jnp.where(state.has_prev, sensed.label, jnp.nan),
+            fault=fault_code,
+            added=added,
+            updated=updated,
+            loss=loss,
+            pending=learner.pending,
+            p_ref=p_ref,
+            p_pred=p_pred,
+            modified=modified,
+            l_target=l_target,
+            dl_max=jnp.max(sensed.safety.dl),
+            tension_max=jnp.max(sensed.info.tension),
+            ok=jnp.all(jnp.isfinite(sent)),
+        )
+        new = ControllerState(safety=sensed.safety, learner=learner, l_target=l_target, p_pred=p_pred,
+                              has_prev=jnp.ones((), bool), t=state.t + 1)
+        return new, sent, info
+
+    return step_fn
+
+
+_STEPS: dict = {}
+
+
+def step(state: ControllerState, l_ref, tension, params: ControllerParams = ControllerParams(),
+         config: ControllerConfig = ControllerConfig(), fault=None, sensor_fault=None):
+    """One control period (jitted once per config and input signature).
+
+    Args:
+      state: from :func:`init`, the previous call, or :func:`restore`.
+      l_ref: (m,) [mm] the command the motion generator wants now.
+      tension: (m,) [N] the newest measured tension (after the previous command).
+      params: thresholds, gains, learning rates (traced).
+      config: static switches.
+      fault: () int the driver's error bits for this reading (0 or None: healthy).
+      sensor_fault: (m,) bool readings the driver knows to be invalid (relaxed, not learned).
+
+    Returns:
+      ``(state, sent, info)``: ``sent`` (m,) [mm] goes to the robot now.
+    """
+    fn = _STEPS.get(config)
+    if fn is None:
+        fn = _STEPS[config] = jax.jit(make_step(config))
+    return fn(state, l_ref, tension, params, fault, sensor_fault)
+
+
+def set_variables(state: ControllerState, variables) -> ControllerState:
+    """Swap a network in (e.g. a DAN learned in simulation), keeping buffer and optimizer state."""
+    old = jax.tree.structure(state.learner.variables)
+    if jax.tree.structure(variables) != old:
+        raise ValueError("variables do not have the structure of the controller's DAN")
+    for a, b in zip(jax.tree.leaves(variables), jax.tree.leaves(state.learner.variables)):
+        if jnp.shape(a) != jnp.shape(b):
+            raise ValueError(f"variables' shapes differ from the controller's DAN: {jnp.shape(a)} vs {jnp.shape(b)}")
+    return state._replace(learner=state.learner._replace(variables=variables))
+
+
+def describe(config: ControllerConfig, n_muscles: int) -> dict:
+    """JSON-able static description saved with a checkpoint (and compared on restore)."""
+    label = getattr(config.label, "__qualname__", repr(config.label))
+    return {"n_muscles": int(n_muscles), "learn": config.learn, "modify": config.modify, "label": label,
+            "dan_hidden": list(config.dan.hidden), "schedule": config.schedule}
+
+
+def save(directory, state: ControllerState, config: ControllerConfig = ControllerConfig(),
+         metadata: dict | None = None):
+    """Write the whole controller state as ``<directory>/step_<t>`` (impure: file I/O).
+
+    Uses :mod:`dan_jax.checkpoint` (orbax, fingerprint and SHA-256 digest). A complete
+    checkpoint is never overwritten: saving twice at the same step raises
+    ``FileExistsError`` and leaves the first one untouched. With the asynchronous
+    learner, call :meth:`dan_jax.driver.AsyncLearner.finish` first so an update in
+    flight is not lost.
+    """
+    meta = {"controller": describe(config, state.l_target.shape[0]), **(metadata or {})}
+    return checkpoint.save(directory, int(state.t), state, meta)
+
+
+def restore(directory, like: ControllerState, config: ControllerConfig | None = None,
+            step: int | None = None) -> ControllerState:
+    """The latest (or given) saved state, shaped like ``like`` (e.g. a fresh :func:`init`).
+
+    Raises ``ValueError`` when the checkpoint's shapes differ (muscle count, buffer size,
+    network widths) or, given ``config``, when it was written by a controller with
+    other static switches; ``FileNotFoundError`` when there is none.
+    """
+    if config is not None:
+        saved = checkpoint.metadata(directory, step).get("controller")
+        want = describe(config, like.l_target.shape[0])
+        # the schedule may change between runs: the state is the same for both
+        keys = sorted(k for k in set(saved or {}) | set(want)
+                      if k != "schedule" and (saved or {}).get(k) != want.get(k))
+        if saved is not None and keys:
+            raise ValueError(f"checkpoint in {directory} was written by another controller config "
+                             f"(differs in {keys}); refusing to restore it")
+    _, state = checkpoint.restore(directory, like, step)
+    return jax.device_put(state)
+
+
+def latest_step(directory) -> int | None:
+    """Step of the newest complete checkpoint in ``directory``, or None."""
+    s = checkpoint.steps(directory)
+    return s[-1] if s else None
+
+
+__all__ = ["ControllerConfig", "ControllerParams", "ControllerState", "Extras", "Reading", "StepInfo", "init",
+           "latest_step", "make_step", "restore", "save", "set_variables", "step"]

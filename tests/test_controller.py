@@ -1,0 +1,140 @@
+"""The driver-side controller: the closed loop's commands, bit for bit, from replayed measurements."""
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import toy_plant as tp
+from dan_jax import CommandParams, OnlineParams, PretrainParams, controller, faults, loop, pretrain
+from dan_jax.controller import ControllerConfig
+from dan_jax.loop import LoopConfig, LoopParams
+
+GEO = tp.GEOMETRIC
+PARAMS = LoopParams(online=OnlineParams(c_diff=2.0, n_thre=3), commands=CommandParams(period=0.4))
+T = 300
+
+
+@pytest.fixture(scope="module")
+def dan():
+    return jax.jit(lambda k: pretrain.pretrain(k, GEO, PretrainParams(n_samples=2000, epochs=20))[0])(jax.random.key(0))
+
+
+def closed_loop(dan, modify: bool, seed: int = 5):
+    """One toy arm in the jitted closed loop, its vectors recorded."""
+    m = tp.models(jax.random.key(1), 1)
+    # actual limits well inside the model's: danger is frequent, so the learner keeps data and updates
+    model = jax.tree.map(lambda x: x[0], {**m, "limit": jnp.array([[0.5, 0.6]])})
+    key = jax.random.key(seed)
+    s0 = loop.init(key, tp.PLANT, GEO, dan, model, PARAMS)
+    cfg = LoopConfig(modify=modify, record_vectors=True)
+    s, rec = jax.jit(loop.make_rollout(tp.PLANT, GEO, cfg), static_argnums=3)(s0, model, PARAMS, T)
+    return key, s0, s, jax.device_get(rec)
+
+
+@pytest.fixture(scope="module")
+def plain_run(dan):
+    """The closed loop without modification (shared: compiling it costs most of this module's time)."""
+    return closed_loop(dan, False)
+
+
+def replay(dan, key, s0, rec, config, n=None):
+    """Feed the controller the loop's l_ref and, one call later, the tension each command produced."""
+    k_learn = jax.random.split(key, 4)[2]  # the learner's key in loop.init
+    state = controller.init(k_learn, dan, GEO.n_muscles, PARAMS, l_current=s0.l_sent)
+    chex.clear_trace_counter()  # the counter is per function code, shared by every config
+    fn = jax.jit(chex.assert_max_traces(controller.make_step(config), n=1))
+    v = rec.vectors
+    sent, infos = [], []
+    n = T if n is None else n
+    for t in range(n):
+        f = np.zeros(GEO.n_muscles, np.float32) if t == 0 else v["tension"][t - 1]
+        state, out, info = fn(state, v["l_ref"][t], f, PARAMS)
+        sent.append(np.asarray(out))
+        infos.append(jax.device_get(info))
+    return state, np.stack(sent), infos, fn
+
+
+@pytest.mark.parametrize("modify", [False, True])
+def test_commands_bit_identical_to_closed_loop(dan, plain_run, modify):
+    """Same commands, same labels, same learner as loop.make_step, on the plant's measurements replayed."""
+    key, s0, s_loop, rec = closed_loop(dan, True) if modify else plain_run
+    assert rec.updated.sum() >= 3, "the run must exercise online updates"
+    if modify:
+        assert rec.modified.any()
+    state, sent, infos, fn = replay(dan, key, s0, rec, ControllerConfig(modify=modify))
+    np.testing.assert_array_equal(sent, rec.vectors["sent"])
+    labels = np.array([i.label for i in infos])
+    assert np.isnan(labels[0])
+    np.testing.assert_array_equal(labels[1:], rec.label[:-1])
+    np.testing.assert_array_equal([i.updated for i in infos][1:], rec.updated[:-1])
+    # one more reading labels the last command; the learner then equals the loop's
+    state, _, _ = fn(state, rec.vectors["l_ref"][-1], rec.vectors["tension"][-1], PARAMS)
+    chex.assert_trees_all_equal(state.learner, s_loop.learner)
+    chex.assert_trees_all_equal(state.safety, s_loop.safety)
+
+
+def test_async_schedule_buffers_without_updating(dan, plain_run):
+    """schedule='async' keeps the same data as 'sync' would first, but never updates inside the step."""
+    key, s0, _, rec = plain_run
+    state, sent, infos, _ = replay(dan, key, s0, rec, ControllerConfig(schedule="async"), n=120)
+    assert not any(i.updated for i in infos)
+    assert any(i.pending for i in infos)
+    chex.assert_trees_all_equal(state.learner.variables, dan)
+    np.testing.assert_array_equal(sent, rec.vectors["sent"][:120])  # modify off: commands do not depend on the DAN
+
+
+def test_nan_tension_relaxes_and_is_not_learned(dan):
+    """A NaN reading relaxes its muscle, flags READING_INVALID, gives no datum and never a NaN command."""
+    cfg = ControllerConfig()
+    l0 = jnp.full((GEO.n_muscles,), 300.0)
+    s = controller.init(jax.random.key(0), dan, GEO.n_muscles, PARAMS, l_current=l0)
+    s, _, _ = controller.step(s, l0, jnp.zeros(GEO.n_muscles), PARAMS, cfg)
+    f = jnp.array([jnp.nan, 10.0, 10.0, 10.0])
+    s, sent, info = controller.step(s, l0 + 1.0, f, PARAMS, cfg)
+    assert bool(jnp.all(jnp.isfinite(sent))) and bool(info.ok)
+    assert float(sent[0]) > 301.0 and float(sent[1]) == 301.0  # relaxed only where the reading is bad
+    assert int(info.fault) & faults.READING_INVALID
+    assert not bool(info.added) and int(s.learner.count) == 0
+
+
+def test_nan_command_holds_previous_target(dan):
+    """A non-finite l_ref holds the last target (COMMAND_INVALID), even on the first call."""
+    l0 = jnp.full((GEO.n_muscles,), 300.0)
+    s = controller.init(jax.random.key(0), dan, GEO.n_muscles, PARAMS, l_current=l0)
+    bad = jnp.full((GEO.n_muscles,), jnp.nan)
+    s, sent, info = controller.step(s, bad, jnp.zeros(GEO.n_muscles), PARAMS)
+    np.testing.assert_array_equal(sent, l0)
+    assert int(info.fault) & faults.COMMAND_INVALID and bool(info.ok)
+
+
+def test_bad_input_is_refused(dan):
+    """Wrong shapes and configs give clear errors at the API boundary."""
+    s = controller.init(jax.random.key(0), dan, GEO.n_muscles, PARAMS)
+    with pytest.raises(ValueError, match="tension must have shape"):
+        controller.step(s, jnp.zeros(GEO.n_muscles), jnp.zeros(3), PARAMS)
+    with pytest.raises(ValueError, match="l_ref must have shape"):
+        controller.step(s, jnp.zeros(5), jnp.zeros(GEO.n_muscles), PARAMS)
+    with pytest.raises(ValueError, match="DAN takes 4"):
+        controller.init(jax.random.key(0), dan, 5)
+    with pytest.raises(ValueError, match="schedule"):
+        ControllerConfig(schedule="later")
+
+
+def test_save_restore_round_trip_and_never_overwrites(dan, plain_run, tmp_path):
+    """A saved state restores bit-exactly; saving the same step again refuses; another config is refused."""
+    key, s0, _, rec = plain_run
+    state, _, _, _ = replay(dan, key, s0, rec, ControllerConfig(), n=80)
+    path = controller.save(tmp_path, state)
+    assert path.name == "step_80"
+    like = controller.init(jax.random.key(9), dan, GEO.n_muscles, PARAMS)
+    back = controller.restore(tmp_path, like, ControllerConfig())
+    chex.assert_trees_all_equal(jax.tree.map(np.asarray, jax.tree.map(jax.random.key_data, back.learner.key)),
+                                jax.tree.map(np.asarray, jax.random.key_data(state.learner.key)))
+    chex.assert_trees_all_equal(back._replace(learner=back.learner._replace(key=0)),
+                                state._replace(learner=state.learner._replace(key=0)))
+    with pytest.raises(FileExistsError):
+        controller.save(tmp_path, state)
+    with pytest.raises(ValueError, match="another controller config"):
+        controller.restore(tmp_path, like, ControllerConfig(modify=True))
