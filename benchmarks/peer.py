@@ -89,6 +89,7 @@ from dan_jax.params import (CommandParams, ModifyParams, OnlineParams,  # noqa: 
                             PretrainParams, SafetyParams)
 from sims.arm import make_arm  # noqa: E402
 from sims.config import ArmConfig  # noqa: E402
+from sims.mjc import Physics  # noqa: E402  (MuJoCo C + the NumPy muscle law, shared with the stand-in robot)
 from sims.mjcf import prepare  # noqa: E402
 
 
@@ -154,69 +155,6 @@ def dan_from_flax(variables) -> DAN:
 
 
 # ----------------------------------------------------------------------------- the peer
-
-class Physics:
-    """One arm in MuJoCo C with the NumPy muscle law (mirror of sims/arm.py + sims/muscle.py)."""
-
-    def __init__(self, mj_model, info, muscle, theta0, wire0, seed: int):
-        self.m = mj_model
-        self.d = mujoco.MjData(mj_model)
-        self.d.qpos[np.asarray(info.qpos_adr)] = np.asarray(theta0, np.float64)
-        mujoco.mj_forward(self.m, self.d)
-        self.wire = np.asarray(wire0, np.float64).copy()
-        self.mt = np.asarray(info.muscle_tendon)
-        self.pt = np.asarray(info.prox_tendon)
-        self.jam_idx = np.asarray(info.jam_muscles, dtype=np.int64)
-        self.substeps = info.substeps
-        self.dt = info.control_dt / info.substeps
-        f = lambda x: np.asarray(x, np.float64)  # noqa: E731
-        self.k_lin, self.k_quad, self.damping = f(muscle.k_lin), f(muscle.k_quad), f(muscle.damping)
-        self.offset, self.jam_length = f(muscle.offset), f(muscle.jam_length)
-        self.k_jam, self.v_max, self.f_max = float(muscle.k_jam), float(muscle.v_max), float(muscle.f_max)
-        self.tension_noise = float(muscle.tension_noise)
-        self.rng = np.random.default_rng(seed)
-
-    def _elastic(self, s):
-        s = np.maximum(s, 0.0)
-        return self.k_lin * s + self.k_quad * s * s
-
-    def _stretch_for(self, f):
-        f = np.maximum(f, 0.0)
-        k1, k2 = self.k_lin, self.k_quad
-        return 2.0 * f / (k1 + np.sqrt(k1 * k1 + 4.0 * k2 * f))
-
-    def step(self, cmd):
-        """One 8 ms control period; returns the measured tension (m,) [N]."""
-        m, d = self.m, self.d
-        for _ in range(self.substeps):
-            mujoco.mj_step1(m, d)  # kinematics, tendons, velocities at the current state
-            ten_len = d.ten_length * 1e3
-            ten_vel = d.ten_velocity * 1e3
-            path, prox = ten_len[self.mt], ten_len[self.pt]
-            path_rate, prox_rate = ten_vel[self.mt], ten_vel[self.pt]
-            # motor_step: speed limit, back-driven at f_max
-            wire = self.wire + np.clip(cmd - self.wire, -self.v_max * self.dt, self.v_max * self.dt)
-            l_free = path - self.offset - self._stretch_for(self.f_max)
-            jam_at = prox + self.jam_length - self.offset
-            cap = path - prox - self.jam_length
-            l_jam = jam_at - np.maximum(self.f_max - self._elastic(cap), 0.0) / self.k_jam
-            new_wire = np.maximum(wire, np.where(l_free >= jam_at, l_free, l_jam))
-            wire_rate = (new_wire - self.wire) / self.dt
-            # forces: elastic unit (+ pulley jam)
-            free = path - new_wire - self.offset
-            jammed = free > cap
-            stretch = np.minimum(free, cap)
-            rate = np.where(jammed, path_rate - prox_rate, path_rate - wire_rate)
-            f_el = self._elastic(stretch) + self.damping * rate
-            f_el = np.where(stretch > 0.0, np.maximum(f_el, 0.0), 0.0)
-            f_jam = np.where(jammed, np.maximum(self.k_jam * (free - cap)
-                                                + self.damping * (prox_rate - wire_rate), 0.0), 0.0)
-            d.ctrl[:] = -np.concatenate([f_el, f_jam[self.jam_idx]])  # negative pulls
-            mujoco.mj_step2(m, d)  # actuation, constraints, implicitfast integration
-            self.wire = new_wire
-            tension = f_el + f_jam
-        return tension + self.tension_noise * self.rng.standard_normal(tension.shape)
-
 
 class Controller:
     """Safety mechanism + eager DAN online learning + modification for one arm."""

@@ -1,0 +1,266 @@
+"""The impure side of the real-robot path: the robot interface, the asynchronous learner, the loop.
+
+Everything here does I/O, runs threads or reads clocks, and never runs under ``jit``;
+the control law itself is the pure :func:`dan_jax.controller.step`.
+
+* :class:`Robot` — what a hardware driver implements: ``read()`` blocks until the
+  measurement of the period that just ended, ``write(l)`` sends the next command.
+  The robot's clock paces the loop.
+* :class:`AsyncLearner` [ours] — the online update off the critical path: a worker
+  thread trains on a snapshot of the buffer and hands back new weights, swapped into
+  the controller state between periods, so no control step waits for an update
+  (JAX releases the GIL while compiled code runs).
+* :func:`run` — the driver loop: read, step, write, then (after the command is out)
+  swap weights, log. It times every step from the measurement's arrival to the write.
+
+Example (impure; a robot that echoes a constant tension)::
+
+    >>> import jax, jax.numpy as jnp, numpy as np
+    >>> from dan_jax import controller, driver, network
+    >>> class Echo:
+    ...     n_muscles, dt = 3, 0.008
+    ...     def start(self): pass
+    ...     def stop(self): pass
+    ...     def read(self, timeout=1.0): return np.full(3, 20.0, np.float32)
+    ...     def write(self, l): self.last = l
+    >>> v = network.init(jax.random.key(0), 3, l_mean=jnp.full(3, 300.0), l_scale=jnp.full(3, 20.0))
+    >>> s = controller.init(jax.random.key(1), v, 3, l_current=jnp.full(3, 300.0))
+    >>> refs = (np.full(3, 300.0 + i, np.float32) for i in range(5))
+    >>> s, stats = driver.run(Echo(), s, refs, 5)
+    >>> int(s.t), stats.steps
+    (5, 5)
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import dataclasses
+import time
+from typing import Callable, Iterable, Protocol, runtime_checkable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dan_jax import controller, online
+from dan_jax.controller import ControllerConfig, ControllerParams, ControllerState
+from dan_jax.params import DANConfig, OnlineParams
+
+
+@runtime_checkable
+class Robot(Protocol):
+    """What a robot's driver implements for :func:`run` (impure: hardware I/O).
+
+    Attributes:
+      n_muscles: number of muscles ``m``.
+      dt: control period [s] (the paper's 8 ms).
+    """
+
+    n_muscles: int
+    dt: float
+
+    def start(self) -> None:
+        """Begin streaming measurements (enable the motors at their current lengths)."""
+
+    def stop(self) -> None:
+        """Stop streaming; hold or release the motors as the hardware requires."""
+
+    def read(self, timeout: float = 1.0) -> np.ndarray:
+        """Block until the measurement of the period that just ended: (m,) tension [N].
+
+        NaN marks a reading the driver knows to be invalid (the controller relaxes that
+        muscle and learns nothing from the step). Raise ``TimeoutError`` if none comes.
+        """
+
+    def write(self, lengths: np.ndarray) -> None:
+        """The command for the next period: (m,) muscle lengths [mm]. Must not block."""
+
+
+class AsyncLearner:
+    """The online update beside the control loop (impure: one worker thread).
+
+    Use with ``ControllerConfig(schedule="async")``: the control step only buffers data
+    and sets ``learner.pending``. Call :meth:`exchange` once per period, after the
+    command went out. It (1) swaps in the weights of a finished update, (2) if a datum
+    is pending and the worker is idle, hands the worker a snapshot of the learner (JAX
+    arrays are immutable, so the snapshot is free) and clears ``pending``. The update is
+    :func:`dan_jax.online.update_pending` on that snapshot, so it trains on the buffer
+    as it was when submitted; data kept meanwhile set ``pending`` again and are trained
+    on by the next update. The swap replaces the network, optimizer state, the learner's
+    PRNG key and update count; the buffer stays the controller's.
+
+    Args:
+      params: the online learner's parameters (as in the controller's params).
+      dan: network shape.
+      lag: swap a finished update in no earlier than this many :meth:`exchange` calls
+        after it was submitted (0: as soon as it is done). With ``block=True`` it waits
+        for the update at exactly that call, so replays are deterministic
+        (``benchmarks/async_learning.py`` measures learning against the delay).
+      block: wait for a due update instead of skipping it (replays; never on a robot).
+
+    Exceptions raised in the worker are re-raised by the next :meth:`exchange` (or
+    :meth:`finish`). Use as a context manager, or call :meth:`close`.
+    """
+
+    def __init__(self, params: OnlineParams = OnlineParams(), dan: DANConfig = DANConfig(), lag: int = 0,
+                 block: bool = False):
+        if not isinstance(lag, int) or lag < 0:
+            raise ValueError(f"lag must be an int >= 0, got {lag!r}")
+        self.params, self.lag, self.block = params, lag, block
+        self._update = jax.jit(lambda s, p: online.update_pending(s, p, dan))
+        self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="dan-learner")
+        self._future: concurrent.futures.Future | None = None
+        self._submitted = 0
+        self._calls = 0
+        self._false = jnp.zeros((), bool)  # made once: clearing pending allocates nothing per period
+        self.submitted = 0
+        self.swapped = 0
+        self.rejected = 0
+        self.durations: list[float] = []  # [s] wall time of each update in the worker
+        self.delays: list[int] = []  # periods from submit to swap of each update
+        self.losses: list[float] = []
+
+    def warmup(self, state: ControllerState) -> None:
+        """Compile the update on the state's learner (before the robot starts)."""
+        jax.block_until_ready(self._update(state.learner._replace(pending=jnp.ones((), bool)), self.params))
+
+    def _work(self, snapshot: online.OnlineState):
+        t = time.perf_counter()  # impure: timing inside the worker thread
+        new, applied, rejected, loss = self._update(snapshot, self.params)
+        jax.block_until_ready(new)
+        return new, bool(applied), bool(rejected), float(loss), time.perf_counter() - t
+
+    def _swap(self, state: ControllerState) -> ControllerState:
+        new, applied, rejected, loss, dur = self._future.result()  # re-raises the worker's exception
+        self._future = None
+        self.durations.append(dur)
+        self.delays.append(self._calls - self._submitted)
+        self.losses.append(loss)
+        self.rejected += int(rejected)
+        self.swapped += 1
+        lr = state.learner._replace(variables=new.variables, opt_state=new.opt_state, key=new.key,
+                                    n_updates=new.n_updates)
+        return state._replace(learner=lr)
+
+    def exchange(self, state: ControllerState) -> ControllerState:
+        """Swap in a finished update, submit a pending one; call once per period (impure)."""
+        self._calls += 1
+        if self._future is not None and self._calls - self._submitted >= self.lag:
+            if self.block or self._future.done():
+                state = self._swap(state)
+        if self._future is None and bool(state.learner.pending):
+            self._future = self._pool.submit(self._work, state.learner)
+            self._submitted = self._calls
+            self.submitted += 1
+            state = state._replace(learner=state.learner._replace(pending=self._false))
+            if self.block and self.lag == 0:
+                state = self._swap(state)
+        return state
+
+    @property
+    def busy(self) -> bool:
+        return self._future is not None
+
+    def finish(self, state: ControllerState) -> ControllerState:
+        """Wait for an update in flight and swap it in (before saving a checkpoint)."""
+        if self._future is not None:
+            state = self._swap(state)
+        return state
+
+    def close(self) -> None:
+        """Wait for the worker to finish and stop it (an update's result is dropped)."""
+        self._pool.shutdown(wait=True, cancel_futures=True)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False
+
+
+@dataclasses.dataclass
+class RunStats:
+    """Timing of one :func:`run` (impure measurements; wall-clock seconds)."""
+
+    steps: int
+    latency_s: np.ndarray  # (steps,) measurement arrival (read returned) -> command written
+    budget_s: float
+    labels: np.ndarray  # (steps,) the danger label each call delivered (NaN on the first)
+    updated: np.ndarray  # (steps,) bool, the step ran a synchronous update
+
+    @property
+    def late(self) -> int:
+        """Steps whose command took longer than the budget after the measurement arrived."""
+        return int(np.sum(self.latency_s > self.budget_s))
+
+    def summary(self) -> dict:
+        ms = self.latency_s * 1e3
+        pct = lambda q: float(np.percentile(ms, q)) if ms.size else float("nan")  # noqa: E731
+        return {"steps": self.steps, "median_ms": pct(50), "p99_ms": pct(99), "p99_9_ms": pct(99.9),
+                "max_ms": float(ms.max()) if ms.size else float("nan"), "late": self.late,
+                "budget_ms": self.budget_s * 1e3}
+
+
+def run(robot: Robot, state: ControllerState, references: Iterable, n_steps: int,
+        params: ControllerParams = ControllerParams(), config: ControllerConfig = ControllerConfig(),
+        learner: AsyncLearner | None = None, budget_s: float | None = None,
+        on_step: Callable | None = None) -> tuple[ControllerState, RunStats]:
+    """The driver loop (impure: robot I/O, clock): ``n_steps`` periods of read, step, write.
+
+    Compiles the step (and the learner's update) before starting the robot, so the
+    first period does not wait for XLA. After each write, and only then, the
+    asynchronous learner exchanges weights and ``on_step(i, state, info)`` may log.
+
+    Args:
+      robot: a :class:`Robot`.
+      state: controller state (:func:`dan_jax.controller.init` or ``restore``).
+      references: yields one (m,) ``l_ref`` [mm] per period.
+      n_steps: periods to run.
+      params, config: as for :func:`dan_jax.controller.step`.
+      learner: required for ``config.schedule == "async"``, refused otherwise.
+      budget_s: a step slower than this is counted ``late`` (default ``robot.dt``; the
+        robot's own count of commands that missed its period is authoritative).
+    """
+    if config.schedule == "async" and config.learn and learner is None:
+        raise ValueError("ControllerConfig(schedule='async') needs an AsyncLearner to run the updates")
+    if learner is not None and config.schedule != "async":
+        raise ValueError("an AsyncLearner needs ControllerConfig(schedule='async') (the sync step updates itself)")
+    m = robot.n_muscles
+    if state.l_target.shape != (m,):
+        raise ValueError(f"the controller has {state.l_target.shape[0]} muscles, the robot {m}")
+    budget = float(robot.dt if budget_s is None else budget_s)
+    refs = iter(references)
+    # compile outside the timed loop, on a throw-away result
+    jax.block_until_ready(controller.step(state, state.l_target, np.zeros(m, np.float32), params, config))
+    if learner is not None:
+        learner.warmup(state)
+    lat = np.empty(n_steps)
+    labels = np.full(n_steps, np.nan)
+    updated = np.zeros(n_steps, bool)
+    robot.start()
+    try:
+        for i in range(n_steps):
+            f = robot.read()  # impure: blocks until the robot's period ends
+            t0 = time.perf_counter()
+            l_ref = next(refs)
+            state, sent, info = controller.step(state, l_ref, f, params, config)
+            robot.write(np.asarray(sent))  # waits for the step's result
+            lat[i] = time.perf_counter() - t0
+            labels[i], updated[i] = float(info.label), bool(info.updated)  # host copies, after the write
+            if learner is not None:
+                state = learner.exchange(state)
+            if on_step is not None:
+                on_step(i, state, info)
+    finally:
+        robot.stop()
+    return state, RunStats(steps=n_steps, latency_s=lat, budget_s=budget, labels=labels, updated=updated)
+
+
+def wait_until(t: float) -> None:
+    """Sleep until ``time.perf_counter() >= t`` (impure: clock; no busy wait, the cores are shared)."""
+    while (left := t - time.perf_counter()) > 0:
+        time.sleep(left)
+
+
+__all__ = ["AsyncLearner", "Robot", "RunStats", "run", "wait_until"]

@@ -1,0 +1,169 @@
+"""The impure side: the asynchronous learner and the real-time driver loop (deadline accounting)."""
+
+import threading
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import toy_plant as tp
+from dan_jax import CommandParams, OnlineParams, PretrainParams, controller, driver, loop, pretrain
+from dan_jax.controller import ControllerConfig
+from dan_jax.loop import LoopConfig, LoopParams
+from sims.mjc import RealTimeArm
+
+GEO = tp.GEOMETRIC
+M = GEO.n_muscles
+PARAMS = LoopParams(online=OnlineParams(c_diff=2.0, n_thre=3), commands=CommandParams(period=0.4))
+ASYNC = ControllerConfig(schedule="async")
+
+
+@pytest.fixture(scope="module")
+def dan():
+    return jax.jit(lambda k: pretrain.pretrain(k, GEO, PretrainParams(n_samples=1000, epochs=5))[0])(jax.random.key(0))
+
+
+@pytest.fixture(scope="module")
+def stream(dan):
+    """l_ref and the tensions they produced on a toy arm that is often in danger."""
+    m = tp.models(jax.random.key(1), 1)
+    model = jax.tree.map(lambda x: x[0], {**m, "limit": jnp.array([[0.5, 0.6]])})
+    s0 = loop.init(jax.random.key(5), tp.PLANT, GEO, dan, model, PARAMS)
+    cfg = LoopConfig(learn=False, record_vectors=True)
+    _, rec = jax.jit(loop.make_rollout(tp.PLANT, GEO, cfg), static_argnums=3)(s0, model, PARAMS, 200)
+    return np.asarray(rec.vectors["l_ref"]), np.asarray(rec.vectors["tension"]), np.asarray(s0.l_sent)
+
+
+def replay_async(dan, stream, learner, n=200):
+    l_refs, tensions, l0 = stream
+    state = controller.init(jax.random.key(2), dan, M, PARAMS, l_current=l0)
+    for t in range(n):
+        f = np.zeros(M, np.float32) if t == 0 else tensions[t - 1]
+        state, _, info = controller.step(state, l_refs[t], f, PARAMS, ASYNC)
+        assert not bool(info.updated)  # the step itself never trains
+        state = learner.exchange(state)
+    return learner.finish(state)
+
+
+def test_async_learner_trains_off_the_step_with_a_deterministic_lag(dan, stream):
+    """With block=True every update is swapped in exactly `lag` periods after it was submitted."""
+    with driver.AsyncLearner(PARAMS.online, lag=3, block=True) as learner:
+        state = replay_async(dan, stream, learner)
+    assert learner.submitted >= 3 and learner.swapped == learner.submitted
+    assert learner.delays[:-1] == [3] * (len(learner.delays) - 1)  # the last one is drained by finish()
+    assert int(state.learner.n_updates) == learner.swapped - learner.rejected
+    assert not bool(state.learner.pending)
+    changed = [not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(state.learner.variables), jax.tree.leaves(dan))]
+    assert any(changed)
+
+
+def test_async_result_equals_update_pending_on_the_snapshot(dan, stream):
+    """The swapped-in network is online.update_pending of the learner as it was when submitted."""
+    from dan_jax import online
+
+    l_refs, tensions, l0 = stream
+    state = controller.init(jax.random.key(2), dan, M, PARAMS, l_current=l0)
+    t = 0
+    while not bool(state.learner.pending):
+        state, _, _ = controller.step(state, l_refs[t], np.zeros(M) if t == 0 else tensions[t - 1], PARAMS, ASYNC)
+        t += 1
+    want, *_ = online.update_pending(state.learner, PARAMS.online)
+    with driver.AsyncLearner(PARAMS.online, lag=0, block=True) as learner:
+        got = learner.exchange(state)
+    for a, b in zip(jax.tree.leaves(got.learner.variables), jax.tree.leaves(want.variables)):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(got.learner.buffer_l, state.learner.buffer_l)  # the buffer stays the controller's
+
+
+def test_exchange_never_waits_for_the_worker(dan, stream):
+    """While an update is in flight, exchange returns at once and keeps the current network."""
+    release = threading.Event()
+    learner = driver.AsyncLearner(PARAMS.online)
+    real = learner._update
+
+    def held(s, p):  # a slow update: holds the worker until the test lets it go
+        if not release.wait(timeout=30):
+            raise TimeoutError("never released")
+        return real(s, p)
+
+    learner._update = held
+    l_refs, tensions, l0 = stream
+    state = controller.init(jax.random.key(2), dan, M, PARAMS, l_current=l0)
+    t = 0
+    while not learner.busy:
+        state, _, _ = controller.step(state, l_refs[t], np.zeros(M) if t == 0 else tensions[t - 1], PARAMS, ASYNC)
+        state = learner.exchange(state)
+        t += 1
+    before = state.learner.variables
+    for _ in range(5):  # periods go on while the worker is held
+        state = learner.exchange(state)
+        assert learner.busy and state.learner.variables is before
+    release.set()
+    state = learner.finish(state)
+    assert learner.swapped == 1 and state.learner.variables is not before
+    learner.close()
+
+
+def test_worker_exception_surfaces_to_the_caller(dan, stream):
+    """An exception in the worker is raised by the next exchange, not lost in the thread."""
+    learner = driver.AsyncLearner(PARAMS.online, lag=1)
+
+    def broken(s, p):
+        raise RuntimeError("update failed")
+
+    learner._update = broken
+    state = controller.init(jax.random.key(2), dan, M, PARAMS)
+    state = state._replace(learner=state.learner._replace(pending=jnp.ones((), bool)))
+    state = learner.exchange(state)  # submits
+    while not learner._future.done():
+        time.sleep(0.001)
+    with pytest.raises(RuntimeError, match="update failed"):
+        learner.exchange(state)
+    learner.close()
+    with pytest.raises(RuntimeError):  # closed: no more submissions
+        learner.exchange(state)
+
+
+class FakePhysics:
+    """A plant for the real-time thread without MuJoCo: tension 20 N, command echoed."""
+
+    def __init__(self):
+        self.wire = np.full(M, 300.0)
+        self.theta = np.zeros(2)
+
+    def step(self, cmd):
+        self.wire = np.asarray(cmd)
+        return np.full(M, 20.0)
+
+
+def test_realtime_loop_counts_missed_deadlines(dan, stream):
+    """Commands delayed on purpose past the period are counted by the robot as missed."""
+    l_refs, _, l0 = stream
+    robot = RealTimeArm(FakePhysics(), dt=0.008, l_initial=l0)
+    state = controller.init(jax.random.key(2), dan, M, PARAMS, l_current=l0)
+    slow = {60, 120}
+
+    def on_step(i, state, info):  # after the write: the next command comes 3 periods late
+        if i in slow:
+            time.sleep(0.024)
+
+    n = 180
+    with driver.AsyncLearner(PARAMS.online) as learner:
+        state, stats = driver.run(robot, state, iter(l_refs), n, PARAMS, ASYNC, learner=learner, on_step=on_step)
+    assert stats.steps == n and int(state.t) == n and np.all(np.isfinite(stats.latency_s))
+    assert robot.missed >= 2 * len(slow)  # each stall leaves at least two boundaries without a new command
+    assert robot.skipped_reads >= len(slow)  # and the driver then reads only the newest measurement
+    assert robot.periods >= n
+    summary = stats.summary()
+    assert summary["steps"] == n and summary["max_ms"] >= summary["p99_ms"] >= summary["median_ms"] > 0
+
+
+def test_run_refuses_mismatched_schedules(dan):
+    robot = RealTimeArm(FakePhysics())
+    state = controller.init(jax.random.key(2), dan, M, PARAMS)
+    with pytest.raises(ValueError, match="needs an AsyncLearner"):
+        driver.run(robot, state, iter([]), 1, PARAMS, ASYNC)
+    with driver.AsyncLearner(PARAMS.online) as learner, pytest.raises(ValueError, match="schedule='async'"):
+        driver.run(robot, state, iter([]), 1, PARAMS, ControllerConfig(), learner=learner)
