@@ -201,9 +201,9 @@ def make_step(config: ControllerConfig = ControllerConfig()):
         p_learn = jnp.where(state.has_prev, sensed.label_learn, jnp.nan)
         learner, added, updated, loss = loop.learn(lc, state.l_target, p_learn, state.learner, params,
                                                    state.p_pred, update=sync)
-        if config.learn:
-            learner = jax.tree.map(lambda a, b: jnp.where(state.has_prev, a, b), learner, state.learner)
-            updated = updated & state.has_prev
+        if config.learn and sync:
+            # a NaN label is never buffered, so only the key (split by every sync update call) needs keeping
+            learner = learner._replace(key=jnp.where(state.has_prev, learner.key, state.learner.key))
 
         # 3. modify, with the network after this step's update; a non-finite l_ref holds the last target
         ref_ok = jnp.all(jnp.isfinite(l_ref))

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import dataclasses
+import gc
 import time
 from typing import Callable, Iterable, Protocol, runtime_checkable
 
@@ -205,7 +206,7 @@ class RunStats:
 def run(robot: Robot, state: ControllerState, references: Iterable, n_steps: int,
         params: ControllerParams = ControllerParams(), config: ControllerConfig = ControllerConfig(),
         learner: AsyncLearner | None = None, budget_s: float | None = None,
-        on_step: Callable | None = None) -> tuple[ControllerState, RunStats]:
+        on_step: Callable | None = None, freeze_gc: bool = True) -> tuple[ControllerState, RunStats]:
     """The driver loop (impure: robot I/O, clock): ``n_steps`` periods of read, step, write.
 
     Compiles the step (and the learner's update) before starting the robot, so the
@@ -221,6 +222,9 @@ def run(robot: Robot, state: ControllerState, references: Iterable, n_steps: int
       learner: required for ``config.schedule == "async"``, refused otherwise.
       budget_s: a step slower than this is counted ``late`` (default ``robot.dt``; the
         robot's own count of commands that missed its period is authoritative).
+      freeze_gc: move every object alive before the loop out of the garbage collector's
+        reach (``gc.freeze``) for the run: a full collection over JAX's and MuJoCo's
+        object graphs can stall a period for tens of milliseconds.
     """
     if config.schedule == "async" and config.learn and learner is None:
         raise ValueError("ControllerConfig(schedule='async') needs an AsyncLearner to run the updates")
@@ -238,6 +242,9 @@ def run(robot: Robot, state: ControllerState, references: Iterable, n_steps: int
     lat = np.empty(n_steps)
     labels = np.full(n_steps, np.nan)
     updated = np.zeros(n_steps, bool)
+    if freeze_gc:
+        gc.collect()
+        gc.freeze()
     robot.start()
     try:
         for i in range(n_steps):
@@ -254,6 +261,8 @@ def run(robot: Robot, state: ControllerState, references: Iterable, n_steps: int
                 on_step(i, state, info)
     finally:
         robot.stop()
+        if freeze_gc:
+            gc.unfreeze()
     return state, RunStats(steps=n_steps, latency_s=lat, budget_s=budget, labels=labels, updated=updated)
 
 
