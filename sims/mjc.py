@@ -194,3 +194,31 @@ class RealTimeArm:
             with self._cv:
                 self._error = e
                 self._cv.notify_all()
+
+
+def randomized_physics(arm, models, i: int, seed: int = 0) -> Physics:
+    """:class:`Physics` of actual arm ``i`` of a batch from :func:`sims.randomize.randomize`.
+
+    Copies the arm's randomized ``mjx.Model`` fields (:data:`sims.randomize.MJX_FIELDS`)
+    into a copy of the nominal ``MjModel`` and uses its muscle parameters, so the C engine
+    steps the same actual arm as the MJX plant.
+    """
+    import copy
+
+    from sims.randomize import MJX_FIELDS
+
+    mj = copy.deepcopy(arm.mj_model)
+    for f in MJX_FIELDS:
+        v = np.asarray(getattr(models.mjx, f))
+        nominal = getattr(mj, f)
+        v = v[i] if v.ndim > nominal.ndim else v
+        nominal[...] = v
+    muscle = jax_tree_index(models.muscle, i, arm.muscle)
+    return Physics(mj, arm.info, muscle, np.asarray(arm.theta0), np.asarray(arm.wire0), seed)
+
+
+def jax_tree_index(batched, i: int, like):
+    """Leaf ``i`` of every batched leaf of ``batched`` (leaves shaped like ``like``'s are shared)."""
+    import jax
+
+    return jax.tree.map(lambda b, n: np.asarray(b)[i] if np.ndim(b) > np.ndim(n) else np.asarray(b), batched, like)

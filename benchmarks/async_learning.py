@@ -1,0 +1,201 @@
+"""How much does the asynchronous learner's delay change what the DAN learns? (issue 24, item 2)
+
+One recorded stream per arm, replayed through ``dan_jax.controller`` under each schedule:
+
+* ``sync``: the paper; the update runs in the step that keeps the datum and the next
+  command already uses the new network;
+* ``async lag L``: ``dan_jax.driver.AsyncLearner(lag=L, block=True)``: the update trained
+  on the buffer at submit time is swapped in ``L`` periods later (deterministic stand-in
+  for a worker thread whose update takes ``L`` periods; on the CPU an update takes a few
+  ms, so lag 1-2 is the realistic case, the larger lags are the sensitivity);
+* ``sync, seed 2``: the synchronous schedule with another learner seed (shuffling) —
+  the spread that is noise, not delay (async shuffles with its own key sequence too).
+
+Streams: randomized actual arms (``sims.randomize``) of the built-in arm stepped in
+MuJoCo C (``sims.mjc``), the paper's random motion, the safety mechanism in the loop
+(learning off while recording). With modification off the commands do not depend on the
+network, so every schedule sees exactly the same stream and differs only in learning.
+Each network snapshot (0, 1/3, 2/3, 3/3 of the training time) is scored on another
+random motion of the same arm (its own recorded stream): agreement of ``p_pred > 0.1``
+with the label (the paper's number), balanced accuracy, and ROC-AUC (rank statistic).
+
+    python benchmarks/async_learning.py --quick --out runs/async   # 2 arms, 60 s (CPU, minutes)
+    python benchmarks/async_learning.py --out runs/async           # 8 arms, 300 s (the issue's question)
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+import _common  # noqa: E402
+from dan_jax import (CommandParams, OnlineParams, PretrainParams, commands, controller, driver,  # noqa: E402
+                     metrics, network, pretrain)
+from dan_jax.controller import ControllerConfig, ControllerParams  # noqa: E402
+
+
+def roc_auc(score: np.ndarray, label: np.ndarray) -> float:
+    """Area under the ROC curve by ranks (Mann-Whitney U; ties get their mean rank). NaN if one class is absent."""
+    score, pos = np.asarray(score, np.float64), np.asarray(label) > 0.5
+    n_pos, n_neg = int(pos.sum()), int((~pos).sum())
+    if n_pos == 0 or n_neg == 0:
+        return float("nan")
+    order = np.argsort(score, kind="mergesort")
+    ranks = np.empty(len(score))
+    s = score[order]
+    i = 0
+    while i < len(s):  # mean rank over each run of ties
+        j = i
+        while j + 1 < len(s) and s[j + 1] == s[i]:
+            j += 1
+        ranks[order[i:j + 1]] = 0.5 * (i + j) + 1.0
+        i = j + 1
+    return float((ranks[pos].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
+
+
+def motion(arm, key, n: int) -> np.ndarray:
+    """(n, m) l_ref [mm] of the paper's random motion from the arm's initial posture."""
+    geo, cp, dt = arm.geometric, CommandParams(), arm.plant.dt
+    k0, k1 = jax.random.split(key)
+    cs = commands.init(k0, geo, cp, theta0=arm.theta0)
+
+    def body(c, k):
+        c, cmd = commands.step(k, c, geo, cp, dt)
+        return c, cmd.l_ref
+
+    return np.asarray(jax.jit(lambda cs: jax.lax.scan(body, cs, jax.random.split(k1, n))[1])(cs))
+
+
+def record(physics, l_refs, v, params):
+    """Closed loop on the C arm with the safety mechanism, learning off: (tensions, labels)."""
+    m = l_refs.shape[1]
+    state = controller.init(jax.random.key(0), v, m, params, l_current=physics.wire)
+    cfg = ControllerConfig(learn=False)
+    f = np.zeros(m, np.float32)
+    tensions, labels = np.empty_like(l_refs), np.full(len(l_refs), np.nan)
+    for t in range(len(l_refs)):
+        state, sent, info = controller.step(state, l_refs[t], f, params, cfg)
+        f = physics.step(np.asarray(sent, np.float64)).astype(np.float32)
+        tensions[t] = f
+        if t:
+            labels[t - 1] = float(info.label)
+    _, _, info = controller.step(state, l_refs[-1], f, params, cfg)
+    labels[-1] = float(info.label)
+    return tensions, labels
+
+
+def replay(v, l_refs, tensions, l0, params, schedule: str, lag: int, seed: int, snaps):
+    """Learn on the recorded stream; the network at each snapshot step."""
+    m = l_refs.shape[1]
+    state = controller.init(jax.random.key(seed), v, m, params, l_current=l0)
+    cfg = ControllerConfig(schedule=schedule)
+    learner = driver.AsyncLearner(params.online, cfg.dan, lag=lag, block=True) if schedule == "async" else None
+    out = {0: v}
+    try:
+        for t in range(len(l_refs)):
+            f = np.zeros(m, np.float32) if t == 0 else tensions[t - 1]
+            state, _, _ = controller.step(state, l_refs[t], f, params, cfg)
+            if learner is not None:
+                state = learner.exchange(state)
+            if t + 1 in snaps:
+                out[t + 1] = state.learner.variables
+    finally:
+        if learner is not None:
+            learner.close()
+    return out, int(state.learner.n_updates)
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true", help="2 arms, 60 s of learning, 60 s of evaluation")
+    p.add_argument("--arms", type=int, default=8)
+    p.add_argument("--seconds", type=float, default=300.0)
+    p.add_argument("--eval-seconds", type=float, default=120.0)
+    p.add_argument("--lags", default="1,4,16", help="async lags [periods]")
+    p.add_argument("--candidates", type=int, default=3, help="randomized arms drawn per arm kept (most danger kept)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default=None)
+    args = p.parse_args()
+    if args.quick:
+        args.arms, args.seconds, args.eval_seconds = 2, 60.0, 60.0
+    from sims import arm as arm_lib
+    from sims import mjc
+    from sims import randomize as rnd
+    from sims.config import ArmConfig
+
+    t_start = time.perf_counter()
+    info = _common.facts()
+    arm = arm_lib.make_arm(None, ArmConfig(impl="jax"))
+    dt = arm.plant.dt
+    n_train, n_eval = int(round(args.seconds / dt)), int(round(args.eval_seconds / dt))
+    pp = PretrainParams(epochs=20 if args.quick else 100)
+    v0 = jax.jit(lambda k: pretrain.pretrain(k, arm.geometric, pp)[0])(jax.random.key(args.seed + 1000))
+    params = ControllerParams(online=OnlineParams())
+    n_cand = args.arms * args.candidates
+    models, _ = rnd.randomize(arm.nominal, jax.random.split(jax.random.key(args.seed), n_cand))
+
+    # record: training and evaluation streams of every candidate arm; keep the arms with most danger
+    streams = []
+    for i in range(n_cand):
+        k = jax.random.fold_in(jax.random.key(args.seed + 1), i)
+        l_tr, l_ev = motion(arm, jax.random.fold_in(k, 0), n_train), motion(arm, jax.random.fold_in(k, 1), n_eval)
+        phys = mjc.randomized_physics(arm, models, i, seed=i)
+        l0 = phys.wire.astype(np.float32)
+        f_tr, y_tr = record(phys, l_tr, v0, params)
+        _, y_ev = record(mjc.randomized_physics(arm, models, i, seed=10_000 + i), l_ev, v0, params)
+        streams.append(dict(arm=i, l_tr=l_tr, f_tr=f_tr, y_tr=y_tr, l_ev=l_ev, y_ev=y_ev, l0=l0))
+        print(f"arm {i}: danger {np.nanmean(y_tr):.3%} (train), {np.nanmean(y_ev):.3%} (eval)")
+    streams.sort(key=lambda s: -np.nanmean(s["y_tr"]) - np.nanmean(s["y_ev"]))
+    kept = streams[: args.arms]
+
+    snaps = sorted({n_train // 3, 2 * n_train // 3, n_train})
+    schedules = [("sync", "sync", 0, 1)] + [(f"async lag {L}", "async", int(L), 1) for L in args.lags.split(",")]
+    schedules.append(("sync, seed 2", "sync", 0, 2))
+    predict = jax.jit(lambda v, x: network.predict(v, x))
+    rows = {name: [] for name, *_ in schedules}
+    for s in kept:
+        for name, schedule, lag, seed in schedules:
+            nets, n_upd = replay(v0, s["l_tr"], s["f_tr"], s["l0"], params, schedule, lag, seed, set(snaps))
+            per = []
+            for step in [0] + snaps:
+                pr = np.asarray(predict(nets[step], jnp.asarray(s["l_ev"])))
+                sc = metrics.scores(jnp.asarray(pr), jnp.asarray(s["y_ev"]))
+                per.append(dict(t_s=step * dt, agreement=float(sc.agreement),
+                                balanced_accuracy=float(sc.balanced_accuracy), roc_auc=roc_auc(pr, s["y_ev"])))
+            rows[name].append(dict(arm=s["arm"], updates=n_upd, snapshots=per))
+            print(f"arm {s['arm']} {name:14s} updates {n_upd:4d}  BA " +
+                  " ".join(f"{r['balanced_accuracy']:.3f}" for r in per) + "  AUC " +
+                  " ".join(f"{r['roc_auc']:.3f}" for r in per))
+
+    summary = {}
+    for name, arms in rows.items():
+        summary[name] = [dict(t_s=arms[0]["snapshots"][j]["t_s"],
+                              **{k: float(np.nanmean([a["snapshots"][j][k] for a in arms]))
+                                 for k in ("agreement", "balanced_accuracy", "roc_auc")})
+                         for j in range(len(arms[0]["snapshots"]))]
+    base = summary["sync"][-1]
+    print(f"\nmean over {len(kept)} arms at {args.seconds:g} s (device {info['device']}):")
+    print(f"{'schedule':16s} {'agreement':>10s} {'bal. acc.':>10s} {'ROC-AUC':>8s} {'dBA vs sync [pts]':>18s}")
+    for name, curve in summary.items():
+        last = curve[-1]
+        print(f"{name:16s} {last['agreement']:10.3f} {last['balanced_accuracy']:10.3f} {last['roc_auc']:8.3f} "
+              f"{100 * (last['balanced_accuracy'] - base['balanced_accuracy']):18.1f}")
+    res = dict(arms=[s["arm"] for s in kept], danger_train=[float(np.nanmean(s["y_tr"])) for s in kept],
+               danger_eval=[float(np.nanmean(s["y_ev"])) for s in kept], seconds=args.seconds,
+               eval_seconds=args.eval_seconds, summary=summary, per_arm=rows,
+               wall_s=time.perf_counter() - t_start, **info)
+    path = _common.write(args.out, "async_learning.json", res)
+    if path:
+        print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()
