@@ -1,100 +1,156 @@
-"""Single-arm control-step latency on the CPU: the real-robot path, no physics.
+"""Single-arm control-step latency on the CPU through the real-robot path (``dan_jax.controller``).
 
-One jitted call per 8 ms control period does what a robot's controller would do
-between reading tensions and sending lengths: muscle-length modification, the
-safety mechanism and the online learner's step (accumulate + update when a datum
-is kept past N_thre). Inputs come from a recorded simulated run so the buffer and
-the updates are realistic. Reports median and p99 over ``--steps`` calls (goal:
-median <= 1 ms, p99 <= 2 ms; the paper's period is 8 ms).
+Each schedule runs ``dan_jax.driver.run`` — the loop a robot's driver runs — against a
+replayed robot (impure: clock) that hands out one recorded tension per 8 ms period and
+checks when each command comes back:
 
-    python benchmarks/latency.py --quick
+* ``sync``: the paper's schedule, the online update inside the control step that keeps
+  the datum (the tail of the latency);
+* ``async`` [ours]: the step only buffers; ``dan_jax.driver.AsyncLearner`` trains in a
+  worker thread and swaps the weights in between periods.
+
+Modification is on (``--no-modify``: off), so a step is modification + safety
+mechanism + label + learner. Inputs: ``l_ref`` from the paper's random motion on the built-in arm's geometric model,
+tensions drawn Gamma(2, 30 N) (about 10 % of steps have a muscle over 200 N, so the
+learner keeps data and updates often: a harder stream than the arm's own). Latency is
+measured from the measurement's arrival (``read`` returned) to the command written; a
+command written after its period ended is a missed deadline. Reports median, p99,
+p99.9, max and missed deadlines per schedule (targets for async: median <= 0.5 ms,
+p99.9 <= 2 ms, 0 missed in 1e5 steps on the 2-core CPU).
+
+    python benchmarks/latency.py --quick                          # 1000 steps per schedule
+    python benchmarks/latency.py --steps 10000 --out runs/lat     # a check (80 s per schedule)
+    python benchmarks/latency.py --steps 100000 --out runs/lat    # the run of record (~27 min, quiet machine)
+
+``--no-pace`` runs back to back instead of every 8 ms (faster, but the worker thread
+then competes with every step instead of with one step per period).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import sys
 import time
 
-import jax
-import jax.numpy as jnp
-import numpy as np
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-import _common
-from dan_jax import ModifyParams, OnlineParams, SafetyParams, commands, CommandParams, modify, network, online, pretrain, safety
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+import _common  # noqa: E402
+from dan_jax import CommandParams, ModifyParams, OnlineParams, PretrainParams, commands, controller, driver, pretrain  # noqa: E402
+from dan_jax.controller import ControllerConfig, ControllerParams  # noqa: E402
+
+
+class ReplayRobot:
+    """A :class:`dan_jax.driver.Robot` replaying recorded tensions (impure: wall clock)."""
+
+    def __init__(self, tensions: np.ndarray, dt: float = 0.008, pace: bool = True):
+        self.tensions, self.dt, self.pace = tensions, dt, pace
+        self.n_muscles = tensions.shape[1]
+        self.i = 0
+        self.missed = 0
+        self.boundary = 0.0
+
+    def start(self):
+        self.t0 = time.perf_counter()
+
+    def stop(self):
+        pass
+
+    def read(self, timeout: float = 1.0) -> np.ndarray:
+        if self.pace:
+            driver.wait_until(self.t0 + self.i * self.dt)
+        self.boundary = self.t0 + self.i * self.dt if self.pace else time.perf_counter()
+        f = np.zeros(self.n_muscles, np.float32) if self.i == 0 else self.tensions[self.i - 1]
+        self.i += 1
+        return f
+
+    def write(self, lengths):
+        if time.perf_counter() > self.boundary + self.dt:
+            self.missed += 1
 
 
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--steps", type=int, default=10000)
-    p.add_argument("--quick", action="store_true")
+    p.add_argument("--steps", type=int, default=10000, help="timed control steps per schedule")
+    p.add_argument("--quick", action="store_true", help="1000 steps, short initial training")
+    p.add_argument("--schedules", default="sync,async")
+    p.add_argument("--no-modify", action="store_true", help="muscle-length modification off (on by default, as before)")
+    p.add_argument("--c-diff", type=float, default=5.0,
+                   help="[mm] OnlineParams.c_diff: smaller keeps more data, so more updates (the sync tail)")
+    p.add_argument("--no-pace", action="store_true", help="back to back instead of one step per 8 ms")
     p.add_argument("--out", default=None)
     args = p.parse_args()
     if args.quick:
         args.steps = 1000
     from sims import arm as arm_lib
+    from sims.config import ArmConfig
 
     info = _common.facts()
-    arm = arm_lib.make_arm()
+    arm = arm_lib.make_arm(None, ArmConfig(impl="jax"))
     geo = arm.geometric
-    v = jax.jit(lambda k: pretrain.pretrain(k, geo)[0])(jax.random.key(0))
-    # A realistic command stream from the paper's random-motion protocol.
+    pp = PretrainParams(epochs=5 if args.quick else 100)
+    v = jax.jit(lambda k: pretrain.pretrain(k, geo, pp)[0])(jax.random.key(0))
     cp = CommandParams()
-    cs = commands.init(jax.random.key(1), geo, cp)
+    warm = 50  # first steps excluded from the statistics
+    n = args.steps + warm
 
     def gen(cs, k):
         cs, c = commands.step(k, cs, geo, cp, 0.008)
         return cs, c.l_ref
 
-    _, l_refs = jax.jit(lambda cs: jax.lax.scan(gen, cs, jax.random.split(jax.random.key(2), args.steps)))(cs)
+    cs = commands.init(jax.random.key(1), geo, cp)
+    _, l_refs = jax.jit(lambda cs: jax.lax.scan(gen, cs, jax.random.split(jax.random.key(2), n)))(cs)
     l_refs = np.asarray(l_refs)
     rng = np.random.default_rng(0)
-    tensions = rng.gamma(2.0, 30.0, size=(args.steps, geo.n_muscles)).astype(np.float32)  # [N], occasional > 200
+    tensions = rng.gamma(2.0, 30.0, size=(n, geo.n_muscles)).astype(np.float32)  # [N], occasional > 200
+    params = ControllerParams(online=OnlineParams(c_diff=args.c_diff), modify=ModifyParams())
 
-    sp, op, mp = SafetyParams(), OnlineParams(c_diff=5.0), ModifyParams()
+    res = dict(steps=args.steps, warmup=warm, c_diff=args.c_diff, paced=not args.no_pace, modify=not args.no_modify, schedules={}, **info)
+    for schedule in args.schedules.split(","):
+        config = ControllerConfig(modify=not args.no_modify, schedule=schedule)
+        state = controller.init(jax.random.key(3), v, geo.n_muscles, params, l_current=l_refs[0])
+        robot = ReplayRobot(tensions, pace=not args.no_pace)
+        learner = driver.AsyncLearner(params.online, config.dan) if schedule == "async" else None
+        exchange_s = []
+        if learner is not None:  # time the exchange too: it runs in the period's slack, after the write
+            inner = learner.exchange
 
-    @jax.jit
-    def control(l_ref, l_prev, tension, s_state, learner):
-        h = lambda l: network.predict(learner.variables, l)  # noqa: E731
-        l_target, minfo = modify.modify(h, l_ref, l_prev, mp)
-        s_state, sinfo = safety.step(s_state, tension, sp)
-        sent = safety.command(l_target, s_state)
-        learner, linfo = online.step(l_target, jnp.any(sinfo.active).astype(jnp.float32), learner, op, p_pred=minfo.p_safe)
-        return sent, l_target, s_state, learner, linfo.updated, minfo.modified
+            def timed_exchange(s, inner=inner):
+                t = time.perf_counter()
+                out = inner(s)
+                exchange_s.append(time.perf_counter() - t)
+                return out
 
-    s_state = safety.init(geo.n_muscles)
-    learner = online.init(jax.random.key(3), v, op)
-    l_prev = jnp.asarray(l_refs[0])
-    t0 = time.perf_counter()
-    out = control(jnp.asarray(l_refs[0]), l_prev, jnp.asarray(tensions[0]), s_state, learner)
-    jax.block_until_ready(out)
-    compile_s = time.perf_counter() - t0
-    lat, upd, mod = [], [], []
-    for i in range(args.steps):  # impure host loop: one call per control period
-        t = time.perf_counter()
-        sent, l_prev, s_state, learner, updated, modified = control(l_refs[i], l_prev, tensions[i], s_state, learner)
-        sent.block_until_ready()
-        lat.append(time.perf_counter() - t)
-        upd.append(updated)
-        mod.append(modified)
-    lat = np.asarray(lat[50:]) * 1e3  # [ms], first calls excluded as warm-up
-    upd = np.asarray(jax.device_get(upd))[50:]
-    mod = np.asarray(jax.device_get(mod))[50:]
-    n_upd = int(np.sum(upd))
-
-    def stats(mask):  # where the time goes: which kind of step makes the tail
-        x = lat[mask]
-        return dict(steps=int(mask.sum()), median_ms=float(np.median(x)) if x.size else None,
-                    p99_ms=float(np.percentile(x, 99)) if x.size else None)
-
-    res = dict(median_ms=float(np.median(lat)), p99_ms=float(np.percentile(lat, 99)), max_ms=float(lat.max()),
-               steps=args.steps, updates=n_upd, compile_s=compile_s,
-               by_kind=dict(plain=stats(~upd & ~mod), modified=stats(mod & ~upd), updated=stats(upd & ~mod),
-                            both=stats(upd & mod)), **info)
-    print(f"device {info['device']}: control step median {res['median_ms']:.3f} ms, p99 {res['p99_ms']:.3f} ms, "
-          f"max {res['max_ms']:.2f} ms over {len(lat)} steps ({n_upd} online updates); compile {compile_s:.1f} s")
-    for kind, st in res["by_kind"].items():
-        if st["steps"]:
-            print(f"  {kind:8s} {st['steps']:6d} steps: median {st['median_ms']:.3f} ms, p99 {st['p99_ms']:.3f} ms")
+            learner.exchange = timed_exchange
+        t0 = time.perf_counter()
+        state, stats = driver.run(robot, state, iter(l_refs), n, params, config, learner=learner)
+        wall = time.perf_counter() - t0
+        if learner is not None:
+            state = learner.finish(state)
+            learner.close()
+        lat = stats.latency_s[warm:] * 1e3
+        pct = lambda q: float(np.percentile(lat, q))  # noqa: E731
+        row = dict(median_ms=pct(50), p99_ms=pct(99), p99_9_ms=pct(99.9), max_ms=float(lat.max()),
+                   missed_deadlines=robot.missed, over_8ms=int(np.sum(lat > 8.0)), wall_s=wall,
+                   updates=int(state.learner.n_updates), buffered=int(state.learner.count))
+        if learner is not None:
+            ex = np.asarray(exchange_s[warm:]) * 1e3
+            row.update(update_ms_median=float(np.median(learner.durations) * 1e3) if learner.durations else None,
+                       update_ms_max=float(np.max(learner.durations) * 1e3) if learner.durations else None,
+                       swap_delay_periods_max=max(learner.delays, default=0),
+                       exchange_ms_median=float(np.median(ex)), exchange_ms_max=float(ex.max()))
+        else:
+            upd = stats.updated[warm:]
+            row.update(updated_steps=int(upd.sum()),
+                       plain_median_ms=float(np.median(lat[~upd])),
+                       updated_median_ms=float(np.median(lat[upd])) if upd.any() else None)
+        res["schedules"][schedule] = row
+        print(f"[{schedule}] device {info['device']}: median {row['median_ms']:.3f} ms, p99 {row['p99_ms']:.3f} ms, "
+              f"p99.9 {row['p99_9_ms']:.3f} ms, max {row['max_ms']:.2f} ms, missed 8 ms deadlines "
+              f"{row['missed_deadlines']} of {args.steps} steps ({row['updates']} updates)")
     path = _common.write(args.out, "latency.json", res)
     if path:
         print(f"wrote {path}")

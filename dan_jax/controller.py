@@ -293,8 +293,14 @@ def save(directory, state: ControllerState, config: ControllerConfig = Controlle
 
 
 def restore(directory, like: ControllerState, config: ControllerConfig | None = None,
-            step: int | None = None) -> ControllerState:
+            step: int | None = None, new_session: bool = True, l_current=None) -> ControllerState:
     """The latest (or given) saved state, shaped like ``like`` (e.g. a fresh :func:`init`).
+
+    ``new_session`` (default): the robot restarted since the save, so the next reading
+    is not the result of the saved last command: it labels nothing (the learner, its
+    buffer and the relaxation are kept). ``l_current`` (m,) [mm]: the robot's lengths
+    now, where the next modification search starts. ``new_session=False`` continues
+    the saved period exactly (a replay or a simulation resumed bit for bit).
 
     Raises ``ValueError`` when the checkpoint's shapes differ (muscle count, buffer size,
     network widths) or, given ``config``, when it was written by a controller with
@@ -310,6 +316,13 @@ def restore(directory, like: ControllerState, config: ControllerConfig | None = 
             raise ValueError(f"checkpoint in {directory} was written by another controller config "
                              f"(differs in {keys}); refusing to restore it")
     _, state = checkpoint.restore(directory, like, step)
+    if new_session:
+        state = state._replace(has_prev=jnp.zeros((), bool))
+    if l_current is not None:
+        l0 = jnp.asarray(l_current, jnp.float32)
+        if l0.shape != state.l_target.shape:
+            raise ValueError(f"l_current must have shape {state.l_target.shape} [mm], got {l0.shape}")
+        state = state._replace(l_target=l0)
     return jax.device_put(state)
 
 

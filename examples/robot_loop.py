@@ -103,11 +103,10 @@ def main(argv=None, arm=None) -> dict:
                             l_current=arm.wire0)
     resumed_from = None
     if args.checkpoint and checkpoint.steps(args.checkpoint):
-        state = controller.restore(args.checkpoint, state, config)
+        state = controller.restore(args.checkpoint, state, config, l_current=arm.wire0)  # the arm restarts at rest
         resumed_from = int(state.t)
         print(f"resumed from {args.checkpoint} at step {resumed_from} ({int(state.learner.count)} buffered, "
               f"{int(state.learner.n_updates)} updates so far)")
-    # the stand-in arm starts at rest wherever the last run left it: hold the saved target
     robot = mjc.RealTimeArm(mjc.physics_of(arm, args.seed), dt=arm.plant.dt)
     n_steps = int(round(args.seconds / arm.plant.dt))
     learner = driver.AsyncLearner(params.online, config.dan) if args.schedule == "async" else None

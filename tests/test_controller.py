@@ -129,7 +129,9 @@ def test_save_restore_round_trip_and_never_overwrites(dan, plain_run, tmp_path):
     path = controller.save(tmp_path, state)
     assert path.name == "step_80"
     like = controller.init(jax.random.key(9), dan, GEO.n_muscles, PARAMS)
-    back = controller.restore(tmp_path, like, ControllerConfig())
+    back = controller.restore(tmp_path, like, ControllerConfig(), new_session=False)
+    fresh = controller.restore(tmp_path, like, l_current=jnp.full(GEO.n_muscles, 290.0))
+    assert not bool(fresh.has_prev) and float(fresh.l_target[0]) == 290.0  # a restarted robot: nothing to pair
     chex.assert_trees_all_equal(jax.tree.map(np.asarray, jax.tree.map(jax.random.key_data, back.learner.key)),
                                 jax.tree.map(np.asarray, jax.random.key_data(state.learner.key)))
     chex.assert_trees_all_equal(back._replace(learner=back.learner._replace(key=0)),
