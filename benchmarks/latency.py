@@ -108,7 +108,8 @@ def main():
     tensions = rng.gamma(2.0, 30.0, size=(n, geo.n_muscles)).astype(np.float32)  # [N], occasional > 200
     params = ControllerParams(online=OnlineParams(c_diff=args.c_diff), modify=ModifyParams())
 
-    res = dict(steps=args.steps, warmup=warm, c_diff=args.c_diff, paced=not args.no_pace, modify=not args.no_modify, schedules={}, **info)
+    res = dict(steps=args.steps, warmup=warm, c_diff=args.c_diff, paced=not args.no_pace, modify=not args.no_modify,
+               schedules={}, **info)
     for schedule in args.schedules.split(","):
         config = ControllerConfig(modify=not args.no_modify, schedule=schedule)
         state = controller.init(jax.random.key(3), v, geo.n_muscles, params, l_current=l_refs[0])
