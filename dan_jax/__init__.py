@@ -14,6 +14,8 @@ for Complex Structures of Musculoskeletal Humanoids and Its Applications":
 * :mod:`dan_jax.ik`       — prioritized inverse kinematics avoiding predicted danger
 * :mod:`dan_jax.plant`    — the plant / geometric-model contract
 * :mod:`dan_jax.faults`   — fault injection around any plant (sensors, motors, wires, payload)
+* :mod:`dan_jax.controller` — the control step a robot's driver calls every 8 ms (pure, jitted)
+* :mod:`dan_jax.driver`   — the robot interface, the asynchronous learner, the driver loop (impure)
 
 Every hyperparameter lives in :mod:`dan_jax.params` with the paper's default.
 """
