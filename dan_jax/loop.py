@@ -172,7 +172,7 @@ def init(
 
 def propose(config: LoopConfig, variables, l_ref, l_prev, params: LoopParams, theta=None, f_target=None,
             geometric: GeometricModel | None = None):
-    """Steps 2 of the loop: the target command ``l_target`` for ``l_ref`` (modified or not).
+    """Step 2 of the loop: the target command ``l_target`` for ``l_ref`` (modified or not).
 
     Shared by :func:`make_step` and :mod:`dan_jax.controller`. ``theta``/``f_target``
     (the posture and tension behind ``l_ref``) are needed by ``dan_input="joint"`` and
@@ -192,7 +192,7 @@ def propose(config: LoopConfig, variables, l_ref, l_prev, params: LoopParams, th
 
 
 class Sensed(NamedTuple):
-    """What steps 5 of the loop make of one measured tension (see :func:`sense`)."""
+    """What step 5 of the loop makes of one measured tension (see :func:`sense`)."""
 
     safety: safety.SafetyState  # relaxation after this reading
     info: safety.SafetyInfo
@@ -203,7 +203,7 @@ class Sensed(NamedTuple):
 
 
 def sense(config: LoopConfig, safety_state: safety.SafetyState, meas, params: LoopParams) -> Sensed:
-    """Steps 5 of the loop: the safety mechanism reacts to a measurement; the danger label.
+    """Step 5 of the loop: the safety mechanism reacts to a measurement; the danger label.
 
     ``meas`` needs ``.tension`` (m,) [N] and ``.extras`` (optional ``sensor_fault``,
     ``fault``, ``finite``; see the module docstring). Shared by :func:`make_step` and
