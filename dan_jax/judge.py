@@ -36,7 +36,7 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 
-from dan_jax import network, safety
+from dan_jax import loop, network, safety
 from dan_jax.params import DANConfig
 
 Judge = Callable[[jax.Array], jax.Array]  # l (m,) [mm] -> p ()
@@ -61,16 +61,17 @@ def lookahead(plant, horizon: int = 10) -> Builder:
     """Simulation-only ceiling [ours]: would holding ``l`` for ``horizon`` steps pass ``f_thre``?
 
     Each call steps a *copy* of the plant and safety state (``horizon`` control periods
-    of ``plant.step``, the relaxation applied as the loop applies it) with the same key
-    for every candidate, so candidates are compared on the same noise. ``p`` is 1 if
-    any measured tension exceeds ``params.safety.f_thre`` (or is non-finite) on any of
-    those steps, else 0. Cost: ``horizon`` plant steps per candidate.
+    of ``plant.step``, the relaxation applied as the loop applies it). Given the loop's
+    key (as ``LoopConfig.judge`` gives it), it replays the plant noise the arm will see on
+    those steps (:func:`dan_jax.loop.plant_keys`); every candidate sees the same noise.
+    ``p`` is 1 if any measured tension exceeds ``params.safety.f_thre`` (or is non-finite)
+    on any of those steps, else 0. Cost: ``horizon`` plant steps per candidate.
     """
     if not isinstance(horizon, int) or horizon < 1:
         raise ValueError(f"horizon must be an int >= 1 (control steps), got {horizon!r}")
 
     def build(state, model, params, key) -> Judge:
-        keys = jax.random.split(key, horizon)
+        keys = loop.plant_keys(key, horizon)
 
         def h(l):
             def body(carry, k):

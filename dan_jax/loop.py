@@ -90,6 +90,11 @@ class LoopConfig:
         only arms with a pending datum are trained, the rest are not computed and
         discarded. Pending arms beyond the slots wait for the next block. 0 (default):
         every arm's update is computed and masked, as ``vmap`` of one arm does.
+      judge: who judges danger for modification [ours]: ``None`` (the paper: the arm's
+        DAN) or a :mod:`dan_jax.judge` builder ``(state, model, params, key) -> (l -> p)``,
+        e.g. ``judge.lookahead(plant)``, the simulation-only ceiling. The DAN still
+        learns and is scored: ``StepRecord.p_pred`` stays its prediction for the command
+        sent, ``p_ref`` is the judge's for ``l_ref`` (what modification acted on).
     """
 
     learn: bool = True
@@ -102,6 +107,7 @@ class LoopConfig:
     record_extras: bool = False
     update_slots: int = 0
     modify_space: str = "length"
+    judge: Callable | None = None
 
     def __post_init__(self):
         if not isinstance(self.update_every, int) or self.update_every < 1:
@@ -112,6 +118,9 @@ class LoopConfig:
             raise ValueError(f"LoopConfig.dan_input must be 'length' or 'joint', got {self.dan_input!r}")
         if self.modify_space not in ("length", "joint"):
             raise ValueError(f"LoopConfig.modify_space must be 'length' or 'joint', got {self.modify_space!r}")
+        if self.judge is not None and not (self.modify and self.modify_space == "length"):
+            raise ValueError("LoopConfig.judge judges modification in muscle-length space: it needs modify=True, "
+                             "modify_space='length'")
         if self.modify and self.dan_input != "length":
             raise ValueError("LoopConfig.modify needs dan_input='length' (it edits muscle lengths)")
 
@@ -171,15 +180,20 @@ def init(
 
 
 def propose(config: LoopConfig, variables, l_ref, l_prev, params: LoopParams, theta=None, f_target=None,
-            geometric: GeometricModel | None = None):
+            geometric: GeometricModel | None = None, judge: Callable | None = None):
     """Step 2 of the loop: the target command ``l_target`` for ``l_ref`` (modified or not).
 
     Shared by :func:`make_step` and :mod:`dan_jax.controller`. ``theta``/``f_target``
     (the posture and tension behind ``l_ref``) are needed by ``dan_input="joint"`` and
     ``modify_space="joint"`` only. Returns ``(l_target, p_ref, p_pred, modified)`` with
     ``p_pred`` the DAN's prediction for ``l_target`` before this step's update.
+    ``judge`` (``l -> p``, from ``LoopConfig.judge``) replaces the DAN in the length-space
+    search; ``p_pred`` is then the DAN's own prediction for the result.
     """
     dan = lambda x: network.predict(variables, x, config.dan)  # noqa: E731
+    if config.modify and judge is not None:
+        l_target, minfo = modify.modify(judge, l_ref, l_prev, params.modify)
+        return l_target, minfo.p_ref, dan(l_target), minfo.modified
     if config.modify and config.modify_space == "joint":
         l_target, minfo = modify.modify_joint(dan, geometric.muscle_length, l_ref, theta, f_target,
                                               geometric.joint_lower, geometric.joint_upper, params.modify)
@@ -247,6 +261,16 @@ def learn(config: LoopConfig, x, p_learn, learner: online.OnlineState, params: L
     return learner, z, z, jnp.full((), jnp.nan)
 
 
+def plant_keys(key: jax.Array, n: int) -> jax.Array:
+    """The keys :func:`make_step` will give ``plant.step`` on the next ``n`` steps from loop key ``key``."""
+
+    def body(k, _):
+        k, _, k_plant = jax.random.split(k, 3)
+        return k, k_plant
+
+    return jax.lax.scan(body, key, None, length=n)[1]
+
+
 def make_step(plant: Plant, geometric: GeometricModel, config: LoopConfig = LoopConfig()):
     """``step(state, model, params) -> (state, StepRecord)`` for one arm."""
 
@@ -258,8 +282,10 @@ def make_step(plant: Plant, geometric: GeometricModel, config: LoopConfig = Loop
         l_ref = cmd.l_ref
 
         # 2. modify
+        # a judge gets the step's key unsplit: a look-ahead replays the plant noise this arm will see
+        h = None if config.judge is None else config.judge(state, model, params, state.key)
         l_target, p_ref, p_pred, modified = propose(config, state.learner.variables, l_ref, state.l_sent, params,
-                                                    cmd.theta, cmd.f_target, geometric)
+                                                    cmd.theta, cmd.f_target, geometric, judge=h)
 
         # 3. safety: relaxation from the last tension, 4. physics
         sent = safety.command(l_target, state.safety)

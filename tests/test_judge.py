@@ -77,3 +77,56 @@ def test_lookahead_horizon_is_checked():
     """A horizon that is not a positive int is refused when the judge is made."""
     with pytest.raises(ValueError, match="horizon"):
         judge.lookahead(tp.PLANT, horizon=0)
+
+
+@pytest.fixture(scope="module")
+def loop_case():
+    """Four toy arms whose actual joint-0 limit is narrower than the model's: commands press the wall."""
+    from dan_jax import CommandParams, PretrainParams, pretrain
+
+    models = tp.models(jax.random.key(1), 4)
+    models["limit"] = jnp.tile(jnp.array([0.45, 1.3]), (4, 1))
+    dan = jax.jit(lambda k: pretrain.pretrain(k, GEO, PretrainParams(n_samples=2000, epochs=10))[0])(jax.random.key(0))
+    params = LoopParams(commands=CommandParams(period=0.4), modify=ModifyParams(method="approach", n_iter=8))
+    keys = jax.random.split(jax.random.key(5), 4)
+    state = jax.vmap(lambda k, m: loop.init(k, tp.PLANT, GEO, dan, m, params))(keys, models)
+
+    def run(config, n=300):
+        fn = jax.jit(jax.vmap(loop.make_rollout(tp.PLANT, GEO, config), in_axes=(0, 0, None, None)), static_argnums=3)
+        return fn(state, models, params, n)
+
+    return run
+
+
+def test_a_judge_that_never_flags_changes_nothing(loop_case):
+    """Modification judged by a constant-safe judge sends exactly what no modification sends."""
+    from dan_jax.loop import LoopConfig
+
+    s0, r0 = loop_case(LoopConfig(learn=False, record_vectors=True))
+    s1, r1 = loop_case(LoopConfig(learn=False, modify=True, record_vectors=True,
+                                  judge=judge.constant(lambda l: jnp.zeros(()))))
+    np.testing.assert_array_equal(np.asarray(r0.vectors["sent"]), np.asarray(r1.vectors["sent"]))
+    np.testing.assert_array_equal(np.asarray(r0.label), np.asarray(r1.label))
+    np.testing.assert_array_equal(np.asarray(r0.p_pred), np.asarray(r1.p_pred))  # still the DAN's view
+    np.testing.assert_array_equal(np.asarray(s0.plant), np.asarray(s1.plant))
+
+
+def test_lookahead_judged_modification_lowers_danger(loop_case):
+    """The look-ahead ceiling, through the loop's own modification, sees and avoids the wall."""
+    from dan_jax.loop import LoopConfig
+
+    _, r0 = loop_case(LoopConfig(learn=False))
+    _, r1 = loop_case(LoopConfig(learn=False, modify=True, judge=judge.lookahead(tp.PLANT, horizon=5)))
+    before, after = float(r0.label.mean()), float(r1.label.mean())
+    assert before > 0.02 and after < 0.5 * before, (before, after)
+    assert bool(r1.modified.any())
+
+
+def test_judge_needs_length_space_modification():
+    """A judge without modification (or with the joint-space search) is a config error."""
+    from dan_jax.loop import LoopConfig
+
+    with pytest.raises(ValueError, match="judge"):
+        LoopConfig(judge=judge.dan())
+    with pytest.raises(ValueError, match="judge"):
+        LoopConfig(modify=True, modify_space="joint", judge=judge.dan())
