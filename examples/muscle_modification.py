@@ -8,6 +8,12 @@ what modification costs: ``|l_safe - l_ref|`` on steps that were safe anyway, an
 on the steps it changed.
 
     python examples/muscle_modification.py --dan out/online_learning/dan
+    python examples/muscle_modification.py --judge lookahead --method approach   # [ours] the ceiling
+
+``--judge lookahead`` [ours, simulation only] replaces the DAN as modification's judge
+by :func:`dan_jax.judge.lookahead`: each candidate command is held for ``--horizon``
+steps on a copy of the arm, and is dangerous if a tension would pass ``f_thre``. It is a
+0/1 judge without gradient, so it needs ``--method approach`` or ``hold``.
 
 Writes ``OUT/metrics.json`` and ``OUT/modification.png``.
 """
@@ -19,7 +25,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from dan_jax import ModifyParams, SafetyParams, cli, experiments, loop, runner
+from dan_jax import ModifyParams, SafetyParams, cli, experiments, judge, loop, runner
 from dan_jax.loop import LoopConfig, LoopParams
 from sims import scripts as common
 
@@ -37,6 +43,9 @@ def build_parser():
                    help="ModifyParams.slew [mm per step]: bound on the sent command's move (inf: the paper)")
     p.add_argument("--modify-space", choices=["length", "joint"], default="length",
                    help="search muscle lengths (the paper) or the posture behind l_ref [ours]")
+    p.add_argument("--judge", choices=["dan", "lookahead"], default="dan",
+                   help="who judges modification's candidates: the DAN (the paper) or the simulation-only look-ahead [ours]")
+    p.add_argument("--horizon", type=cli.count(1, 1000), default=10, help="--judge lookahead: control steps held")
     return p
 
 
@@ -44,6 +53,9 @@ def parse_args(argv=None):
     """Flags checked, the --dan population adopted and durations fitted, before anything is built."""
     p = build_parser()
     args = p.parse_args(argv)
+    if args.judge == "lookahead" and (args.method == "gradient" or args.modify_space != "length"):
+        p.error("--judge lookahead is a 0/1 judge of muscle lengths: use it with --method approach or hold "
+                "and --modify-space length")
     args.saved = common.adopt(p, args)
     # with --dan nothing is learned here: --seconds only sets the default --eval-seconds
     common.fit_durations(p, args, eval_fraction=0.5, snapshot_fractions=(1.0,), learn=args.saved is None)
@@ -81,9 +93,9 @@ def main(argv=None):
     state0 = common.init_states(arm, v0, models, axes, params, args.seed + 3, args.arms)
     runs = {}
     for name, modify in (("without", False), ("with", True)):
-        fn = loop.batched(loop.make_rollout(arm.plant, arm.geometric, LoopConfig(learn=False, modify=modify, record_vectors=True,
-                                                                        modify_space=args.modify_space)),
-                          model_axes=axes)
+        judged = judge.lookahead(arm.plant, args.horizon) if modify and args.judge == "lookahead" else None
+        cfg = LoopConfig(learn=False, modify=modify, record_vectors=True, modify_space=args.modify_space, judge=judged)
+        fn = loop.batched(loop.make_rollout(arm.plant, arm.geometric, cfg), model_axes=axes)
         tallier = experiments.Tallier(args.arms, keep_arms=args.arms)
         s = loop.set_variables(state0, jax.tree.map(jax.numpy.asarray, variables))
         runner.run(fn, s, models, params, int(round(eval_s / dt)), chunk=args.chunk, reduce=tallier,
@@ -116,7 +128,8 @@ def main(argv=None):
         "config": {"arms": args.arms, "seconds": args.seconds, "eval_seconds": eval_s, "seed": args.seed,
                    "update_slots": common.update_slots(args),
                    "dan": source, "c_loss": float(params.modify.c_loss), "f_thre": args.f_thre,
-                   "modify_space": args.modify_space, "method": args.method,
+                   "modify_space": args.modify_space, "method": args.method, "judge": args.judge,
+                   "horizon": args.horizon if args.judge == "lookahead" else None,
                    "slew_mm_per_step": args.slew if np.isfinite(args.slew) else None,
                    "model": args.model or "built-in", "chunk": args.chunk, "auto_scale": args.auto_scale},
         **facts,
