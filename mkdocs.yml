@@ -43,7 +43,10 @@ plugins:
 nav:
   - Home: index.md
   - Concepts: concepts.md
+  - Bring your own arm: byo_arm.md
+  - Run it on your robot: robot.md
   - Experiments:
+      - Danger prediction: experiments/danger_prediction.md
       - Online learning: experiments/online_learning.md
       - Muscle-length modification: experiments/modification.md
       - Prioritized IK: experiments/prioritized_ik.md
