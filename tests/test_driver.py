@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import toy_plant as tp
+from dan_jax import testing as tp
 from dan_jax import CommandParams, OnlineParams, PretrainParams, controller, driver, loop, pretrain
 from dan_jax.controller import ControllerConfig
 from dan_jax.loop import LoopConfig, LoopParams
