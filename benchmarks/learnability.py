@@ -493,7 +493,7 @@ def table(result) -> str:
     """The docs table: paper | ours (paper rule) | best option | ceiling | kernel peer."""
     c = result["online"]
     t = result["online_times_s"]
-    i300 = t.index(min(t, key=lambda v: abs(v - result["config"]["segment_seconds"])))
+    i300 = t.index(min(t, key=lambda v: abs(v - 300.0)))  # the paper's 300 s of learning (or the nearest snapshot)
     last = len(t) - 1
     ceil = result["ceilings"]["per_arm/l/paper/64x64"]
     base = result["baseline_test"]["paper"]

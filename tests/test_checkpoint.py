@@ -177,7 +177,10 @@ def child(tmp_path_factory):
     d = tmp_path_factory.mktemp("killed")
     script = d / "child.py"
     script.write_text(CHILD.format(ckpt=str(d / "ckpt"), config=CONFIG))
-    proc = subprocess.Popen([sys.executable, str(script)], env={**os.environ, "JAX_PLATFORMS": "cpu"},
+    # PYTHONPATH: the child imports dan_jax from this checkout whether or not it is installed
+    root = str(Path(__file__).resolve().parents[1])
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")]))}
+    proc = subprocess.Popen([sys.executable, str(script)], env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     yield proc, d / "ckpt"
     if proc.poll() is None:
