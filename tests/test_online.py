@@ -116,7 +116,10 @@ def test_no_update_without_new_datum(step):
 def test_learning_fits_buffer():
     """Repeated updates make the network separate the buffered classes."""
     p = OnlineParams(n_max=20, n_thre=5, batch_size=5, epochs=3, c_diff=0.0, learning_rate=0.02)
-    s = fresh(p)
+    # inputs normalised as pretrain sets them (mean, spread of the lengths): unnormalised 100-mm
+    # inputs made the eval-mode BatchNorm statistics depend on package versions' numerics
+    v = network.init(jax.random.key(0), M, l_mean=jnp.full(M, 115.0), l_scale=jnp.full(M, 15.0))
+    s = online.init(jax.random.key(1), v, p)
     fn = jax.jit(online.step, static_argnames=("config",))
     key = jax.random.key(5)
     for i in range(60):
