@@ -21,8 +21,13 @@ from dan_jax.loop import LoopConfig, LoopParams
 SETTINGS = settings(max_examples=25, deadline=None, database=None, derandomize=True)
 M = 4
 #: any float32, NaN and +-inf included, with the extremes over-represented
-ANY_F32 = st.one_of(st.floats(width=32), st.sampled_from([0.0, -0.0, 3e38, -3e38, 1e30, -1e30, np.nan, np.inf, -np.inf]))
-FINITE_F32 = st.one_of(st.floats(width=32, allow_nan=False, allow_infinity=False), st.sampled_from([3e38, -3e38, 1e-38]))
+def _f32(*xs):
+    """Exactly representable float32 values (hypothesis refuses e.g. 3e38, which rounds)."""
+    return [float(np.float32(x)) for x in xs]
+
+
+ANY_F32 = st.one_of(st.floats(width=32), st.sampled_from(_f32(0.0, -0.0, 3e38, -3e38, 1e30, -1e30, np.nan, np.inf, -np.inf)))
+FINITE_F32 = st.one_of(st.floats(width=32, allow_nan=False, allow_infinity=False), st.sampled_from(_f32(3e38, -3e38, 1e-38)))
 
 
 def vec(elements, n=M):
