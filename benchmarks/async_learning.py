@@ -31,8 +31,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dan_jax import (CommandParams, OnlineParams, PretrainParams, cli, commands, controller, driver, metrics, network,
-                     pretrain)
+from dan_jax import (
+    CommandParams,
+    OnlineParams,
+    PretrainParams,
+    cli,
+    commands,
+    controller,
+    driver,
+    metrics,
+    network,
+    pretrain,
+)
 from dan_jax.controller import ControllerConfig, ControllerParams
 from sims import bench
 
@@ -51,7 +61,7 @@ def roc_auc(score: np.ndarray, label: np.ndarray) -> float:
         j = i
         while j + 1 < len(s) and s[j + 1] == s[i]:
             j += 1
-        ranks[order[i:j + 1]] = 0.5 * (i + j) + 1.0
+        ranks[order[i : j + 1]] = 0.5 * (i + j) + 1.0
         i = j + 1
     return float((ranks[pos].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
 
@@ -121,10 +131,15 @@ def build_parser():
     p.add_argument("--arms", type=cli.arms, default=8)
     p.add_argument("--seconds", type=cli.seconds, default=300.0)
     p.add_argument("--eval-seconds", type=cli.seconds, default=120.0)
-    p.add_argument("--lags", type=cli.ArgType(_lags, "comma-separated periods >= 1", ["0", "x", "1,-2"], "1,4"),
-                   default="1,4,16", help="async lags [periods]")
-    p.add_argument("--candidates", type=cli.count(1, 1000), default=3,
-                   help="randomized arms drawn per arm kept (most danger kept)")
+    p.add_argument(
+        "--lags",
+        type=cli.ArgType(_lags, "comma-separated periods >= 1", ["0", "x", "1,-2"], "1,4"),
+        default="1,4,16",
+        help="async lags [periods]",
+    )
+    p.add_argument(
+        "--candidates", type=cli.count(1, 1000), default=3, help="randomized arms drawn per arm kept (most danger kept)"
+    )
     p.add_argument("--seed", type=cli.integer(0), default=0)
     p.add_argument("--out", type=cli.out_dir(), default=None)
     return p
@@ -184,30 +199,54 @@ def main(argv=None):
             for step in [0] + snaps:
                 pr = np.asarray(predict(nets[step], jnp.asarray(s["l_ev"])))
                 sc = metrics.scores(jnp.asarray(pr), jnp.asarray(s["y_ev"]))
-                per.append(dict(t_s=step * dt, agreement=float(sc.agreement),
-                                balanced_accuracy=float(sc.balanced_accuracy), roc_auc=roc_auc(pr, s["y_ev"])))
+                per.append(
+                    dict(
+                        t_s=step * dt,
+                        agreement=float(sc.agreement),
+                        balanced_accuracy=float(sc.balanced_accuracy),
+                        roc_auc=roc_auc(pr, s["y_ev"]),
+                    )
+                )
             rows[name].append(dict(arm=s["arm"], updates=n_upd, snapshots=per))
-            print(f"arm {s['arm']} {name:14s} updates {n_upd:4d}  BA " +
-                  " ".join(f"{r['balanced_accuracy']:.3f}" for r in per) + "  AUC " +
-                  " ".join(f"{r['roc_auc']:.3f}" for r in per))
+            print(
+                f"arm {s['arm']} {name:14s} updates {n_upd:4d}  BA "
+                + " ".join(f"{r['balanced_accuracy']:.3f}" for r in per)
+                + "  AUC "
+                + " ".join(f"{r['roc_auc']:.3f}" for r in per)
+            )
 
     summary = {}
     for name, arms in rows.items():
-        summary[name] = [dict(t_s=arms[0]["snapshots"][j]["t_s"],
-                              **{k: float(np.nanmean([a["snapshots"][j][k] for a in arms]))
-                                 for k in ("agreement", "balanced_accuracy", "roc_auc")})
-                         for j in range(len(arms[0]["snapshots"]))]
+        summary[name] = [
+            dict(
+                t_s=arms[0]["snapshots"][j]["t_s"],
+                **{
+                    k: float(np.nanmean([a["snapshots"][j][k] for a in arms]))
+                    for k in ("agreement", "balanced_accuracy", "roc_auc")
+                },
+            )
+            for j in range(len(arms[0]["snapshots"]))
+        ]
     base = summary["sync"][-1]
     print(f"\nmean over {len(kept)} arms at {args.seconds:g} s (device {info['device']}):")
     print(f"{'schedule':16s} {'agreement':>10s} {'bal. acc.':>10s} {'ROC-AUC':>8s} {'dBA vs sync [pts]':>18s}")
     for name, curve in summary.items():
         last = curve[-1]
-        print(f"{name:16s} {last['agreement']:10.3f} {last['balanced_accuracy']:10.3f} {last['roc_auc']:8.3f} "
-              f"{100 * (last['balanced_accuracy'] - base['balanced_accuracy']):18.1f}")
-    res = dict(arms=[s["arm"] for s in kept], danger_train=[float(np.nanmean(s["y_tr"])) for s in kept],
-               danger_eval=[float(np.nanmean(s["y_ev"])) for s in kept], seconds=args.seconds,
-               eval_seconds=args.eval_seconds, summary=summary, per_arm=rows,
-               wall_s=time.perf_counter() - t_start, **info)
+        print(
+            f"{name:16s} {last['agreement']:10.3f} {last['balanced_accuracy']:10.3f} {last['roc_auc']:8.3f} "
+            f"{100 * (last['balanced_accuracy'] - base['balanced_accuracy']):18.1f}"
+        )
+    res = dict(
+        arms=[s["arm"] for s in kept],
+        danger_train=[float(np.nanmean(s["y_tr"])) for s in kept],
+        danger_eval=[float(np.nanmean(s["y_ev"])) for s in kept],
+        seconds=args.seconds,
+        eval_seconds=args.eval_seconds,
+        summary=summary,
+        per_arm=rows,
+        wall_s=time.perf_counter() - t_start,
+        **info,
+    )
     path = bench.write(args.out, "async_learning.json", res)
     if path:
         print(f"wrote {path}")

@@ -72,8 +72,9 @@ def main(argv=None):
     pop = bench.population("sims", args.arms, args.seed, impl=args.impl)
     params = LoopParams(safety=SafetyParams(), online=OnlineParams(), commands=CommandParams())
     v = bench.initial_dan(pop, args.seed, True)
-    fn = loop.batched_rollout(pop.plant, pop.geometric, LoopConfig(update_slots=loop.auto_update_slots(args.arms)),
-                              model_axes=pop.axes)
+    fn = loop.batched_rollout(
+        pop.plant, pop.geometric, LoopConfig(update_slots=loop.auto_update_slots(args.arms)), model_axes=pop.axes
+    )
 
     def one_run():
         state = bench.init_states(pop, v, params, args.seed + 1, args.arms)
@@ -83,15 +84,22 @@ def main(argv=None):
     runs = [one_run() for _ in range(3)]
     digests = [{"state": checkpoint.digest(s), "records": checkpoint.digest(r)} for s, r in runs]
     out = {
-        "benchmark": "determinism", "config": vars(args), "xla_flags": os.environ.get("XLA_FLAGS", ""),
-        "digests": digests, "within_process_identical": len({d["state"] + d["records"] for d in digests}) == 1,
+        "benchmark": "determinism",
+        "config": vars(args),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "digests": digests,
+        "within_process_identical": len({d["state"] + d["records"] for d in digests}) == 1,
         "first_divergent_step": [first_divergence(runs[0][1], r[1]) for r in runs[1:]],
-        "updates": int(np.asarray(runs[0][0].learner.n_updates).sum()), "wall_s": time.perf_counter() - t0, **facts,
+        "updates": int(np.asarray(runs[0][0].learner.n_updates).sum()),
+        "wall_s": time.perf_counter() - t0,
+        **facts,
     }
-    print(f"device {facts['device']} XLA_FLAGS={out['xla_flags']!r}: {args.arms} arms x {args.steps} steps, "
-          f"{out['updates']} learner updates; identical within the process: {out['within_process_identical']} "
-          f"(first divergent step {out['first_divergent_step']}); state {digests[0]['state'][:16]} "
-          f"records {digests[0]['records'][:16]}")
+    print(
+        f"device {facts['device']} XLA_FLAGS={out['xla_flags']!r}: {args.arms} arms x {args.steps} steps, "
+        f"{out['updates']} learner updates; identical within the process: {out['within_process_identical']} "
+        f"(first divergent step {out['first_divergent_step']}); state {digests[0]['state'][:16]} "
+        f"records {digests[0]['records'][:16]}"
+    )
     path = bench.write(args.out, "determinism.json", out)
     if path:
         print(f"wrote {path}")

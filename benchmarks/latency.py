@@ -33,7 +33,17 @@ import time
 import jax
 import numpy as np
 
-from dan_jax import CommandParams, ModifyParams, OnlineParams, PretrainParams, cli, commands, controller, driver, pretrain
+from dan_jax import (
+    CommandParams,
+    ModifyParams,
+    OnlineParams,
+    PretrainParams,
+    cli,
+    commands,
+    controller,
+    driver,
+    pretrain,
+)
 from dan_jax.controller import ControllerConfig, ControllerParams
 from sims import bench
 
@@ -71,11 +81,19 @@ def build_parser():
     p = cli.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--steps", type=cli.count(1, 10**7), default=10000, help="timed control steps per schedule")
     p.add_argument("--quick", action="store_true", help="1000 steps, short initial training")
-    p.add_argument("--schedules", type=cli.choice("sync,async", "sync", "async", "async,sync"), default="sync,async",
-                   help="schedules to time, comma-separated")
+    p.add_argument(
+        "--schedules",
+        type=cli.choice("sync,async", "sync", "async", "async,sync"),
+        default="sync,async",
+        help="schedules to time, comma-separated",
+    )
     p.add_argument("--no-modify", action="store_true", help="muscle-length modification off (on by default, as before)")
-    p.add_argument("--c-diff", type=cli.nonnegative(1e4), default=5.0,
-                   help="[mm] OnlineParams.c_diff: smaller keeps more data, so more updates (the sync tail)")
+    p.add_argument(
+        "--c-diff",
+        type=cli.nonnegative(1e4),
+        default=5.0,
+        help="[mm] OnlineParams.c_diff: smaller keeps more data, so more updates (the sync tail)",
+    )
     p.add_argument("--no-pace", action="store_true", help="back to back instead of one step per 8 ms")
     p.add_argument("--out", type=cli.out_dir(), default=None)
     return p
@@ -114,8 +132,15 @@ def main(argv=None):
     tensions = rng.gamma(2.0, 30.0, size=(n, geo.n_muscles)).astype(np.float32)  # [N], occasional > 200
     params = ControllerParams(online=OnlineParams(c_diff=args.c_diff), modify=ModifyParams())
 
-    res = dict(steps=args.steps, warmup=warm, c_diff=args.c_diff, paced=not args.no_pace, modify=not args.no_modify,
-               schedules={}, **info)
+    res = dict(
+        steps=args.steps,
+        warmup=warm,
+        c_diff=args.c_diff,
+        paced=not args.no_pace,
+        modify=not args.no_modify,
+        schedules={},
+        **info,
+    )
     for schedule in args.schedules.split(","):
         config = ControllerConfig(modify=not args.no_modify, schedule=schedule)
         state = controller.init(jax.random.key(3), v, geo.n_muscles, params, l_current=l_refs[0])
@@ -140,24 +165,39 @@ def main(argv=None):
             learner.close()
         lat = stats.latency_s[warm:] * 1e3
         pct = lambda q: float(np.percentile(lat, q))  # noqa: E731
-        row = dict(median_ms=pct(50), p99_ms=pct(99), p99_9_ms=pct(99.9), max_ms=float(lat.max()),
-                   missed_deadlines=robot.missed, over_8ms=int(np.sum(lat > 8.0)), wall_s=wall,
-                   updates=int(state.learner.n_updates), buffered=int(state.learner.count))
+        row = dict(
+            median_ms=pct(50),
+            p99_ms=pct(99),
+            p99_9_ms=pct(99.9),
+            max_ms=float(lat.max()),
+            missed_deadlines=robot.missed,
+            over_8ms=int(np.sum(lat > 8.0)),
+            wall_s=wall,
+            updates=int(state.learner.n_updates),
+            buffered=int(state.learner.count),
+        )
         if learner is not None:
             ex = np.asarray(exchange_s[warm:]) * 1e3
-            row.update(update_ms_median=float(np.median(learner.durations) * 1e3) if learner.durations else None,
-                       update_ms_max=float(np.max(learner.durations) * 1e3) if learner.durations else None,
-                       swap_delay_periods_max=max(learner.delays, default=0),
-                       exchange_ms_median=float(np.median(ex)), exchange_ms_max=float(ex.max()))
+            row.update(
+                update_ms_median=float(np.median(learner.durations) * 1e3) if learner.durations else None,
+                update_ms_max=float(np.max(learner.durations) * 1e3) if learner.durations else None,
+                swap_delay_periods_max=max(learner.delays, default=0),
+                exchange_ms_median=float(np.median(ex)),
+                exchange_ms_max=float(ex.max()),
+            )
         else:
             upd = stats.updated[warm:]
-            row.update(updated_steps=int(upd.sum()),
-                       plain_median_ms=float(np.median(lat[~upd])),
-                       updated_median_ms=float(np.median(lat[upd])) if upd.any() else None)
+            row.update(
+                updated_steps=int(upd.sum()),
+                plain_median_ms=float(np.median(lat[~upd])),
+                updated_median_ms=float(np.median(lat[upd])) if upd.any() else None,
+            )
         res["schedules"][schedule] = row
-        print(f"[{schedule}] device {info['device']}: median {row['median_ms']:.3f} ms, p99 {row['p99_ms']:.3f} ms, "
-              f"p99.9 {row['p99_9_ms']:.3f} ms, max {row['max_ms']:.2f} ms, missed 8 ms deadlines "
-              f"{row['missed_deadlines']} of {args.steps} steps ({row['updates']} updates)")
+        print(
+            f"[{schedule}] device {info['device']}: median {row['median_ms']:.3f} ms, p99 {row['p99_ms']:.3f} ms, "
+            f"p99.9 {row['p99_9_ms']:.3f} ms, max {row['max_ms']:.2f} ms, missed 8 ms deadlines "
+            f"{row['missed_deadlines']} of {args.steps} steps ({row['updates']} updates)"
+        )
     path = bench.write(args.out, "latency.json", res)
     if path:
         print(f"wrote {path}")

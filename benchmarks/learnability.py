@@ -54,8 +54,22 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dan_jax import (FitParams, OnlineParams, PretrainParams, SafetyParams, cli, experiments, kernel, loop, metrics,
-                     network, online, pretrain, replay, runner)
+from dan_jax import (
+    FitParams,
+    OnlineParams,
+    PretrainParams,
+    SafetyParams,
+    cli,
+    experiments,
+    kernel,
+    loop,
+    metrics,
+    network,
+    online,
+    pretrain,
+    replay,
+    runner,
+)
 from dan_jax import labels as dj_labels
 from dan_jax.loop import LoopConfig, LoopParams
 from dan_jax.params import DANConfig
@@ -81,18 +95,29 @@ def record(args, arm, models, axes, variables):
     tiled = experiments._tile(models, S, axes)  # instance j * A + i: arm i, segment j
     keys = jax.random.split(jax.random.key(args.seed + 1), A * S)
     v = jax.tree.map(lambda x: jnp.broadcast_to(x, (A * S,) + x.shape), variables)
-    state = jax.jit(jax.vmap(lambda k, vv, m: loop.init(k, arm.plant, arm.geometric, vv, m, params),
-                             in_axes=(0, 0, axes)))(keys, v, tiled)
+    state = jax.jit(
+        jax.vmap(lambda k, vv, m: loop.init(k, arm.plant, arm.geometric, vv, m, params), in_axes=(0, 0, axes))
+    )(keys, v, tiled)
 
     def select(rec):
         e = rec.extras
-        cause = (e.pulley_jam.astype(jnp.uint8) | (e.foam_contact.astype(jnp.uint8) << 1)
-                 | (e.torso_contact.astype(jnp.uint8) << 2) | (e.joint_limit.astype(jnp.uint8) << 3))
-        return dict(l=rec.vectors["l_target"], f=rec.vectors["tension"], p=rec.label,
-                    valid=(rec.fault == 0) & rec.finite, cause=cause)
+        cause = (
+            e.pulley_jam.astype(jnp.uint8)
+            | (e.foam_contact.astype(jnp.uint8) << 1)
+            | (e.torso_contact.astype(jnp.uint8) << 2)
+            | (e.joint_limit.astype(jnp.uint8) << 3)
+        )
+        return dict(
+            l=rec.vectors["l_target"],
+            f=rec.vectors["tension"],
+            p=rec.label,
+            valid=(rec.fault == 0) & rec.finite,
+            cause=cause,
+        )
 
-    rec = experiments.record(fn, state, tiled, params, args.segment_seconds, dt, args.chunk, select,
-                             progress=not args.no_progress)
+    rec = experiments.record(
+        fn, state, tiled, params, args.segment_seconds, dt, args.chunk, select, progress=not args.no_progress
+    )
     # (S * A, T, ...) segment-major -> (A, S, T, ...)
     return {k: np.swapaxes(x.reshape((S, A) + x.shape[1:]), 0, 1) for k, x in rec.items()}
 
@@ -131,8 +156,9 @@ def _per_arm_scores(p, y, threshold):
     mask = np.isfinite(y)
     thr = np.broadcast_to(np.asarray(threshold, np.float32), (p.shape[0],))[:, None]
     pred, true = (p > thr) & mask, (y > 0.5) & mask
-    c = metrics.Counts(tp=(pred & true).sum(1), fp=(pred & ~true).sum(1), tn=(~pred & ~true & mask).sum(1),
-                       fn=(~pred & true).sum(1))
+    c = metrics.Counts(
+        tp=(pred & true).sum(1), fp=(pred & ~true).sum(1), tn=(~pred & ~true & mask).sum(1), fn=(~pred & true).sum(1)
+    )
     return metrics.from_counts(jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), c))
 
 
@@ -147,7 +173,9 @@ def score(p_test, y_test, p_val=None, y_val=None, threshold=0.1, thresholds=None
     mask = np.isfinite(y_test)
     yb = np.where(mask, y_test, 0.0)
     at = _per_arm_scores(p_test, y_test, threshold)
-    out = {f"{k}@{threshold:g}": _mean(getattr(at, k)) for k in ("agreement", "balanced_accuracy", "precision", "recall")}
+    out = {
+        f"{k}@{threshold:g}": _mean(getattr(at, k)) for k in ("agreement", "balanced_accuracy", "precision", "recall")
+    }
     out["predicted_fraction"] = _mean(at.predicted_fraction)
     out["roc_auc"] = _mean(metrics.roc_auc(jnp.asarray(p_test), jnp.asarray(yb), jnp.asarray(mask)))
     out["pr_auc"] = _mean(metrics.pr_auc(jnp.asarray(p_test), jnp.asarray(yb), jnp.asarray(mask)))
@@ -155,7 +183,9 @@ def score(p_test, y_test, p_val=None, y_val=None, threshold=0.1, thresholds=None
         thresholds = best_thresholds(p_val, y_val)
     if thresholds is not None:
         best = _per_arm_scores(p_test, y_test, thresholds)
-        out.update({f"{k}@best": _mean(getattr(best, k)) for k in ("agreement", "balanced_accuracy", "precision", "recall")})
+        out.update(
+            {f"{k}@best": _mean(getattr(best, k)) for k in ("agreement", "balanced_accuracy", "precision", "recall")}
+        )
         out["best_threshold_median"] = float(np.median(thresholds))
     return out
 
@@ -168,8 +198,11 @@ def _mean(x) -> float | None:
 
 def baseline(y_test) -> dict:
     never = _per_arm_scores(np.zeros_like(y_test), y_test, 0.5)
-    return {"danger_fraction": _mean(never.danger_fraction), "never_danger_agreement": _mean(never.agreement),
-            "arms_with_danger": int(np.sum(np.nansum(y_test, 1) > 0))}
+    return {
+        "danger_fraction": _mean(never.danger_fraction),
+        "never_danger_agreement": _mean(never.agreement),
+        "arms_with_danger": int(np.sum(np.nansum(y_test, 1) > 0)),
+    }
 
 
 # ---------------------------------------------------------------------------------------------
@@ -206,8 +239,9 @@ def fit_per_arm(key, x, y, hidden, fit_params):
         v0 = network.init(k_init, m, cfg, l_mean=mua, l_scale=sda)
         return pretrain.fit(k_fit, v0, xa, ya, fit_params, cfg)
 
-    v, loss = jax.jit(jax.vmap(one))(jax.random.split(key, x.shape[0]), jnp.asarray(x), jnp.asarray(y),
-                                     jnp.asarray(mu), jnp.asarray(sd))
+    v, loss = jax.jit(jax.vmap(one))(
+        jax.random.split(key, x.shape[0]), jnp.asarray(x), jnp.asarray(y), jnp.asarray(mu), jnp.asarray(sd)
+    )
     return v, np.asarray(loss), cfg
 
 
@@ -235,7 +269,7 @@ def _kernel_predict(states, x, params):
 
 
 def _sliced(f, x, batch=8192):
-    return np.concatenate([np.asarray(f(jnp.asarray(x[:, i:i + batch]))) for i in range(0, x.shape[1], batch)], 1)
+    return np.concatenate([np.asarray(f(jnp.asarray(x[:, i : i + batch]))) for i in range(0, x.shape[1], batch)], 1)
 
 
 def predict_arms(v, x, cfg, shared=False):
@@ -249,8 +283,10 @@ def ceilings(args, rec, labels, over, key):
     rng = np.random.default_rng(args.seed)
     fp = FitParams(batch_size=args.batch, epochs=args.epochs)
     rows = {}
-    runs = [(i, lab, (64, 64)) for i in INPUTS for lab in LABELS] + [("l", "paper", (256, 256)),
-                                                                      ("l", "tension", (256, 256))]
+    runs = [(i, lab, (64, 64)) for i in INPUTS for lab in LABELS] + [
+        ("l", "paper", (256, 256)),
+        ("l", "tension", (256, 256)),
+    ]
     feats = {}
     for i, lab, hidden in runs:
         t0 = time.perf_counter()
@@ -263,30 +299,39 @@ def ceilings(args, rec, labels, over, key):
         pv, pt = predict_arms(v, xva, cfg), predict_arms(v, xte, cfg)
         name = f"per_arm/{i}/{lab}/{'x'.join(map(str, hidden))}"
         thr = best_thresholds(pv, labels[lab][:, val])
-        rows[name] = {**score(pt, labels[lab][:, test], thresholds=thr),
-                      "onset_recall@0.1": onset_recall(pt, labels[lab][:, test], 0.1),
-                      "onset_recall@best": onset_recall(pt, labels[lab][:, test], thr),
-                      "train_loss_first_last": [float(np.mean(loss[:, 0])), float(np.mean(loss[:, -1]))],
-                      "train_loss_half": float(np.mean(loss[:, loss.shape[1] // 2])),
-                      "wall_s": time.perf_counter() - t0}
+        rows[name] = {
+            **score(pt, labels[lab][:, test], thresholds=thr),
+            "onset_recall@0.1": onset_recall(pt, labels[lab][:, test], 0.1),
+            "onset_recall@best": onset_recall(pt, labels[lab][:, test], thr),
+            "train_loss_first_last": [float(np.mean(loss[:, 0])), float(np.mean(loss[:, -1]))],
+            "train_loss_half": float(np.mean(loss[:, loss.shape[1] // 2])),
+            "wall_s": time.perf_counter() - t0,
+        }
         if (i, lab, hidden) == ("l", "paper", (64, 64)):
             causes = cause_table(rec, labels["paper"], over, pt, rows[name]["best_threshold_median"], test)
-        print(f"  {name:28s} ROC-AUC {_fmt(rows[name]['roc_auc'])}  balanced@0.1 {_fmt(rows[name]['balanced_accuracy@0.1'])}"
-              f"  agreement@0.1 {_fmt(rows[name]['agreement@0.1'])}  ({rows[name]['wall_s']:.0f} s)", flush=True)
+        print(
+            f"  {name:28s} ROC-AUC {_fmt(rows[name]['roc_auc'])}  balanced@0.1 {_fmt(rows[name]['balanced_accuracy@0.1'])}"
+            f"  agreement@0.1 {_fmt(rows[name]['agreement@0.1'])}  ({rows[name]['wall_s']:.0f} s)",
+            flush=True,
+        )
     # pooled over all arms, and the fleet prior alone (other half of the arms only)
     xtr, xva, xte = feats["l"]
     for lab in ("paper", "tension"):
         t0 = time.perf_counter()
         xs, ys = _rows_per_arm(xtr, labels[lab][:, train], args.stride * args.pool_stride, rng)
         key, k = jax.random.split(key)
-        fpp = FitParams(batch_size=4 * args.batch, epochs=_epochs_for(xs.shape[0] * xs.shape[1], 4 * args.batch, args.epochs))
+        fpp = FitParams(
+            batch_size=4 * args.batch, epochs=_epochs_for(xs.shape[0] * xs.shape[1], 4 * args.batch, args.epochs)
+        )
         v, loss, cfg = fit_pooled(k, xs.reshape(-1, xs.shape[-1]), ys.reshape(-1), (64, 64), fpp)
         pv, pt = predict_arms(v, xva, cfg, shared=True), predict_arms(v, xte, cfg, shared=True)
         thr = best_thresholds(pv, labels[lab][:, val])
-        rows[f"pooled/l/{lab}/64x64"] = {**score(pt, labels[lab][:, test], thresholds=thr),
-                                         "onset_recall@0.1": onset_recall(pt, labels[lab][:, test], 0.1),
-                                         "onset_recall@best": onset_recall(pt, labels[lab][:, test], thr),
-                                         "wall_s": time.perf_counter() - t0}
+        rows[f"pooled/l/{lab}/64x64"] = {
+            **score(pt, labels[lab][:, test], thresholds=thr),
+            "onset_recall@0.1": onset_recall(pt, labels[lab][:, test], 0.1),
+            "onset_recall@best": onset_recall(pt, labels[lab][:, test], thr),
+            "wall_s": time.perf_counter() - t0,
+        }
         print(f"  pooled/l/{lab}: ROC-AUC {_fmt(rows[f'pooled/l/{lab}/64x64']['roc_auc'])}", flush=True)
     return rows, causes
 
@@ -307,8 +352,10 @@ def cause_table(rec, label, over, p_test, thr_best, test):
     y = label[:, test] > 0.5
     cause = rec["cause"][:, test]
     ov = over[:, test]
-    out = {c: {"episodes": 0, "onset_caught@0.1": 0, "onset_caught@best": 0, "steps": 0, "steps_caught@0.1": 0}
-           for c in CAUSES}
+    out = {
+        c: {"episodes": 0, "onset_caught@0.1": 0, "onset_caught@best": 0, "steps": 0, "steps_caught@0.1": 0}
+        for c in CAUSES
+    }
     for a in range(y.shape[0]):
         d = np.concatenate([[False], y[a], [False]])
         edges = np.flatnonzero(d[1:] != d[:-1])
@@ -335,8 +382,10 @@ def tail_share(labels, over) -> dict:
     pos = labels["paper"] > 0.5
     tail = pos & ~over
     per_arm = tail.reshape(tail.shape[0], -1).sum(1) / np.maximum(pos.reshape(pos.shape[0], -1).sum(1), 1)
-    return {"overall": float(tail.sum() / max(pos.sum(), 1)), "per_arm": experiments.spread(per_arm[pos.reshape(
-        pos.shape[0], -1).any(1)])}
+    return {
+        "overall": float(tail.sum() / max(pos.sum(), 1)),
+        "per_arm": experiments.spread(per_arm[pos.reshape(pos.shape[0], -1).any(1)]),
+    }
 
 
 # ---------------------------------------------------------------------------------------------
@@ -365,8 +414,9 @@ def replay_dan(variants, x, window):
     A = x.shape[0]
     keys = jax.random.split(jax.random.key(7), A)  # the same learner keys for every variant: paired runs
     v = jax.tree.map(lambda *a: jnp.stack(a), *[vv[2] for vv in variants])
-    states = jax.jit(jax.vmap(jax.vmap(lambda k, vv, pr: online.init(k, vv, pr), in_axes=(0, 0, None)),
-                              in_axes=(None, 0, 0)))(keys, v, params)
+    states = jax.jit(
+        jax.vmap(jax.vmap(lambda k, vv, pr: online.init(k, vv, pr), in_axes=(0, 0, None)), in_axes=(None, 0, 0))
+    )(keys, v, params)
     p = jnp.asarray(np.stack([vv[3] for vv in variants]))
     return states, params, p
 
@@ -394,13 +444,20 @@ def online_curves(args, rec, labels, dan0, arm, key):
     t0 = time.perf_counter()
     prior = jax.tree.map(lambda a: np.array(a), base)
     for prior_arms, eval_arms in experiments.fleet_folds(A, 2):
-        lx, lp = experiments.stream_rows(rec["l"], labels["paper"], prior_arms, list(range(S - 2)),
-                                         stride=args.prior_stride)
+        lx, lp = experiments.stream_rows(
+            rec["l"], labels["paper"], prior_arms, list(range(S - 2)), stride=args.prior_stride
+        )
         key, k = jax.random.split(key)
-        v, _ = jax.jit(lambda kk: pretrain.fleet_prior(kk, arm.geometric, lx, lp, PretrainParams(),
-                                                       FitParams(batch_size=4 * args.batch,
-                                                                 epochs=_epochs_for(len(lp) + 12000, 4 * args.batch,
-                                                                                    args.epochs))))(k)
+        v, _ = jax.jit(
+            lambda kk: pretrain.fleet_prior(
+                kk,
+                arm.geometric,
+                lx,
+                lp,
+                PretrainParams(),
+                FitParams(batch_size=4 * args.batch, epochs=_epochs_for(len(lp) + 12000, 4 * args.batch, args.epochs)),
+            )
+        )(k)
         for leaf_p, leaf_v in zip(jax.tree.leaves(prior), jax.tree.leaves(v)):
             leaf_p[eval_arms] = np.asarray(leaf_v)
     t_prior = time.perf_counter() - t0
@@ -408,9 +465,14 @@ def online_curves(args, rec, labels, dan0, arm, key):
 
     paper, balanced = OnlineParams(), OnlineParams(balance=1.0)
     groups = [
-        [("paper", paper, base, ps["paper"]), ("balanced", balanced, base, ps["paper"]),
-         ("fleet_prior", paper, prior, ps["paper"]), ("fleet_prior+balanced", balanced, prior, ps["paper"]),
-         ("label=tension", paper, base, ps["tension"]), ("label=within", paper, base, ps["within"])],
+        [
+            ("paper", paper, base, ps["paper"]),
+            ("balanced", balanced, base, ps["paper"]),
+            ("fleet_prior", paper, prior, ps["paper"]),
+            ("fleet_prior+balanced", balanced, prior, ps["paper"]),
+            ("label=tension", paper, base, ps["tension"]),
+            ("label=within", paper, base, ps["within"]),
+        ],
         [("n_max=300", OnlineParams(n_max=300), base, ps["paper"])],
         [("n_max=1000", OnlineParams(n_max=1000), base, ps["paper"])],
     ]
@@ -424,15 +486,31 @@ def online_curves(args, rec, labels, dan0, arm, key):
         for vi, (name, _, _, _) in enumerate(group):
             lab = name.split("=")[1] if name.startswith("label=") else "paper"
             kept = np.asarray(res.kept[vi]).reshape(A, -1)
-            curves[name] = curve(res.snapshots, vi, xva, xte, labels[lab][:, val], labels[lab][:, test], times,
-                                 kept, snaps, predict=lambda v, xx: predict_arms(v, xx, DANConfig()), threshold=0.1)
+            curves[name] = curve(
+                res.snapshots,
+                vi,
+                xva,
+                xte,
+                labels[lab][:, val],
+                labels[lab][:, test],
+                times,
+                kept,
+                snaps,
+                predict=lambda v, xx: predict_arms(v, xx, DANConfig()),
+                threshold=0.1,
+            )
             curves[name]["label"] = lab
     # the kernel peer: a small grid, chosen on the validation motion
     grid = [(g, c) for g in args.kernel_gamma for c in (0.0, 20.0)]
-    kp = kernel.KernelParams(gamma=jnp.asarray([g for g, _ in grid]), c_diff=jnp.asarray([c for _, c in grid]),
-                             beta=jnp.ones(len(grid)), l_max=jnp.full(len(grid), 1e4))
-    ks = jax.vmap(lambda mu, sd: kernel.init(mu, sd, support_size=100))(jnp.asarray(base["norm"]["mean"]),
-                                                                        jnp.asarray(base["norm"]["scale"]))
+    kp = kernel.KernelParams(
+        gamma=jnp.asarray([g for g, _ in grid]),
+        c_diff=jnp.asarray([c for _, c in grid]),
+        beta=jnp.ones(len(grid)),
+        l_max=jnp.full(len(grid), 1e4),
+    )
+    ks = jax.vmap(lambda mu, sd: kernel.init(mu, sd, support_size=100))(
+        jnp.asarray(base["norm"]["mean"]), jnp.asarray(base["norm"]["scale"])
+    )
     ks = jax.tree.map(lambda a: jnp.broadcast_to(a, (len(grid),) + a.shape), ks)
     p_ker = jnp.broadcast_to(jnp.asarray(ps["paper"]), (len(grid),) + ps["paper"].shape)
     res, wall = run_replay(kernel.learner(), ks, x, p_ker, kp, snaps, args.window)
@@ -442,10 +520,19 @@ def online_curves(args, rec, labels, dan0, arm, key):
     for vi, (g, c) in enumerate(grid):
         pr = jax.tree.map(lambda a: a[vi], kp)
         pred = lambda st, xx, pr=pr: _sliced(lambda z: _kernel_predict(st, z, pr), xx)  # noqa: E731
-        peer[f"gamma={g:g},c_diff={c:g}"] = curve(res.snapshots, vi, xva, xte, labels["paper"][:, val],
-                                                  labels["paper"][:, test], times,
-                                                  np.asarray(res.kept[vi]).reshape(A, -1), snaps, predict=pred,
-                                                  threshold=0.5)
+        peer[f"gamma={g:g},c_diff={c:g}"] = curve(
+            res.snapshots,
+            vi,
+            xva,
+            xte,
+            labels["paper"][:, val],
+            labels["paper"][:, test],
+            times,
+            np.asarray(res.kept[vi]).reshape(A, -1),
+            snaps,
+            predict=pred,
+            threshold=0.5,
+        )
     i_sel = fracs.index(float(S - 2))
     best = max(peer, key=lambda n: peer[n]["val_balanced@own"][i_sel] or 0.0)
     curves["kernel_peer"] = {**peer[best], "chosen": best, "label": "paper"}
@@ -455,8 +542,20 @@ def online_curves(args, rec, labels, dan0, arm, key):
 def curve(snapshots, vi, xva, xte, yva, yte, times, kept, snaps, predict, threshold):
     """Scores on the test motion of every snapshot of variant vi."""
     S_val = len(times) - 2  # the snapshot at the end of the training part (before the validation motion)
-    rows = {k: [] for k in ("agreement@t", "balanced@t", "precision@t", "recall@t", "roc_auc", "pr_auc",
-                            "agreement@best", "balanced@best", "val_balanced@own")}
+    rows = {
+        k: []
+        for k in (
+            "agreement@t",
+            "balanced@t",
+            "precision@t",
+            "recall@t",
+            "roc_auc",
+            "pr_auc",
+            "agreement@best",
+            "balanced@best",
+            "val_balanced@own",
+        )
+    }
     thr_last = None
     for j in range(len(times)):
         snap = jax.tree.map(lambda a: a[vi][:, j], snapshots)
@@ -508,59 +607,112 @@ def table(result) -> str:
         "| paper (Musashi, 300 s) | 0.72 | - | - | - | - | - |",
         f"| never-danger | {_fmt(base['never_danger_agreement'])} | 0.500 | 0.000 | - | 0.500 | {_fmt(base['danger_fraction'])} |",
     ]
-    for label, n, i in ((f"ours, paper rule, {t[i300]:g} s", "paper", i300), (f"ours, paper rule, {t[last]:g} s", "paper", last),
-                        (f"ours, best option ({best}), {t[i300]:g} s", best, i300),
-                        (f"ours, best option ({best}), {t[last]:g} s", best, last),
-                        (f"kernel peer ({c['kernel_peer']['chosen']}; @ f > 0), {t[i300]:g} s", "kernel_peer", i300),
-                        (f"kernel peer, {t[last]:g} s", "kernel_peer", last)):
+    for label, n, i in (
+        (f"ours, paper rule, {t[i300]:g} s", "paper", i300),
+        (f"ours, paper rule, {t[last]:g} s", "paper", last),
+        (f"ours, best option ({best}), {t[i300]:g} s", best, i300),
+        (f"ours, best option ({best}), {t[last]:g} s", best, last),
+        (f"kernel peer ({c['kernel_peer']['chosen']}; @ f > 0), {t[i300]:g} s", "kernel_peer", i300),
+        (f"kernel peer, {t[last]:g} s", "kernel_peer", last),
+    ):
         r = c[n]
-        lines.append(f"| {label} | {_fmt(r['agreement@t'][i])} | {_fmt(r['balanced@t'][i])} | {_fmt(r['recall@t'][i])} | "
-                     f"{_fmt(r['precision@t'][i])} | {_fmt(r['roc_auc'][i])} | {_fmt(r['pr_auc'][i])} |")
-    lines.append(f"| ceiling: offline per arm (m-64-64-1, {result['config']['train_seconds']:g} s) | "
-                 f"{_fmt(ceil['agreement@0.1'])} | {_fmt(ceil['balanced_accuracy@0.1'])} | {_fmt(ceil['recall@0.1'])} | "
-                 f"{_fmt(ceil['precision@0.1'])} | {_fmt(ceil['roc_auc'])} | {_fmt(ceil['pr_auc'])} |")
-    lines += ["", "Ceilings by input and label (offline per arm unless named; best threshold chosen on the validation motion):", "",
-              "| model | ROC-AUC | PR-AUC | agreement @0.1 | balanced @0.1 | agreement @best | balanced @best "
-              "| onset recall @best | danger frac. |",
-              "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+        lines.append(
+            f"| {label} | {_fmt(r['agreement@t'][i])} | {_fmt(r['balanced@t'][i])} | {_fmt(r['recall@t'][i])} | "
+            f"{_fmt(r['precision@t'][i])} | {_fmt(r['roc_auc'][i])} | {_fmt(r['pr_auc'][i])} |"
+        )
+    lines.append(
+        f"| ceiling: offline per arm (m-64-64-1, {result['config']['train_seconds']:g} s) | "
+        f"{_fmt(ceil['agreement@0.1'])} | {_fmt(ceil['balanced_accuracy@0.1'])} | {_fmt(ceil['recall@0.1'])} | "
+        f"{_fmt(ceil['precision@0.1'])} | {_fmt(ceil['roc_auc'])} | {_fmt(ceil['pr_auc'])} |"
+    )
+    lines += [
+        "",
+        "Ceilings by input and label (offline per arm unless named; best threshold chosen on the validation motion):",
+        "",
+        "| model | ROC-AUC | PR-AUC | agreement @0.1 | balanced @0.1 | agreement @best | balanced @best "
+        "| onset recall @best | danger frac. |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
     for n, r in result["ceilings"].items():
         lab = n.split("/")[2]
-        lines.append(f"| {n} | {_fmt(r['roc_auc'])} | {_fmt(r['pr_auc'])} | {_fmt(r['agreement@0.1'])} | "
-                     f"{_fmt(r['balanced_accuracy@0.1'])} | {_fmt(r.get('agreement@best'))} | {_fmt(r.get('balanced_accuracy@best'))} | "
-                     f"{_fmt(r.get('onset_recall@best'))} | "
-                     f"{_fmt(result['baseline_test'][lab]['danger_fraction'])} |")
-    lines += ["", "Online learning curves (test motion; balanced accuracy at the learner's threshold / ROC-AUC):", "",
-              "| learner | label | " + " | ".join(f"{x:g} s" for x in t) + " |", "|---|---|" + "---:|" * len(t)]
+        lines.append(
+            f"| {n} | {_fmt(r['roc_auc'])} | {_fmt(r['pr_auc'])} | {_fmt(r['agreement@0.1'])} | "
+            f"{_fmt(r['balanced_accuracy@0.1'])} | {_fmt(r.get('agreement@best'))} | {_fmt(r.get('balanced_accuracy@best'))} | "
+            f"{_fmt(r.get('onset_recall@best'))} | "
+            f"{_fmt(result['baseline_test'][lab]['danger_fraction'])} |"
+        )
+    lines += [
+        "",
+        "Online learning curves (test motion; balanced accuracy at the learner's threshold / ROC-AUC):",
+        "",
+        "| learner | label | " + " | ".join(f"{x:g} s" for x in t) + " |",
+        "|---|---|" + "---:|" * len(t),
+    ]
     for n, r in c.items():
-        lines.append(f"| {n} | {r['label']} | " + " | ".join(f"{_fmt(b)} / {_fmt(a)}" for b, a in zip(r["balanced@t"], r["roc_auc"])) + " |")
+        lines.append(
+            f"| {n} | {r['label']} | "
+            + " | ".join(f"{_fmt(b)} / {_fmt(a)}" for b, a in zip(r["balanced@t"], r["roc_auc"]))
+            + " |"
+        )
     return "\n".join(lines) + "\n"
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = cli.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--arms", type=cli.count(2), default=256, help="randomized arms (>= 2: the fleet prior needs others)")
-    p.add_argument("--segments", type=cli.count(3, 1000), default=7, help="motions per arm: training..., validation, test")
+    p.add_argument(
+        "--arms", type=cli.count(2), default=256, help="randomized arms (>= 2: the fleet prior needs others)"
+    )
+    p.add_argument(
+        "--segments", type=cli.count(3, 1000), default=7, help="motions per arm: training..., validation, test"
+    )
     p.add_argument("--segment-seconds", type=cli.seconds, default=300.0, help="robot time of each motion [s]")
     p.add_argument("--seed", type=cli.integer(0), default=0)
     p.add_argument("--f-thre", type=cli.positive(1e5), default=SafetyParams().f_thre, help="[N]")
-    p.add_argument("--horizon", type=cli.count(1, 10**5), default=25, help="steps of the 'within' label (25 x 8 ms = 0.2 s)")
-    p.add_argument("--stride", type=cli.count(1, 10**5), default=5,
-                   help="offline fits use every stride-th step of the training part")
-    p.add_argument("--pool-stride", type=cli.count(1, 10**5), default=4, help="the pooled fit thins its rows by this much more")
-    p.add_argument("--prior-stride", type=cli.count(1, 10**5), default=25,
-                   help="the fleet prior uses every this-th step of the other arms")
+    p.add_argument(
+        "--horizon", type=cli.count(1, 10**5), default=25, help="steps of the 'within' label (25 x 8 ms = 0.2 s)"
+    )
+    p.add_argument(
+        "--stride",
+        type=cli.count(1, 10**5),
+        default=5,
+        help="offline fits use every stride-th step of the training part",
+    )
+    p.add_argument(
+        "--pool-stride", type=cli.count(1, 10**5), default=4, help="the pooled fit thins its rows by this much more"
+    )
+    p.add_argument(
+        "--prior-stride",
+        type=cli.count(1, 10**5),
+        default=25,
+        help="the fleet prior uses every this-th step of the other arms",
+    )
     p.add_argument("--epochs", type=cli.count(1, 10**5), default=30, help="offline fit epochs")
     p.add_argument("--batch", type=cli.count(1, 10**6), default=256, help="offline fit batch size")
     p.add_argument("--window", type=cli.count(1, 10**6), default=256, help="replay: steps scored per iteration")
-    p.add_argument("--kernel-gamma", type=cli.positive(1e6), nargs="+", default=[1.0, 10.0, 100.0],
-                   help="kernel peer RBF widths tried [1 / normalised unit^2]")
+    p.add_argument(
+        "--kernel-gamma",
+        type=cli.positive(1e6),
+        nargs="+",
+        default=[1.0, 10.0, 100.0],
+        help="kernel peer RBF widths tried [1 / normalised unit^2]",
+    )
     p.add_argument("--chunk", type=cli.count(1, 10**6), default=250, help="control steps per compiled call")
     p.add_argument("--quick", action="store_true", help="CPU check: 6 arms, 7 x 20 s, 8 epochs")
-    p.add_argument("--phases", type=cli.choice("all", "ceilings", "online"), default="all",
-                   help="after recording: the offline ceilings, the online learners, or both")
-    p.add_argument("--merge", type=cli.json_file(), nargs="+", default=None, metavar="JSON",
-                   help="no run: merge learnability.json files of one recording (e.g. --phases ceilings and "
-                        "--phases online run side by side) into OUT")
+    p.add_argument(
+        "--phases",
+        type=cli.choice("all", "ceilings", "online"),
+        default="all",
+        help="after recording: the offline ceilings, the online learners, or both",
+    )
+    p.add_argument(
+        "--merge",
+        type=cli.json_file(),
+        nargs="+",
+        default=None,
+        metavar="JSON",
+        help="no run: merge learnability.json files of one recording (e.g. --phases ceilings and "
+        "--phases online run side by side) into OUT",
+    )
     p.add_argument("--out", type=cli.out_dir(), default="out/learnability", help="output folder")
     p.add_argument("--no-progress", action="store_true")
     return p
@@ -574,8 +726,10 @@ def parse_args(argv=None):
         args.arms, args.segment_seconds, args.epochs = 6, 20.0, 8
     n = args.segment_seconds / CONTROL_DT
     if abs(n - round(n)) > 1e-6 or round(n) % args.chunk:
-        p.error(f"--segment-seconds {args.segment_seconds:g} is not whole chunks of --chunk {args.chunk} steps "
-                f"of {CONTROL_DT * 1e3:g} ms")
+        p.error(
+            f"--segment-seconds {args.segment_seconds:g} is not whole chunks of --chunk {args.chunk} steps "
+            f"of {CONTROL_DT * 1e3:g} ms"
+        )
     if args.merge is None and args.horizon > n:
         p.error(f"--horizon {args.horizon} is longer than one motion ({round(n)} steps)")
     return args
@@ -598,7 +752,9 @@ def main(argv=None):
     arm = arm_lib.make_arm()
     dt = arm.plant.dt
     assert abs(dt - CONTROL_DT) < 1e-12, dt
-    print(f"device {facts['device']}: {args.arms} arms x {args.segments} motions x {args.segment_seconds:g} s", flush=True)
+    print(
+        f"device {facts['device']}: {args.arms} arms x {args.segments} motions x {args.segment_seconds:g} s", flush=True
+    )
     models, axes = rnd.randomize(arm.nominal, jax.random.split(jax.random.key(args.seed), args.arms))
     key = jax.random.key(args.seed + 1000)
     t0 = time.perf_counter()
@@ -608,16 +764,27 @@ def main(argv=None):
     t0 = time.perf_counter()
     rec = record(args, arm, models, axes, dan0)
     timing["record_s"] = time.perf_counter() - t0
-    print(f"recorded {rec['l'].shape[0]} x {rec['l'].shape[1]} x {rec['l'].shape[2]} steps ({timing['record_s']:.0f} s)", flush=True)
+    print(
+        f"recorded {rec['l'].shape[0]} x {rec['l'].shape[1]} x {rec['l'].shape[2]} steps ({timing['record_s']:.0f} s)",
+        flush=True,
+    )
     labels, over = derived_labels(rec, args.f_thre, args.horizon)
     S = args.segments
-    result = {"config": {**vars(args), "train_seconds": (S - 2) * args.segment_seconds,
-                         "stream_seconds": (S - 1) * args.segment_seconds},
-              "baseline_test": {lab: baseline(labels[lab][:, S - 1]) for lab in LABELS},
-              "tail_share": tail_share(labels, over),
-              "nonfinite_or_fault_steps": int((~rec["valid"]).sum()), **facts}
+    result = {
+        "config": {
+            **vars(args),
+            "train_seconds": (S - 2) * args.segment_seconds,
+            "stream_seconds": (S - 1) * args.segment_seconds,
+        },
+        "baseline_test": {lab: baseline(labels[lab][:, S - 1]) for lab in LABELS},
+        "tail_share": tail_share(labels, over),
+        "nonfinite_or_fault_steps": int((~rec["valid"]).sum()),
+        **facts,
+    }
     # the initial (geometric) DAN, before any learning
-    p0 = predict_arms(jax.tree.map(lambda a: np.broadcast_to(a, (args.arms,) + a.shape), dan0), rec["l"][:, S - 1], DANConfig())
+    p0 = predict_arms(
+        jax.tree.map(lambda a: np.broadcast_to(a, (args.arms,) + a.shape), dan0), rec["l"][:, S - 1], DANConfig()
+    )
     result["initial_dan"] = score(p0, labels["paper"][:, S - 1])
 
     if args.phases in ("all", "ceilings"):
@@ -651,7 +818,10 @@ def merge(p, paths, out):
         p.error("--merge: the files come from runs of different configs")
     result = {}
     for r in parts:
-        timing = {**result.get("timing", {}), **{f"{r['config']['phases']}/{k}": v for k, v in r.get("timing", {}).items()}}
+        timing = {
+            **result.get("timing", {}),
+            **{f"{r['config']['phases']}/{k}": v for k, v in r.get("timing", {}).items()},
+        }
         result.update(r)
         result["timing"] = timing
     if "ceilings" not in result or "online" not in result:

@@ -43,23 +43,35 @@ from sims.config import IMPLS
 
 def window_summary(sums, state, t_robot, wall) -> dict:
     hist = {k: sum(np.asarray(x[k], np.float64) for x in sums) for k in ("hist_pos", "hist_neg")}
-    s = {k: float(sum(np.asarray(x[k], np.float64) for x in sums)) for k in sums[0]
-         if k not in ("loss_max", "tension_max", "hist_pos", "hist_neg")}
+    s = {
+        k: float(sum(np.asarray(x[k], np.float64) for x in sums))
+        for k in sums[0]
+        if k not in ("loss_max", "tension_max", "hist_pos", "hist_neg")
+    }
     s["loss_max"] = float(max(np.asarray(x["loss_max"]) for x in sums))
     s["tension_max"] = float(max(np.asarray(x["tension_max"]) for x in sums))
     sc = metrics.from_counts(metrics.Counts(*(np.asarray(s[k]) for k in ("tp", "fp", "tn", "fn"))))
     learner = state.learner
     return {
-        "t_robot_s": t_robot, "wall_s": wall,
-        "agreement": float(sc.agreement), "balanced_accuracy": float(sc.balanced_accuracy),
+        "t_robot_s": t_robot,
+        "wall_s": wall,
+        "agreement": float(sc.agreement),
+        "balanced_accuracy": float(sc.balanced_accuracy),
         "roc_auc": float(metrics.auc_from_histogram(hist["hist_pos"], hist["hist_neg"])),
         "pr_auc": float(metrics.ap_from_histogram(hist["hist_pos"], hist["hist_neg"])),
-        "danger_fraction": s["danger"] / s["steps"], "data_kept": int(s["added"]), "updates": int(s["updates"]),
+        "danger_fraction": s["danger"] / s["steps"],
+        "data_kept": int(s["added"]),
+        "updates": int(s["updates"]),
         "loss_mean": s["loss_sum"] / s["updates"] if s["updates"] else None,
-        "loss_max": s["loss_max"] if s["updates"] else None, "loss_nonfinite": int(s["loss_nonfinite"]),
-        "learner_nonfinite_arms": int((~bench.all_finite((learner.variables, learner.opt_state, learner.buffer_l))).sum()),
-        "bn": bench.bn_stats(learner.variables), "tension_max_N": s["tension_max"],
-        "nonfinite_physics_arm_steps": int(s["nonfinite_physics"]), **bench.memory_bytes(),
+        "loss_max": s["loss_max"] if s["updates"] else None,
+        "loss_nonfinite": int(s["loss_nonfinite"]),
+        "learner_nonfinite_arms": int(
+            (~bench.all_finite((learner.variables, learner.opt_state, learner.buffer_l))).sum()
+        ),
+        "bn": bench.bn_stats(learner.variables),
+        "tension_max_N": s["tension_max"],
+        "nonfinite_physics_arm_steps": int(s["nonfinite_physics"]),
+        **bench.memory_bytes(),
     }
 
 
@@ -71,7 +83,8 @@ def overall(history) -> dict:
     mem = [h[mem_key] for h in history]
     agree = [h["agreement"] for h in history]
     return {
-        "windows": len(history), "t_robot_s": history[-1]["t_robot_s"],
+        "windows": len(history),
+        "t_robot_s": history[-1]["t_robot_s"],
         "loss_always_finite": all(h["loss_nonfinite"] == 0 for h in history),
         "learner_always_finite": all(h["learner_nonfinite_arms"] == 0 for h in history),
         "bn_always_finite": all(h["bn"]["finite"] for h in history),
@@ -80,22 +93,31 @@ def overall(history) -> dict:
         "bn_min_var": min(h["bn"]["min_var"] for h in history),
         # the median arm's largest running variance (max over the windows that record it): drift of the
         # population, as opposed to the maximum, which is one arm's
-        "bn_median_arm_max_var": max((h["bn"]["median_arm_max_var"] for h in history if "median_arm_max_var" in h["bn"]),
-                                     default=None),
-        "agreement_first": agree[0], "agreement_last": agree[-1], "agreement_min": min(agree),
-        "memory_key": mem_key, "memory_first_bytes": mem[0], "memory_last_bytes": mem[-1], "memory_max_bytes": max(mem),
+        "bn_median_arm_max_var": max(
+            (h["bn"]["median_arm_max_var"] for h in history if "median_arm_max_var" in h["bn"]), default=None
+        ),
+        "agreement_first": agree[0],
+        "agreement_last": agree[-1],
+        "agreement_min": min(agree),
+        "memory_key": mem_key,
+        "memory_first_bytes": mem[0],
+        "memory_last_bytes": mem[-1],
+        "memory_max_bytes": max(mem),
         # growth after the first window (which includes compilation and first allocations)
         "memory_growth_after_first_window_bytes": mem[-1] - mem[0],
         # a resumed run is several processes, each with its own baseline: growth within each
         # (windows after its first), for the windows that record their process; device memory where
         # that process's windows record it (a GPU piece), RSS otherwise
         "memory_growth_within_processes_bytes": {
-            proc: ws[-1][_mem_key(ws)] - ws[0][_mem_key(ws)] for proc, ws in _by_process(history).items() if len(ws) > 1},
+            proc: ws[-1][_mem_key(ws)] - ws[0][_mem_key(ws)] for proc, ws in _by_process(history).items() if len(ws) > 1
+        },
         "memory_key_per_process": {proc: _mem_key(ws) for proc, ws in _by_process(history).items()},
         # with --malloc-trim: the same after each window's trim (memory held, less the heap's free pages)
         "rss_after_trim_growth_within_processes_bytes": {
-            proc: t[-1] - t[0] for proc, ws in _by_process(history).items()
-            if len(t := [h["rss_after_trim_bytes"] for h in ws if "rss_after_trim_bytes" in h]) > 1},
+            proc: t[-1] - t[0]
+            for proc, ws in _by_process(history).items()
+            if len(t := [h["rss_after_trim_bytes"] for h in ws if "rss_after_trim_bytes" in h]) > 1
+        },
     }
 
 
@@ -120,25 +142,54 @@ def build_parser():
     p.add_argument("--seconds", type=cli.seconds, default=3600.0, help="robot time [s]")
     p.add_argument("--window", type=cli.seconds, default=60.0, help="[s] robot time per recorded window")
     p.add_argument("--chunk", type=cli.count(), default=250, help="steps per compiled call")
-    p.add_argument("--update-every", type=cli.count(), default=1, help="learner update amortised over this many steps (1: paper)")
-    p.add_argument("--update-slots", type=cli.integer(-1, cli.MAX_ARMS), default=-1,
-                   help="learner updates computed per step (-1: ceil(arms/64), as the examples; 0: every arm, masked)")
+    p.add_argument(
+        "--update-every", type=cli.count(), default=1, help="learner update amortised over this many steps (1: paper)"
+    )
+    p.add_argument(
+        "--update-slots",
+        type=cli.integer(-1, cli.MAX_ARMS),
+        default=-1,
+        help="learner updates computed per step (-1: ceil(arms/64), as the examples; 0: every arm, masked)",
+    )
     p.add_argument("--seed", type=cli.seed, default=0)
-    p.add_argument("--impl", choices=IMPLS, default="auto",
-                   help="physics backend (auto: MuJoCo Warp on a GPU with warp-lang); a run resumes only on its own")
-    p.add_argument("--quick", action="store_true", help="small CPU run: 16 arms, 60 s, 10 s windows, update every 10 steps")
-    p.add_argument("--checkpoint-dir", type=cli.out_dir(), default=None, help="save after every window; resume from the last")
-    p.add_argument("--keep", type=cli.count(1, 1000), default=2, help="checkpoints kept in --checkpoint-dir (older ones are "
-                   "deleted after a newer one is complete, so the folder stays small enough to carry between machines)")
-    p.add_argument("--max-wall", type=cli.positive(), default=None,
-                   help="[s] stop cleanly, before a window that would end past this wall time (judged by the last one)")
-    p.add_argument("--malloc-trim", action="store_true",
-                   help="after every window (before its save) return the C heap's free pages to the OS (glibc) "
-                        "and record the resident memory after it too: tells retained free memory from a leak")
-    p.add_argument("--shard", action="store_true",
-                   help="split the arms over every device jax.devices() lists, each looping over its own "
-                        "(loop.batched_rollout(mesh=...): --update-slots per device); on the CPU, "
-                        "XLA_FLAGS=--xla_force_host_platform_device_count=N makes N host devices (one per core)")
+    p.add_argument(
+        "--impl",
+        choices=IMPLS,
+        default="auto",
+        help="physics backend (auto: MuJoCo Warp on a GPU with warp-lang); a run resumes only on its own",
+    )
+    p.add_argument(
+        "--quick", action="store_true", help="small CPU run: 16 arms, 60 s, 10 s windows, update every 10 steps"
+    )
+    p.add_argument(
+        "--checkpoint-dir", type=cli.out_dir(), default=None, help="save after every window; resume from the last"
+    )
+    p.add_argument(
+        "--keep",
+        type=cli.count(1, 1000),
+        default=2,
+        help="checkpoints kept in --checkpoint-dir (older ones are "
+        "deleted after a newer one is complete, so the folder stays small enough to carry between machines)",
+    )
+    p.add_argument(
+        "--max-wall",
+        type=cli.positive(),
+        default=None,
+        help="[s] stop cleanly, before a window that would end past this wall time (judged by the last one)",
+    )
+    p.add_argument(
+        "--malloc-trim",
+        action="store_true",
+        help="after every window (before its save) return the C heap's free pages to the OS (glibc) "
+        "and record the resident memory after it too: tells retained free memory from a leak",
+    )
+    p.add_argument(
+        "--shard",
+        action="store_true",
+        help="split the arms over every device jax.devices() lists, each looping over its own "
+        "(loop.batched_rollout(mesh=...): --update-slots per device); on the CPU, "
+        "XLA_FLAGS=--xla_force_host_platform_device_count=N makes N host devices (one per core)",
+    )
     p.add_argument("--out", type=cli.out_dir(), default=None, help="folder for long_run.json")
     p.add_argument("--no-progress", action="store_true")
     return p
@@ -171,11 +222,16 @@ def main(argv=None):
     n_windows = int(round(args.seconds / args.window))
     params = LoopParams(safety=SafetyParams(), online=OnlineParams(), commands=CommandParams())
     slots = loop.auto_update_slots(args.arms) if args.update_slots == -1 else args.update_slots
-    cfg = {**{k: getattr(args, k) for k in ("plant", "arms", "seconds", "window", "chunk", "update_every", "seed")},
-           "update_slots": slots, "impl": pop.impl}
-    print(f"device {facts['device']}: {args.arms} {args.plant} arms, {args.seconds:.0f} s robot time in "
-          f"{n_windows} windows of {args.window:.0f} s, update every {args.update_every} step(s), "
-          f"{slots or 'all'} update slot(s), {pop.impl} physics")
+    cfg = {
+        **{k: getattr(args, k) for k in ("plant", "arms", "seconds", "window", "chunk", "update_every", "seed")},
+        "update_slots": slots,
+        "impl": pop.impl,
+    }
+    print(
+        f"device {facts['device']}: {args.arms} {args.plant} arms, {args.seconds:.0f} s robot time in "
+        f"{n_windows} windows of {args.window:.0f} s, update every {args.update_every} step(s), "
+        f"{slots or 'all'} update slot(s), {pop.impl} physics"
+    )
 
     v = bench.initial_dan(pop, args.seed, args.quick)
     state = bench.init_states(pop, v, params, args.seed + 1, args.arms)
@@ -195,17 +251,32 @@ def main(argv=None):
         state, model = shard.put(state, mesh), shard.put(model, mesh, pop.axes)
     n_dev = mesh.devices.size if mesh is not None else 1
     print(f"arms on {n_dev} device(s)" + (f", {slots} update slot(s) on each" if mesh is not None else ""))
-    fn = loop.batched_rollout(pop.plant, pop.geometric, LoopConfig(update_every=args.update_every, update_slots=slots),
-                              model_axes=pop.axes, mesh=mesh)
+    fn = loop.batched_rollout(
+        pop.plant,
+        pop.geometric,
+        LoopConfig(update_every=args.update_every, update_slots=slots),
+        model_axes=pop.axes,
+        mesh=mesh,
+    )
 
     def write():
         walls = [h["wall_s"] for h in history]
-        timing = {"wall_s": sum(walls), "arm_steps": len(history) * w_steps * args.arms,
-                  # the first window of a process includes compilation
-                  "arm_steps_per_s_after_first_window": (len(walls) - 1) * w_steps * args.arms / sum(walls[1:])
-                  if len(walls) > 1 else None}
-        out = {"benchmark": "long_run", "config": vars(args), "overall": overall(history), "timing": timing,
-               "windows": history, **facts}
+        timing = {
+            "wall_s": sum(walls),
+            "arm_steps": len(history) * w_steps * args.arms,
+            # the first window of a process includes compilation
+            "arm_steps_per_s_after_first_window": (len(walls) - 1) * w_steps * args.arms / sum(walls[1:])
+            if len(walls) > 1
+            else None,
+        }
+        out = {
+            "benchmark": "long_run",
+            "config": vars(args),
+            "overall": overall(history),
+            "timing": timing,
+            "windows": history,
+            **facts,
+        }
         return bench.write(args.out, "long_run.json", out)
 
     last_wall = 0.0  # [s] this process's last window: a window that would end past --max-wall is not begun
@@ -214,9 +285,17 @@ def main(argv=None):
             print(f"stopping after {len(history)} windows (--max-wall); rerun with the same --checkpoint-dir to resume")
             break
         t0 = time.perf_counter()
-        state, sums = runner.run(fn, state, model, params, w_steps, chunk=args.chunk,
-                                 reduce=lambda r: jax.device_get(bench.chunk_sums(r)), progress=not args.no_progress,
-                                 desc=f"window {len(history) + 1}/{n_windows}")
+        state, sums = runner.run(
+            fn,
+            state,
+            model,
+            params,
+            w_steps,
+            chunk=args.chunk,
+            reduce=lambda r: jax.device_get(bench.chunk_sums(r)),
+            progress=not args.no_progress,
+            desc=f"window {len(history) + 1}/{n_windows}",
+        )
         h = window_summary(sums, state, (len(history) + 1) * args.window, time.perf_counter() - t0)
         last_wall = h["wall_s"]
         h["process"] = facts["date"]  # which process ran the window (a resumed run is several)
@@ -229,13 +308,15 @@ def main(argv=None):
             h["rss_after_trim_bytes"] = bench.memory_bytes()["rss_bytes"]
         if args.checkpoint_dir:
             checkpoint.save(args.checkpoint_dir, len(history) * w_steps, state, {"config": cfg, "history": history})
-            for old in checkpoint.steps(args.checkpoint_dir)[:-max(args.keep, 1)]:
+            for old in checkpoint.steps(args.checkpoint_dir)[: -max(args.keep, 1)]:
                 shutil.rmtree(Path(args.checkpoint_dir) / f"step_{old}")
         write()
-        print(f"  t={h['t_robot_s']:6.0f} s  agreement {h['agreement']:.3f}  balanced {h['balanced_accuracy']:.3f}  "
-              f"updates {h['updates']}  loss {h['loss_mean'] or float('nan'):.3f}  bn |mean|<={h['bn']['max_abs_mean']:.3g} "
-              f"var in [{h['bn']['min_var']:.3g}, {h['bn']['max_var']:.3g}] (median arm {h['bn']['median_arm_max_var']:.3g})  rss {h['rss_bytes'] / 2**20:.0f} MiB"
-              + (f"  device {h['device_bytes_in_use'] / 2**20:.0f} MiB" if "device_bytes_in_use" in h else ""))
+        print(
+            f"  t={h['t_robot_s']:6.0f} s  agreement {h['agreement']:.3f}  balanced {h['balanced_accuracy']:.3f}  "
+            f"updates {h['updates']}  loss {h['loss_mean'] or float('nan'):.3f}  bn |mean|<={h['bn']['max_abs_mean']:.3g} "
+            f"var in [{h['bn']['min_var']:.3g}, {h['bn']['max_var']:.3g}] (median arm {h['bn']['median_arm_max_var']:.3g})  rss {h['rss_bytes'] / 2**20:.0f} MiB"
+            + (f"  device {h['device_bytes_in_use'] / 2**20:.0f} MiB" if "device_bytes_in_use" in h else "")
+        )
     path = write()
     o = overall(history)
     print(json.dumps(o, indent=1))

@@ -172,8 +172,13 @@ def study_modify(h, l_ref, l_current, sp: StudyParams):
     out = jnp.where(sp.enabled > 0.5, slewed, out)
     p_safe = h(out)
     dist = optax.safe_norm((target - out) / sp.length_unit, 1e-12)
-    info = ModifyInfo(p_ref=p_ref, p_safe=p_safe, modified=run, loss=jnp.abs(p_safe) + sp.c_loss * dist,
-                      finite=jnp.all(jnp.isfinite(out)))
+    info = ModifyInfo(
+        p_ref=p_ref,
+        p_safe=p_safe,
+        modified=run,
+        loss=jnp.abs(p_safe) + sp.c_loss * dist,
+        finite=jnp.all(jnp.isfinite(out)),
+    )
     return out, info
 
 
@@ -209,10 +214,17 @@ def check_equivalence():
 
 # --------------------------------------------------------------------------- settings
 
+
 def grid(name: str) -> list[dict]:
     """Named lists of settings (dicts of StudyParams fields); 'off' is prepended by main."""
     if name == "smoke":
-        return [dict(), dict(c_loss=1.0), dict(approach=1.0), dict(hold=1.0), dict(elongate=1.0, start_ref=1.0, cap=10.0)]
+        return [
+            dict(),
+            dict(c_loss=1.0),
+            dict(approach=1.0),
+            dict(hold=1.0),
+            dict(elongate=1.0, start_ref=1.0, cap=10.0),
+        ]
     if name not in ("main", "factorial", "structural"):
         raise ValueError(f"unknown grid {name!r}")
     out = []
@@ -237,10 +249,22 @@ def grid(name: str) -> list[dict]:
     return out
 
 
-_NUMBERS = {"c_loss": "c", "max_step": "step", "p_threshold": "thr", "gamma_max": "gamma", "n_iter": "iters",
-            "cap": "cap", "slew": "slew"}
-_SWITCHES = {"start_ref": "from_ref", "elongate": "elongate", "approach": "approach", "hold": "hold",
-             "normalized": "normalized"}
+_NUMBERS = {
+    "c_loss": "c",
+    "max_step": "step",
+    "p_threshold": "thr",
+    "gamma_max": "gamma",
+    "n_iter": "iters",
+    "cap": "cap",
+    "slew": "slew",
+}
+_SWITCHES = {
+    "start_ref": "from_ref",
+    "elongate": "elongate",
+    "approach": "approach",
+    "hold": "hold",
+    "normalized": "normalized",
+}
 
 
 def label(s: dict) -> str:
@@ -262,11 +286,14 @@ def stack_params(settings: list[dict], n_arms: int, base: LoopParams) -> LoopPar
     rows = [StudyParams(**s) for s in settings]
     study = jax.tree.map(lambda *x: jnp.repeat(jnp.asarray(x, jnp.float32), n_arms), *rows)
     B = len(settings) * n_arms
-    rest = jax.tree.map(lambda x: jnp.broadcast_to(jnp.asarray(x), (B,) + jnp.shape(x)), base.replace(modify=ModifyParams()))
+    rest = jax.tree.map(
+        lambda x: jnp.broadcast_to(jnp.asarray(x), (B,) + jnp.shape(x)), base.replace(modify=ModifyParams())
+    )
     return rest.replace(modify=study)
 
 
 # --------------------------------------------------------------------------- metrics
+
 
 class Collector:
     """Keeps per-step labels/flags/moves (bool/float16) and per-arm sums of tracking terms."""
@@ -293,7 +320,7 @@ class Collector:
         th, ref = r(rec.vectors["theta"]), r(rec.vectors["theta_ref"])
         self.track_sq += np.nan_to_num(((th - ref) ** 2).mean(-1)).sum(-1)
         dev = th - th[:1]
-        self.dev_sq += np.nan_to_num((dev ** 2).mean(-1)).sum(-1)
+        self.dev_sq += np.nan_to_num((dev**2).mean(-1)).sum(-1)
         self.dev_max = np.maximum(self.dev_max, np.nan_to_num(np.abs(dev).max(-1)).max(-1))
         self.nonfinite += (~r(rec.finite)).sum(-1)
         d = r(rec.vectors["l_target"]) - r(rec.vectors["l_ref"])
@@ -329,8 +356,14 @@ class Collector:
             frac = lab[j].mean(-1)
             row = {
                 "label": label(s),
-                "setting": {**{f: getattr(StudyParams(), f) for f in StudyParams.__dataclass_fields__
-                               if f not in ("n_batch", "max_iter")}, **s},
+                "setting": {
+                    **{
+                        f: getattr(StudyParams(), f)
+                        for f in StudyParams.__dataclass_fields__
+                        if f not in ("n_batch", "max_iter")
+                    },
+                    **s,
+                },
                 "danger_fraction": float(lab[j].mean()),
                 "danger_fraction_per_arm": frac.tolist(),
                 "episodes_per_300s": float(episodes[j].mean() * 300.0 / eval_s),
@@ -346,14 +379,15 @@ class Collector:
                 "flag_recall": float((m & base).sum() / max(base.sum(), 1)),
                 "danger_prevented_steps": int((base & ~lab[j]).sum()),
                 "danger_introduced_steps": int((~base & lab[j]).sum()),
-                "introduced_while_modified": float(
-                    (~base & lab[j] & m).sum() / max((~base & lab[j]).sum(), 1)),
-                "prevented_while_modified": float(
-                    (base & ~lab[j] & m).sum() / max((base & ~lab[j]).sum(), 1)),
+                "introduced_while_modified": float((~base & lab[j] & m).sum() / max((~base & lab[j]).sum(), 1)),
+                "prevented_while_modified": float((base & ~lab[j] & m).sum() / max((base & ~lab[j]).sum(), 1)),
                 "move_mm_unmodified_steps_mean": float(dist[j][~m].mean()) if (~m).any() else None,
                 "introduced_within_0.5s_of_modification": float(
-                    (~base & lab[j] & recent[j]).sum() / max((~base & lab[j]).sum(), 1)),
-                "elongated_component_fraction": float(self.elong[j].sum() / max(self.elong[j].sum() + self.short[j].sum(), 1)),
+                    (~base & lab[j] & recent[j]).sum() / max((~base & lab[j]).sum(), 1)
+                ),
+                "elongated_component_fraction": float(
+                    self.elong[j].sum() / max(self.elong[j].sum() + self.short[j].sum(), 1)
+                ),
                 "signed_move_sum_mm_modified_mean": float(self.signed[j].sum() / nm) if nm else None,
                 "baseline_danger_steps": int(base.sum()),
                 "arms_worse": int((frac > lab[0].mean(-1) + 1e-9).sum()),
@@ -371,6 +405,7 @@ class Collector:
 
 # --------------------------------------------------------------------------- merge
 
+
 def _pm(x, digits=1, scale=1.0):
     return "–" if x is None else f"{scale * x:.{digits}f}"
 
@@ -382,27 +417,56 @@ def merge(paths: list[str], out: str, md: str | None):
         d = json.loads(Path(p).read_text())
         off = d["results"][0]
         name = Path(p).stem
-        batches.append({k: d[k] for k in d if k != "results"} | {"batch": name, "file": str(p),
-                        "off_danger_fraction": off["danger_fraction"]})
+        batches.append(
+            {k: d[k] for k in d if k != "results"}
+            | {"batch": name, "file": str(p), "off_danger_fraction": off["danger_fraction"]}
+        )
         for r in d["results"][1:]:
-            rows.append({"batch": name, "motion_seed": d.get("motion_seed", d["seed"] + 3), **r, "off": {k: off[k] for k in (
-                "danger_fraction", "episodes_per_300s", "tracking_rms_deg", "peak_tension_mean", "tension_p99",
-                "danger_fraction_per_arm", "baseline_danger_steps")}})
+            rows.append(
+                {
+                    "batch": name,
+                    "motion_seed": d.get("motion_seed", d["seed"] + 3),
+                    **r,
+                    "off": {
+                        k: off[k]
+                        for k in (
+                            "danger_fraction",
+                            "episodes_per_300s",
+                            "tracking_rms_deg",
+                            "peak_tension_mean",
+                            "tension_p99",
+                            "danger_fraction_per_arm",
+                            "baseline_danger_steps",
+                        )
+                    },
+                }
+            )
     by_motion = {}
     for b in batches:
         by_motion.setdefault(b.get("motion_seed", b["seed"] + 3), set()).add(round(b["off_danger_fraction"], 9))
     merged = {
         "experiment": batches[0]["experiment"],
-        "dan": batches[0]["dan"], "arms": batches[0]["arms"], "eval_seconds": batches[0]["eval_seconds"],
+        "dan": batches[0]["dan"],
+        "arms": batches[0]["arms"],
+        "eval_seconds": batches[0]["eval_seconds"],
         "off_danger_fraction_per_batch": {b["batch"]: b["off_danger_fraction"] for b in batches},
         "off_identical_across_batches_of_one_motion": all(len(v) == 1 for v in by_motion.values()),
         "batches": batches,
         "results": rows,
         "merge_command": " ".join(["python"] + sys.argv),
     }
-    fix = lambda o: ({k: fix(v) for k, v in o.items()} if isinstance(o, dict) else  # noqa: E731
-                     [fix(v) for v in o] if isinstance(o, list) else
-                     None if isinstance(o, float) and not math.isfinite(o) else o)
+
+    def fix(o):
+        return (
+            {k: fix(v) for k, v in o.items()}
+            if isinstance(o, dict)
+            else [fix(v) for v in o]
+            if isinstance(o, list)
+            else None
+            if isinstance(o, float) and not math.isfinite(o)
+            else o
+        )
+
     merged = fix(merged)  # strict JSON: inf (no cap / no slew) -> null
     common.write_json(Path(out), merged)
     if md:
@@ -418,22 +482,30 @@ def merge(paths: list[str], out: str, md: str | None):
                 f"| {o['episodes_per_300s']:.1f} → {r['episodes_per_300s']:.1f} | {100 * r['modified_fraction']:.1f} "
                 f"| {_pm(r['move_mm_modified_mean'])} / {_pm(r['move_mm_modified_p90'])} / {r['move_mm_max']:.0f} "
                 f"| {r['danger_prevented_steps']} / {r['danger_introduced_steps']} | {r['arms_better']} / {r['arms_worse']} "
-                f"| {o['tracking_rms_deg']:.2f} → {r['tracking_rms_deg']:.2f} | {r['deviation_from_off_rms_deg']:.2f} |")
-        lines += ["", "| p_threshold | modified % of steps | flag precision (off run in danger same step / within 0.5 s) "
-                  "| flag recall (off-run danger steps flagged) |", "|---|---|---|---|"]
+                f"| {o['tracking_rms_deg']:.2f} → {r['tracking_rms_deg']:.2f} | {r['deviation_from_off_rms_deg']:.2f} |"
+            )
+        lines += [
+            "",
+            "| p_threshold | modified % of steps | flag precision (off run in danger same step / within 0.5 s) "
+            "| flag recall (off-run danger steps flagged) |",
+            "|---|---|---|---|",
+        ]
         seen = set()
         for r in rows:
             t = r["setting"]["p_threshold"]
             if t in seen or r["flag_precision_same_step"] is None:
                 continue
             seen.add(t)
-            lines.append(f"| {t:g} | {100 * r['modified_fraction']:.1f} | {100 * r['flag_precision_same_step']:.0f} % / "
-                         f"{100 * r['flag_precision_within_0.5s']:.0f} % | {100 * r['flag_recall']:.0f} % |")
+            lines.append(
+                f"| {t:g} | {100 * r['modified_fraction']:.1f} | {100 * r['flag_precision_same_step']:.0f} % / "
+                f"{100 * r['flag_precision_within_0.5s']:.0f} % | {100 * r['flag_recall']:.0f} % |"
+            )
         Path(md).write_text("\n".join(lines) + "\n")
     return merged
 
 
 # --------------------------------------------------------------------------- main
+
 
 def _settings(text: str) -> list[dict]:
     fields = {f.name for f in dataclasses.fields(StudyParams)}
@@ -444,34 +516,65 @@ def _settings(text: str) -> list[dict]:
         unknown = set(d) - fields
         if unknown:
             raise ValueError(f"unknown StudyParams field(s) {sorted(unknown)}")
-        bad = [k for k, v in d.items() if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v))]
+        bad = [
+            k
+            for k, v in d.items()
+            if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v))
+        ]
         if bad:
             raise ValueError(f"{bad} must be finite numbers")
     return obj
 
 
 #: ``--settings``: a JSON list of StudyParams dicts
-SETTINGS = cli.ArgType(_settings, "a JSON list of StudyParams dicts", ["abc", "[]", '[{"bogus": 1}]', '[{"c_loss": "x"}]'],
-                       '[{"c_loss": 0.1}]')
+SETTINGS = cli.ArgType(
+    _settings,
+    "a JSON list of StudyParams dicts",
+    ["abc", "[]", '[{"bogus": 1}]', '[{"c_loss": "x"}]'],
+    '[{"c_loss": 0.1}]',
+)
 
 
 def build_parser():
     p = cli.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--arms", type=cli.arms, default=8)
     p.add_argument("--seed", type=cli.seed, default=0, help="as examples/muscle_modification.py (motion from seed + 3)")
-    p.add_argument("--dan", type=cli.checkpoint_dir(), default=None, help="checkpoint folder of learned DANs (latest step)")
-    p.add_argument("--motion-seed", type=cli.seed, default=None,
-                   help="seed of the compared random motion (default: seed + 3, as the example); arms stay those of --seed")
+    p.add_argument(
+        "--dan", type=cli.checkpoint_dir(), default=None, help="checkpoint folder of learned DANs (latest step)"
+    )
+    p.add_argument(
+        "--motion-seed",
+        type=cli.seed,
+        default=None,
+        help="seed of the compared random motion (default: seed + 3, as the example); arms stay those of --seed",
+    )
     p.add_argument("--eval-seconds", type=cli.seconds, default=60.0)
-    p.add_argument("--grid", type=cli.choice("main", "factorial", "structural", "smoke"), default="main", help="main | factorial | structural | smoke")
+    p.add_argument(
+        "--grid",
+        type=cli.choice("main", "factorial", "structural", "smoke"),
+        default="main",
+        help="main | factorial | structural | smoke",
+    )
     p.add_argument("--settings", type=SETTINGS, default=None, help="JSON list of StudyParams dicts (replaces --grid)")
     p.add_argument("--f-thre", type=cli.positive(1e5), default=SafetyParams().f_thre)
     p.add_argument("--chunk", type=cli.count(1, 10**6), default=250)
     p.add_argument("--out", type=cli.out_file(), required=True, help="JSON file to write")
-    p.add_argument("--max-wall", type=cli.positive(), default=None, help="stop after this many seconds (partial results)")
-    p.add_argument("--cache", type=cli.out_dir(), default="out/jax_cache_modification_study",
-                   help="persistent compilation cache (equal-sized runs compile once)")
-    p.add_argument("--merge", type=cli.json_file(), nargs="+", default=None, help="batch JSONs to combine into --out (and --md); runs nothing")
+    p.add_argument(
+        "--max-wall", type=cli.positive(), default=None, help="stop after this many seconds (partial results)"
+    )
+    p.add_argument(
+        "--cache",
+        type=cli.out_dir(),
+        default="out/jax_cache_modification_study",
+        help="persistent compilation cache (equal-sized runs compile once)",
+    )
+    p.add_argument(
+        "--merge",
+        type=cli.json_file(),
+        nargs="+",
+        default=None,
+        help="batch JSONs to combine into --out (and --md); runs nothing",
+    )
     p.add_argument("--md", type=cli.out_file(), default=None, help="with --merge: markdown table to write")
     return p
 
@@ -552,29 +655,38 @@ def main(argv=None):
     result = {
         "experiment": "muscle-length modification settings study (paper Sec. IV-C), same motion with/without",
         "dan": f"{args.dan} step {step}",
-        "arms": N, "eval_seconds": eval_s, "complete": done == n_steps, "seed": args.seed, "motion_seed": motion_seed, "f_thre": args.f_thre,
-        "n_settings": S, "wall_s": {"compile_and_first_chunk": t_compile, "run": t_run,
-                                    "total": time.perf_counter() - t_start},
+        "arms": N,
+        "eval_seconds": eval_s,
+        "complete": done == n_steps,
+        "seed": args.seed,
+        "motion_seed": motion_seed,
+        "f_thre": args.f_thre,
+        "n_settings": S,
+        "wall_s": {"compile_and_first_chunk": t_compile, "run": t_run, "total": time.perf_counter() - t_start},
         "steps_per_s_all_arms": (done - args.chunk) * S * N / max(t_run, 1e-9),
         "n_compiled": fn.n_compiled,
         "notes": "setting 0 is 'off' (no modification); danger_* counts compare per step with it. "
-                 "flag_precision_* = fraction of modified steps at which the OFF run is in danger "
-                 "(same step / within the next 0.5 s). tracking_rms_deg: RMS over joints and steps of "
-                 "theta - theta_ref (the random motion's joint target); deviation_from_off: theta - theta of "
-                 "the off run.",
+        "flag_precision_* = fraction of modified steps at which the OFF run is in danger "
+        "(same step / within the next 0.5 s). tracking_rms_deg: RMS over joints and steps of "
+        "theta - theta_ref (the random motion's joint target); deviation_from_off: theta - theta of "
+        "the off run.",
         **facts,
         "results": rows,
     }
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     common.write_json(Path(args.out), result)
-    print(f"{'setting':48s} {'danger%':>8s} {'ep/300s':>8s} {'mod%':>6s} {'move':>6s} {'max':>6s} "
-          f"{'prev':>6s} {'intro':>6s} {'track':>6s} {'dev':>6s}")
+    print(
+        f"{'setting':48s} {'danger%':>8s} {'ep/300s':>8s} {'mod%':>6s} {'move':>6s} {'max':>6s} "
+        f"{'prev':>6s} {'intro':>6s} {'track':>6s} {'dev':>6s}"
+    )
     for r in rows:
         f = lambda x: float("nan") if x is None else x  # noqa: E731
-        print(f"{r['label']:48s} {100 * r['danger_fraction']:8.2f} {r['episodes_per_300s']:8.1f} "
-              f"{100 * r['modified_fraction']:6.1f} {f(r['move_mm_modified_mean']):6.1f} {r['move_mm_max']:6.1f} "
-              f"{r['danger_prevented_steps']:6d} {r['danger_introduced_steps']:6d} {r['tracking_rms_deg']:6.2f} "
-              f"{r['deviation_from_off_rms_deg']:6.2f}")
+        print(
+            f"{r['label']:48s} {100 * r['danger_fraction']:8.2f} {r['episodes_per_300s']:8.1f} "
+            f"{100 * r['modified_fraction']:6.1f} {f(r['move_mm_modified_mean']):6.1f} {r['move_mm_max']:6.1f} "
+            f"{r['danger_prevented_steps']:6d} {r['danger_introduced_steps']:6d} {r['tracking_rms_deg']:6.2f} "
+            f"{r['deviation_from_off_rms_deg']:6.2f}"
+        )
     print(f"wrote {args.out}; wall {time.perf_counter() - t_start:.0f} s")
 
 

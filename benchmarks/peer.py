@@ -93,6 +93,7 @@ from sims.mjcf import prepare  # noqa: E402
 
 # ----------------------------------------------------------------------------- setup (JAX)
 
+
 def make_commands(arm, n_steps: int, seed: int):
     """(T, m) l_ref [mm] of the paper's random motion, plus the initial command l_sent."""
     geo, params = arm.geometric, CommandParams()
@@ -123,9 +124,14 @@ class DAN(nn.Module):
         self.register_buffer("scale", torch.tensor(np.array(scale), dtype=torch.float32))
         # Flax BatchNorm momentum 0.9 (weight of the old average) == torch momentum 0.1.
         self.net = nn.Sequential(
-            nn.Linear(m, 64), nn.BatchNorm1d(64, eps=1e-5, momentum=0.1), nn.ReLU(),
-            nn.Linear(64, 64), nn.BatchNorm1d(64, eps=1e-5, momentum=0.1), nn.ReLU(),
-            nn.Linear(64, 1))
+            nn.Linear(m, 64),
+            nn.BatchNorm1d(64, eps=1e-5, momentum=0.1),
+            nn.ReLU(),
+            nn.Linear(64, 64),
+            nn.BatchNorm1d(64, eps=1e-5, momentum=0.1),
+            nn.ReLU(),
+            nn.Linear(64, 1),
+        )
 
     def forward(self, l):
         return self.net((l - self.mean) / self.scale)[:, 0]
@@ -154,16 +160,15 @@ def dan_from_flax(variables) -> DAN:
 
 # ----------------------------------------------------------------------------- the peer
 
+
 class Controller:
     """Safety mechanism + eager DAN online learning + modification for one arm."""
 
-    def __init__(self, dan: DAN, m: int, seed: int, sp=SafetyParams(), op=OnlineParams(),
-                 mp=ModifyParams()):
+    def __init__(self, dan: DAN, m: int, seed: int, sp=SafetyParams(), op=OnlineParams(), mp=ModifyParams()):
         self.dan = dan
         self.sp, self.op, self.mp = sp, op, mp
         self.dl = np.zeros(m)
-        self.opt = torch.optim.SGD(dan.parameters(), lr=float(op.learning_rate),
-                                   momentum=float(op.momentum))
+        self.opt = torch.optim.SGD(dan.parameters(), lr=float(op.learning_rate), momentum=float(op.momentum))
         self.buf_l = torch.zeros(op.n_max, m)
         self.buf_p = torch.zeros(op.n_max)
         self.count = self.head = self.n_updates = 0
@@ -250,7 +255,7 @@ class Controller:
             order = torch.randperm(n, generator=self.gen)
             idx = order[torch.arange(n_live * bs) % n]  # last batch wraps around
             for j in range(n_live):
-                b = idx[j * bs:(j + 1) * bs]
+                b = idx[j * bs : (j + 1) * bs]
                 x = self.buf_l[b]
                 if float(op.noise_std) > 0:
                     x = x + float(op.noise_std) * torch.randn(x.shape, generator=self.gen)
@@ -279,6 +284,7 @@ class Controller:
 
 # ----------------------------------------------------------------------------- benchmarks
 
+
 def run_closed_loop(make_physics, make_controller, l0, l_refs):
     """Everything on; returns (steps/s, per-step times, phase sums, records)."""
     phys, ctl = make_physics(), make_controller()
@@ -298,8 +304,13 @@ def run_closed_loop(make_physics, make_controller, l0, l_refs):
         n_danger += p > 0.5
         n_added += added
     total = time.perf_counter() - t_start
-    rec = dict(modified_fraction=n_mod / len(L), danger_fraction=n_danger / len(L),
-               n_added=int(n_added), n_updates=ctl.n_updates, buffer_count=ctl.count)
+    rec = dict(
+        modified_fraction=n_mod / len(L),
+        danger_fraction=n_danger / len(L),
+        n_added=int(n_added),
+        n_updates=ctl.n_updates,
+        buffer_count=ctl.count,
+    )
     return len(L) / total, step_t, phases, tensions, rec
 
 
@@ -360,15 +371,27 @@ def ms(x):
 def build_parser():
     ap = cli.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="300 steps, 1000 latency steps, short pretraining")
-    ap.add_argument("--steps", type=cli.count(1, 10**7), default=None, help="closed-loop steps (default 2000; quick 300)")
-    ap.add_argument("--latency-steps", type=cli.count(1, 10**7), default=None, help="latency steps (default 10000; quick 1000)")
+    ap.add_argument(
+        "--steps", type=cli.count(1, 10**7), default=None, help="closed-loop steps (default 2000; quick 300)"
+    )
+    ap.add_argument(
+        "--latency-steps", type=cli.count(1, 10**7), default=None, help="latency steps (default 10000; quick 1000)"
+    )
     ap.add_argument("--warmup", type=cli.count(0, 10**6), default=50, help="untimed warm-up steps (throw-away state)")
     ap.add_argument("--physics-repeats", type=cli.count(1, 1000), default=3, help="physics-only repeats (median)")
-    ap.add_argument("--pretrain-epochs", type=cli.count(1, 10**5), default=None,
-                    help="epochs of the initial training on the geometric model (default 100; quick 5)")
-    ap.add_argument("--threads", type=cli.count(0, 1024), default=1,
-                    help="torch.set_num_threads (default 1: a tiny MLP gains nothing from more "
-                         "threads, and on oversubscribed cores 2 threads ran 5-30x slower; 0: torch default)")
+    ap.add_argument(
+        "--pretrain-epochs",
+        type=cli.count(1, 10**5),
+        default=None,
+        help="epochs of the initial training on the geometric model (default 100; quick 5)",
+    )
+    ap.add_argument(
+        "--threads",
+        type=cli.count(0, 1024),
+        default=1,
+        help="torch.set_num_threads (default 1: a tiny MLP gains nothing from more "
+        "threads, and on oversubscribed cores 2 threads ran 5-30x slower; 0: torch default)",
+    )
     ap.add_argument("--seed", type=cli.seed, default=0)
     ap.add_argument("--out", type=cli.out_dir(), default=None, help="directory for peer.json")
     return ap
@@ -398,13 +421,15 @@ def main(argv=None):
     t_cmd = time.perf_counter() - t0
     t0 = time.perf_counter()
     variables, _ = jax.jit(lambda k: pretrain.pretrain(k, arm.geometric, PretrainParams(epochs=epochs)))(
-        jax.random.key(args.seed + 1))
+        jax.random.key(args.seed + 1)
+    )
     variables = jax.device_get(variables)
     t_pre = time.perf_counter() - t0
     dan0 = dan_from_flax(variables)
     with torch.no_grad():  # the copy is the same network
         p_torch = torch.sigmoid(dan0(torch.from_numpy(l_refs[:64]))).numpy()
     from dan_jax import network
+
     p_jax = np.asarray(network.predict(variables, jnp.asarray(l_refs[:64])))
     copy_err = float(np.max(np.abs(p_torch - p_jax)))
 
@@ -412,7 +437,7 @@ def main(argv=None):
     make_physics = lambda: Physics(mj_model, info, arm.muscle, arm.theta0, arm.wire0, args.seed)  # noqa: E731
     make_controller = lambda: Controller(copy.deepcopy(dan0), m, args.seed)  # noqa: E731
     # warm-up runs the first steps of the same commands on throw-away states
-    warm, timed, l0_timed = l_refs[:max(1, args.warmup)], l_refs, l0
+    warm, timed, l0_timed = l_refs[: max(1, args.warmup)], l_refs, l0
 
     # ---- (a) closed loop and physics only
     run_closed_loop(make_physics, make_controller, l0, warm)
@@ -434,31 +459,52 @@ def main(argv=None):
         "cpu": platform.processor() or platform.machine(),
         "cpu_count": os.cpu_count(),
         "torch_threads": torch.get_num_threads(),
-        "versions": {"torch": torch.__version__, "mujoco": mujoco.__version__, "numpy": np.__version__,
-                     "jax": jax.__version__, "python": platform.python_version()},
+        "versions": {
+            "torch": torch.__version__,
+            "mujoco": mujoco.__version__,
+            "numpy": np.__version__,
+            "jax": jax.__version__,
+            "python": platform.python_version(),
+        },
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "command": " ".join([os.path.basename(sys.executable)] + sys.argv),
-        "config": {"steps": n_steps, "latency_steps": n_lat, "warmup": args.warmup,
-                   "physics_repeats": args.physics_repeats, "pretrain_epochs": epochs, "seed": args.seed,
-                   "n_muscles": m, "substeps": info.substeps, "control_dt_s": info.control_dt},
+        "config": {
+            "steps": n_steps,
+            "latency_steps": n_lat,
+            "warmup": args.warmup,
+            "physics_repeats": args.physics_repeats,
+            "pretrain_epochs": epochs,
+            "seed": args.seed,
+            "n_muscles": m,
+            "substeps": info.substeps,
+            "control_dt_s": info.control_dt,
+        },
         "setup_s": {"commands_jax": t_cmd, "pretrain_jax": t_pre},
         "dan_copy_max_abs_err": copy_err,
         "closed_loop": {
             "steps_per_s": cl_sps,
-            "step_ms_median": ms(cl_t)[0], "step_ms_p99": ms(cl_t)[1],
+            "step_ms_median": ms(cl_t)[0],
+            "step_ms_p99": ms(cl_t)[1],
             "breakdown_ms_per_step": {k: float(v / n_steps * 1e3) for k, v in zip(names, phases)},
             **rec,
         },
         "update_full_buffer_ms_median": float(np.median(upd) * 1e3),
         "physics_only": {"steps_per_s": ph_sps, "step_ms_median": ms(ph_t)[0], "step_ms_p99": ms(ph_t)[1]},
         "overhead_ratio": ph_sps / cl_sps,  # time closed loop / time physics only
-        "latency_no_physics": {"median_ms": ms(lat)[0], "p99_ms": ms(lat)[1],
-                               "mean_ms": float(np.mean(lat) * 1e3), "max_ms": float(np.max(lat) * 1e3),
-                               "n": n_lat, **lat_rec},
+        "latency_no_physics": {
+            "median_ms": ms(lat)[0],
+            "p99_ms": ms(lat)[1],
+            "mean_ms": float(np.mean(lat) * 1e3),
+            "max_ms": float(np.max(lat) * 1e3),
+            "n": n_lat,
+            **lat_rec,
+        },
     }
 
-    print(f"peer (torch {torch.__version__} eager, {torch.get_num_threads()} threads; "
-          f"MuJoCo C {mujoco.__version__}); {n_steps} closed-loop steps, {n_lat} latency steps")
+    print(
+        f"peer (torch {torch.__version__} eager, {torch.get_num_threads()} threads; "
+        f"MuJoCo C {mujoco.__version__}); {n_steps} closed-loop steps, {n_lat} latency steps"
+    )
     print(f"{'measure':44s} {'value':>12s}")
     rows = [
         ("(a) closed loop, steps/s", f"{cl_sps:12.1f}"),

@@ -67,8 +67,12 @@ def make_reduce(pop, f_thre):
 
 
 def summarize_overshoot(hist, n, peak):
-    return {"fraction_of_steps_above_f_thre": float(hist.sum() / max(n, 1)), "steps_above": int(hist.sum()),
-            "percentiles_N": bench.percentiles_from_hist(hist, peak), "max_N": float(peak)}
+    return {
+        "fraction_of_steps_above_f_thre": float(hist.sum() / max(n, 1)),
+        "steps_above": int(hist.sum()),
+        "percentiles_N": bench.percentiles_from_hist(hist, peak),
+        "max_N": float(peak),
+    }
 
 
 def build_parser():
@@ -78,17 +82,35 @@ def build_parser():
     p.add_argument("--steps", type=cli.count(), default=2500, help="control steps (8 ms each)")
     p.add_argument("--chunk", type=cli.count(), default=250, help="steps per compiled call")
     p.add_argument("--update-every", type=cli.count(), default=10, help="learner update amortised over this many steps")
-    p.add_argument("--n-thre", type=cli.count(0, 10**6), default=5,
-                   help="learner updates once its buffer holds more than this [ours: the paper's 30 is rarely reached "
-                        "in a soak's few seconds of robot time, and the point is to train while faults happen]")
-    p.add_argument("--rate", type=cli.real(0.0, 1.0), default=2e-4, help="per kind, per step probability that an episode starts")
+    p.add_argument(
+        "--n-thre",
+        type=cli.count(0, 10**6),
+        default=5,
+        help="learner updates once its buffer holds more than this [ours: the paper's 30 is rarely reached "
+        "in a soak's few seconds of robot time, and the point is to train while faults happen]",
+    )
+    p.add_argument(
+        "--rate", type=cli.real(0.0, 1.0), default=2e-4, help="per kind, per step probability that an episode starts"
+    )
     p.add_argument("--duration", type=cli.count(), default=100, help="[steps] length of a fault episode")
-    p.add_argument("--payload", type=cli.nonnegative(1e7), default=None, help="payload magnitude (sims: kg, default 2; toy: N mm, default 6000)")
-    p.add_argument("--no-modify", action="store_true", help="leave muscle-length modification off (on by default: "
-                   "every part of the loop runs while faults happen)")
+    p.add_argument(
+        "--payload",
+        type=cli.nonnegative(1e7),
+        default=None,
+        help="payload magnitude (sims: kg, default 2; toy: N mm, default 6000)",
+    )
+    p.add_argument(
+        "--no-modify",
+        action="store_true",
+        help="leave muscle-length modification off (on by default: every part of the loop runs while faults happen)",
+    )
     p.add_argument("--seed", type=cli.seed, default=0)
-    p.add_argument("--impl", choices=IMPLS, default="auto",
-                   help="physics backend of the sims arms (auto: MuJoCo Warp on a GPU with warp-lang)")
+    p.add_argument(
+        "--impl",
+        choices=IMPLS,
+        default="auto",
+        help="physics backend of the sims arms (auto: MuJoCo Warp on a GPU with warp-lang)",
+    )
     p.add_argument("--quick", action="store_true", help="small CPU run: 32 arms x 500 steps (toy: 256 x 2000)")
     p.add_argument("--out", type=cli.out_dir(), default=None, help="folder for soak.json")
     p.add_argument("--no-progress", action="store_true")
@@ -110,8 +132,10 @@ def main(argv=None):
     args = parse_args(argv)
     payload = args.payload if args.payload is not None else (2.0 if args.plant == "sims" else 6000.0)
     facts = bench.facts()
-    print(f"device {facts['device']}: soak {args.arms} {args.plant} arms x {args.steps} steps = "
-          f"{args.arms * args.steps:.3g} arm-steps, fault rate {args.rate}/kind/step, {args.duration}-step episodes")
+    print(
+        f"device {facts['device']}: soak {args.arms} {args.plant} arms x {args.steps} steps = "
+        f"{args.arms * args.steps:.3g} arm-steps, fault rate {args.rate}/kind/step, {args.duration}-step episodes"
+    )
 
     fault_params = lambda m: faults.random(args.rate, args.duration, {"PAYLOAD": payload}, n_arms=args.arms)  # noqa: E731
     pop = bench.population(args.plant, args.arms, args.seed, fault_params, impl=args.impl)
@@ -121,8 +145,14 @@ def main(argv=None):
     jax.block_until_ready(v)
     t_pre = time.perf_counter() - t
     state = bench.init_states(pop, v, params, args.seed + 1, args.arms)
-    fn = loop.batched(loop.make_rollout(pop.plant, pop.geometric,
-                                        LoopConfig(modify=not args.no_modify, update_every=args.update_every, record_extras=True)), model_axes=pop.axes)
+    fn = loop.batched(
+        loop.make_rollout(
+            pop.plant,
+            pop.geometric,
+            LoopConfig(modify=not args.no_modify, update_every=args.update_every, record_extras=True),
+        ),
+        model_axes=pop.axes,
+    )
     reduce = make_reduce(pop, params.safety.f_thre)
     totals, marks = {}, []
 
@@ -130,12 +160,25 @@ def main(argv=None):
         r = jax.device_get(reduce(rec))
         for k, x in r.items():
             x = np.asarray(x, np.float64 if k.startswith("max") or k == "dl_max" else np.int64)
-            totals[k] = x if k not in totals else (np.maximum(totals[k], x) if k.startswith("max") or k == "dl_max" else totals[k] + x)
+            totals[k] = (
+                x
+                if k not in totals
+                else (np.maximum(totals[k], x) if k.startswith("max") or k == "dl_max" else totals[k] + x)
+            )
         marks.append(time.perf_counter())
 
     t0 = time.perf_counter()
-    state, _ = runner.run(fn, state, pop.model, params, args.steps, chunk=args.chunk, reduce=keep,
-                          progress=not args.no_progress, desc="soak")
+    state, _ = runner.run(
+        fn,
+        state,
+        pop.model,
+        params,
+        args.steps,
+        chunk=args.chunk,
+        reduce=keep,
+        progress=not args.no_progress,
+        desc="soak",
+    )
     jax.block_until_ready(state)
     wall = time.perf_counter() - t0
     first = marks[0] - t0  # includes the compile
@@ -159,22 +202,44 @@ def main(argv=None):
         "learner_nonfinite_arms": int((~learner_ok).sum()),
         "bn_stats": bench.bn_stats(state.learner.variables),
         "nonfinite_physics_arm_steps": int(totals["nonfinite_physics"]),
-        "overshoot_healthy": summarize_overshoot(totals["hist_healthy"], n - int(totals["faulted_steps"]), totals["max_over_healthy"]),
-        "overshoot_faulted": summarize_overshoot(totals["hist_faulted"], int(totals["faulted_steps"]), totals["max_over_faulted"]),
+        "overshoot_healthy": summarize_overshoot(
+            totals["hist_healthy"], n - int(totals["faulted_steps"]), totals["max_over_healthy"]
+        ),
+        "overshoot_faulted": summarize_overshoot(
+            totals["hist_faulted"], int(totals["faulted_steps"]), totals["max_over_faulted"]
+        ),
     }
-    timing = {"pretrain_s": t_pre, "wall_s": wall, "first_chunk_incl_compile_s": first,
-              "steady_arm_steps_per_s": args.arms * args.chunk / steady if len(marks) > 1 else None,
-              "peak_memory_bytes": bench.peak_memory_bytes(), **bench.memory_bytes()}
-    out = {"benchmark": "soak", "config": vars(args), "f_thre": float(sp.f_thre), "result": result, "timing": timing,
-           "physics": pop.impl, **facts}
+    timing = {
+        "pretrain_s": t_pre,
+        "wall_s": wall,
+        "first_chunk_incl_compile_s": first,
+        "steady_arm_steps_per_s": args.arms * args.chunk / steady if len(marks) > 1 else None,
+        "peak_memory_bytes": bench.peak_memory_bytes(),
+        **bench.memory_bytes(),
+    }
+    out = {
+        "benchmark": "soak",
+        "config": vars(args),
+        "f_thre": float(sp.f_thre),
+        "result": result,
+        "timing": timing,
+        "physics": pop.impl,
+        **facts,
+    }
     path = bench.write(args.out, "soak.json", out)
-    print(f"{n:,} arm-steps, {result['faulted_fraction']:.1%} faulted; non-finite commands {result['nonfinite_commands']}; "
-          f"dl max {result['dl_max_mm']:.1f} mm (bound {result['dl_bound_mm']:.0f}); kept on faulted steps "
-          f"{result['data_kept_on_faulted_steps']}; non-finite learners {result['learner_nonfinite_arms']}")
+    print(
+        f"{n:,} arm-steps, {result['faulted_fraction']:.1%} faulted; non-finite commands {result['nonfinite_commands']}; "
+        f"dl max {result['dl_max_mm']:.1f} mm (bound {result['dl_bound_mm']:.0f}); kept on faulted steps "
+        f"{result['data_kept_on_faulted_steps']}; non-finite learners {result['learner_nonfinite_arms']}"
+    )
     for name in ("overshoot_healthy", "overshoot_faulted"):
         o = result[name]
-        print(f"  {name}: {o['fraction_of_steps_above_f_thre']:.2%} of steps above f_thre, {o['percentiles_N']}, max {o['max_N']:.0f} N")
-    print(f"  wall {wall:.1f} s (first chunk incl. compile {first:.1f} s), steady {timing['steady_arm_steps_per_s'] or 0:,.0f} arm-steps/s")
+        print(
+            f"  {name}: {o['fraction_of_steps_above_f_thre']:.2%} of steps above f_thre, {o['percentiles_N']}, max {o['max_N']:.0f} N"
+        )
+    print(
+        f"  wall {wall:.1f} s (first chunk incl. compile {first:.1f} s), steady {timing['steady_arm_steps_per_s'] or 0:,.0f} arm-steps/s"
+    )
     if path:
         print(f"wrote {path}")
     bad = result["nonfinite_commands"] or result["data_kept_on_faulted_steps"] or result["learner_nonfinite_arms"]

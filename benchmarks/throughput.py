@@ -63,10 +63,20 @@ def build_parser():
     p.add_argument("--arms", type=cli.arms, nargs="+", default=[1, 8, 32])
     p.add_argument("--steps", type=cli.count(), default=200, help="control steps per timed call")
     p.add_argument("--repeats", type=cli.count(1, 10**4), default=3)
-    p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=["physics", *VARIANTS],
-                   help="closed-loop variants to time (the physics floor is always timed)")
-    p.add_argument("--backend", nargs="+", default=["jax"], choices=["jax", "warp"],
-                   help="physics backends of the plant, timed in this order in one process")
+    p.add_argument(
+        "--variants",
+        nargs="+",
+        default=list(VARIANTS),
+        choices=["physics", *VARIANTS],
+        help="closed-loop variants to time (the physics floor is always timed)",
+    )
+    p.add_argument(
+        "--backend",
+        nargs="+",
+        default=["jax"],
+        choices=["jax", "warp"],
+        help="physics backends of the plant, timed in this order in one process",
+    )
     p.add_argument("--sweep", action="store_true", help="also time configs x arms against arms of one config")
     p.add_argument("--quick", action="store_true", help="small CPU run (arms 1 4, 80 steps)")
     p.add_argument("--out", type=cli.out_dir(), default=None)
@@ -124,6 +134,7 @@ def main(argv=None):
                 def body(s, k):
                     s, meas = arm.plant.step(k, c, s, m)
                     return s, meas.tension
+
                 return jax.lax.scan(body, s, jax.random.split(jax.random.key(3), nsteps))
 
             pf = jax.jit(jax.vmap(physics, in_axes=(0, axes, 0, None)), static_argnums=3)
@@ -131,23 +142,49 @@ def main(argv=None):
             pc = pf.lower(pstate, models, cmd, args.steps).compile()
             t_comp = time.perf_counter() - t
             t_phys, _ = bench.timed(lambda: pc(pstate, models, cmd), repeats=args.repeats)
-            rows.append(dict(arms=n, backend=backend, variant="physics", compile_s=t_comp, seconds=t_phys,
-                             arm_steps_per_s=n * args.steps / t_phys, ratio=1.0))
-            print(f"{n:>6} {backend:>7} {'physics':>14} {t_comp:>10.1f} {n * args.steps / t_phys:>13,.0f} "
-                  f"{1.0:>15.2f}", flush=True)
+            rows.append(
+                dict(
+                    arms=n,
+                    backend=backend,
+                    variant="physics",
+                    compile_s=t_comp,
+                    seconds=t_phys,
+                    arm_steps_per_s=n * args.steps / t_phys,
+                    ratio=1.0,
+                )
+            )
+            print(
+                f"{n:>6} {backend:>7} {'physics':>14} {t_comp:>10.1f} {n * args.steps / t_phys:>13,.0f} {1.0:>15.2f}",
+                flush=True,
+            )
             v = jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), variables)
-            state = jax.jit(jax.vmap(lambda k, v, m, arm=arm: loop.init(k, arm.plant, arm.geometric, v, m, params),
-                                     in_axes=(0, 0, axes)))(keys, v, models)
+            state = jax.jit(
+                jax.vmap(
+                    lambda k, v, m, arm=arm: loop.init(k, arm.plant, arm.geometric, v, m, params), in_axes=(0, 0, axes)
+                )
+            )(keys, v, models)
             for name in loop_variants:
                 fn = loop.batched_rollout(arm.plant, arm.geometric, variant(name, n), model_axes=axes)
                 t = time.perf_counter()
                 jax.block_until_ready(fn(state, models, params, args.steps))
                 t_comp = time.perf_counter() - t
                 t_loop, _ = bench.timed(lambda: fn(state, models, params, args.steps), repeats=args.repeats)
-                rows.append(dict(arms=n, backend=backend, variant=name, compile_s=t_comp, seconds=t_loop,
-                                 arm_steps_per_s=n * args.steps / t_loop, ratio=t_loop / t_phys))
-                print(f"{n:>6} {backend:>7} {name:>14} {t_comp:>10.1f} {n * args.steps / t_loop:>13,.0f} "
-                      f"{t_loop / t_phys:>15.2f}", flush=True)
+                rows.append(
+                    dict(
+                        arms=n,
+                        backend=backend,
+                        variant=name,
+                        compile_s=t_comp,
+                        seconds=t_loop,
+                        arm_steps_per_s=n * args.steps / t_loop,
+                        ratio=t_loop / t_phys,
+                    )
+                )
+                print(
+                    f"{n:>6} {backend:>7} {name:>14} {t_comp:>10.1f} {n * args.steps / t_loop:>13,.0f} "
+                    f"{t_loop / t_phys:>15.2f}",
+                    flush=True,
+                )
             # process peak so far (covers the backends timed before this one)
             rows[-1]["peak_memory_bytes"] = bench.peak_memory_bytes()
     arm = arms[args.backend[0]]
@@ -159,21 +196,36 @@ def main(argv=None):
         models, axes = randomize.randomize(arm.nominal, jax.random.split(jax.random.key(1), n))
         keys = jax.random.split(jax.random.key(2), n)
         v = jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), variables)
-        state = jax.jit(jax.vmap(lambda k, v, m: loop.init(k, arm.plant, arm.geometric, v, m, params),
-                                 in_axes=(0, 0, axes)))(keys, v, models)
-        grid = stack([params.replace(online=params.online.replace(c_diff=5.0 + i, learning_rate=0.001 * (1 + i % 8)))
-                      for i in range(c)])
+        state = jax.jit(
+            jax.vmap(lambda k, v, m: loop.init(k, arm.plant, arm.geometric, v, m, params), in_axes=(0, 0, axes))
+        )(keys, v, models)
+        grid = stack(
+            [
+                params.replace(online=params.online.replace(c_diff=5.0 + i, learning_rate=0.001 * (1 + i % 8)))
+                for i in range(c)
+            ]
+        )
         grid = jax.tree.map(lambda x: jnp.repeat(x, n // c, axis=0), grid)
         cfg = VARIANTS["loop_full_u8"]
         one = loop.batched(loop.make_rollout(arm.plant, arm.geometric, cfg), model_axes=axes)
         many = loop.batched(loop.make_rollout(arm.plant, arm.geometric, cfg), model_axes=axes, params_axes=0)
         t_one, _ = bench.timed(lambda: one(state, models, params, args.steps), repeats=args.repeats)
         t_many, _ = bench.timed(lambda: many(state, models, grid, args.steps), repeats=args.repeats)
-        sweep = dict(arms=n, configs=c, arms_per_config=n // c, one_config_s=t_one, sweep_s=t_many,
-                     efficiency=t_one / t_many, backend=args.backend[0])
+        sweep = dict(
+            arms=n,
+            configs=c,
+            arms_per_config=n // c,
+            one_config_s=t_one,
+            sweep_s=t_many,
+            efficiency=t_one / t_many,
+            backend=args.backend[0],
+        )
         print(f"sweep: {c} configs x {n // c} arms vs {n} arms of one config: efficiency {t_one / t_many:.2f}")
-    path = bench.write(args.out, "throughput.json", {"rows": rows, "sweep": sweep, "steps_per_call": args.steps,
-                                                        "backends": args.backend, **info})
+    path = bench.write(
+        args.out,
+        "throughput.json",
+        {"rows": rows, "sweep": sweep, "steps_per_call": args.steps, "backends": args.backend, **info},
+    )
     if path:
         print(f"wrote {path}")
 

@@ -26,7 +26,21 @@ and :mod:`dan_jax.testing` (the toy plant and helpers of the tests and benchmark
 """
 
 from dan_jax import (
-    commands, faults, ik, kernel, labels, metrics, modify, network, online, params, plant, pretrain, qp, replay, safety,
+    commands,
+    faults,
+    ik,
+    kernel,
+    labels,
+    metrics,
+    modify,
+    network,
+    online,
+    params,
+    plant,
+    pretrain,
+    qp,
+    replay,
+    safety,
 )
 from dan_jax.params import (
     CommandParams,
@@ -43,7 +57,30 @@ from dan_jax.plant import GeometricModel, Measurement, Plant
 __version__ = "0.1.0"
 
 __all__ = [
-    "commands", "faults", "ik", "kernel", "qp", "replay", "labels", "metrics", "modify", "network", "online", "params", "plant", "pretrain", "safety",
-    "CommandParams", "DANConfig", "FitParams", "ModifyParams", "OnlineParams", "PretrainParams", "SafetyParams", "stack",
-    "GeometricModel", "Measurement", "Plant",
+    "commands",
+    "faults",
+    "ik",
+    "kernel",
+    "qp",
+    "replay",
+    "labels",
+    "metrics",
+    "modify",
+    "network",
+    "online",
+    "params",
+    "plant",
+    "pretrain",
+    "safety",
+    "CommandParams",
+    "DANConfig",
+    "FitParams",
+    "ModifyParams",
+    "OnlineParams",
+    "PretrainParams",
+    "SafetyParams",
+    "stack",
+    "GeometricModel",
+    "Measurement",
+    "Plant",
 ]

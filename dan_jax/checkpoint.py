@@ -126,8 +126,13 @@ def save(directory, step: int, tree: Any, metadata: dict | None = None) -> Path:
         ckpt.wait_until_finished()
     finally:
         ckpt.close()
-    meta = {"step": int(step), "format": 2, "leaves": _fingerprint(tree), "sha256": digest(saveable),
-            "user": metadata or {}}
+    meta = {
+        "step": int(step),
+        "format": 2,
+        "leaves": _fingerprint(tree),
+        "sha256": digest(saveable),
+        "user": metadata or {},
+    }
     tmp = path / (_META + ".tmp")
     tmp.write_text(json.dumps(meta))
     os.replace(tmp, path / _META)  # the fingerprint marks the checkpoint complete
@@ -177,7 +182,9 @@ def restore(directory, like: Any, step: int | None = None) -> tuple[int, Any]:
         leaves, treedef = jax.tree.flatten(_to_saveable(like))
         raw = treedef.unflatten([raw.get(f"{i:05d}", np.zeros(np.shape(x), x.dtype)) for i, x in enumerate(leaves)])
     restored = jax.tree.map(
-        lambda r, x: jax.random.wrap_key_data(jnp.asarray(r), impl=jax.random.key_impl(x)) if _is_key(x) else jnp.asarray(r),
+        lambda r, x: (
+            jax.random.wrap_key_data(jnp.asarray(r), impl=jax.random.key_impl(x)) if _is_key(x) else jnp.asarray(r)
+        ),
         raw,
         like,
     )

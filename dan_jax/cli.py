@@ -207,8 +207,12 @@ def json_file(key: str | None = None) -> ArgType:
         return p
 
     what = "a JSON file" + (f" with a {key!r} entry" if key else "")
-    return ArgType(parse, what, ["{missing}", "{dir}", "{notjson}"] + (["{json}"] if key else []),
-                   "{json_" + key + "}" if key else "{json}")
+    return ArgType(
+        parse,
+        what,
+        ["{missing}", "{dir}", "{notjson}"] + (["{json}"] if key else []),
+        "{json_" + key + "}" if key else "{json}",
+    )
 
 
 def directory(containing: str | None = None) -> ArgType:
@@ -223,8 +227,12 @@ def directory(containing: str | None = None) -> ArgType:
         return p
 
     what = "a directory" + (f" holding {containing}" if containing else "")
-    return ArgType(parse, what, ["{missing}", "{file}", ""] + (["{dir}"] if containing else []),
-                   "{dir_" + re.sub(r"\W", "_", containing) + "}" if containing else "{dir}")
+    return ArgType(
+        parse,
+        what,
+        ["{missing}", "{file}", ""] + (["{dir}"] if containing else []),
+        "{dir_" + re.sub(r"\W", "_", containing) + "}" if containing else "{dir}",
+    )
 
 
 def checkpoint_dir() -> ArgType:
@@ -340,9 +348,18 @@ def _whole(s: float, dt: float) -> bool:
     return abs(s / dt - round(s / dt)) < 1e-6
 
 
-def fit_durations(seconds: float, dt: float, *, chunk: int | None = None, eval_seconds: float | None = None,
-                  eval_fraction: float | None = None, snapshot_fractions: Sequence[float] = (),
-                  learn: bool = True, default_chunk: int = 250, multiple_of: tuple[str, int] | None = None) -> Durations:
+def fit_durations(
+    seconds: float,
+    dt: float,
+    *,
+    chunk: int | None = None,
+    eval_seconds: float | None = None,
+    eval_fraction: float | None = None,
+    snapshot_fractions: Sequence[float] = (),
+    learn: bool = True,
+    default_chunk: int = 250,
+    multiple_of: tuple[str, int] | None = None,
+) -> Durations:
     """Fit a script's run lengths to whole chunks of control steps (pure).
 
     The runner steps whole chunks (one compiled call each), so the learning run, each
@@ -382,9 +399,11 @@ def fit_durations(seconds: float, dt: float, *, chunk: int | None = None, eval_s
     if chunk is not None:
         for flag, (s, n) in typed.items():
             if not _whole(s, dt) or n % chunk:
-                raise ValueError(f"{flag} {s:g} s is {s / dt:g} control steps of {dt * 1e3:g} ms, not a multiple "
-                                 f"of --chunk {chunk} ({chunk * dt:g} s): use a multiple of {chunk * dt:g} s "
-                                 "or leave --chunk out")
+                raise ValueError(
+                    f"{flag} {s:g} s is {s / dt:g} control steps of {dt * 1e3:g} ms, not a multiple "
+                    f"of --chunk {chunk} ({chunk * dt:g} s): use a multiple of {chunk * dt:g} s "
+                    "or leave --chunk out"
+                )
         c = chunk
     else:
         for flag, (s, n) in typed.items():
@@ -412,8 +431,13 @@ def fit_durations(seconds: float, dt: float, *, chunk: int | None = None, eval_s
         n_e = max(c, round(eval_fraction * n_s / c) * c)
         if abs(n_e - eval_fraction * n_s) > 1e-6:
             notes.append(f"default evaluation {eval_fraction * n_s * dt:g} s rounded to whole chunks")
-    return Durations(chunk=c, seconds=n_s * dt, snapshots=tuple(m * dt for m in snaps),
-                     eval_seconds=None if n_e is None else n_e * dt, rounded="; ".join(notes))
+    return Durations(
+        chunk=c,
+        seconds=n_s * dt,
+        snapshots=tuple(m * dt for m in snaps),
+        eval_seconds=None if n_e is None else n_e * dt,
+        rounded="; ".join(notes),
+    )
 
 
 def typed(p: argparse.ArgumentParser, argv: Sequence[str] | None) -> set[str]:

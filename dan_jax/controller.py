@@ -90,8 +90,9 @@ class ControllerConfig:
         if self.schedule not in SCHEDULES:
             raise ValueError(f"ControllerConfig.schedule must be one of {SCHEDULES}, got {self.schedule!r}")
         if not callable(self.label):
-            raise ValueError(f"ControllerConfig.label must be a function (safety_info, reading) -> p, "
-                             f"got {self.label!r}")
+            raise ValueError(
+                f"ControllerConfig.label must be a function (safety_info, reading) -> p, got {self.label!r}"
+            )
 
     def loop_config(self) -> LoopConfig:
         """The :class:`dan_jax.loop.LoopConfig` whose step this controller reproduces."""
@@ -137,8 +138,9 @@ class StepInfo(NamedTuple):
     ok: jax.Array  # () bool, sent is finite
 
 
-def init(key: jax.Array, variables, n_muscles: int, params: ControllerParams = ControllerParams(),
-         l_current=None) -> ControllerState:
+def init(
+    key: jax.Array, variables, n_muscles: int, params: ControllerParams = ControllerParams(), l_current=None
+) -> ControllerState:
     """Initial state: no relaxation, empty buffer, the given (e.g. pretrained) DAN.
 
     Args:
@@ -177,8 +179,14 @@ def make_step(config: ControllerConfig = ControllerConfig()):
     lc = config.loop_config()
     sync = config.schedule == "sync"
 
-    def step_fn(state: ControllerState, l_ref, tension, params: ControllerParams = ControllerParams(),
-                fault=None, sensor_fault=None):
+    def step_fn(
+        state: ControllerState,
+        l_ref,
+        tension,
+        params: ControllerParams = ControllerParams(),
+        fault=None,
+        sensor_fault=None,
+    ):
         m = state.l_target.shape[0]
         l_ref = jnp.asarray(l_ref, jnp.float32)
         tension = jnp.asarray(tension, jnp.float32)
@@ -199,8 +207,9 @@ def make_step(config: ControllerConfig = ControllerConfig()):
         # 2. learn from (previous target, its label); nothing to pair on the first call,
         # and the learner is left untouched then (its key included), as the closed loop's
         p_learn = jnp.where(state.has_prev, sensed.label_learn, jnp.nan)
-        learner, added, updated, loss = loop.learn(lc, state.l_target, p_learn, state.learner, params,
-                                                   state.p_pred, update=sync)
+        learner, added, updated, loss = loop.learn(
+            lc, state.l_target, p_learn, state.learner, params, state.p_pred, update=sync
+        )
         if config.learn and sync:
             # a NaN label is never buffered, so only the key (split by every sync update call) needs keeping
             learner = learner._replace(key=jnp.where(state.has_prev, learner.key, state.learner.key))
@@ -228,8 +237,14 @@ def make_step(config: ControllerConfig = ControllerConfig()):
             tension_max=jnp.max(sensed.info.tension),
             ok=jnp.all(jnp.isfinite(sent)),
         )
-        new = ControllerState(safety=sensed.safety, learner=learner, l_target=l_target, p_pred=p_pred,
-                              has_prev=jnp.ones((), bool), t=state.t + 1)
+        new = ControllerState(
+            safety=sensed.safety,
+            learner=learner,
+            l_target=l_target,
+            p_pred=p_pred,
+            has_prev=jnp.ones((), bool),
+            t=state.t + 1,
+        )
         return new, sent, info
 
     return step_fn
@@ -238,8 +253,15 @@ def make_step(config: ControllerConfig = ControllerConfig()):
 _STEPS: dict = {}
 
 
-def step(state: ControllerState, l_ref, tension, params: ControllerParams = ControllerParams(),
-         config: ControllerConfig = ControllerConfig(), fault=None, sensor_fault=None):
+def step(
+    state: ControllerState,
+    l_ref,
+    tension,
+    params: ControllerParams = ControllerParams(),
+    config: ControllerConfig = ControllerConfig(),
+    fault=None,
+    sensor_fault=None,
+):
     """One control period (jitted once per config and input signature).
 
     Args:
@@ -274,12 +296,19 @@ def set_variables(state: ControllerState, variables) -> ControllerState:
 def describe(config: ControllerConfig, n_muscles: int) -> dict:
     """JSON-able static description saved with a checkpoint (and compared on restore)."""
     label = getattr(config.label, "__qualname__", repr(config.label))
-    return {"n_muscles": int(n_muscles), "learn": config.learn, "modify": config.modify, "label": label,
-            "dan_hidden": list(config.dan.hidden), "schedule": config.schedule}
+    return {
+        "n_muscles": int(n_muscles),
+        "learn": config.learn,
+        "modify": config.modify,
+        "label": label,
+        "dan_hidden": list(config.dan.hidden),
+        "schedule": config.schedule,
+    }
 
 
-def save(directory, state: ControllerState, config: ControllerConfig = ControllerConfig(),
-         metadata: dict | None = None):
+def save(
+    directory, state: ControllerState, config: ControllerConfig = ControllerConfig(), metadata: dict | None = None
+):
     """Write the whole controller state as ``<directory>/step_<t>`` (impure: file I/O).
 
     Uses :mod:`dan_jax.checkpoint` (orbax, fingerprint and SHA-256 digest). A complete
@@ -292,8 +321,14 @@ def save(directory, state: ControllerState, config: ControllerConfig = Controlle
     return checkpoint.save(directory, int(state.t), state, meta)
 
 
-def restore(directory, like: ControllerState, config: ControllerConfig | None = None,
-            step: int | None = None, new_session: bool = True, l_current=None) -> ControllerState:
+def restore(
+    directory,
+    like: ControllerState,
+    config: ControllerConfig | None = None,
+    step: int | None = None,
+    new_session: bool = True,
+    l_current=None,
+) -> ControllerState:
     """The latest (or given) saved state, shaped like ``like`` (e.g. a fresh :func:`init`).
 
     ``new_session`` (default): the robot restarted since the save, so the next reading
@@ -310,11 +345,14 @@ def restore(directory, like: ControllerState, config: ControllerConfig | None = 
         saved = checkpoint.metadata(directory, step).get("controller")
         want = describe(config, like.l_target.shape[0])
         # the schedule may change between runs: the state is the same for both
-        keys = sorted(k for k in set(saved or {}) | set(want)
-                      if k != "schedule" and (saved or {}).get(k) != want.get(k))
+        keys = sorted(
+            k for k in set(saved or {}) | set(want) if k != "schedule" and (saved or {}).get(k) != want.get(k)
+        )
         if saved is not None and keys:
-            raise ValueError(f"checkpoint in {directory} was written by another controller config "
-                             f"(differs in {keys}); refusing to restore it")
+            raise ValueError(
+                f"checkpoint in {directory} was written by another controller config "
+                f"(differs in {keys}); refusing to restore it"
+            )
     _, state = checkpoint.restore(directory, like, step)
     if new_session:
         state = state._replace(has_prev=jnp.zeros((), bool))
@@ -332,5 +370,18 @@ def latest_step(directory) -> int | None:
     return s[-1] if s else None
 
 
-__all__ = ["ControllerConfig", "ControllerParams", "ControllerState", "Extras", "Reading", "StepInfo", "init",
-           "latest_step", "make_step", "restore", "save", "set_variables", "step"]
+__all__ = [
+    "ControllerConfig",
+    "ControllerParams",
+    "ControllerState",
+    "Extras",
+    "Reading",
+    "StepInfo",
+    "init",
+    "latest_step",
+    "make_step",
+    "restore",
+    "save",
+    "set_variables",
+    "step",
+]

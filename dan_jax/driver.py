@@ -103,8 +103,9 @@ class AsyncLearner:
     :meth:`finish`). Use as a context manager, or call :meth:`close`.
     """
 
-    def __init__(self, params: OnlineParams = OnlineParams(), dan: DANConfig = DANConfig(), lag: int = 0,
-                 block: bool = False):
+    def __init__(
+        self, params: OnlineParams = OnlineParams(), dan: DANConfig = DANConfig(), lag: int = 0, block: bool = False
+    ):
         if not isinstance(lag, int) or lag < 0:
             raise ValueError(f"lag must be an int >= 0, got {lag!r}")
         self.params, self.lag, self.block = params, lag, block
@@ -139,8 +140,9 @@ class AsyncLearner:
         self.losses.append(loss)
         self.rejected += int(rejected)
         self.swapped += 1
-        lr = state.learner._replace(variables=new.variables, opt_state=new.opt_state, key=new.key,
-                                    n_updates=new.n_updates)
+        lr = state.learner._replace(
+            variables=new.variables, opt_state=new.opt_state, key=new.key, n_updates=new.n_updates
+        )
         return state._replace(learner=lr)
 
     def exchange(self, state: ControllerState) -> ControllerState:
@@ -198,15 +200,29 @@ class RunStats:
     def summary(self) -> dict:
         ms = self.latency_s * 1e3
         pct = lambda q: float(np.percentile(ms, q)) if ms.size else float("nan")  # noqa: E731
-        return {"steps": self.steps, "median_ms": pct(50), "p99_ms": pct(99), "p99_9_ms": pct(99.9),
-                "max_ms": float(ms.max()) if ms.size else float("nan"), "late": self.late,
-                "budget_ms": self.budget_s * 1e3}
+        return {
+            "steps": self.steps,
+            "median_ms": pct(50),
+            "p99_ms": pct(99),
+            "p99_9_ms": pct(99.9),
+            "max_ms": float(ms.max()) if ms.size else float("nan"),
+            "late": self.late,
+            "budget_ms": self.budget_s * 1e3,
+        }
 
 
-def run(robot: Robot, state: ControllerState, references: Iterable, n_steps: int,
-        params: ControllerParams = ControllerParams(), config: ControllerConfig = ControllerConfig(),
-        learner: AsyncLearner | None = None, budget_s: float | None = None,
-        on_step: Callable | None = None, freeze_gc: bool = True) -> tuple[ControllerState, RunStats]:
+def run(
+    robot: Robot,
+    state: ControllerState,
+    references: Iterable,
+    n_steps: int,
+    params: ControllerParams = ControllerParams(),
+    config: ControllerConfig = ControllerConfig(),
+    learner: AsyncLearner | None = None,
+    budget_s: float | None = None,
+    on_step: Callable | None = None,
+    freeze_gc: bool = True,
+) -> tuple[ControllerState, RunStats]:
     """The driver loop (impure: robot I/O, clock): ``n_steps`` periods of read, step, write.
 
     Compiles the step (and the learner's update) before starting the robot, so the

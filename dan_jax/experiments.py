@@ -60,8 +60,10 @@ class Tally(NamedTuple):
         new = Tally(
             steps=self.steps + label.shape[1],
             danger=self.danger + label.sum(1),
-            tp=self.tp + np.asarray(c.tp), fp=self.fp + np.asarray(c.fp),
-            tn=self.tn + np.asarray(c.tn), fn=self.fn + np.asarray(c.fn),
+            tp=self.tp + np.asarray(c.tp),
+            fp=self.fp + np.asarray(c.fp),
+            tn=self.tn + np.asarray(c.tn),
+            fn=self.fn + np.asarray(c.fn),
             added=self.added + np.asarray(rec.added).sum(1),
             updated=self.updated + np.asarray(rec.updated).sum(1),
             modified=self.modified + mod.sum(1),
@@ -71,7 +73,8 @@ class Tally(NamedTuple):
             mod_dist_safe=self.mod_dist_safe + (dist * ~mod).sum(1),
             mod_dist_mod=self.mod_dist_mod + (dist * mod).sum(1),
             mod_dist_max=np.maximum(self.mod_dist_max, dist.max(1)),
-            hist_pos=self.hist_pos + np.asarray(h_pos), hist_neg=self.hist_neg + np.asarray(h_neg),
+            hist_pos=self.hist_pos + np.asarray(h_pos),
+            hist_neg=self.hist_neg + np.asarray(h_neg),
         )
         return new, label[:, -1]
 
@@ -108,8 +111,9 @@ class Tallier:
         return runner.concat(self.kept) if self.kept else None
 
 
-def learn(fn, state, model, params, seconds: float, snapshot_times, dt: float, chunk: int,
-          checkpoint_dir=None, progress=True):
+def learn(
+    fn, state, model, params, seconds: float, snapshot_times, dt: float, chunk: int, checkpoint_dir=None, progress=True
+):
     """Online learning; returns ``(state, snapshots, tally, timeline)``.
 
     ``snapshots[t]`` holds every arm's DAN variables after ``t`` seconds (host
@@ -127,8 +131,18 @@ def learn(fn, state, model, params, seconds: float, snapshot_times, dt: float, c
     for m in marks + [n_total]:
         if m > done:
             sub = None if checkpoint_dir is None else f"{checkpoint_dir}/until_{m}"
-            state, _ = runner.run(fn, state, model, params, m - done, chunk=chunk, reduce=tallier,
-                                  checkpoint_dir=sub, progress=progress, desc=f"learn {done * dt:.0f}-{m * dt:.0f} s")
+            state, _ = runner.run(
+                fn,
+                state,
+                model,
+                params,
+                m - done,
+                chunk=chunk,
+                reduce=tallier,
+                checkpoint_dir=sub,
+                progress=progress,
+                desc=f"learn {done * dt:.0f}-{m * dt:.0f} s",
+            )
             done = m
         if m in marks:
             snapshots[m * dt] = runner.to_host(state.learner.variables)
@@ -186,8 +200,9 @@ def _slice_tally(tally: Tally, sl: slice) -> Tally:
     return Tally(*(np.asarray(f)[sl] for f in tally))
 
 
-def evaluate_snapshots(fn, state0, model, params, snapshots: dict, seconds: float, dt: float, chunk: int,
-                       model_axes=0, progress=True) -> dict:
+def evaluate_snapshots(
+    fn, state0, model, params, snapshots: dict, seconds: float, dt: float, chunk: int, model_axes=0, progress=True
+) -> dict:
     """Evaluate every snapshot in **one** batch; returns ``{t: tally}``.
 
     The ``K`` snapshots of ``N`` arms run as ``K * N`` arms of one program (arm ``i`` of
@@ -205,8 +220,17 @@ def evaluate_snapshots(fn, state0, model, params, snapshots: dict, seconds: floa
     state = loop.set_variables(state, variables)
     tiled_model = _tile(model, k, model_axes)
     tallier = Tallier(n_arms * k, keep_arms=0)
-    runner.run(fn, state, tiled_model, params, int(round(seconds / dt)), chunk=chunk, reduce=tallier,
-               progress=progress, desc=f"evaluate {k} snapshots")
+    runner.run(
+        fn,
+        state,
+        tiled_model,
+        params,
+        int(round(seconds / dt)),
+        chunk=chunk,
+        reduce=tallier,
+        progress=progress,
+        desc=f"evaluate {k} snapshots",
+    )
     return {t: _slice_tally(tallier.tally, slice(j * n_arms, (j + 1) * n_arms)) for j, t in enumerate(ts)}
 
 
@@ -217,14 +241,23 @@ def spread(x) -> dict:
     if ok.size == 0:
         return {"mean": None, "median": None, "p10": None, "p90": None, "min": None, "max": None, "n": 0}
     q = np.percentile(ok, [10, 50, 90])
-    return {"mean": float(ok.mean()), "median": float(q[1]), "p10": float(q[0]), "p90": float(q[2]),
-            "min": float(ok.min()), "max": float(ok.max()), "n": int(ok.size)}
+    return {
+        "mean": float(ok.mean()),
+        "median": float(q[1]),
+        "p10": float(q[0]),
+        "p90": float(q[2]),
+        "min": float(ok.min()),
+        "max": float(ok.max()),
+        "n": int(ok.size),
+    }
 
 
 def summarize(tally: Tally, seconds: float) -> dict[str, Any]:
     """Per-arm scores reduced to mean/spread, plus the never-danger baseline."""
     s = tally.scores()
-    base = metrics.from_counts(metrics.Counts(tp=0 * tally.tp, fp=0 * tally.fp, tn=tally.tn + tally.fp, fn=tally.fn + tally.tp))
+    base = metrics.from_counts(
+        metrics.Counts(tp=0 * tally.tp, fp=0 * tally.fp, tn=tally.tn + tally.fp, fn=tally.fn + tally.tp)
+    )
     return {
         "agreement": spread(s.agreement),
         "balanced_accuracy": spread(s.balanced_accuracy),
@@ -285,8 +318,17 @@ def record(fn, state, model, params, seconds: float, dt: float, chunk: int, sele
     replay or an offline fit will read (:mod:`dan_jax.replay`, :func:`dan_jax.pretrain.fit`).
     """
     pick = jax.jit(select)
-    _, kept = runner.run(fn, state, model, params, int(round(seconds / dt)), chunk=chunk,
-                         reduce=lambda rec: runner.to_host(pick(rec)), progress=progress, desc="record")
+    _, kept = runner.run(
+        fn,
+        state,
+        model,
+        params,
+        int(round(seconds / dt)),
+        chunk=chunk,
+        reduce=lambda rec: runner.to_host(pick(rec)),
+        progress=progress,
+        desc="record",
+    )
     return runner.concat(kept)
 
 

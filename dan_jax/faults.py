@@ -66,11 +66,21 @@ from flax import struct
 
 from dan_jax.plant import Plant
 
-KINDS = ("SENSOR_STUCK", "SENSOR_ZERO", "SENSOR_SPIKE", "SENSOR_NAN", "SENSOR_INF",
-         "MOTOR_STUCK", "MOTOR_SLOW", "WIRE_SLACK", "PAYLOAD")
+KINDS = (
+    "SENSOR_STUCK",
+    "SENSOR_ZERO",
+    "SENSOR_SPIKE",
+    "SENSOR_NAN",
+    "SENSOR_INF",
+    "MOTOR_STUCK",
+    "MOTOR_SLOW",
+    "WIRE_SLACK",
+    "PAYLOAD",
+)
 N_KINDS = len(KINDS)
 SENSOR_STUCK, SENSOR_ZERO, SENSOR_SPIKE, SENSOR_NAN, SENSOR_INF, MOTOR_STUCK, MOTOR_SLOW, WIRE_SLACK, PAYLOAD = (
-    1 << i for i in range(N_KINDS))
+    1 << i for i in range(N_KINDS)
+)
 SENSOR_KINDS = SENSOR_STUCK | SENSOR_ZERO | SENSOR_SPIKE | SENSOR_NAN | SENSOR_INF
 #: Set by the closed loop itself (not by a plant): a reading was non-finite or beyond
 #: the sensor's full scale (``SafetyParams.f_clip``).
@@ -161,8 +171,16 @@ class Event(NamedTuple):
 def _params(n_arms, start, stop, kind, muscle, magnitude, rate, duration, scale) -> FaultParams:
     i32 = lambda x: jnp.asarray(x, jnp.int32)  # noqa: E731
     f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
-    return FaultParams(start=i32(start), stop=i32(stop), kind=i32(kind), muscle=i32(muscle),
-                       magnitude=f32(magnitude), rate=f32(rate), duration=i32(duration), scale=f32(scale))
+    return FaultParams(
+        start=i32(start),
+        stop=i32(stop),
+        kind=i32(kind),
+        muscle=i32(muscle),
+        magnitude=f32(magnitude),
+        rate=f32(rate),
+        duration=i32(duration),
+        scale=f32(scale),
+    )
 
 
 def _kind_index(kind: int) -> int:
@@ -171,7 +189,9 @@ def _kind_index(kind: int) -> int:
     return int(kind).bit_length() - 1
 
 
-def schedule(n_muscles: int, events: Sequence[Event] = (), n_arms: int | None = None, n_slots: int | None = None) -> FaultParams:
+def schedule(
+    n_muscles: int, events: Sequence[Event] = (), n_arms: int | None = None, n_slots: int | None = None
+) -> FaultParams:
     """Deterministic faults: one slot per event.
 
     Args:
@@ -207,8 +227,14 @@ def schedule(n_muscles: int, events: Sequence[Event] = (), n_arms: int | None = 
     return jax.tree.map(lambda x: x[0], out) if n_arms is None else out
 
 
-def random(rate, duration=100, magnitude: dict | None = None, n_arms: int | None = None, base: FaultParams | None = None,
-           n_slots: int = 1) -> FaultParams:
+def random(
+    rate,
+    duration=100,
+    magnitude: dict | None = None,
+    n_arms: int | None = None,
+    base: FaultParams | None = None,
+    n_slots: int = 1,
+) -> FaultParams:
     """Random fault episodes, e.g. for a soak run.
 
     Args:
@@ -220,8 +246,10 @@ def random(rate, duration=100, magnitude: dict | None = None, n_arms: int | None
       n_arms: leading arm axis (None: one arm).
       base: schedule to combine with (its slots are kept).
     """
-    by_name = lambda v, default: ({k: float(v) for k in KINDS} if not isinstance(v, dict)  # noqa: E731
-                                  else {k: float(v.get(k, default)) for k in KINDS})
+
+    def by_name(v, default):
+        return {k: float(v) for k in KINDS} if not isinstance(v, dict) else {k: float(v.get(k, default)) for k in KINDS}
+
     for d in (rate, duration, magnitude):
         if isinstance(d, dict) and set(d) - set(KINDS):
             raise ValueError(f"unknown fault kind(s) {sorted(set(d) - set(KINDS))}; known: {KINDS}")
@@ -243,8 +271,11 @@ def random(rate, duration=100, magnitude: dict | None = None, n_arms: int | None
     elif n_arms is None:
         base = jax.tree.map(lambda x: x[None], base)
     tile = lambda a: np.broadcast_to(a, (arms, N_KINDS))  # noqa: E731
-    out = base.replace(rate=jnp.asarray(tile(rate_a), jnp.float32), duration=jnp.asarray(tile(dur_a), jnp.int32),
-                       scale=jnp.asarray(tile(mag_a), jnp.float32))
+    out = base.replace(
+        rate=jnp.asarray(tile(rate_a), jnp.float32),
+        duration=jnp.asarray(tile(dur_a), jnp.int32),
+        scale=jnp.asarray(tile(mag_a), jnp.float32),
+    )
     return jax.tree.map(lambda x: x[0], out) if n_arms is None else out
 
 
@@ -256,10 +287,12 @@ def none(n_arms: int | None = None, n_slots: int = 1) -> FaultParams:
 def _active(fp: FaultParams, fs: FaultState, remaining, n_muscles: int):
     """Per kind and muscle: active (N_KINDS, m) bool and magnitude (N_KINDS, m)."""
     idx = jnp.arange(n_muscles)
-    bits = (1 << jnp.arange(N_KINDS, dtype=jnp.int32))
+    bits = 1 << jnp.arange(N_KINDS, dtype=jnp.int32)
     live = (fp.start <= fs.t) & (fs.t < fp.stop)  # (K,)
     on_muscle = (fp.muscle[:, None] < 0) | (fp.muscle[:, None] == idx[None, :])  # (K, m)
-    slot = live[:, None, None] & (fp.kind[:, None, None] == bits[None, :, None]) & on_muscle[:, None, :]  # (K, kinds, m)
+    slot = (
+        live[:, None, None] & (fp.kind[:, None, None] == bits[None, :, None]) & on_muscle[:, None, :]
+    )  # (K, kinds, m)
     on = jnp.any(slot, axis=0)
     mag = jnp.sum(jnp.where(slot, fp.magnitude[:, None, None], 0.0), axis=0)
     rnd = (remaining[:, None] > 0) & (fs.muscle[:, None] == idx[None, :])  # (kinds, m)
@@ -275,8 +308,11 @@ def _draw(key, fp: FaultParams, fs: FaultState, n_muscles: int):
     mag = fp.scale * jax.random.uniform(k_mag, (N_KINDS,), minval=0.5, maxval=1.5)
     sign = jnp.where(jax.random.bernoulli(k_sign, 0.5, (N_KINDS,)), 1.0, -1.0)
     mag = jnp.where(jnp.arange(N_KINDS) == KINDS.index("SENSOR_INF"), sign, mag)
-    return (jnp.where(start, fp.duration, fs.remaining), jnp.where(start, muscle, fs.muscle),
-            jnp.where(start, mag, fs.magnitude))
+    return (
+        jnp.where(start, fp.duration, fs.remaining),
+        jnp.where(start, muscle, fs.muscle),
+        jnp.where(start, mag, fs.magnitude),
+    )
 
 
 def with_faults(plant: Plant, payload: Callable[[Any, jax.Array], Any] | None = None) -> Plant:
@@ -293,14 +329,21 @@ def with_faults(plant: Plant, payload: Callable[[Any, jax.Array], Any] | None = 
     """
     m = plant.n_muscles
     k = {name: i for i, name in enumerate(KINDS)}
-    reported = jnp.asarray([(1 << i) if (name != "PAYLOAD" or payload is not None) else 0
-                            for i, name in enumerate(KINDS)], jnp.int32)
+    reported = jnp.asarray(
+        [(1 << i) if (name != "PAYLOAD" or payload is not None) else 0 for i, name in enumerate(KINDS)], jnp.int32
+    )
 
     def init(key, model: FaultModel):
         z = jnp.zeros((m,), jnp.float32)
-        fs = FaultState(t=jnp.zeros((), jnp.int32), applied=z, has_applied=jnp.zeros((), bool), held=z,
-                        remaining=jnp.zeros((N_KINDS,), jnp.int32), muscle=jnp.zeros((N_KINDS,), jnp.int32),
-                        magnitude=jnp.zeros((N_KINDS,), jnp.float32))
+        fs = FaultState(
+            t=jnp.zeros((), jnp.int32),
+            applied=z,
+            has_applied=jnp.zeros((), bool),
+            held=z,
+            remaining=jnp.zeros((N_KINDS,), jnp.int32),
+            muscle=jnp.zeros((N_KINDS,), jnp.int32),
+            magnitude=jnp.zeros((N_KINDS,), jnp.float32),
+        )
         return plant.init(key, model.plant), fs
 
     def step(key, command, state, model: FaultModel):
@@ -342,8 +385,15 @@ def with_faults(plant: Plant, payload: Callable[[Any, jax.Array], Any] | None = 
             finite=jnp.asarray(getattr(meas.extras, "finite", True), bool),
             inner=meas.extras,
         )
-        fs = FaultState(t=fs.t + 1, applied=applied, has_applied=jnp.ones((), bool), held=held,
-                        remaining=jnp.maximum(remaining - 1, 0), muscle=muscle, magnitude=magnitude)
+        fs = FaultState(
+            t=fs.t + 1,
+            applied=applied,
+            has_applied=jnp.ones((), bool),
+            held=held,
+            remaining=jnp.maximum(remaining - 1, 0),
+            muscle=muscle,
+            magnitude=magnitude,
+        )
         return (inner_state, fs), meas._replace(tension=reading, extras=extras)
 
     return Plant(init=init, step=step, n_muscles=m, n_joints=plant.n_joints, dt=plant.dt)

@@ -119,8 +119,10 @@ class LoopConfig:
         if self.modify_space not in ("length", "joint"):
             raise ValueError(f"LoopConfig.modify_space must be 'length' or 'joint', got {self.modify_space!r}")
         if self.judge is not None and not (self.modify and self.modify_space == "length"):
-            raise ValueError("LoopConfig.judge judges modification in muscle-length space: it needs modify=True, "
-                             "modify_space='length'")
+            raise ValueError(
+                "LoopConfig.judge judges modification in muscle-length space: it needs modify=True, "
+                "modify_space='length'"
+            )
         if self.modify and self.dan_input != "length":
             raise ValueError("LoopConfig.modify needs dan_input='length' (it edits muscle lengths)")
 
@@ -179,8 +181,17 @@ def init(
     )
 
 
-def propose(config: LoopConfig, variables, l_ref, l_prev, params: LoopParams, theta=None, f_target=None,
-            geometric: GeometricModel | None = None, judge: Callable | None = None):
+def propose(
+    config: LoopConfig,
+    variables,
+    l_ref,
+    l_prev,
+    params: LoopParams,
+    theta=None,
+    f_target=None,
+    geometric: GeometricModel | None = None,
+    judge: Callable | None = None,
+):
     """Step 2 of the loop: the target command ``l_target`` for ``l_ref`` (modified or not).
 
     Shared by :func:`make_step` and :mod:`dan_jax.controller`. ``theta``/``f_target``
@@ -195,8 +206,16 @@ def propose(config: LoopConfig, variables, l_ref, l_prev, params: LoopParams, th
         l_target, minfo = modify.modify(judge, l_ref, l_prev, params.modify)
         return l_target, minfo.p_ref, dan(l_target), minfo.modified
     if config.modify and config.modify_space == "joint":
-        l_target, minfo = modify.modify_joint(dan, geometric.muscle_length, l_ref, theta, f_target,
-                                              geometric.joint_lower, geometric.joint_upper, params.modify)
+        l_target, minfo = modify.modify_joint(
+            dan,
+            geometric.muscle_length,
+            l_ref,
+            theta,
+            f_target,
+            geometric.joint_lower,
+            geometric.joint_upper,
+            params.modify,
+        )
         return l_target, minfo.p_ref, minfo.p_safe, minfo.modified
     if config.modify:
         l_target, minfo = modify.modify(dan, l_ref, l_prev, params.modify)
@@ -233,15 +252,17 @@ def sense(config: LoopConfig, safety_state: safety.SafetyState, meas, params: Lo
     finite = jnp.asarray(getattr(meas.extras, "finite", True), bool)
     plausible = jnp.all(jnp.abs(meas.tension) <= params.safety.f_clip)  # False for NaN
     fault = jnp.asarray(getattr(meas.extras, "fault", 0), jnp.int32) | jnp.where(
-        plausible, 0, faults.READING_INVALID).astype(jnp.int32)
+        plausible, 0, faults.READING_INVALID
+    ).astype(jnp.int32)
     # A label measured during a fault is not evidence about the arm: give the
     # learner NaN, which it never buffers.
     p_learn = jnp.where((fault == 0) & finite, p, jnp.nan)
     return Sensed(safety=safety_state, info=sinfo, label=p, label_learn=p_learn, fault=fault, finite=finite)
 
 
-def learn(config: LoopConfig, x, p_learn, learner: online.OnlineState, params: LoopParams, p_pred,
-          update: bool | None = None):
+def learn(
+    config: LoopConfig, x, p_learn, learner: online.OnlineState, params: LoopParams, p_pred, update: bool | None = None
+):
     """Step 6 of the loop: the learner sees ``(x, p)``; returns ``(learner, added, updated, loss)``.
 
     ``update`` (default: ``update_every == 1`` and no ``update_slots``, the paper) runs
@@ -284,8 +305,9 @@ def make_step(plant: Plant, geometric: GeometricModel, config: LoopConfig = Loop
         # 2. modify
         # a judge gets the step's key unsplit: a look-ahead replays the plant noise this arm will see
         h = None if config.judge is None else config.judge(state, model, params, state.key)
-        l_target, p_ref, p_pred, modified = propose(config, state.learner.variables, l_ref, state.l_sent, params,
-                                                    cmd.theta, cmd.f_target, geometric, judge=h)
+        l_target, p_ref, p_pred, modified = propose(
+            config, state.learner.variables, l_ref, state.l_sent, params, cmd.theta, cmd.f_target, geometric, judge=h
+        )
 
         # 3. safety: relaxation from the last tension, 4. physics
         sent = safety.command(l_target, state.safety)
@@ -296,14 +318,22 @@ def make_step(plant: Plant, geometric: GeometricModel, config: LoopConfig = Loop
         safety_state, sinfo, p = sensed.safety, sensed.info, sensed.label
 
         # 6. learn
-        learner, added, updated, loss = learn(config, _dan_x(config, l_target, cmd.theta), sensed.label_learn,
-                                              state.learner, params, p_pred)
+        learner, added, updated, loss = learn(
+            config, _dan_x(config, l_target, cmd.theta), sensed.label_learn, state.learner, params, p_pred
+        )
 
         # 7. metrics
         vectors = ()
         if config.record_vectors:
-            vectors = dict(l_ref=l_ref, l_target=l_target, sent=sent, tension=meas.tension,
-                           theta_ref=cmd.theta, theta=meas.theta, dl=safety_state.dl)
+            vectors = dict(
+                l_ref=l_ref,
+                l_target=l_target,
+                sent=sent,
+                tension=meas.tension,
+                theta_ref=cmd.theta,
+                theta=meas.theta,
+                dl=safety_state.dl,
+            )
         record = StepRecord(
             label=p,
             p_pred=p_pred,
@@ -321,8 +351,13 @@ def make_step(plant: Plant, geometric: GeometricModel, config: LoopConfig = Loop
             extras=meas.extras if config.record_extras else (),
         )
         new = LoopState(
-            plant=plant_state, safety=safety_state, learner=learner, command=cmd_state,
-            l_sent=l_target, key=key, t=state.t + 1,
+            plant=plant_state,
+            safety=safety_state,
+            learner=learner,
+            command=cmd_state,
+            l_sent=l_target,
+            key=key,
+            t=state.t + 1,
         )
         return new, record
 
@@ -361,8 +396,7 @@ def _block_records(rec, updated, loss):
     return rec._replace(updated=rec.updated.at[-1].set(updated), loss=rec.loss.at[-1].set(loss))
 
 
-def make_batched_rollout(plant: Plant, geometric: GeometricModel, config: LoopConfig, model_axes=0,
-                         params_axes=None):
+def make_batched_rollout(plant: Plant, geometric: GeometricModel, config: LoopConfig, model_axes=0, params_axes=None):
     """``rollout(states, models, params, n_steps)`` over a batch of arms, with the
     learner's updates compacted into ``config.update_slots`` per block [ours].
 
@@ -385,7 +419,8 @@ def make_batched_rollout(plant: Plant, geometric: GeometricModel, config: LoopCo
         def block(s, _):
             s, rec = jax.lax.scan(lambda s, _: vstep(s, models, params), s, None, length=U)
             learner, updated, _, loss = online.update_some(
-                s.learner, params.online, min(S, n_arms), config.dan, params_batched=params_axes is not None)
+                s.learner, params.online, min(S, n_arms), config.dan, params_batched=params_axes is not None
+            )
             return s._replace(learner=learner), _block_records(rec, updated, loss)
 
         states, rec = jax.lax.scan(block, states, None, length=n_steps // U)
@@ -428,10 +463,14 @@ class Batched:
     def _check_placed(self, state, model):
         mesh_devices = set(self._mesh.devices.flat)
         for name, tree in (("state", state), ("model", model)):
-            if any(getattr(x, "sharding", None) is None or x.sharding.device_set != mesh_devices
-                   for x in jax.tree.leaves(tree)):
-                raise ValueError(f"{name} is not on the rollout's mesh of {len(mesh_devices)} devices: "
-                                 f"place it with dan_jax.shard.put({name}, mesh)")
+            if any(
+                getattr(x, "sharding", None) is None or x.sharding.device_set != mesh_devices
+                for x in jax.tree.leaves(tree)
+            ):
+                raise ValueError(
+                    f"{name} is not on the rollout's mesh of {len(mesh_devices)} devices: "
+                    f"place it with dan_jax.shard.put({name}, mesh)"
+                )
 
     def __call__(self, state, model, params, n_steps: int):
         key = (int(n_steps), self._signature((state, model, params)))
@@ -459,8 +498,14 @@ def auto_update_slots(n_arms: int) -> int:
     return -(-int(n_arms) // 64)
 
 
-def batched_rollout(plant: Plant, geometric: GeometricModel, config: LoopConfig = LoopConfig(), model_axes=0,
-                    params_axes=None, mesh=None) -> Batched:
+def batched_rollout(
+    plant: Plant,
+    geometric: GeometricModel,
+    config: LoopConfig = LoopConfig(),
+    model_axes=0,
+    params_axes=None,
+    mesh=None,
+) -> Batched:
     """The compiled batched closed loop for ``config``: ``batched(make_rollout(...))``,
     or, when ``config.update_slots`` is set, :func:`make_batched_rollout`.
 

@@ -57,8 +57,15 @@ def loss(h: Callable, l_safe, l_ref, params: ModifyParams) -> jax.Array:
     return jnp.abs(h(l_safe)) + params.c_loss * dist
 
 
-def _descend(objective: Callable, x_start, step_scale, max_step, params: ModifyParams, active=True,
-             project: Callable = lambda x: x) -> jax.Array:
+def _descend(
+    objective: Callable,
+    x_start,
+    step_scale,
+    max_step,
+    params: ModifyParams,
+    active=True,
+    project: Callable = lambda x: x,
+) -> jax.Array:
     """Up to ``n_iter`` best-of-``n_batch`` gradient steps on ``objective`` from ``x_start``.
 
     Candidates are ``project(x - gamma_k * step_scale * g)``, each move clipped to norm
@@ -100,8 +107,9 @@ def line_search(h: Callable, l_ref, l_start, params: ModifyParams, active=True) 
     The gradient is per ``length_unit``; a step of gamma in those units is
     ``gamma * length_unit`` mm, hence the ``length_unit**2`` scale.
     """
-    return _descend(lambda x: loss(h, x, l_ref, params), l_start, params.length_unit**2, params.max_step,
-                    params, active)
+    return _descend(
+        lambda x: loss(h, x, l_ref, params), l_start, params.length_unit**2, params.max_step, params, active
+    )
 
 
 def approach(h: Callable, l_ref, l_start, params: ModifyParams) -> jax.Array:
@@ -157,13 +165,26 @@ def modify(h: Callable, l_ref, l_current, params: ModifyParams = ModifyParams())
     out = jnp.where(n > params.slew, start + d * (params.slew / jnp.maximum(n, 1e-12)), out)
     p_safe = h(out)
     dist = optax.safe_norm((target - out) / params.length_unit, 1e-12)
-    info = ModifyInfo(p_ref=p_ref, p_safe=p_safe, modified=run, loss=jnp.abs(p_safe) + params.c_loss * dist,
-                      finite=jnp.all(jnp.isfinite(out)))
+    info = ModifyInfo(
+        p_ref=p_ref,
+        p_safe=p_safe,
+        modified=run,
+        loss=jnp.abs(p_safe) + params.c_loss * dist,
+        finite=jnp.all(jnp.isfinite(out)),
+    )
     return out, info
 
 
-def modify_joint(h: Callable, muscle_length: Callable, l_ref, theta_ref, f_target, lower, upper,
-                 params: ModifyParams = ModifyParams()):
+def modify_joint(
+    h: Callable,
+    muscle_length: Callable,
+    l_ref,
+    theta_ref,
+    f_target,
+    lower,
+    upper,
+    params: ModifyParams = ModifyParams(),
+):
     """Modification on the geometric model's manifold [ours]: search joint angles, not lengths.
 
     The paper searches ``l_safe`` freely in muscle-length space. A free search can leave
@@ -200,12 +221,18 @@ def modify_joint(h: Callable, muscle_length: Callable, l_ref, theta_ref, f_targe
     length = lambda th: muscle_length(th, f_target)  # noqa: E731
     objective = lambda th: loss(h, length(th), l_ref, params)  # noqa: E731
     theta0 = jnp.where(ok, theta_ref, jnp.clip(jnp.zeros_like(theta_ref), lower, upper))
-    theta = _descend(objective, theta0, 1.0, params.max_step_joint, params, active=run,
-                     project=lambda th: jnp.clip(th, lower, upper))
+    theta = _descend(
+        objective, theta0, 1.0, params.max_step_joint, params, active=run, project=lambda th: jnp.clip(th, lower, upper)
+    )
     l_new = length(theta)
     out = jnp.where(run & jnp.all(jnp.isfinite(l_new)), l_new, l_ref)
     p_safe = h(out)
     dist = optax.safe_norm((l_ref - out) / params.length_unit, 1e-12)
-    info = ModifyInfo(p_ref=p_ref, p_safe=p_safe, modified=run, loss=jnp.abs(p_safe) + params.c_loss * dist,
-                      finite=jnp.all(jnp.isfinite(out)))
+    info = ModifyInfo(
+        p_ref=p_ref,
+        p_safe=p_safe,
+        modified=run,
+        loss=jnp.abs(p_safe) + params.c_loss * dist,
+        finite=jnp.all(jnp.isfinite(out)),
+    )
     return out, info

@@ -216,8 +216,9 @@ def update_pending(state: OnlineState, params: OnlineParams, config: DANConfig =
     return state, apply, wants & ~ok, jnp.where(wants, loss, jnp.nan)
 
 
-def update_some(states: OnlineState, params: OnlineParams, slots: int, config: DANConfig = DANConfig(),
-                params_batched: bool = False):
+def update_some(
+    states: OnlineState, params: OnlineParams, slots: int, config: DANConfig = DANConfig(), params_batched: bool = False
+):
     """:func:`update_pending` for a batch of learners, computing at most ``slots`` updates [ours].
 
     Under ``vmap``, :func:`update_pending` trains *every* arm and discards the result
@@ -245,8 +246,9 @@ def update_some(states: OnlineState, params: OnlineParams, slots: int, config: D
     take = lambda tree: jax.tree.map(lambda x: x[idx], tree)  # noqa: E731
     sub_params = take(params) if params_batched else params
     p_axes = 0 if params_batched else None
-    variables, opt_state, loss = jax.vmap(
-        lambda k, st, pr: update(k, st, pr, config), in_axes=(0, 0, p_axes))(k_upd[idx], take(states), sub_params)
+    variables, opt_state, loss = jax.vmap(lambda k, st, pr: update(k, st, pr, config), in_axes=(0, 0, p_axes))(
+        k_upd[idx], take(states), sub_params
+    )
     ok = jnp.isfinite(loss) & jax.vmap(_all_finite)(variables)
     apply = chosen & ok
 
@@ -254,6 +256,7 @@ def update_some(states: OnlineState, params: OnlineParams, slots: int, config: D
         def one(x, y):
             a = apply.reshape(apply.shape + (1,) * (x.ndim - 1))
             return y.at[idx].set(jnp.where(a, x, y[idx]))
+
         return jax.tree.map(one, new, old)
 
     served = jnp.zeros((n,), bool).at[idx].set(chosen)

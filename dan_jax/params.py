@@ -350,6 +350,8 @@ def stack(configs: Sequence[Any]):
         if jax.tree.structure(c) != ref:
             a, b = _static_fields(configs[0]), _static_fields(c)
             diff = {k: (a.get(k), b.get(k)) for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)}
-            raise ValueError(f"stack(): config {i} differs from config 0 in static (shape-fixing) fields "
-                             f"{diff or type(c).__name__}; only traced fields can be swept")
+            raise ValueError(
+                f"stack(): config {i} differs from config 0 in static (shape-fixing) fields "
+                f"{diff or type(c).__name__}; only traced fields can be swept"
+            )
     return jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x, jnp.float32) for x in xs]), *configs)

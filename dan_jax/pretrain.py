@@ -100,9 +100,7 @@ def pretrain(
         (variables, opt_state), losses = jax.lax.scan(batch, (variables, opt_state), (idx, noise))
         return (variables, opt_state), jnp.mean(losses)
 
-    (variables, _), losses = jax.lax.scan(
-        epoch, (variables, opt_state), jax.random.split(k_train, params.epochs)
-    )
+    (variables, _), losses = jax.lax.scan(epoch, (variables, opt_state), jax.random.split(k_train, params.epochs))
     acc = jnp.mean((network.predict(variables, data.l, config) > 0.5) == (data.p > 0.5))
     return variables, PretrainInfo(loss=losses, accuracy=acc)
 
@@ -143,7 +141,8 @@ def fit(
             variables, opt_state = carry
             i, e = xs
             variables, opt_state, loss = network.train_step(
-                variables, opt_state, l[i] + sigma[i, None] * e, p[i], tx, config)
+                variables, opt_state, l[i] + sigma[i, None] * e, p[i], tx, config
+            )
             return (variables, opt_state), loss
 
         carry, losses = jax.lax.scan(batch, carry, (idx, eps))

@@ -148,8 +148,11 @@ def solve_qp(
         alpha = jnp.minimum(alpha, 1.0)
         x_n, s_n, l_n = x + alpha * dx, s + alpha * ds, lam + alpha * dl
         ok = (
-            jnp.all(jnp.isfinite(x_n)) & jnp.all(jnp.isfinite(s_n)) & jnp.all(jnp.isfinite(l_n))
-            & jnp.all(s_n > 0) & jnp.all(l_n > 0)
+            jnp.all(jnp.isfinite(x_n))
+            & jnp.all(jnp.isfinite(s_n))
+            & jnp.all(jnp.isfinite(l_n))
+            & jnp.all(s_n > 0)
+            & jnp.all(l_n > 0)
             # Late in float32 the factorisation can return a finite but wrong
             # direction; a step that makes the KKT residual much worse is refused.
             & (merit(*residuals(x_n, s_n, l_n)) <= _MERIT_GROWTH * merit(rd, rp, mu))

@@ -100,8 +100,9 @@ def dan(config: DANConfig = DANConfig()) -> Learner:
         state, *_ = online.update_pending(state, params, config)
         return state
 
-    return Learner(score=score, keep=keep, apply=apply, model=lambda s: s.variables,
-                   finish=lambda s, key: s._replace(key=key))
+    return Learner(
+        score=score, keep=keep, apply=apply, model=lambda s: s.variables, finish=lambda s, key: s._replace(key=key)
+    )
 
 
 def replay(learner: Learner, state, x, p, snapshot_steps, params, window: int = 256) -> Replayed:
@@ -147,8 +148,11 @@ def replay(learner: Learner, state, x, p, snapshot_steps, params, window: int = 
         st, t, i, stack, kept, n_it = c
         nxt = snap_at[i]
         at_snap = t == nxt
-        stack = jax.tree.map(lambda s, a: jax.lax.dynamic_update_index_in_dim(s, a, jnp.where(at_snap, i, n_snap), 0),
-                             stack, learner.model(st))
+        stack = jax.tree.map(
+            lambda s, a: jax.lax.dynamic_update_index_in_dim(s, a, jnp.where(at_snap, i, n_snap), 0),
+            stack,
+            learner.model(st),
+        )
         end = jnp.minimum(jnp.minimum(t + W, nxt), T)
         xw = jax.lax.dynamic_slice_in_dim(xp, t, W)
         pw = jax.lax.dynamic_slice_in_dim(pp, t, W)
@@ -165,8 +169,14 @@ def replay(learner: Learner, state, x, p, snapshot_steps, params, window: int = 
         t = jnp.where(at_snap, t, jnp.where(hit, s + 1, end))
         return st, t, i + at_snap.astype(jnp.int32), stack, kept, n_it + 1
 
-    init = (state, jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32), stack, jnp.zeros((T + 1,), bool),
-            jnp.zeros((), jnp.int32))
+    init = (
+        state,
+        jnp.zeros((), jnp.int32),
+        jnp.zeros((), jnp.int32),
+        stack,
+        jnp.zeros((T + 1,), bool),
+        jnp.zeros((), jnp.int32),
+    )
     st, _, _, stack, kept, n_it = jax.lax.while_loop(cond, body, init)
     st = learner.finish(st, last_key)
     return Replayed(state=st, snapshots=jax.tree.map(lambda s: s[:n_snap], stack), kept=kept[:T], iterations=n_it)

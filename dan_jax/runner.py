@@ -91,10 +91,13 @@ def run(
         if meta is not None:
             saved = checkpoint.metadata(checkpoint_dir).get("config")
             if saved != meta["config"]:
-                keys = sorted(k for k in set(saved or {}) | set(meta["config"])
-                              if (saved or {}).get(k) != meta["config"].get(k))
-                raise ValueError(f"checkpoint in {checkpoint_dir} was written with another config "
-                                 f"(differs in {keys or 'everything'}); refusing to resume from it")
+                keys = sorted(
+                    k for k in set(saved or {}) | set(meta["config"]) if (saved or {}).get(k) != meta["config"].get(k)
+                )
+                raise ValueError(
+                    f"checkpoint in {checkpoint_dir} was written with another config "
+                    f"(differs in {keys or 'everything'}); refusing to resume from it"
+                )
         done, state = checkpoint.restore(checkpoint_dir, state)
         if done > n_steps or done % chunk:
             raise ValueError(f"checkpoint at step {done} does not fit n_steps={n_steps}, chunk={chunk}")

@@ -42,8 +42,9 @@ def arm_mesh(devices=None) -> Mesh:
 
 def specs(axes: Any):
     """``in_axes``-style prefix (``0`` / ``None``) -> ``PartitionSpec`` prefix over the arm axis."""
-    return jax.tree.map(lambda a: PartitionSpec() if a is None else PartitionSpec(AXIS), axes,
-                        is_leaf=lambda a: a is None)
+    return jax.tree.map(
+        lambda a: PartitionSpec() if a is None else PartitionSpec(AXIS), axes, is_leaf=lambda a: a is None
+    )
 
 
 def local(rollout: Callable, mesh: Mesh, model_axes: Any = 0, params_axes: Any = None) -> Callable:
@@ -58,8 +59,9 @@ def local(rollout: Callable, mesh: Mesh, model_axes: Any = 0, params_axes: Any =
 
     def run(states, models, params, n_steps: int):
         body = lambda s, m, p: rollout(s, m, p, n_steps)  # noqa: E731
-        return jax.shard_map(body, mesh=mesh, in_specs=in_specs, out_specs=PartitionSpec(AXIS),
-                             check_vma=False)(states, models, params)
+        return jax.shard_map(body, mesh=mesh, in_specs=in_specs, out_specs=PartitionSpec(AXIS), check_vma=False)(
+            states, models, params
+        )
 
     return run
 

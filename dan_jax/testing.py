@@ -44,7 +44,9 @@ GEOMETRIC = GeometricModel(
     muscle_length=lambda th, f: nominal_length(th) - f / K,
     n_muscles=M,
     n_joints=N,
-    forward_kinematics=lambda th: jnp.stack([jnp.cos(th[0]) + jnp.cos(th[0] + th[1]), jnp.sin(th[0]) + jnp.sin(th[0] + th[1]), 0.0]),
+    forward_kinematics=lambda th: jnp.stack(
+        [jnp.cos(th[0]) + jnp.cos(th[0] + th[1]), jnp.sin(th[0]) + jnp.sin(th[0] + th[1]), 0.0]
+    ),
 )
 
 
@@ -63,8 +65,10 @@ def init(key, model):
 
 def step(key, command, theta, model):
     grad = jax.grad(_energy)
+
     def body(th, _):
         return th - 2e-5 * grad(th, command, model), None
+
     theta, _ = jax.lax.scan(body, theta, None, length=20)
     f = K * jax.nn.relu(nominal_length(theta) + model["offset"] - command)
     f = f + model["noise"] * jax.random.normal(key, f.shape)
@@ -117,8 +121,9 @@ def untrained_dan(geo=GEOMETRIC, seed: int = 0):
 # --- one small learning loop on the toy plant, compiled once per test session ---------------------------
 
 
-TOY_PARAMS = LoopParams(online=OnlineParams(c_diff=2.0, n_thre=5, n_max=20, batch_size=5, epochs=1),
-                        commands=CommandParams(period=0.3))
+TOY_PARAMS = LoopParams(
+    online=OnlineParams(c_diff=2.0, n_thre=5, n_max=20, batch_size=5, epochs=1), commands=CommandParams(period=0.3)
+)
 TOY_ARMS, TOY_CHUNK = 4, 40
 
 

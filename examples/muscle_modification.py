@@ -33,18 +33,38 @@ from sims import scripts as common
 def build_parser():
     p = common.parser(__doc__.splitlines()[0], arms=8, seconds=120.0)
     common.add_dan_args(p)
-    p.add_argument("--eval-seconds", type=cli.seconds, default=None,
-                   help="length of the compared motion [s] (default: --seconds / 2, in whole chunks)")
+    p.add_argument(
+        "--eval-seconds",
+        type=cli.seconds,
+        default=None,
+        help="length of the compared motion [s] (default: --seconds / 2, in whole chunks)",
+    )
     p.add_argument("--c-loss", type=cli.positive(1e6), default=None, help="override ModifyParams.c_loss")
     p.add_argument("--f-thre", type=cli.positive(1e5), default=SafetyParams().f_thre, help="[N]")
-    p.add_argument("--method", choices=["gradient", "approach", "hold"], default="gradient",
-                   help="ModifyParams.method: the paper's line search, or [ours] approach / hold")
-    p.add_argument("--slew", type=cli.positive(inf=True), default=float("inf"),
-                   help="ModifyParams.slew [mm per step]: bound on the sent command's move (inf: the paper)")
-    p.add_argument("--modify-space", choices=["length", "joint"], default="length",
-                   help="search muscle lengths (the paper) or the posture behind l_ref [ours]")
-    p.add_argument("--judge", choices=["dan", "lookahead"], default="dan",
-                   help="who judges modification's candidates: the DAN (the paper) or the simulation-only look-ahead [ours]")
+    p.add_argument(
+        "--method",
+        choices=["gradient", "approach", "hold"],
+        default="gradient",
+        help="ModifyParams.method: the paper's line search, or [ours] approach / hold",
+    )
+    p.add_argument(
+        "--slew",
+        type=cli.positive(inf=True),
+        default=float("inf"),
+        help="ModifyParams.slew [mm per step]: bound on the sent command's move (inf: the paper)",
+    )
+    p.add_argument(
+        "--modify-space",
+        choices=["length", "joint"],
+        default="length",
+        help="search muscle lengths (the paper) or the posture behind l_ref [ours]",
+    )
+    p.add_argument(
+        "--judge",
+        choices=["dan", "lookahead"],
+        default="dan",
+        help="who judges modification's candidates: the DAN (the paper) or the simulation-only look-ahead [ours]",
+    )
     p.add_argument("--horizon", type=cli.count(1, 1000), default=10, help="--judge lookahead: control steps held")
     return p
 
@@ -54,8 +74,10 @@ def parse_args(argv=None):
     p = build_parser()
     args = p.parse_args(argv)
     if args.judge == "lookahead" and (args.method == "gradient" or args.modify_space != "length"):
-        p.error("--judge lookahead is a 0/1 judge of muscle lengths: use it with --method approach or hold "
-                "and --modify-space length")
+        p.error(
+            "--judge lookahead is a 0/1 judge of muscle lengths: use it with --method approach or hold "
+            "and --modify-space length"
+        )
     args.saved = common.adopt(p, args)
     # with --dan nothing is learned here: --seconds only sets the default --eval-seconds
     common.fit_durations(p, args, eval_fraction=0.5, snapshot_fractions=(1.0,), learn=args.saved is None)
@@ -84,8 +106,9 @@ def main(argv=None):
     else:
         learn_fn = common.learn_rollout(arm, LoopConfig(), axes, args)
         state = common.init_states(arm, v0, models, axes, params, args.seed + 1, args.arms)
-        state, snaps, _, _ = experiments.learn(learn_fn, state, models, params, args.seconds, [args.seconds], dt,
-                                                args.chunk, progress=not args.no_progress)
+        state, snaps, _, _ = experiments.learn(
+            learn_fn, state, models, params, args.seconds, [args.seconds], dt, args.chunk, progress=not args.no_progress
+        )
         variables = snaps[args.seconds]
         source = f"learned here for {args.seconds:g} s"
     print(f"device {facts['device']}; DAN: {source}")
@@ -98,8 +121,17 @@ def main(argv=None):
         fn = loop.batched(loop.make_rollout(arm.plant, arm.geometric, cfg), model_axes=axes)
         tallier = experiments.Tallier(args.arms, keep_arms=args.arms)
         s = loop.set_variables(state0, jax.tree.map(jax.numpy.asarray, variables))
-        runner.run(fn, s, models, params, int(round(eval_s / dt)), chunk=args.chunk, reduce=tallier,
-                   progress=not args.no_progress, desc=f"{name} modification")
+        runner.run(
+            fn,
+            s,
+            models,
+            params,
+            int(round(eval_s / dt)),
+            chunk=args.chunk,
+            reduce=tallier,
+            progress=not args.no_progress,
+            desc=f"{name} modification",
+        )
         runs[name] = (tallier.tally, tallier.timeline())
 
     t_wo, rec_wo = runs["without"]
@@ -113,8 +145,10 @@ def main(argv=None):
     metrics = {
         "danger_fraction_without": experiments.spread(frac_wo),
         "danger_fraction_with": experiments.spread(frac_w),
-        "danger_fraction_pooled": {"without": float(t_wo.danger.sum() / t_wo.steps.sum()),
-                                   "with": float(t_w.danger.sum() / t_w.steps.sum())},
+        "danger_fraction_pooled": {
+            "without": float(t_wo.danger.sum() / t_wo.steps.sum()),
+            "with": float(t_w.danger.sum() / t_w.steps.sum()),
+        },
         "reduction_pooled": float(t_wo.danger.sum() / max(t_w.danger.sum(), 1.0)),
         "episodes_per_300s_without": experiments.spread(t_wo.episodes * 300 / eval_s),
         "episodes_per_300s_with": experiments.spread(t_w.episodes * 300 / eval_s),
@@ -125,19 +159,32 @@ def main(argv=None):
         "mod_dist_modified_steps_max": float(dist[mod].max()) if mod.any() else None,
         "peak_tension_without": experiments.spread(t_wo.peak_tension),
         "peak_tension_with": experiments.spread(t_w.peak_tension),
-        "config": {"arms": args.arms, "seconds": args.seconds, "eval_seconds": eval_s, "seed": args.seed,
-                   "update_slots": common.update_slots(args),
-                   "dan": source, "c_loss": float(params.modify.c_loss), "f_thre": args.f_thre,
-                   "modify_space": args.modify_space, "method": args.method, "judge": args.judge,
-                   "horizon": args.horizon if args.judge == "lookahead" else None,
-                   "slew_mm_per_step": args.slew if np.isfinite(args.slew) else None,
-                   "model": args.model or "built-in", "chunk": args.chunk, "auto_scale": args.auto_scale},
+        "config": {
+            "arms": args.arms,
+            "seconds": args.seconds,
+            "eval_seconds": eval_s,
+            "seed": args.seed,
+            "update_slots": common.update_slots(args),
+            "dan": source,
+            "c_loss": float(params.modify.c_loss),
+            "f_thre": args.f_thre,
+            "modify_space": args.modify_space,
+            "method": args.method,
+            "judge": args.judge,
+            "horizon": args.horizon if args.judge == "lookahead" else None,
+            "slew_mm_per_step": args.slew if np.isfinite(args.slew) else None,
+            "model": args.model or "built-in",
+            "chunk": args.chunk,
+            "auto_scale": args.auto_scale,
+        },
         **facts,
     }
     common.write_json(out / "metrics.json", metrics)
-    print(f"danger fraction without {metrics['danger_fraction_pooled']['without']:.3f} -> with "
-          f"{metrics['danger_fraction_pooled']['with']:.3f}; mean |l_safe - l_ref| on safe steps "
-          f"{metrics['mod_dist_safe_steps_mean']['mean']}")
+    print(
+        f"danger fraction without {metrics['danger_fraction_pooled']['without']:.3f} -> with "
+        f"{metrics['danger_fraction_pooled']['with']:.3f}; mean |l_safe - l_ref| on safe steps "
+        f"{metrics['mod_dist_safe_steps_mean']['mean']}"
+    )
     figure(out, rec_wo, rec_w, dt, arm.muscle_names)
     print(f"wrote {out / 'metrics.json'}")
 

@@ -29,8 +29,12 @@ from sims import scripts as common
 
 def build_parser():
     p = common.parser(__doc__.splitlines()[0], arms=8, seconds=120.0)
-    p.add_argument("--eval-seconds", type=cli.seconds, default=None,
-                   help="evaluation run per snapshot [s] (default: --seconds / 4, in whole chunks)")
+    p.add_argument(
+        "--eval-seconds",
+        type=cli.seconds,
+        default=None,
+        help="evaluation run per snapshot [s] (default: --seconds / 4, in whole chunks)",
+    )
     p.add_argument("--no-online", action="store_true", help="ablation: no online learning (initial training only)")
     p.add_argument("--dan-input", choices=["length", "joint"], default="length", help="ablation: DAN on joint targets")
     p.add_argument("--own-dan", action="store_true", help="each arm pretrains its own initial DAN")
@@ -39,8 +43,12 @@ def build_parser():
     p.add_argument("--n-max", type=cli.count(1, 10**6), default=OnlineParams().n_max)
     p.add_argument("--f-thre", type=cli.positive(1e5), default=SafetyParams().f_thre, help="[N]")
     common.add_prior_args(p)
-    p.add_argument("--balance", type=cli.real(0.0, 1.0), default=OnlineParams().balance,
-                   help="buffer replacement once full: 0 = FIFO (paper), 1 = drop the majority class's oldest row [ours]")
+    p.add_argument(
+        "--balance",
+        type=cli.real(0.0, 1.0),
+        default=OnlineParams().balance,
+        help="buffer replacement once full: 0 = FIFO (paper), 1 = drop the majority class's oldest row [ours]",
+    )
     return p
 
 
@@ -49,7 +57,9 @@ def parse_args(argv=None):
     p = build_parser()
     args = p.parse_args(argv)
     if args.fleet_prior and (args.own_dan or args.dan_input == "joint"):
-        p.error("--fleet-prior is one initial DAN for all arms on muscle lengths: not with --own-dan or --dan-input joint")
+        p.error(
+            "--fleet-prior is one initial DAN for all arms on muscle lengths: not with --own-dan or --dan-input joint"
+        )
     # the snapshots at 1/3 and 2/3 of the run fall on chunk boundaries too
     common.fit_durations(p, args, eval_fraction=0.25, snapshot_fractions=(0.0, 1 / 3, 2 / 3, 1.0))
     common.auto_scale(p, args, argv, {"f_thre": "tension", "c_diff": "length"})
@@ -68,8 +78,9 @@ def main(argv=None):
     dt = arm.plant.dt
     params = LoopParams(
         safety=SafetyParams(f_thre=args.f_thre, f_fault=max(400.0, 2 * args.f_thre)),
-        online=OnlineParams(learning_rate=args.learning_rate, c_diff=args.c_diff, n_max=args.n_max,
-                            balance=args.balance),
+        online=OnlineParams(
+            learning_rate=args.learning_rate, c_diff=args.c_diff, n_max=args.n_max, balance=args.balance
+        ),
         commands=CommandParams(),
     )
     prior_facts = {}
@@ -77,20 +88,28 @@ def main(argv=None):
         variables, prior_facts = common.fleet_prior(args, arm, params, args.chunk)
         t_pre = prior_facts["prior_wall_s"]
     else:
-        variables, t_pre = common.initial_dan(arm, args.seed, args.arms if args.own_dan else None,
-                                              joint=args.dan_input == "joint", noise_std=args.pretrain_noise)
+        variables, t_pre = common.initial_dan(
+            arm,
+            args.seed,
+            args.arms if args.own_dan else None,
+            joint=args.dan_input == "joint",
+            noise_std=args.pretrain_noise,
+        )
     print(f"initial training: {t_pre:.1f} s")
     if not args.own_dan:
         variables = common.broadcast(variables, args.arms)
     cfg = LoopConfig(learn=not args.no_online, dan_input=args.dan_input)
     learn_fn = common.learn_rollout(arm, cfg, axes, args)
-    eval_fn = loop.batched(loop.make_rollout(arm.plant, arm.geometric, LoopConfig(learn=False, dan_input=args.dan_input)), model_axes=axes)
+    eval_fn = loop.batched(
+        loop.make_rollout(arm.plant, arm.geometric, LoopConfig(learn=False, dan_input=args.dan_input)), model_axes=axes
+    )
 
     state = common.init_states(arm, variables, models, axes, params, args.seed + 1, args.arms)
     t0 = time.perf_counter()
     snaps = args.snapshots
     state, snapshots, tally, timeline = experiments.learn(
-        learn_fn, state, models, params, args.seconds, snaps, dt, args.chunk, progress=not args.no_progress)
+        learn_fn, state, models, params, args.seconds, snaps, dt, args.chunk, progress=not args.no_progress
+    )
     t_learn = time.perf_counter() - t0
     steps = args.arms * args.seconds / dt
     print(f"learning: {t_learn:.1f} s wall, {steps / t_learn:,.0f} arm-steps/s (incl. compile)")
@@ -103,32 +122,67 @@ def main(argv=None):
 
     # The learning run's figures are written before the (long) evaluation, so a run cut off by a
     # time limit keeps them (impure: file I/O).
-    config = {"arms": args.arms, "seconds": args.seconds, "eval_seconds": eval_s, "seed": args.seed,
-              "update_slots": common.update_slots(args),
-              "online": not args.no_online, "dan_input": args.dan_input, "own_dan": args.own_dan,
-              "learning_rate": args.learning_rate, "c_diff": args.c_diff, "n_max": args.n_max, "f_thre": args.f_thre,
-              "balance": args.balance, "model": args.model or "built-in", "chunk": args.chunk,
-              "auto_scale": args.auto_scale, "pretrain_noise_mm": args.pretrain_noise, "fleet_prior": args.fleet_prior,
-              **prior_facts}
+    config = {
+        "arms": args.arms,
+        "seconds": args.seconds,
+        "eval_seconds": eval_s,
+        "seed": args.seed,
+        "update_slots": common.update_slots(args),
+        "online": not args.no_online,
+        "dan_input": args.dan_input,
+        "own_dan": args.own_dan,
+        "learning_rate": args.learning_rate,
+        "c_diff": args.c_diff,
+        "n_max": args.n_max,
+        "f_thre": args.f_thre,
+        "balance": args.balance,
+        "model": args.model or "built-in",
+        "chunk": args.chunk,
+        "auto_scale": args.auto_scale,
+        "pretrain_noise_mm": args.pretrain_noise,
+        "fleet_prior": args.fleet_prior,
+        **prior_facts,
+    }
     timing = {"pretrain_s": t_pre, "learn_wall_s": t_learn, "arm_steps_per_s": steps / t_learn}
-    common.write_json(out / "metrics.json", {**experiments.learning_metrics(tally, args.seconds), "complete": False,
-                                             "config": config, "timing": timing, **facts})
+    common.write_json(
+        out / "metrics.json",
+        {
+            **experiments.learning_metrics(tally, args.seconds),
+            "complete": False,
+            "config": config,
+            "timing": timing,
+            **facts,
+        },
+    )
 
     # Evaluate every snapshot on the same *other* random motions (other command keys).
     eval_state = common.init_states(arm, variables, models, axes, params, args.seed + 2, args.arms)
     t0 = time.perf_counter()
-    tallies = experiments.evaluate_snapshots(eval_fn, eval_state, models, params, snapshots, eval_s, dt, args.chunk,
-                                             model_axes=axes, progress=not args.no_progress)
+    tallies = experiments.evaluate_snapshots(
+        eval_fn,
+        eval_state,
+        models,
+        params,
+        snapshots,
+        eval_s,
+        dt,
+        args.chunk,
+        model_axes=axes,
+        progress=not args.no_progress,
+    )
     t_eval = time.perf_counter() - t0
     results = {}
     for t_snap, tly in tallies.items():
         r = results[t_snap] = experiments.summarize(tly, eval_s)
-        print(f"  after {t_snap:5.0f} s: agreement {r['agreement']['mean']:.3f}  balanced {r['balanced_accuracy']['mean']:.3f}"
-              f"  never-danger {r['never_danger']['agreement']['mean']:.3f}  danger {r['danger_fraction']['mean']:.3f}")
+        print(
+            f"  after {t_snap:5.0f} s: agreement {r['agreement']['mean']:.3f}  balanced {r['balanced_accuracy']['mean']:.3f}"
+            f"  never-danger {r['never_danger']['agreement']['mean']:.3f}  danger {r['danger_fraction']['mean']:.3f}"
+        )
 
     metrics = {
         **experiments.online_learning_metrics(results, tally, args.seconds),
-        "complete": True, "config": config,
+        "complete": True,
+        "config": config,
         "timing": {**timing, "eval_wall_s": t_eval},
         **facts,
     }

@@ -73,8 +73,7 @@ def get_dan(args, arm, models, axes, safety_params, saved):
     m = arm.geometric.n_muscles
     if saved is not None:
         step, v = common.restore_dans(args, network.init(jax.random.key(0), m), saved)
-        return v, {"source": str(args.dan), "step": step, "used_arms": args.arms,
-                   **checkpoint.metadata(args.dan, step)}
+        return v, {"source": str(args.dan), "step": step, "used_arms": args.arms, **checkpoint.metadata(args.dan, step)}
     variables, t_pre = common.initial_dan(arm, args.seed, noise_std=args.pretrain_noise)
     print(f"initial training: {t_pre:.1f} s")
     variables = common.broadcast(variables, args.arms)
@@ -84,15 +83,23 @@ def get_dan(args, arm, models, axes, safety_params, saved):
     dt = arm.plant.dt
     n = max(args.chunk, int(round(args.seconds / dt)) // args.chunk * args.chunk)  # whole chunks
     t0 = time.perf_counter()
-    _, snaps, tally, _ = experiments.learn(learn_fn, state, models, params, n * dt, [n * dt], dt, args.chunk,
-                                           progress=not args.no_progress)
+    _, snaps, tally, _ = experiments.learn(
+        learn_fn, state, models, params, n * dt, [n * dt], dt, args.chunk, progress=not args.no_progress
+    )
     t_learn = time.perf_counter() - t0
     summary = experiments.summarize(tally, n * dt)
-    print(f"online learning {n * dt:.0f} s x {args.arms} arms: {t_learn:.1f} s wall, "
-          f"danger fraction {summary['danger_fraction']['mean']:.3f}")
+    print(
+        f"online learning {n * dt:.0f} s x {args.arms} arms: {t_learn:.1f} s wall, "
+        f"danger fraction {summary['danger_fraction']['mean']:.3f}"
+    )
     v = jax.tree.map(jnp.asarray, snaps[n * dt])
-    return v, {"source": "learned here", "seconds": n * dt, "pretrain_s": t_pre, "learn_wall_s": t_learn,
-               "danger_fraction": summary["danger_fraction"]}
+    return v, {
+        "source": "learned here",
+        "seconds": n * dt,
+        "pretrain_s": t_pre,
+        "learn_wall_s": t_learn,
+        "danger_fraction": summary["danger_fraction"],
+    }
 
 
 # --------------------------------------------------------------------------- IK and execution
@@ -109,14 +116,37 @@ def make_solver(geo, f_target, ikp: ik.IKParams):
     def one(v, theta0, x_ref, known, mask, retry):
         danger = lambda l: network.predict(v, l)  # noqa: E731
         logit = (lambda l: network.logit(v, l)) if ikp.level2 == "gradient" else None  # noqa: E731
-        return ik.solve_avoiding(theta0, x_ref, geo, danger, f_target, ikp, logit_fn=logit,
-                                 known_avoid=known, known_mask=mask, retry_starts=retry)
+        return ik.solve_avoiding(
+            theta0,
+            x_ref,
+            geo,
+            danger,
+            f_target,
+            ikp,
+            logit_fn=logit,
+            known_avoid=known,
+            known_mask=mask,
+            retry_starts=retry,
+        )
 
     return jax.jit(jax.vmap(jax.vmap(one, in_axes=(None, 0, 0, 0, 0, 0))))
 
 
-def execution_feedback(solver, executor, models, variables, theta0, x_ref, keys, first, ee_first, ex_first,
-                       rounds: int, starts=None, name: str = "executed") -> dict:
+def execution_feedback(
+    solver,
+    executor,
+    models,
+    variables,
+    theta0,
+    x_ref,
+    keys,
+    first,
+    ee_first,
+    ex_first,
+    rounds: int,
+    starts=None,
+    name: str = "executed",
+) -> dict:
     """[ours] The paper's avoidance postures, judged by executing instead of predicting.
 
     Round 0 is the plain first solution, already executed (``ex_first``). While a
@@ -151,13 +181,16 @@ def execution_feedback(solver, executor, models, variables, theta0, x_ref, keys,
         for f, x in ex_r.items():
             ex[f] = np.where(dang.reshape(dang.shape + (1,) * (x.ndim - 2)), x, ex[f])
         resolves += dang
-        print(f"{name} feedback, round {r + 1}: {int(dang.sum())} re-solved, "
-              f"{int(ex['danger_hold'].sum())} still dangerous when executed")
+        print(
+            f"{name} feedback, round {r + 1}: {int(dang.sum())} re-solved, "
+            f"{int(ex['danger_hold'].sum())} still dangerous when executed"
+        )
     return {"theta": theta, "ee_error": ee, "ex": ex, "n_resolves": resolves}
 
 
-def safe_posture_search(solver, executor, models, variables, x_ref, keys, lo, hi, theta_goal, starts: int,
-                        rounds: int, key) -> dict:
+def safe_posture_search(
+    solver, executor, models, variables, x_ref, keys, lo, hi, theta_goal, starts: int, rounds: int, key
+) -> dict:
     """[ours] Is there any posture reaching the target that executes safely?
 
     A reference for methods that only choose the posture (what ``1 + starts``
@@ -183,8 +216,12 @@ def safe_posture_search(solver, executor, models, variables, x_ref, keys, lo, hi
         reached.append(ok)
         safe.append(ok & ~ex["danger_hold"])
     reached, safe = np.stack(reached), np.stack(safe)  # (1 + starts, A, T)
-    return {"safe_any": safe.any(axis=0), "goal_safe": safe[0], "n_safe": safe.sum(axis=0),
-            "n_reached": reached.sum(axis=0)}
+    return {
+        "safe_any": safe.any(axis=0),
+        "goal_safe": safe[0],
+        "n_safe": safe.sum(axis=0),
+        "n_reached": reached.sum(axis=0),
+    }
 
 
 def make_executor(arm, axes, f_target, safety_params, n_ramp: int, n_steps: int, n_hold_from: int):
@@ -210,17 +247,25 @@ def make_executor(arm, axes, f_target, safety_params, n_ramp: int, n_steps: int,
             ps, meas = plant.step(jax.random.fold_in(key, t), sent, ps, model)
             ss, sinfo = safety.step(ss, meas.tension, safety_params)
             p = labels.safety_active(sinfo, meas)
-            rec = (p, network.predict(v, l_cmd).reshape(()), jnp.max(sinfo.tension),
-                   jnp.asarray(meas.extras.finite, bool))
+            rec = (
+                p,
+                network.predict(v, l_cmd).reshape(()),
+                jnp.max(sinfo.tension),
+                jnp.asarray(meas.extras.finite, bool),
+            )
             return (ps, ss), (rec, meas.theta)
 
         (_, _), ((p, p_pred, ten, finite), thetas) = jax.lax.scan(body, (ps, ss), jnp.arange(n_steps))
         hold = jnp.arange(n_steps) >= n_hold_from
         return dict(
-            label=p, p_pred=p_pred,
-            danger_hold=jnp.any((p > 0.5) & hold), danger_any=jnp.any(p > 0.5),
-            peak_tension=jnp.max(ten), finite=jnp.all(finite),
-            hand=geo.forward_kinematics(thetas[-1]), theta_end=thetas[-1],
+            label=p,
+            p_pred=p_pred,
+            danger_hold=jnp.any((p > 0.5) & hold),
+            danger_any=jnp.any(p > 0.5),
+            peak_tension=jnp.max(ten),
+            finite=jnp.all(finite),
+            hand=geo.forward_kinematics(thetas[-1]),
+            theta_end=thetas[-1],
         )
 
     inner = jax.vmap(execute, in_axes=(None, None, 0, 0))
@@ -302,8 +347,10 @@ def pick_paper_case(info, dang_first, dang_final, p_thre):
     p_first = info.p_history[..., 0]
     pred = p_first > p_thre
     tiers = [
-        ("predicted+executed dangerous first, re-solved safe (predicted and executed)",
-         pred & dang_first & ~dang_final & (info.p_pred <= p_thre) & (info.n_resolves >= 1)),
+        (
+            "predicted+executed dangerous first, re-solved safe (predicted and executed)",
+            pred & dang_first & ~dang_final & (info.p_pred <= p_thre) & (info.n_resolves >= 1),
+        ),
         ("predicted+executed dangerous first, re-solved", pred & dang_first & (info.n_resolves >= 1)),
         ("predicted dangerous first, re-solved", pred & (info.n_resolves >= 1)),
         ("highest first p_pred (no predicted-dangerous first solution)", np.ones_like(pred)),
@@ -323,25 +370,45 @@ def build_parser():
     p = common.parser(__doc__.splitlines()[0], arms=4, seconds=60.0)
     common.add_dan_args(p)
     p.add_argument("--targets", type=cli.count(1, 10**5), default=16, help="random reachable targets per arm")
-    p.add_argument("--f-thre", type=cli.positive(1e5), default=150.0, help="safety threshold [N] (the paper's IK experiment: 150)")
-    p.add_argument("--f-target", type=cli.nonnegative(1e5), default=20.0, help="target tension of the joint -> muscle mapping [N]")
+    p.add_argument(
+        "--f-thre", type=cli.positive(1e5), default=150.0, help="safety threshold [N] (the paper's IK experiment: 150)"
+    )
+    p.add_argument(
+        "--f-target", type=cli.nonnegative(1e5), default=20.0, help="target tension of the joint -> muscle mapping [N]"
+    )
     p.add_argument("--max-tries", type=cli.count(1, 1000), default=6, help="solves per target (1 + re-solves)")
     p.add_argument("--ramp", type=cli.positive(3600.0), default=0.5, help="execution: linear move in muscle length [s]")
     p.add_argument("--hold", type=cli.positive(3600.0), default=1.5, help="execution: total time incl. the ramp [s]")
-    p.add_argument("--exec-resolves", type=cli.count(0, 1000), default=3,
-                   help="[ours] executed-feedback variant: re-solves after executed danger (0: skip it)")
-    p.add_argument("--d", type=cli.nonnegative(10.0), default=0.2, help="distance kept from avoidance postures [rad] (paper: 0.2)")
-    p.add_argument("--target-slack", type=cli.nonnegative(10.0), default=0.0,
-                   help="[m] reach within this distance of the target (IKParams level1='box') so level 2 can use it; "
-                        "0: exact, the paper [ours]")
+    p.add_argument(
+        "--exec-resolves",
+        type=cli.count(0, 1000),
+        default=3,
+        help="[ours] executed-feedback variant: re-solves after executed danger (0: skip it)",
+    )
+    p.add_argument(
+        "--d", type=cli.nonnegative(10.0), default=0.2, help="distance kept from avoidance postures [rad] (paper: 0.2)"
+    )
+    p.add_argument(
+        "--target-slack",
+        type=cli.nonnegative(10.0),
+        default=0.0,
+        help="[m] reach within this distance of the target (IKParams level1='box') so level 2 can use it; "
+        "0: exact, the paper [ours]",
+    )
     p.add_argument("--no-gradient", action="store_true", help="skip the gradient level-2 variant [ours]")
-    p.add_argument("--no-restarts", action="store_true",
-                   help="skip the restart variants [ours] (re-solves from random starts: posture_restarts, "
-                        "executed_restarts)")
-    p.add_argument("--search-starts", type=cli.count(0, 10**4), default=0,
-                   help="[ours] also search for any safe posture reaching each target: the target's own joint "
-                        "angles and plain IK from this many random starts, each executed (an upper bound for "
-                        "posture-choosing methods; 0: skip)")
+    p.add_argument(
+        "--no-restarts",
+        action="store_true",
+        help="skip the restart variants [ours] (re-solves from random starts: posture_restarts, executed_restarts)",
+    )
+    p.add_argument(
+        "--search-starts",
+        type=cli.count(0, 10**4),
+        default=0,
+        help="[ours] also search for any safe posture reaching each target: the target's own joint "
+        "angles and plain IK from this many random starts, each executed (an upper bound for "
+        "posture-choosing methods; 0: skip)",
+    )
     p.add_argument("--render", action="store_true", help="also render the two postures offscreen (MuJoCo)")
     return p
 
@@ -388,7 +455,9 @@ def main(argv=None):
     f_t = jnp.full((geo.n_muscles,), args.f_target, jnp.float32)
 
     level1 = {"level1": "box", "target_slack": args.target_slack} if args.target_slack > 0 else {}
-    variants = ["posture"] + ([] if args.no_gradient else ["gradient"]) + ([] if args.no_restarts else ["posture_restarts"])
+    variants = (
+        ["posture"] + ([] if args.no_gradient else ["gradient"]) + ([] if args.no_restarts else ["posture_restarts"])
+    )
     K = args.max_tries
     same_start = jnp.broadcast_to(theta0[:, :, None], (A, T, K - 1, n))  # the paper: re-solve from theta0
     random_starts = lambda key, k: lo + jax.random.uniform(key, (A, T, k, n)) * (hi - lo)  # noqa: E731
@@ -400,14 +469,17 @@ def main(argv=None):
         if level2 not in solvers:  # posture_restarts reuses the posture solver: only its inputs differ
             solvers[level2] = make_solver(geo, f_t, ik.IKParams(level2=level2, max_tries=K, d=args.d, **level1))
         t0 = time.perf_counter()
-        _, info = solvers[level2](variables, theta0, x_ref, jnp.zeros((A, T, 0, n)), jnp.zeros((A, T, 0), bool),
-                                  retry[variant])
+        _, info = solvers[level2](
+            variables, theta0, x_ref, jnp.zeros((A, T, 0, n)), jnp.zeros((A, T, 0), bool), retry[variant]
+        )
         info = jax.tree.map(np.asarray, jax.block_until_ready(info))
         timing[f"solve_{variant}_s"] = time.perf_counter() - t0  # incl. compile
         infos[variant] = info
-        print(f"{variant:9s}: solve {timing[f'solve_{variant}_s']:.1f} s (incl. compile), "
-              f"first p_pred > 0.1: {(info.p_history[..., 0] > 0.1).mean():.2f}, "
-              f"re-solves mean {info.n_resolves.mean():.2f}, ee max {info.ee_error.max() * 1e3:.2f} mm")
+        print(
+            f"{variant:9s}: solve {timing[f'solve_{variant}_s']:.1f} s (incl. compile), "
+            f"first p_pred > 0.1: {(info.p_history[..., 0] > 0.1).mean():.2f}, "
+            f"re-solves mean {info.n_resolves.mean():.2f}, ee max {info.ee_error.max() * 1e3:.2f} mm"
+        )
 
     # Execute: plain first solution, every variant's final posture.
     first = infos["posture"].thetas[:, :, 0]
@@ -417,13 +489,18 @@ def main(argv=None):
     executor = make_executor(arm, axes, f_t, sp, n_ramp, n_steps, n_ramp)
     # Noise keys per group of postures, fixed by name, so adding a variant leaves the others' draws unchanged.
     k3 = jax.random.split(k_exec, A * 3 * T).reshape(A, 3, T)
-    keys = {"first": k3[:, 0], "posture": k3[:, 1], "gradient": k3[:, 2],
-            "posture_restarts": jax.random.split(jax.random.fold_in(k_exec, 3), A * T).reshape(A, T)}
+    keys = {
+        "first": k3[:, 0],
+        "posture": k3[:, 1],
+        "gradient": k3[:, 2],
+        "posture_restarts": jax.random.split(jax.random.fold_in(k_exec, 3), A * T).reshape(A, T),
+    }
     t0 = time.perf_counter()
     # T postures per arm per call: the one shape every later stage executes, so one compile.
     groups = {"first": first, **final}
-    ex_all = {g: jax.tree.map(np.asarray, executor(models, variables, jnp.asarray(th), keys[g]))
-              for g, th in groups.items()}
+    ex_all = {
+        g: jax.tree.map(np.asarray, executor(models, variables, jnp.asarray(th), keys[g])) for g, th in groups.items()
+    }
     timing["execute_s"] = time.perf_counter() - t0
     print(f"execution: {A * len(groups) * T} postures x {n_steps} steps, {timing['execute_s']:.1f} s (incl. compile)")
     ex_first, ex_final = ex_all["first"], {v: ex_all[v] for v in infos}
@@ -435,9 +512,11 @@ def main(argv=None):
         m["all_pairs"]["executed_hand_error_mean_m"] = float(hand_err.mean())
         m["all_pairs"]["first_solve_p_pred_mean"] = float(infos[v].p_history[..., 0].mean())
         metrics[v] = m
-        print(f"{v:9s}: dangerous first {m['dangerous_first']}/{m['pairs']}, made safe {m['made_safe_fraction']}, "
-              f"within 3 {m['made_safe_within_3']}, of those predicted {m['caught']['made_safe_fraction']}, "
-              f"re-solves {m['resolves_mean']}, ee max {m['ee_error_max_m']}")
+        print(
+            f"{v:9s}: dangerous first {m['dangerous_first']}/{m['pairs']}, made safe {m['made_safe_fraction']}, "
+            f"within 3 {m['made_safe_within_3']}, of those predicted {m['caught']['made_safe_fraction']}, "
+            f"re-solves {m['resolves_mean']}, ee max {m['ee_error_max_m']}"
+        )
     dang_first = ex_first["danger_hold"]
     p_first = infos["posture"].p_history[..., 0]
     metrics["first_solution"] = {
@@ -450,14 +529,25 @@ def main(argv=None):
         "nonfinite_executions": sum(int((~e["finite"]).sum()) for e in ex_all.values()),
     }
 
-    metrics["config"] = {"arms": A, "targets": T, "seed": args.seed, "seconds": args.seconds, "f_thre": args.f_thre,
-                         "f_target": args.f_target, "max_tries": args.max_tries,
-                         "exec_resolves": args.exec_resolves, "ramp_s": args.ramp, "hold_s": args.hold,
-                         "danger_label": "safety dl > 0 during the hold (after the ramp)",
-                         "ik_params": {k: getattr(ik.IKParams(d=args.d, **level1), k)
-                                       for k in ("tolerance", "d", "p_threshold", "p_target", "max_step", "iterations",
-                                                 "level1", "target_slack")},
-                         "dan": dan_info, "model": args.model or "built-in"}
+    metrics["config"] = {
+        "arms": A,
+        "targets": T,
+        "seed": args.seed,
+        "seconds": args.seconds,
+        "f_thre": args.f_thre,
+        "f_target": args.f_target,
+        "max_tries": args.max_tries,
+        "exec_resolves": args.exec_resolves,
+        "ramp_s": args.ramp,
+        "hold_s": args.hold,
+        "danger_label": "safety dl > 0 during the hold (after the ramp)",
+        "ik_params": {
+            k: getattr(ik.IKParams(d=args.d, **level1), k)
+            for k in ("tolerance", "d", "p_threshold", "p_target", "max_step", "iterations", "level1", "target_slack")
+        },
+        "dan": dan_info,
+        "model": args.model or "built-in",
+    }
     metrics["timing"] = timing  # the same dict: later stages add to it
     metrics.update(facts)
     # Written after every stage, so a run cut off (a time limit) keeps what it measured.
@@ -466,13 +556,28 @@ def main(argv=None):
     fb_params = ik.IKParams(level2="posture", max_tries=1, d=args.d, **level1)
     fb_solver = make_solver(geo, f_t, fb_params)  # one try; compiled at its first call
     fbs = {}  # executed-feedback variants [ours]: name -> result
-    fb_runs = [("executed", None)] + ([] if args.no_restarts else
-                                      [("executed_restarts", random_starts(jax.random.fold_in(k_start, 3),
-                                                                           args.exec_resolves))])
+    fb_runs = [("executed", None)] + (
+        []
+        if args.no_restarts
+        else [("executed_restarts", random_starts(jax.random.fold_in(k_start, 3), args.exec_resolves))]
+    )
     for name, starts in fb_runs if args.exec_resolves > 0 else []:
         t0 = time.perf_counter()
-        fb = execution_feedback(fb_solver, executor, models, variables, theta0, x_ref, keys["first"], first,
-                                infos["posture"].ee_history[..., 0], ex_first, args.exec_resolves, starts, name)
+        fb = execution_feedback(
+            fb_solver,
+            executor,
+            models,
+            variables,
+            theta0,
+            x_ref,
+            keys["first"],
+            first,
+            infos["posture"].ee_history[..., 0],
+            ex_first,
+            args.exec_resolves,
+            starts,
+            name,
+        )
         timing[f"{name}_feedback_s"] = time.perf_counter() - t0  # the first incl. compile
         fbs[name] = fb
         D, safe = dang_first, ~fb["ex"]["danger_hold"]
@@ -481,11 +586,15 @@ def main(argv=None):
         sel = lambda x: float(np.mean(x[D])) if D.any() else None  # noqa: E731
         metrics[name] = {
             "what": "[ours] avoidance postures from executed danger (no DAN), <= exec_resolves re-solves"
-                    + (", each from a new random start" if starts is not None else ", each from theta0"),
-            "pairs": int(D.size), "dangerous_first": int(D.sum()),
-            "made_safe_fraction": sel(safe), "made_safe_within_3": sel(safe & (nres <= 3)),
-            "resolves_mean": sel(nres), "resolves_max": int(nres[D].max()) if D.any() else None,
-            "ee_error_mean_m": sel(ee), "ee_error_max_m": float(ee[D].max()) if D.any() else None,
+            + (", each from a new random start" if starts is not None else ", each from theta0"),
+            "pairs": int(D.size),
+            "dangerous_first": int(D.sum()),
+            "made_safe_fraction": sel(safe),
+            "made_safe_within_3": sel(safe & (nres <= 3)),
+            "resolves_mean": sel(nres),
+            "resolves_max": int(nres[D].max()) if D.any() else None,
+            "ee_error_mean_m": sel(ee),
+            "ee_error_max_m": float(ee[D].max()) if D.any() else None,
             "ee_error_within_1cm_fraction": sel(ee <= 0.01),
             "peak_tension_final_mean_N": sel(fb["ex"]["peak_tension"]),
             "peak_tension_first_mean_N": sel(ex_first["peak_tension"]),
@@ -496,14 +605,27 @@ def main(argv=None):
             "joint_change_max_rad": (np.abs(fb["theta"] - first)[D].max(axis=0).tolist() if D.any() else None),
         }
         m = metrics[name]
-        print(f"{name}: dangerous first {m['dangerous_first']}/{m['pairs']}, made safe {m['made_safe_fraction']}, "
-              f"within 3 {m['made_safe_within_3']}, re-solves {m['resolves_mean']}, ee max {m['ee_error_max_m']}")
+        print(
+            f"{name}: dangerous first {m['dangerous_first']}/{m['pairs']}, made safe {m['made_safe_fraction']}, "
+            f"within 3 {m['made_safe_within_3']}, re-solves {m['resolves_mean']}, ee max {m['ee_error_max_m']}"
+        )
         common.write_json(out / "metrics.json", metrics)
     if args.search_starts > 0:
         t0 = time.perf_counter()
-        sr = safe_posture_search(fb_solver, executor, models, variables, x_ref, keys["first"], lo, hi, theta_goal,
-                                 args.search_starts, args.exec_resolves,
-                                 jax.random.fold_in(k_start, 1))
+        sr = safe_posture_search(
+            fb_solver,
+            executor,
+            models,
+            variables,
+            x_ref,
+            keys["first"],
+            lo,
+            hi,
+            theta_goal,
+            args.search_starts,
+            args.exec_resolves,
+            jax.random.fold_in(k_start, 1),
+        )
         timing["safe_posture_search_s"] = time.perf_counter() - t0
         D, fixable = dang_first, sr["safe_any"]
         sel = lambda x, m=D: float(np.mean(x[m])) if m.any() else None  # noqa: E731
@@ -511,42 +633,56 @@ def main(argv=None):
         made_safe.update({name: ~fb["ex"]["danger_hold"] for name, fb in fbs.items()})
         metrics["safe_posture_search"] = {
             "what": "[ours] some posture reaching the target executes safely (target's own angles or plain IK "
-                    "from random starts): what a posture-choosing method could make safe with these candidates",
-            "candidates": 1 + args.search_starts, "dangerous_first": int(D.sum()),
+            "from random starts): what a posture-choosing method could make safe with these candidates",
+            "candidates": 1 + args.search_starts,
+            "dangerous_first": int(D.sum()),
             "safe_posture_exists_fraction": sel(fixable),
             "goal_posture_safe_fraction": sel(sr["goal_safe"]),
-            "safe_candidates_mean": sel(sr["n_safe"]), "reaching_candidates_mean": sel(sr["n_reached"]),
+            "safe_candidates_mean": sel(sr["n_safe"]),
+            "reaching_candidates_mean": sel(sr["n_reached"]),
             "all_pairs_safe_posture_exists_fraction": float(fixable.mean()),
             # Each variant's made-safe fraction among the dangerous first solutions that can be made safe.
             "made_safe_of_fixable": {v: sel(ms, D & fixable) for v, ms in made_safe.items()},
             "fixable_per_arm": (D & fixable).sum(axis=1).tolist(),
         }
         m = metrics["safe_posture_search"]
-        print(f"search   : a safe reaching posture exists for {m['safe_posture_exists_fraction']} of the "
-              f"{m['dangerous_first']} dangerous first solutions; made safe of those: {m['made_safe_of_fixable']}")
+        print(
+            f"search   : a safe reaching posture exists for {m['safe_posture_exists_fraction']} of the "
+            f"{m['dangerous_first']} dangerous first solutions; made safe of those: {m['made_safe_of_fixable']}"
+        )
     # The paper's case.
     info = infos["posture"]
     a, t, tier = pick_paper_case(info, dang_first, ex_final["posture"]["danger_hold"], 0.1)
     c = int(info.chosen[a, t])
     case = {
-        "arm": a, "target": t, "criteria": tier,
+        "arm": a,
+        "target": t,
+        "criteria": tier,
         "x_ref_m": np.asarray(x_ref[a, t]).tolist(),
-        "p_first": float(info.p_history[a, t, 0]), "p_second": float(info.p_history[a, t, c]),
-        "p_history": info.p_history[a, t].tolist(), "n_resolves": int(info.n_resolves[a, t]),
-        "ee_error_first_m": float(info.ee_history[a, t, 0]), "ee_error_second_m": float(info.ee_error[a, t]),
+        "p_first": float(info.p_history[a, t, 0]),
+        "p_second": float(info.p_history[a, t, c]),
+        "p_history": info.p_history[a, t].tolist(),
+        "n_resolves": int(info.n_resolves[a, t]),
+        "ee_error_first_m": float(info.ee_history[a, t, 0]),
+        "ee_error_second_m": float(info.ee_error[a, t]),
         "danger_first_executed": bool(dang_first[a, t]),
         "danger_second_executed": bool(ex_final["posture"]["danger_hold"][a, t]),
         "peak_tension_first_N": float(ex_first["peak_tension"][a, t]),
         "peak_tension_second_N": float(ex_final["posture"]["peak_tension"][a, t]),
-        "theta_first_rad": first[a, t].tolist(), "theta_second_rad": final["posture"][a, t].tolist(),
+        "theta_first_rad": first[a, t].tolist(),
+        "theta_second_rad": final["posture"][a, t].tolist(),
     }
     if "gradient" in infos:
-        case["gradient_variant"] = {"p_final": float(infos["gradient"].p_pred[a, t]),
-                                    "n_resolves": int(infos["gradient"].n_resolves[a, t]),
-                                    "danger_executed": bool(ex_final["gradient"]["danger_hold"][a, t])}
+        case["gradient_variant"] = {
+            "p_final": float(infos["gradient"].p_pred[a, t]),
+            "n_resolves": int(infos["gradient"].n_resolves[a, t]),
+            "danger_executed": bool(ex_final["gradient"]["danger_hold"][a, t]),
+        }
     metrics["paper_case"] = case
-    print(f"paper case (arm {a}, target {t}; {tier}): p {case['p_first']:.2f} -> {case['p_second']:.2f}, "
-          f"executed danger {case['danger_first_executed']} -> {case['danger_second_executed']}")
+    print(
+        f"paper case (arm {a}, target {t}; {tier}): p {case['p_first']:.2f} -> {case['p_second']:.2f}, "
+        f"executed danger {case['danger_first_executed']} -> {case['danger_second_executed']}"
+    )
     metrics["stage"] = "complete"
     common.write_json(out / "metrics.json", metrics)
     figure(out, arm, case, ex_first, ex_final["posture"], a, t, dt, n_ramp, args)
@@ -583,10 +719,16 @@ def figure(out, arm, case, ex_first, ex_second, a, t, dt, n_ramp, args):
 
     fig = plt.figure(figsize=(11, 6.5))
     time_ax = np.arange(ex_first["label"].shape[-1]) * dt
-    for i, (ex, name, pp) in enumerate(((ex_first, "first solution", case["p_first"]),
-                                        (ex_second, f"re-solved ({case['n_resolves']} re-solve)", case["p_second"]))):
+    for i, (ex, name, pp) in enumerate(
+        (
+            (ex_first, "first solution", case["p_first"]),
+            (ex_second, f"re-solved ({case['n_resolves']} re-solve)", case["p_second"]),
+        )
+    ):
         ax = fig.add_subplot(2, 3, 1 + 3 * i)
-        ax.fill_between(time_ax, 0, ex["label"][a, t], step="post", color="tab:red", alpha=0.5, lw=0, label="p (danger label)")
+        ax.fill_between(
+            time_ax, 0, ex["label"][a, t], step="post", color="tab:red", alpha=0.5, lw=0, label="p (danger label)"
+        )
         ax.plot(time_ax, ex["p_pred"][a, t], "k", lw=1.2, label="p_pred (command)")
         ax.axhline(0.1, ls="--", color="gray", lw=0.8)
         ax.axvline(n_ramp * dt, ls=":", color="gray", lw=0.8)
@@ -618,8 +760,11 @@ def figure(out, arm, case, ex_first, ex_second, a, t, dt, n_ramp, args):
     ax.set_xticks(k, arm.joint_names, fontsize=8)
     ax.set_ylabel("joint angle [deg] (gray: limits)")
     ax.legend(fontsize=7)
-    fig.suptitle(f"Prioritized IK with DAN avoidance (arm {a}, target {t}, f_thre {args.f_thre:g} N): "
-                 f"p_pred {case['p_first']:.2f} -> {case['p_second']:.2f}", fontsize=10)
+    fig.suptitle(
+        f"Prioritized IK with DAN avoidance (arm {a}, target {t}, f_thre {args.f_thre:g} N): "
+        f"p_pred {case['p_first']:.2f} -> {case['p_second']:.2f}",
+        fontsize=10,
+    )
     fig.tight_layout()
     fig.savefig(out / "ik.png", dpi=120)
     plt.close(fig)
@@ -633,8 +778,9 @@ def figure(out, arm, case, ex_first, ex_second, a, t, dt, n_ramp, args):
             for name, th, ex in (("ik_first", th1, ex_first), ("ik_resolved", th2, ex_second)):
                 qpos = arm.mj_model.qpos0.copy()
                 qpos[np.asarray(arm.info.qpos_adr)] = th
-                render.draw(arm.mj_model, qpos, np.zeros(arm.geometric.n_muscles), str(out / f"{name}.png"),
-                            f_thre=args.f_thre)
+                render.draw(
+                    arm.mj_model, qpos, np.zeros(arm.geometric.n_muscles), str(out / f"{name}.png"), f_thre=args.f_thre
+                )
         except Exception as e:  # offscreen GL is optional
             print(f"render skipped: {type(e).__name__}: {e}")
 

@@ -44,8 +44,10 @@ def main(argv=None):
         qpos = arm.mj_model.qpos0.copy()
         qpos[np.asarray(arm.info.qpos_adr)] = np.asarray(case[key])
         render.draw(arm.mj_model, qpos, np.zeros(arm.geometric.n_muscles), str(args.out / f"{name}.png"))
-    print(f"arm {case['arm']}, target {case['target']}: p_pred {case['p_first']:.2f} -> {case['p_second']:.2f}; "
-          f"wrote {args.out / 'ik_first.png'} and {args.out / 'ik_resolved.png'}")
+    print(
+        f"arm {case['arm']}, target {case['target']}: p_pred {case['p_first']:.2f} -> {case['p_second']:.2f}; "
+        f"wrote {args.out / 'ik_first.png'} and {args.out / 'ik_resolved.png'}"
+    )
 
 
 if __name__ == "__main__":

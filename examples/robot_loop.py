@@ -45,6 +45,7 @@ def references(arm, seed: int, start: int, n_steps: int, chunk: int = 1250) -> n
         def body(c, k):
             c, cmd = commands.step(k, c, geo, cp, dt)
             return c, cmd.l_ref
+
         return jax.lax.scan(body, cs, jax.random.split(key, chunk))
 
     k_init, key = jax.random.split(jax.random.fold_in(jax.random.key(seed), start))  # a resumed run: new motions
@@ -72,12 +73,21 @@ def initial_variables(arm, args):
 def build_parser():
     p = cli.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--seconds", type=cli.seconds, default=10.0, help="wall-clock (= robot) time to run [s]")
-    p.add_argument("--schedule", type=cli.choice("sync", "async"), default="async",
-                   help="online update inside the control step (the paper) or in a worker thread")
-    p.add_argument("--checkpoint", type=cli.out_dir(), default=None,
-                   help="folder: resume from its latest state, save on exit")
-    p.add_argument("--dan", type=cli.checkpoint_dir(), default=None,
-                   help="orbax folder of a DAN learned in simulation (warm start)")
+    p.add_argument(
+        "--schedule",
+        type=cli.choice("sync", "async"),
+        default="async",
+        help="online update inside the control step (the paper) or in a worker thread",
+    )
+    p.add_argument(
+        "--checkpoint", type=cli.out_dir(), default=None, help="folder: resume from its latest state, save on exit"
+    )
+    p.add_argument(
+        "--dan",
+        type=cli.checkpoint_dir(),
+        default=None,
+        help="orbax folder of a DAN learned in simulation (warm start)",
+    )
     p.add_argument("--dan-arm", type=cli.integer(0), default=0, help="which arm's DAN of a saved population")
     p.add_argument("--pretrain-epochs", type=cli.count(1, 10**5), default=100, help="initial training without --dan")
     p.add_argument("--c-diff", type=cli.nonnegative(1e4), default=20.0, help="[mm] OnlineParams.c_diff")
@@ -104,22 +114,24 @@ def main(argv=None, arm=None) -> dict:
     m = arm.info.n_muscles
     params = ControllerParams(online=OnlineParams(c_diff=args.c_diff))
     config = ControllerConfig(schedule=args.schedule)
-    state = controller.init(jax.random.key(args.seed), initial_variables(arm, args), m, params,
-                            l_current=arm.wire0)
+    state = controller.init(jax.random.key(args.seed), initial_variables(arm, args), m, params, l_current=arm.wire0)
     resumed_from = None
     if args.checkpoint and checkpoint.steps(args.checkpoint):
         state = controller.restore(args.checkpoint, state, config, l_current=arm.wire0)  # the arm restarts at rest
         resumed_from = int(state.t)
-        print(f"resumed from {args.checkpoint} at step {resumed_from} ({int(state.learner.count)} buffered, "
-              f"{int(state.learner.n_updates)} updates so far)")
+        print(
+            f"resumed from {args.checkpoint} at step {resumed_from} ({int(state.learner.count)} buffered, "
+            f"{int(state.learner.n_updates)} updates so far)"
+        )
     robot = mjc.RealTimeArm(mjc.physics_of(arm, args.seed), dt=arm.plant.dt)
     n_steps = int(round(args.seconds / arm.plant.dt))
     learner = driver.AsyncLearner(params.online, config.dan) if args.schedule == "async" else None
     t0 = time.perf_counter()
     stats = None
     try:
-        state, stats = driver.run(robot, state, references(arm, args.seed, int(state.t), n_steps), n_steps, params,
-                                  config, learner=learner)
+        state, stats = driver.run(
+            robot, state, references(arm, args.seed, int(state.t), n_steps), n_steps, params, config, learner=learner
+        )
     finally:  # Ctrl-C included: keep what was learned
         if learner is not None:
             state = learner.finish(state)
@@ -129,24 +141,39 @@ def main(argv=None, arm=None) -> dict:
             print(f"saved {path}")
     wall = time.perf_counter() - t0
     res = {
-        "steps": n_steps, "wall_s": wall, "schedule": args.schedule, "resumed_from": resumed_from,
+        "steps": n_steps,
+        "wall_s": wall,
+        "schedule": args.schedule,
+        "resumed_from": resumed_from,
         "latency": stats.summary(),
-        "robot": {"periods": robot.periods, "missed_deadlines": robot.missed, "physics_overruns": robot.overruns,
-                  "skipped_reads": robot.skipped_reads,
-                  "wake_late_ms_p99": float(np.percentile(robot.wake_late_s, 99) * 1e3) if robot.wake_late_s else None},
+        "robot": {
+            "periods": robot.periods,
+            "missed_deadlines": robot.missed,
+            "physics_overruns": robot.overruns,
+            "skipped_reads": robot.skipped_reads,
+            "wake_late_ms_p99": float(np.percentile(robot.wake_late_s, 99) * 1e3) if robot.wake_late_s else None,
+        },
         "danger_fraction": float(np.nanmean(stats.labels)) if n_steps > 1 else None,
-        "buffered": int(state.learner.count), "updates_total": int(state.learner.n_updates),
-        "async_updates": None if learner is None else {
-            "swapped": learner.swapped, "delay_periods_max": max(learner.delays, default=0),
-            "update_ms_median": float(np.median(learner.durations) * 1e3) if learner.durations else None},
-        "device": jax.devices()[0].platform, "cpu_count": os.cpu_count(),
+        "buffered": int(state.learner.count),
+        "updates_total": int(state.learner.n_updates),
+        "async_updates": None
+        if learner is None
+        else {
+            "swapped": learner.swapped,
+            "delay_periods_max": max(learner.delays, default=0),
+            "update_ms_median": float(np.median(learner.durations) * 1e3) if learner.durations else None,
+        },
+        "device": jax.devices()[0].platform,
+        "cpu_count": os.cpu_count(),
         "command": " ".join(["python"] + sys.argv),
     }
     lat = res["latency"]
-    print(f"{n_steps} periods ({args.schedule}): step median {lat['median_ms']:.3f} ms, p99 {lat['p99_ms']:.3f} ms, "
-          f"max {lat['max_ms']:.2f} ms; missed deadlines {robot.missed} (robot's count), physics overruns "
-          f"{robot.overruns}; danger {res['danger_fraction']:.3f}; buffered {res['buffered']}, "
-          f"updates {res['updates_total']}")
+    print(
+        f"{n_steps} periods ({args.schedule}): step median {lat['median_ms']:.3f} ms, p99 {lat['p99_ms']:.3f} ms, "
+        f"max {lat['max_ms']:.2f} ms; missed deadlines {robot.missed} (robot's count), physics overruns "
+        f"{robot.overruns}; danger {res['danger_fraction']:.3f}; buffered {res['buffered']}, "
+        f"updates {res['updates_total']}"
+    )
     if args.out:
         d = Path(args.out)
         d.mkdir(parents=True, exist_ok=True)

@@ -65,6 +65,7 @@ def write(out: str | None, name: str, obj) -> Path | None:
     os.replace(tmp, p)
     return p
 
+
 class Population(NamedTuple):
     plant: Any  # dan_jax.plant.Plant (wrapped by faults.with_faults when faults are on)
     geometric: Any
@@ -124,7 +125,9 @@ def initial_dan(pop: Population, seed: int, quick: bool):
 
 
 def init_states(pop: Population, variables, params, seed: int, n_arms: int):
-    fn = jax.jit(jax.vmap(lambda k, m: loop.init(k, pop.plant, pop.geometric, variables, m, params), in_axes=(0, pop.axes)))
+    fn = jax.jit(
+        jax.vmap(lambda k, m: loop.init(k, pop.plant, pop.geometric, variables, m, params), in_axes=(0, pop.axes))
+    )
     return fn(jax.random.split(jax.random.key(seed), n_arms), pop.model)
 
 
@@ -182,8 +185,13 @@ def bn_stats(variables) -> dict:
         "min_var": float(min(np.nanmin(x) for x in vars_)),
     }
     if arm_var is not None:
-        out.update({"median_arm_max_var": float(np.nanmedian(arm_var)), "max_var_arm": int(np.nanargmax(arm_var)),
-                    "median_arm_max_abs_mean": float(np.nanmedian(arm_mean))})
+        out.update(
+            {
+                "median_arm_max_var": float(np.nanmedian(arm_var)),
+                "max_var_arm": int(np.nanargmax(arm_var)),
+                "median_arm_max_abs_mean": float(np.nanmedian(arm_mean)),
+            }
+        )
     return out
 
 
@@ -200,8 +208,20 @@ def chunk_sums(rec):
     h_pos, h_neg = metrics.histogram(rec.p_pred.ravel(), rec.label.ravel())  # pooled over arms: ROC-AUC, PR-AUC
     up = rec.updated
     loss = jnp.where(up, rec.loss, 0.0)
-    return dict(tp=c.tp.sum(), fp=c.fp.sum(), tn=c.tn.sum(), fn=c.fn.sum(), danger=jnp.sum(rec.label > 0.5),
-                added=jnp.sum(rec.added), updates=jnp.sum(up), loss_sum=jnp.sum(loss),
-                loss_max=jnp.max(jnp.where(up, rec.loss, -jnp.inf)), loss_nonfinite=jnp.sum(up & ~jnp.isfinite(rec.loss)),
-                tension_max=jnp.max(rec.tension_max), nonfinite_physics=jnp.sum(~rec.finite), steps=jnp.asarray(rec.label.size),
-                hist_pos=h_pos, hist_neg=h_neg)
+    return dict(
+        tp=c.tp.sum(),
+        fp=c.fp.sum(),
+        tn=c.tn.sum(),
+        fn=c.fn.sum(),
+        danger=jnp.sum(rec.label > 0.5),
+        added=jnp.sum(rec.added),
+        updates=jnp.sum(up),
+        loss_sum=jnp.sum(loss),
+        loss_max=jnp.max(jnp.where(up, rec.loss, -jnp.inf)),
+        loss_nonfinite=jnp.sum(up & ~jnp.isfinite(rec.loss)),
+        tension_max=jnp.max(rec.tension_max),
+        nonfinite_physics=jnp.sum(~rec.finite),
+        steps=jnp.asarray(rec.label.size),
+        hist_pos=h_pos,
+        hist_neg=h_neg,
+    )

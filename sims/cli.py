@@ -24,5 +24,6 @@ def _model(text: str) -> str:
 
 
 #: ``--model``: an MJCF file of a tendon-driven arm
-model = cli.ArgType(_model, "an MJCF file of a tendon-driven arm", ["{missing}", "{dir}", "{notxml}", "{notendon}"],
-                    "{model}")
+model = cli.ArgType(
+    _model, "an MJCF file of a tendon-driven arm", ["{missing}", "{dir}", "{notxml}", "{notendon}"], "{model}"
+)

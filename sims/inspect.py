@@ -139,18 +139,30 @@ def measure(model: Any = None, config: ArmConfig | None = None, n_samples: int =
     theta0 = default_posture(lower, upper, info.joint_names)
     _, jac0, tau0 = g.lengths_jac_grav(theta0)
     rest = g.holding(jac0, tau0, config.init_tension)
-    muscles = [{"name": n, "length_min_mm": float(lengths[:, k].min()), "length_max_mm": float(lengths[:, k].max()),
-                "length_range_mm": float(np.ptp(lengths[:, k])), "rest_tension_N": float(rest[k]),
-                "motion_tension_median_N": float(np.median(motion[:, k])),
-                "motion_tension_p99_N": float(np.percentile(motion[:, k], 99))}
-               for k, n in enumerate(info.muscle_names)]
-    joints = [{"name": n, "lower_rad": float(lo), "upper_rad": float(hi)}
-              for n, lo, hi in zip(info.joint_names, lower, upper)]
+    muscles = [
+        {
+            "name": n,
+            "length_min_mm": float(lengths[:, k].min()),
+            "length_max_mm": float(lengths[:, k].max()),
+            "length_range_mm": float(np.ptp(lengths[:, k])),
+            "rest_tension_N": float(rest[k]),
+            "motion_tension_median_N": float(np.median(motion[:, k])),
+            "motion_tension_p99_N": float(np.percentile(motion[:, k], 99)),
+        }
+        for k, n in enumerate(info.muscle_names)
+    ]
+    joints = [
+        {"name": n, "lower_rad": float(lo), "upper_rad": float(hi)} for n, lo, hi in zip(info.joint_names, lower, upper)
+    ]
     name = "built-in" if model is None else "MJCF string" if str(model).lstrip().startswith("<") else str(model)
-    return {"model": name, "muscles": muscles, "joints": joints,
-            "postures_sampled": len(lengths),
-            "length_scale_mm": float(np.median([m["length_range_mm"] for m in muscles])),
-            "tension_scale_N": float(max(m["motion_tension_p99_N"] for m in muscles))}
+    return {
+        "model": name,
+        "muscles": muscles,
+        "joints": joints,
+        "postures_sampled": len(lengths),
+        "length_scale_mm": float(np.median([m["length_range_mm"] for m in muscles])),
+        "tension_scale_N": float(max(m["motion_tension_p99_N"] for m in muscles)),
+    }
 
 
 @functools.lru_cache(maxsize=1)
@@ -163,12 +175,20 @@ def suggest(report: dict, reference: dict | None = None) -> dict:
     ref = _reference() if reference is None else reference
     s_l = report["length_scale_mm"] / ref["length_scale_mm"]
     shift = report["tension_scale_N"] - ref["tension_scale_N"]
-    return {"length_scale": s_l, "tension_shift_N": shift,
-            "f_thre": SafetyParams().f_thre + shift, "c_diff": OnlineParams().c_diff * s_l,
-            "noise_std": PretrainParams().noise_std * s_l,
-            "reference": {"length_scale_mm": ref["length_scale_mm"], "tension_scale_N": ref["tension_scale_N"],
-                          "f_thre": SafetyParams().f_thre, "c_diff": OnlineParams().c_diff,
-                          "noise_std": PretrainParams().noise_std}}
+    return {
+        "length_scale": s_l,
+        "tension_shift_N": shift,
+        "f_thre": SafetyParams().f_thre + shift,
+        "c_diff": OnlineParams().c_diff * s_l,
+        "noise_std": PretrainParams().noise_std * s_l,
+        "reference": {
+            "length_scale_mm": ref["length_scale_mm"],
+            "tension_scale_N": ref["tension_scale_N"],
+            "f_thre": SafetyParams().f_thre,
+            "c_diff": OnlineParams().c_diff,
+            "noise_std": PretrainParams().noise_std,
+        },
+    }
 
 
 def inspect(model: Any = None, n_samples: int = N_SAMPLES, seed: int = 0) -> dict:
@@ -181,26 +201,40 @@ def inspect(model: Any = None, n_samples: int = N_SAMPLES, seed: int = 0) -> dic
 def table(r: dict) -> str:
     """The report as aligned text."""
     w = max(len(m["name"]) for m in r["muscles"])
-    lines = [(f"{r['model']}: {len(r['muscles'])} muscles, {len(r['joints'])} joints "
-             f"({r['postures_sampled']} postures within the joint limits)"), "",
-             f"{'muscle':<{w}}  {'length min':>10}  {'max':>7}  {'range':>7}  {'rest':>7}  {'motion':>7}  {'p99':>7}",
-             f"{'':<{w}}  {'[mm]':>10}  {'[mm]':>7}  {'[mm]':>7}  {'[N]':>7}  {'[N]':>7}  {'[N]':>7}"]
+    lines = [
+        (
+            f"{r['model']}: {len(r['muscles'])} muscles, {len(r['joints'])} joints "
+            f"({r['postures_sampled']} postures within the joint limits)"
+        ),
+        "",
+        f"{'muscle':<{w}}  {'length min':>10}  {'max':>7}  {'range':>7}  {'rest':>7}  {'motion':>7}  {'p99':>7}",
+        f"{'':<{w}}  {'[mm]':>10}  {'[mm]':>7}  {'[mm]':>7}  {'[N]':>7}  {'[N]':>7}  {'[N]':>7}",
+    ]
     for m in r["muscles"]:
-        lines.append(f"{m['name']:<{w}}  {m['length_min_mm']:>10.1f}  {m['length_max_mm']:>7.1f}  "
-                     f"{m['length_range_mm']:>7.1f}  {m['rest_tension_N']:>7.1f}  {m['motion_tension_median_N']:>7.1f}  "
-                     f"{m['motion_tension_p99_N']:>7.1f}")
+        lines.append(
+            f"{m['name']:<{w}}  {m['length_min_mm']:>10.1f}  {m['length_max_mm']:>7.1f}  "
+            f"{m['length_range_mm']:>7.1f}  {m['rest_tension_N']:>7.1f}  {m['motion_tension_median_N']:>7.1f}  "
+            f"{m['motion_tension_p99_N']:>7.1f}"
+        )
     lines.append("")
     lines += [f"joint {j['name']}: [{j['lower_rad']:.3f}, {j['upper_rad']:.3f}] rad" for j in r["joints"]]
     s = r.get("suggestion")
     if s:
         ref = s["reference"]
-        lines += ["", (f"length scale {r['length_scale_mm']:.1f} mm (built-in {ref['length_scale_mm']:.1f} mm): "
-                      f"x{s['length_scale']:.3g}; tension scale {r['tension_scale_N']:.1f} N "
-                      f"(built-in {ref['tension_scale_N']:.1f} N): {s['tension_shift_N']:+.1f} N"),
-                  (f"suggested: --f-thre {s['f_thre']:.4g}  (paper {ref['f_thre']:g} N)   "
-                  f"--c-diff {s['c_diff']:.4g}  (paper {ref['c_diff']:g} mm)   "
-                  f"noise C_st {s['noise_std']:.3g} mm (paper {ref['noise_std']:g} mm); "
-                  "the examples apply them with --auto-scale")]
+        lines += [
+            "",
+            (
+                f"length scale {r['length_scale_mm']:.1f} mm (built-in {ref['length_scale_mm']:.1f} mm): "
+                f"x{s['length_scale']:.3g}; tension scale {r['tension_scale_N']:.1f} N "
+                f"(built-in {ref['tension_scale_N']:.1f} N): {s['tension_shift_N']:+.1f} N"
+            ),
+            (
+                f"suggested: --f-thre {s['f_thre']:.4g}  (paper {ref['f_thre']:g} N)   "
+                f"--c-diff {s['c_diff']:.4g}  (paper {ref['c_diff']:g} mm)   "
+                f"noise C_st {s['noise_std']:.3g} mm (paper {ref['noise_std']:g} mm); "
+                "the examples apply them with --auto-scale"
+            ),
+        ]
     return "\n".join(lines)
 
 

@@ -77,8 +77,9 @@ class Physics:
             rate = np.where(jammed, path_rate - prox_rate, path_rate - wire_rate)
             f_el = self._elastic(stretch) + self.damping * rate
             f_el = np.where(stretch > 0.0, np.maximum(f_el, 0.0), 0.0)
-            f_jam = np.where(jammed, np.maximum(self.k_jam * (free - cap)
-                                                + self.damping * (prox_rate - wire_rate), 0.0), 0.0)
+            f_jam = np.where(
+                jammed, np.maximum(self.k_jam * (free - cap) + self.damping * (prox_rate - wire_rate), 0.0), 0.0
+            )
             d.ctrl[:] = -np.concatenate([f_el, f_jam[self.jam_idx]])  # negative pulls
             mujoco.mj_step2(m, d)  # actuation, constraints, implicitfast integration
             self.wire = new_wire

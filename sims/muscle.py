@@ -43,125 +43,132 @@ NO_JAM = -1.0e3  # [mm] jam length of a muscle without pulley: never reached
 
 @struct.dataclass
 class MuscleParams:
-  """Per-arm muscle parameters; every leaf has shape (m,) or () and is traced.
+    """Per-arm muscle parameters; every leaf has shape (m,) or () and is traced.
 
-  Attributes:
-    k_lin: (m,) [N/mm] linear stiffness of the elastic unit.
-    k_quad: (m,) [N/mm^2] progressive (quadratic) stiffness.
-    damping: (m,) [N s/mm] viscous damping of the elastic unit while taut.
-    offset: (m,) [mm] wire-length calibration error of the actual arm (0 nominal).
-    jam_length: (m,) [mm] length of the elastic unit that can jam in the pulley
-      (``NO_JAM`` for muscles without a pulley).
-    k_jam: () [N/mm] stiffness of the unit pressed against the pulley housing.
-    v_max: () [mm/s] winding-motor speed limit.
-    f_max: () [N] winding-motor force limit.
-    length_noise: () [mm] std of the measured wire length noise.
-    tension_noise: () [N] std of the measured tension noise.
-  """
+    Attributes:
+      k_lin: (m,) [N/mm] linear stiffness of the elastic unit.
+      k_quad: (m,) [N/mm^2] progressive (quadratic) stiffness.
+      damping: (m,) [N s/mm] viscous damping of the elastic unit while taut.
+      offset: (m,) [mm] wire-length calibration error of the actual arm (0 nominal).
+      jam_length: (m,) [mm] length of the elastic unit that can jam in the pulley
+        (``NO_JAM`` for muscles without a pulley).
+      k_jam: () [N/mm] stiffness of the unit pressed against the pulley housing.
+      v_max: () [mm/s] winding-motor speed limit.
+      f_max: () [N] winding-motor force limit.
+      length_noise: () [mm] std of the measured wire length noise.
+      tension_noise: () [N] std of the measured tension noise.
+    """
 
-  k_lin: Array
-  k_quad: Array
-  damping: Array
-  offset: Array
-  jam_length: Array
-  k_jam: Array
-  v_max: Array
-  f_max: Array
-  length_noise: Array
-  tension_noise: Array
+    k_lin: Array
+    k_quad: Array
+    damping: Array
+    offset: Array
+    jam_length: Array
+    k_jam: Array
+    v_max: Array
+    f_max: Array
+    length_noise: Array
+    tension_noise: Array
 
 
-def default_params(n_muscles: int, jam_length=None, k_lin: float = 8.0,
-                   k_quad: float = 2.0) -> MuscleParams:
-  """Nominal muscles: 64 N at 4 mm, 280 N at 10 mm, 960 N at 20 mm stretch (grommet-like)."""
-  ones = jnp.ones((n_muscles,), jnp.float32)
-  jl = NO_JAM * ones if jam_length is None else jnp.asarray(jam_length, jnp.float32)
-  f32 = lambda v: jnp.asarray(v, jnp.float32)
-  return MuscleParams(
-      k_lin=k_lin * ones,
-      k_quad=k_quad * ones,
-      damping=0.02 * ones,
-      offset=0.0 * ones,
-      jam_length=jl,
-      k_jam=f32(300.0),
-      v_max=f32(200.0),
-      f_max=f32(1000.0),
-      length_noise=f32(0.05),
-      tension_noise=f32(1.0),
-  )
+def default_params(n_muscles: int, jam_length=None, k_lin: float = 8.0, k_quad: float = 2.0) -> MuscleParams:
+    """Nominal muscles: 64 N at 4 mm, 280 N at 10 mm, 960 N at 20 mm stretch (grommet-like)."""
+    ones = jnp.ones((n_muscles,), jnp.float32)
+    jl = NO_JAM * ones if jam_length is None else jnp.asarray(jam_length, jnp.float32)
+
+    def f32(v):
+        return jnp.asarray(v, jnp.float32)
+
+    return MuscleParams(
+        k_lin=k_lin * ones,
+        k_quad=k_quad * ones,
+        damping=0.02 * ones,
+        offset=0.0 * ones,
+        jam_length=jl,
+        k_jam=f32(300.0),
+        v_max=f32(200.0),
+        f_max=f32(1000.0),
+        length_noise=f32(0.05),
+        tension_noise=f32(1.0),
+    )
 
 
 def elastic_force(stretch_mm: Array, params: MuscleParams) -> Array:
-  """Static elastic force [N] at stretch [mm]; 0 when slack, C1 at s = 0."""
-  s = jnp.maximum(stretch_mm, 0.0)
-  return params.k_lin * s + params.k_quad * s * s
+    """Static elastic force [N] at stretch [mm]; 0 when slack, C1 at s = 0."""
+    s = jnp.maximum(stretch_mm, 0.0)
+    return params.k_lin * s + params.k_quad * s * s
 
 
 def tension(stretch_mm: Array, stretch_rate: Array, params: MuscleParams) -> Array:
-  """Tension [N] of the elastic unit: progressive spring + damping while taut, never < 0.
+    """Tension [N] of the elastic unit: progressive spring + damping while taut, never < 0.
 
-  Args:
-    stretch_mm: (m,) [mm] elastic stretch ``L - l - offset``.
-    stretch_rate: (m,) [mm/s] its time derivative.
-    params: muscle parameters.
-  """
-  f = elastic_force(stretch_mm, params) + params.damping * stretch_rate
-  return jnp.where(stretch_mm > 0.0, jnp.maximum(f, 0.0), 0.0)
+    Args:
+      stretch_mm: (m,) [mm] elastic stretch ``L - l - offset``.
+      stretch_rate: (m,) [mm/s] its time derivative.
+      params: muscle parameters.
+    """
+    f = elastic_force(stretch_mm, params) + params.damping * stretch_rate
+    return jnp.where(stretch_mm > 0.0, jnp.maximum(f, 0.0), 0.0)
 
 
 def stretch_for_tension(f: Array, params: MuscleParams) -> Array:
-  """Inverse static law: stretch [mm] that carries tension ``f`` [N] (f <= 0 -> 0)."""
-  f = jnp.maximum(f, 0.0)
-  k1, k2 = params.k_lin, params.k_quad
-  return 2.0 * f / (k1 + jnp.sqrt(k1 * k1 + 4.0 * k2 * f))
+    """Inverse static law: stretch [mm] that carries tension ``f`` [N] (f <= 0 -> 0)."""
+    f = jnp.maximum(f, 0.0)
+    k1, k2 = params.k_lin, params.k_quad
+    return 2.0 * f / (k1 + jnp.sqrt(k1 * k1 + 4.0 * k2 * f))
 
 
 class MuscleForces(NamedTuple):
-  """What one muscle-law evaluation gives (all (m,))."""
+    """What one muscle-law evaluation gives (all (m,))."""
 
-  tension: Array  # [N] wire tension felt by the motor / load cell
-  elastic: Array  # [N] force of the elastic unit on the distal segment
-  jam: Array  # [N] extra force of the unit pressed into the pulley housing
-  stretch: Array  # [mm] elastic stretch
-
-
-def forces(path_mm: Array, path_rate: Array, prox_mm: Array, prox_rate: Array,
-           wire_mm: Array, wire_rate: Array, params: MuscleParams) -> MuscleForces:
-  """Muscle forces from path lengths and wire state, including the pulley jam.
-
-  Args:
-    path_mm, path_rate: (m,) [mm], [mm/s] full path length L(q) and its rate.
-    prox_mm, prox_rate: (m,) proximal (origin -> pulley) segment L_A(q) and its rate
-      (any value for muscles without pulley; ``jam_length`` disables them).
-    wire_mm, wire_rate: (m,) [mm], [mm/s] wire length and winding rate.
-    params: muscle parameters.
-  """
-  free = path_mm - wire_mm - params.offset  # stretch if nothing jams
-  cap = path_mm - prox_mm - params.jam_length  # max stretch before the unit hits the pulley
-  jammed = free > cap
-  stretch = jnp.minimum(free, cap)
-  rate = jnp.where(jammed, path_rate - prox_rate, path_rate - wire_rate)
-  f_el = tension(stretch, rate, params)
-  pen = free - cap  # [mm] how far the wire pulls the unit into the housing
-  f_jam = jnp.where(jammed, jnp.maximum(params.k_jam * pen
-                                        + params.damping * (prox_rate - wire_rate), 0.0), 0.0)
-  return MuscleForces(tension=f_el + f_jam, elastic=f_el, jam=f_jam, stretch=stretch)
+    tension: Array  # [N] wire tension felt by the motor / load cell
+    elastic: Array  # [N] force of the elastic unit on the distal segment
+    jam: Array  # [N] extra force of the unit pressed into the pulley housing
+    stretch: Array  # [mm] elastic stretch
 
 
-def motor_step(cmd_mm: Array, wire_mm: Array, path_mm: Array, prox_mm: Array,
-               dt: float, params: MuscleParams) -> Array:
-  """Next wire length [mm]: move toward the command at <= v_max, back-driven at f_max.
+def forces(
+    path_mm: Array,
+    path_rate: Array,
+    prox_mm: Array,
+    prox_rate: Array,
+    wire_mm: Array,
+    wire_rate: Array,
+    params: MuscleParams,
+) -> MuscleForces:
+    """Muscle forces from path lengths and wire state, including the pulley jam.
 
-  The force limit is applied exactly on the static law: the wire is paid out to the
-  shortest length whose static tension is <= f_max (unjammed or jammed branch).
-  """
-  step = jnp.clip(cmd_mm - wire_mm, -params.v_max * dt, params.v_max * dt)
-  wire = wire_mm + step
-  # shortest wire allowed by the force limit, unjammed branch
-  l_free = path_mm - params.offset - stretch_for_tension(params.f_max, params)
-  jam_at = prox_mm + params.jam_length - params.offset  # wire length where jam starts
-  cap = path_mm - prox_mm - params.jam_length
-  f_cap = elastic_force(cap, params)
-  l_jam = jam_at - jnp.maximum(params.f_max - f_cap, 0.0) / params.k_jam
-  l_min = jnp.where(l_free >= jam_at, l_free, l_jam)
-  return jnp.maximum(wire, l_min)
+    Args:
+      path_mm, path_rate: (m,) [mm], [mm/s] full path length L(q) and its rate.
+      prox_mm, prox_rate: (m,) proximal (origin -> pulley) segment L_A(q) and its rate
+        (any value for muscles without pulley; ``jam_length`` disables them).
+      wire_mm, wire_rate: (m,) [mm], [mm/s] wire length and winding rate.
+      params: muscle parameters.
+    """
+    free = path_mm - wire_mm - params.offset  # stretch if nothing jams
+    cap = path_mm - prox_mm - params.jam_length  # max stretch before the unit hits the pulley
+    jammed = free > cap
+    stretch = jnp.minimum(free, cap)
+    rate = jnp.where(jammed, path_rate - prox_rate, path_rate - wire_rate)
+    f_el = tension(stretch, rate, params)
+    pen = free - cap  # [mm] how far the wire pulls the unit into the housing
+    f_jam = jnp.where(jammed, jnp.maximum(params.k_jam * pen + params.damping * (prox_rate - wire_rate), 0.0), 0.0)
+    return MuscleForces(tension=f_el + f_jam, elastic=f_el, jam=f_jam, stretch=stretch)
+
+
+def motor_step(cmd_mm: Array, wire_mm: Array, path_mm: Array, prox_mm: Array, dt: float, params: MuscleParams) -> Array:
+    """Next wire length [mm]: move toward the command at <= v_max, back-driven at f_max.
+
+    The force limit is applied exactly on the static law: the wire is paid out to the
+    shortest length whose static tension is <= f_max (unjammed or jammed branch).
+    """
+    step = jnp.clip(cmd_mm - wire_mm, -params.v_max * dt, params.v_max * dt)
+    wire = wire_mm + step
+    # shortest wire allowed by the force limit, unjammed branch
+    l_free = path_mm - params.offset - stretch_for_tension(params.f_max, params)
+    jam_at = prox_mm + params.jam_length - params.offset  # wire length where jam starts
+    cap = path_mm - prox_mm - params.jam_length
+    f_cap = elastic_force(cap, params)
+    l_jam = jam_at - jnp.maximum(params.f_max - f_cap, 0.0) / params.k_jam
+    l_min = jnp.where(l_free >= jam_at, l_free, l_jam)
+    return jnp.maximum(wire, l_min)

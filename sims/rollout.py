@@ -12,20 +12,19 @@ from dan_jax.plant import Plant
 
 
 def rollout(plant: Plant, key, commands, state, model):
-  """Apply ``commands`` (T, m) [mm] one per control period.
+    """Apply ``commands`` (T, m) [mm] one per control period.
 
-  Returns ``(final_state, measurements)`` with every `Measurement` leaf stacked over T.
-  """
-  keys = jax.random.split(key, commands.shape[0])
+    Returns ``(final_state, measurements)`` with every `Measurement` leaf stacked over T.
+    """
+    keys = jax.random.split(key, commands.shape[0])
 
-  def body(s, xs):
-    k, c = xs
-    return plant.step(k, c, s, model)
+    def body(s, xs):
+        k, c = xs
+        return plant.step(k, c, s, model)
 
-  return jax.lax.scan(body, state, (keys, commands))
+    return jax.lax.scan(body, state, (keys, commands))
 
 
 def batched_rollout(plant: Plant, in_axes):
-  """``(keys[N], commands[N, T, m], states[N], models) -> (states, meas[N, T])``, vmapped."""
-  return jax.vmap(lambda k, c, s, m: rollout(plant, k, c, s, m),
-                  in_axes=(0, 0, 0, in_axes))
+    """``(keys[N], commands[N, T, m], states[N], models) -> (states, meas[N, T])``, vmapped."""
+    return jax.vmap(lambda k, c, s, m: rollout(plant, k, c, s, m), in_axes=(0, 0, 0, in_axes))

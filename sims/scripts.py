@@ -34,37 +34,73 @@ def parser(description: str, arms: int, seconds: float) -> argparse.ArgumentPars
     p.add_argument("--arms", type=cli.arms, default=arms, help="randomized arms run in parallel")
     p.add_argument("--seconds", type=cli.seconds, default=seconds, help="robot time of the learning run [s]")
     p.add_argument("--seed", type=cli.seed, default=0)
-    p.add_argument("--model", type=sims_cli.model, default=None,
-                   help="MJCF of a tendon-driven arm (default: built-in Musashi-like arm); see python -m sims.inspect")
-    p.add_argument("--auto-scale", action="store_true",
-                   help="fit f_thre, C_diff and the noise C_st to --model's muscles (python -m sims.inspect MODEL "
-                        "shows the suggestion and the rule); a typed value wins")
-    p.add_argument("--out", type=cli.out_dir(), required=False, default=None, help="output folder (default: out/<script>)")
-    p.add_argument("--chunk", type=cli.count(1, 10**6), default=None,
-                   help=f"control steps per compiled call (default: {DEFAULT_CHUNK}, or the largest <= {DEFAULT_CHUNK} "
-                        "that fits the durations)")
+    p.add_argument(
+        "--model",
+        type=sims_cli.model,
+        default=None,
+        help="MJCF of a tendon-driven arm (default: built-in Musashi-like arm); see python -m sims.inspect",
+    )
+    p.add_argument(
+        "--auto-scale",
+        action="store_true",
+        help="fit f_thre, C_diff and the noise C_st to --model's muscles (python -m sims.inspect MODEL "
+        "shows the suggestion and the rule); a typed value wins",
+    )
+    p.add_argument(
+        "--out", type=cli.out_dir(), required=False, default=None, help="output folder (default: out/<script>)"
+    )
+    p.add_argument(
+        "--chunk",
+        type=cli.count(1, 10**6),
+        default=None,
+        help=f"control steps per compiled call (default: {DEFAULT_CHUNK}, or the largest <= {DEFAULT_CHUNK} "
+        "that fits the durations)",
+    )
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
     from sims.config import IMPLS
 
-    p.add_argument("--impl", choices=IMPLS, default="auto",
-                   help="physics backend (sims.config.ArmConfig.impl): auto = MuJoCo Warp on a GPU with "
-                        "warp-lang, else MJX's JAX implementation")
-    p.add_argument("--update-slots", type=cli.integer(-1, cli.MAX_ARMS), default=-1,
-                   help="learner updates computed per step across the batch: -1 = ceil(arms/64), "
-                        "0 = every arm's masked update (the paper's timing exactly; slower)")
+    p.add_argument(
+        "--impl",
+        choices=IMPLS,
+        default="auto",
+        help="physics backend (sims.config.ArmConfig.impl): auto = MuJoCo Warp on a GPU with "
+        "warp-lang, else MJX's JAX implementation",
+    )
+    p.add_argument(
+        "--update-slots",
+        type=cli.integer(-1, cli.MAX_ARMS),
+        default=-1,
+        help="learner updates computed per step across the batch: -1 = ceil(arms/64), "
+        "0 = every arm's masked update (the paper's timing exactly; slower)",
+    )
     return p
 
 
-def fit_durations(p: argparse.ArgumentParser, args, *, eval_fraction: float | None = None,
-                  snapshot_fractions=(), learn: bool = True, multiple_of=None) -> cli.Durations:
+def fit_durations(
+    p: argparse.ArgumentParser,
+    args,
+    *,
+    eval_fraction: float | None = None,
+    snapshot_fractions=(),
+    learn: bool = True,
+    multiple_of=None,
+) -> cli.Durations:
     """Fit ``--seconds`` / ``--eval-seconds`` / ``--chunk`` to whole chunks, print what was
     chosen (one line) and store it in ``args`` (``chunk``, ``seconds``, ``eval_seconds``,
     ``snapshots``); a combination the user typed that cannot fit is a usage error
     (``dan_jax.cli.fit_durations``)."""
     try:
-        d = cli.fit_durations(args.seconds, CONTROL_DT, chunk=args.chunk, eval_seconds=getattr(args, "eval_seconds", None),
-                              eval_fraction=eval_fraction, snapshot_fractions=snapshot_fractions, learn=learn,
-                              default_chunk=DEFAULT_CHUNK, multiple_of=multiple_of)
+        d = cli.fit_durations(
+            args.seconds,
+            CONTROL_DT,
+            chunk=args.chunk,
+            eval_seconds=getattr(args, "eval_seconds", None),
+            eval_fraction=eval_fraction,
+            snapshot_fractions=snapshot_fractions,
+            learn=learn,
+            default_chunk=DEFAULT_CHUNK,
+            multiple_of=multiple_of,
+        )
     except ValueError as e:
         p.error(str(e))
     args.chunk, args.snapshots = d.chunk, list(d.snapshots)
@@ -111,8 +147,10 @@ def auto_scale(p: argparse.ArgumentParser, args, argv, scaled: dict[str, str]) -
         done.append(f"{flag} {' '.join(f'{x:.4g}' for x in new) if isinstance(new, list) else f'{new:.4g}'}")
     args.pretrain_noise = s["noise_std"]
     done.append(f"noise C_st {s['noise_std']:.3g} mm")
-    print(f"auto-scale ({args.model or 'built-in arm'}: lengths x{s['length_scale']:.3g}, "
-          f"tensions {s['tension_shift_N']:+.1f} N): " + ", ".join(done))
+    print(
+        f"auto-scale ({args.model or 'built-in arm'}: lengths x{s['length_scale']:.3g}, "
+        f"tensions {s['tension_shift_N']:+.1f} N): " + ", ".join(done)
+    )
     return s
 
 
@@ -153,10 +191,18 @@ def device_facts() -> dict:
 
 
 def add_dan_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--dan", type=cli.checkpoint_dir(), default=None,
-                   help="orbax folder of per-arm DANs (online_learning.py's OUT/dan); the arms are those they learned on")
-    p.add_argument("--dan-arms", type=cli.arms, default=None,
-                   help="use only the first K arms of the --dan population (e.g. a GPU run's DANs on the CPU)")
+    p.add_argument(
+        "--dan",
+        type=cli.checkpoint_dir(),
+        default=None,
+        help="orbax folder of per-arm DANs (online_learning.py's OUT/dan); the arms are those they learned on",
+    )
+    p.add_argument(
+        "--dan-arms",
+        type=cli.arms,
+        default=None,
+        help="use only the first K arms of the --dan population (e.g. a GPU run's DANs on the CPU)",
+    )
 
 
 def adopt_dan_population(args) -> int | None:
@@ -176,7 +222,9 @@ def adopt_dan_population(args) -> int | None:
     meta = checkpoint.metadata(args.dan)
     for k in ("arms", "seed"):
         if k in meta and meta[k] != getattr(args, k):
-            keep = f"; --dan-arms {args.dan_arms} keeps the first {args.dan_arms}" if k == "arms" and args.dan_arms else ""
+            keep = (
+                f"; --dan-arms {args.dan_arms} keeps the first {args.dan_arms}" if k == "arms" and args.dan_arms else ""
+            )
             print(f"--dan was learned with {k}={meta[k]}: using it (not {getattr(args, k)}){keep}")
             setattr(args, k, int(meta[k]))
     saved = args.arms
@@ -234,7 +282,9 @@ def initial_dan(arm, seed: int, n_arms: int | None = None, joint: bool = False, 
     if n_arms is None:
         v = fn(jax.random.key(seed + 1000))
     else:
-        v = jax.jit(jax.vmap(lambda k: pretrain.pretrain(k, geo, pp)[0]))(jax.random.split(jax.random.key(seed + 1000), n_arms))
+        v = jax.jit(jax.vmap(lambda k: pretrain.pretrain(k, geo, pp)[0]))(
+            jax.random.split(jax.random.key(seed + 1000), n_arms)
+        )
     jax.block_until_ready(v)
     return v, time.perf_counter() - t
 
@@ -244,12 +294,21 @@ PRIOR_SEED_OFFSET = 7919
 
 
 def add_prior_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--fleet-prior", action="store_true",
-                   help="[ours] start every arm from a DAN trained on the geometric model plus the labelled streams "
-                        "of another population of arms (other seed), recorded first")
-    p.add_argument("--prior-arms", type=cli.count(1), default=None, help="arms of the prior's population (default: --arms)")
-    p.add_argument("--prior-seconds", type=cli.seconds, default=None,
-                   help="robot time each prior arm records [s] (default: --seconds; rounded up to whole chunks)")
+    p.add_argument(
+        "--fleet-prior",
+        action="store_true",
+        help="[ours] start every arm from a DAN trained on the geometric model plus the labelled streams "
+        "of another population of arms (other seed), recorded first",
+    )
+    p.add_argument(
+        "--prior-arms", type=cli.count(1), default=None, help="arms of the prior's population (default: --arms)"
+    )
+    p.add_argument(
+        "--prior-seconds",
+        type=cli.seconds,
+        default=None,
+        help="robot time each prior arm records [s] (default: --seconds; rounded up to whole chunks)",
+    )
 
 
 def fleet_prior(args, arm, params, chunk: int):
@@ -269,21 +328,36 @@ def fleet_prior(args, arm, params, chunk: int):
     geometric_dan, _ = initial_dan(arm, other.seed)
     state = init_states(arm, broadcast(geometric_dan, n), models, axes, params, other.seed + 1, n)
     stride = 25  # 0.2 s apart: consecutive 8-ms commands are nearly the same datum
-    fn = loop.batched(loop.make_rollout(arm.plant, arm.geometric, LoopConfig(learn=False, record_vectors=True)),
-                      model_axes=axes)
-    rec = experiments.record(fn, state, models, params, seconds, arm.plant.dt, chunk,
-                             lambda r: dict(l=r.vectors["l_target"][:, ::stride], p=r.label[:, ::stride],
-                                            ok=((r.fault == 0) & r.finite)[:, ::stride]),
-                             progress=not args.no_progress)
+    fn = loop.batched(
+        loop.make_rollout(arm.plant, arm.geometric, LoopConfig(learn=False, record_vectors=True)), model_axes=axes
+    )
+    rec = experiments.record(
+        fn,
+        state,
+        models,
+        params,
+        seconds,
+        arm.plant.dt,
+        chunk,
+        lambda r: dict(
+            l=r.vectors["l_target"][:, ::stride], p=r.label[:, ::stride], ok=((r.fault == 0) & r.finite)[:, ::stride]
+        ),
+        progress=not args.no_progress,
+    )
     ok = rec["ok"]
     l, p = rec["l"][ok], rec["p"][ok]
     v, loss = jax.jit(lambda k: pretrain.fleet_prior(k, arm.geometric, l, p))(jax.random.key(other.seed + 1000))
     jax.block_until_ready(v)
-    facts = {"prior_arms": n, "prior_seconds": seconds, "prior_seed": other.seed, "prior_rows": int(ok.sum()),
-             "prior_danger_fraction": float(p.mean()) if p.size else None, "prior_loss_last": float(loss[-1]),
-             "prior_wall_s": time.perf_counter() - t0}
-    print(f"fleet prior: {n} other arms x {seconds:g} s, {facts['prior_rows']} rows, "
-          f"{facts['prior_wall_s']:.0f} s")
+    facts = {
+        "prior_arms": n,
+        "prior_seconds": seconds,
+        "prior_seed": other.seed,
+        "prior_rows": int(ok.sum()),
+        "prior_danger_fraction": float(p.mean()) if p.size else None,
+        "prior_loss_last": float(loss[-1]),
+        "prior_wall_s": time.perf_counter() - t0,
+    }
+    print(f"fleet prior: {n} other arms x {seconds:g} s, {facts['prior_rows']} rows, {facts['prior_wall_s']:.0f} s")
     return v, facts
 
 

@@ -13,8 +13,8 @@ import jax.numpy as jnp
 import orbax.checkpoint as ocp
 import pytest
 
-from dan_jax import testing as R
 from dan_jax import OnlineParams, checkpoint, network, online, runner
+from dan_jax import testing as R
 
 M = 4
 # orbax/tensorstore leave an asyncio callback behind after a failed read; it is noise.
@@ -31,12 +31,16 @@ def learner_state(m=M, n_max=20, seed=0):
 def files(directory) -> dict:
     """Every file under ``directory`` and a hash of its bytes."""
     d = Path(directory)
-    return {str(p.relative_to(d)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(d.rglob("*")) if p.is_file()}
+    return {
+        str(p.relative_to(d)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(d.rglob("*")) if p.is_file()
+    }
 
 
 def data_files(step_dir: Path) -> list[Path]:
     """orbax's array data files of one checkpoint, largest first."""
-    return sorted((p for p in step_dir.rglob("*") if p.is_file() and p.parent.name == "d"), key=lambda p: -p.stat().st_size)
+    return sorted(
+        (p for p in step_dir.rglob("*") if p.is_file() and p.parent.name == "d"), key=lambda p: -p.stat().st_size
+    )
 
 
 @pytest.fixture
@@ -61,7 +65,6 @@ def test_zero_size_leaves_roundtrip(tmp_path):
     R.assert_trees_equal(checkpoint.restore(tmp_path, s)[1], s)
 
 
-
 def test_digest_tells_one_flipped_bit_and_reads_prng_keys():
     """digest is equal for equal trees (keys included) and changes with one flipped bit."""
     s = learner_state(seed=5)
@@ -70,7 +73,10 @@ def test_digest_tells_one_flipped_bit_and_reads_prng_keys():
     x = jnp.arange(4.0)
     flipped = jax.lax.bitcast_convert_type(jax.lax.bitcast_convert_type(x, jnp.int32).at[2].add(1), jnp.float32)
     assert checkpoint.digest({"x": x}) != checkpoint.digest({"x": flipped})
-    assert checkpoint.digest({"k": jax.random.key(0)}) == checkpoint.digest({"k": jax.random.key_data(jax.random.key(0))})
+    assert checkpoint.digest({"k": jax.random.key(0)}) == checkpoint.digest(
+        {"k": jax.random.key_data(jax.random.key(0))}
+    )
+
 
 @pytest.mark.parametrize("like,what", [(dict(m=M + 1), "muscle count"), (dict(n_max=30), "buffer size")])
 def test_mismatched_state_is_refused_and_untouched(saved, like, what):
@@ -113,7 +119,7 @@ def test_flipped_bytes_are_refused(saved):
     f = data_files(d / "step_7")[0]
     b = bytearray(f.read_bytes())
     mid = len(b) // 2
-    b[mid: mid + 8] = bytes(x ^ 0xFF for x in b[mid: mid + 8])
+    b[mid : mid + 8] = bytes(x ^ 0xFF for x in b[mid : mid + 8])
     f.write_bytes(bytes(b))
     with pytest.raises(ValueError, match="corrupted"):
         checkpoint.restore(d, s)
@@ -159,7 +165,9 @@ def test_crash_after_data_before_fingerprint(saved, monkeypatch):
 def test_crash_inside_orbax_leaves_no_checkpoint(saved, monkeypatch):
     """If orbax itself fails mid-save, the step is not listed and the older checkpoint restores."""
     d, s = saved
-    monkeypatch.setattr(ocp.StandardCheckpointer, "save", lambda self, *a, **k: (_ for _ in ()).throw(OSError("disk full")))
+    monkeypatch.setattr(
+        ocp.StandardCheckpointer, "save", lambda self, *a, **k: (_ for _ in ()).throw(OSError("disk full"))
+    )
     with pytest.raises(OSError):
         checkpoint.save(d, 9, learner_state(seed=2))
     assert checkpoint.steps(d) == [7]
@@ -179,9 +187,12 @@ def child(tmp_path_factory):
     script.write_text(CHILD.format(ckpt=str(d / "ckpt"), config=CONFIG))
     # PYTHONPATH: the child imports dan_jax from this checkout whether or not it is installed
     root = str(Path(__file__).resolve().parents[1])
-    env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")]))}
-    proc = subprocess.Popen([sys.executable, str(script)], env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    env = {
+        **os.environ,
+        "JAX_PLATFORMS": "cpu",
+        "PYTHONPATH": os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")])),
+    }
+    proc = subprocess.Popen([sys.executable, str(script)], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     yield proc, d / "ckpt"
     if proc.poll() is None:
         os.kill(proc.pid, signal.SIGKILL)

@@ -24,8 +24,12 @@ from dan_jax.testing import load_script
 ROOT = Path(__file__).resolve().parents[1]
 #: scripts that take no command line at all (checked: they never build a parser)
 NO_FLAGS = {"examples/quickstart.py"}
-SCRIPTS = sorted(str(p.relative_to(ROOT)) for d in ("examples", "benchmarks", "benchmarks/tools")
-                 for p in (ROOT / d).glob("*.py") if str(p.relative_to(ROOT)) not in NO_FLAGS)
+SCRIPTS = sorted(
+    str(p.relative_to(ROOT))
+    for d in ("examples", "benchmarks", "benchmarks/tools")
+    for p in (ROOT / d).glob("*.py")
+    if str(p.relative_to(ROOT)) not in NO_FLAGS
+)
 MODULES = ["sims/inspect.py"]  # run as python -m sims.inspect
 #: flags a script needs beyond its parser's required ones (checked after parsing)
 EXTRA = {"benchmarks/modification_study.py": ["--dan", "{checkpoint}"]}
@@ -56,11 +60,20 @@ def paths(tmp_path_factory) -> dict[str, str]:
     (d / "ckpt" / "step_250").mkdir(parents=True)
     (d / "noxml.xml").write_text("hello")
     (d / "notendon.xml").write_text(NO_TENDONS)
-    return {"missing": str(d / "missing"), "file": str(d / "file.txt"), "dir": str(d / "empty"),
-            "notjson": str(d / "notjson.json"), "json": str(d / "plain.json"), "json_paper_case": str(d / "metrics.json"),
-            "dir_long_run_json": str(d / "run"), "checkpoint": str(d / "ckpt"), "notxml": str(d / "noxml.xml"),
-            "notendon": str(d / "notendon.xml"), "model": str(ROOT / "sims" / "assets" / "two_link_arm.xml"),
-            "new": str(d / "new")}
+    return {
+        "missing": str(d / "missing"),
+        "file": str(d / "file.txt"),
+        "dir": str(d / "empty"),
+        "notjson": str(d / "notjson.json"),
+        "json": str(d / "plain.json"),
+        "json_paper_case": str(d / "metrics.json"),
+        "dir_long_run_json": str(d / "run"),
+        "checkpoint": str(d / "ckpt"),
+        "notxml": str(d / "noxml.xml"),
+        "notendon": str(d / "notendon.xml"),
+        "model": str(ROOT / "sims" / "assets" / "two_link_arm.xml"),
+        "new": str(d / "new"),
+    }
 
 
 def _fill(text: str, paths) -> str:
@@ -125,7 +138,9 @@ def test_every_flag_has_a_checked_type(path):
     """No option takes a value that nothing checks (a plain ``type=int`` accepts 0 and -5)."""
     if path.endswith("peer.py"):
         pytest.importorskip("torch")
-    loose = [_name(a) for a in _actions(path) if a.nargs != 0 and a.choices is None and not isinstance(a.type, cli.ArgType)]
+    loose = [
+        _name(a) for a in _actions(path) if a.nargs != 0 and a.choices is None and not isinstance(a.type, cli.ArgType)
+    ]
     assert not loose, f"{path}: {loose} have no dan_jax.cli type"
 
 
@@ -166,8 +181,14 @@ def test_huge_and_negative_counts_are_refused(capsys):
 
 
 @pytest.mark.parametrize("seconds", ["30", "60", "7", "100", "0.5", "300", "1234.5", "8.072"])
-@pytest.mark.parametrize("path, evals, snaps", [("examples/online_learning.py", 0.25, 4),
-                                                ("examples/sweep.py", 0.5, 1), ("examples/muscle_modification.py", 0.5, 1)])
+@pytest.mark.parametrize(
+    "path, evals, snaps",
+    [
+        ("examples/online_learning.py", 0.25, 4),
+        ("examples/sweep.py", 0.5, 1),
+        ("examples/muscle_modification.py", 0.5, 1),
+    ],
+)
 def test_any_seconds_works_with_the_defaults(path, evals, snaps, seconds, capsys):
     """Every length is whole chunks, the evaluation is near its fraction, and one line says so."""
     args = _load(path).parse_args(["--seconds", seconds])
@@ -200,8 +221,15 @@ def test_typed_lengths_are_kept_exactly_when_they_fit():
 def test_a_script_run_exits_at_the_flag_without_a_traceback():
     """The real entry point, in its own process: ``--arms 0`` is refused before any compile."""
     env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": str(ROOT)}
-    r = subprocess.run([sys.executable, "examples/online_learning.py", "--arms", "0"], check=False, cwd=ROOT, env=env,
-                       capture_output=True, text=True, timeout=120)
+    r = subprocess.run(
+        [sys.executable, "examples/online_learning.py", "--arms", "0"],
+        check=False,
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert r.returncode == 2, r.stderr
     lines = [x for x in r.stderr.splitlines() if "warp" not in x.lower()]  # MJX's import notice
     assert len(lines) == 1 and "--arms" in lines[0] and "Traceback" not in r.stderr, r.stderr
@@ -220,8 +248,15 @@ def test_fitted_durations_are_whole_chunks_for_any_lengths():
     @given(lengths, st.none() | lengths, st.none() | st.integers(1, 600), st.sampled_from([1, 1, 8, 10]))
     def check(seconds, eval_seconds, chunk, every):
         try:
-            d = cli.fit_durations(seconds, dt, chunk=chunk, eval_seconds=eval_seconds, eval_fraction=0.25,
-                                  snapshot_fractions=(0.0, 1 / 3, 2 / 3, 1.0), multiple_of=("--update-every", every))
+            d = cli.fit_durations(
+                seconds,
+                dt,
+                chunk=chunk,
+                eval_seconds=eval_seconds,
+                eval_fraction=0.25,
+                snapshot_fractions=(0.0, 1 / 3, 2 / 3, 1.0),
+                multiple_of=("--update-every", every),
+            )
         except ValueError as e:
             assert chunk is not None and "--" in str(e)  # only a typed chunk can conflict
             return

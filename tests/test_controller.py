@@ -6,8 +6,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dan_jax import testing as tp
 from dan_jax import CommandParams, OnlineParams, PretrainParams, controller, faults, loop, pretrain
+from dan_jax import testing as tp
 from dan_jax.controller import ControllerConfig
 from dan_jax.loop import LoopConfig, LoopParams
 
@@ -132,10 +132,13 @@ def test_save_restore_round_trip_and_never_overwrites(dan, plain_run, tmp_path):
     back = controller.restore(tmp_path, like, ControllerConfig(), new_session=False)
     fresh = controller.restore(tmp_path, like, l_current=jnp.full(GEO.n_muscles, 290.0))
     assert not bool(fresh.has_prev) and float(fresh.l_target[0]) == 290.0  # a restarted robot: nothing to pair
-    chex.assert_trees_all_equal(jax.tree.map(np.asarray, jax.tree.map(jax.random.key_data, back.learner.key)),
-                                jax.tree.map(np.asarray, jax.random.key_data(state.learner.key)))
-    chex.assert_trees_all_equal(back._replace(learner=back.learner._replace(key=0)),
-                                state._replace(learner=state.learner._replace(key=0)))
+    chex.assert_trees_all_equal(
+        jax.tree.map(np.asarray, jax.tree.map(jax.random.key_data, back.learner.key)),
+        jax.tree.map(np.asarray, jax.random.key_data(state.learner.key)),
+    )
+    chex.assert_trees_all_equal(
+        back._replace(learner=back.learner._replace(key=0)), state._replace(learner=state.learner._replace(key=0))
+    )
     with pytest.raises(FileExistsError):
         controller.save(tmp_path, state)
     with pytest.raises(ValueError, match="another controller config"):

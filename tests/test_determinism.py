@@ -4,9 +4,9 @@ import jax
 import numpy as np
 import pytest
 
+from dan_jax import PretrainParams, pretrain
 from dan_jax import testing as R
 from dan_jax import testing as tp
-from dan_jax import PretrainParams, pretrain
 
 
 @pytest.fixture(scope="module")

@@ -8,8 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dan_jax import testing as tp
 from dan_jax import CommandParams, OnlineParams, PretrainParams, controller, driver, loop, pretrain
+from dan_jax import testing as tp
 from dan_jax.controller import ControllerConfig
 from dan_jax.loop import LoopConfig, LoopParams
 from sims.mjc import RealTimeArm

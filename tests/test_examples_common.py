@@ -46,8 +46,12 @@ def test_durations_off_a_typed_chunk_are_refused_before_running():
     common.fit_durations(p, ok, eval_fraction=0.5, snapshot_fractions=(1.0,))
     assert ok.chunk == 500 and ok.eval_seconds == 40.0
     with pytest.raises(SystemExit):
-        common.fit_durations(p, argparse.Namespace(seconds=300.0, eval_seconds=30.0, chunk=500),  # 3750 steps
-                             eval_fraction=0.5, snapshot_fractions=(1.0,))
+        common.fit_durations(
+            p,
+            argparse.Namespace(seconds=300.0, eval_seconds=30.0, chunk=500),  # 3750 steps
+            eval_fraction=0.5,
+            snapshot_fractions=(1.0,),
+        )
 
 
 def test_duration_error_message_names_the_flag(capsys):

@@ -3,8 +3,8 @@
 import jax
 import numpy as np
 
-from dan_jax import testing as tp
 from dan_jax import CommandParams, OnlineParams, experiments, loop, network
+from dan_jax import testing as tp
 from dan_jax.loop import LoopConfig, LoopParams
 
 PARAMS = LoopParams(online=OnlineParams(c_diff=5.0, n_thre=5), commands=CommandParams(period=0.4))
@@ -20,19 +20,26 @@ def test_learn_evaluate_and_metrics_keys():
     learn_fn = loop.batched(loop.make_rollout(tp.PLANT, tp.GEOMETRIC, LoopConfig()))
     eval_fn = loop.batched(loop.make_rollout(tp.PLANT, tp.GEOMETRIC, LoopConfig(learn=False)))
     dt, chunk = tp.PLANT.dt, 25
-    _, snaps, tally, timeline = experiments.learn(learn_fn, state, models, PARAMS, 1.2, [0.0, 0.6, 1.2], dt, chunk, progress=False)
+    _, snaps, tally, timeline = experiments.learn(
+        learn_fn, state, models, PARAMS, 1.2, [0.0, 0.6, 1.2], dt, chunk, progress=False
+    )
     assert sorted(snaps) == [0.0, 0.6, 1.2]
     assert timeline.label.shape == (1, 150) and int(tally.steps[0]) == 150
     eval_state = init(jax.random.split(jax.random.key(3), 2), models)
-    results = {t: experiments.summarize(experiments.evaluate(eval_fn, eval_state, models, PARAMS, s, 0.4, dt, chunk, progress=False)[0], 0.4)
-               for t, s in snaps.items()}
+    results = {
+        t: experiments.summarize(
+            experiments.evaluate(eval_fn, eval_state, models, PARAMS, s, 0.4, dt, chunk, progress=False)[0], 0.4
+        )
+        for t, s in snaps.items()
+    }
     m = experiments.online_learning_metrics(results, tally, 1.2)
     for k in KEYS:
         assert k in m, k
     assert set(m["agreement"]) == {"0", "0.6", "1.2"}
     assert 0.0 <= m["agreement"]["1.2"]["mean"] <= 1.0
     np.testing.assert_allclose(  # the baseline agrees exactly on the safe steps
-        m["never_danger"]["0"]["agreement"]["mean"], 1.0 - m["eval_danger_fraction"]["0"]["mean"], rtol=1e-6)
+        m["never_danger"]["0"]["agreement"]["mean"], 1.0 - m["eval_danger_fraction"]["0"]["mean"], rtol=1e-6
+    )
     # one batch of all snapshots scores every snapshot exactly as its own run does
     batched = experiments.evaluate_snapshots(eval_fn, eval_state, models, PARAMS, snaps, 0.4, dt, chunk, progress=False)
     for t, s in snaps.items():
@@ -46,7 +53,8 @@ def test_tile_state_keeps_shared_leaves_once():
     models = tp.models(jax.random.key(1), 3)
     v = network.init(jax.random.key(0), tp.M)
     state = jax.vmap(lambda k, m: loop.init(k, tp.PLANT, tp.GEOMETRIC, v, m, PARAMS))(
-        jax.random.split(jax.random.key(2), 3), models)
+        jax.random.split(jax.random.key(2), 3), models
+    )
     shared = {"_impl": {"contact__dist": np.zeros((7,), np.float32), "contact__pos": np.zeros((3, 3), np.float32)}}
     state = state._replace(plant=(state.plant, shared))  # a stand-in for warp's shared contact buffer
     axes = experiments.state_axes(state)

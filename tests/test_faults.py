@@ -9,16 +9,17 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dan_jax import testing as tp
-from dan_jax.testing import assert_trees_equal, untrained_dan
 from dan_jax import CommandParams, OnlineParams, faults, loop
+from dan_jax import testing as tp
 from dan_jax.faults import Event
 from dan_jax.loop import LoopConfig, LoopParams
+from dan_jax.testing import assert_trees_equal, untrained_dan
 
 GEO = tp.GEOMETRIC
 M = tp.M
-PARAMS = LoopParams(online=OnlineParams(c_diff=2.0, n_thre=5, n_max=20, batch_size=5, epochs=1),
-                    commands=CommandParams(period=0.3))
+PARAMS = LoopParams(
+    online=OnlineParams(c_diff=2.0, n_thre=5, n_max=20, batch_size=5, epochs=1), commands=CommandParams(period=0.3)
+)
 T0, T1, STEPS = 30, 70, 90
 #: arm -> fault (kind, muscle, magnitude); arms 0 and 10 are healthy.
 CASES = {
@@ -41,7 +42,9 @@ SENSOR = (1, 2, 3, 4, 5)
 def runs():
     plant = faults.with_faults(tp.PLANT, payload=tp.payload)
     models = tp.models(jax.random.key(1), N_ARMS)
-    events = [Event(arm=a, start=T0, duration=T1 - T0, kind=k, muscle=mu, magnitude=mag) for a, (k, mu, mag) in CASES.items()]
+    events = [
+        Event(arm=a, start=T0, duration=T1 - T0, kind=k, muscle=mu, magnitude=mag) for a, (k, mu, mag) in CASES.items()
+    ]
     faulted = faults.FaultModel(models, faults.schedule(M, events, n_arms=N_ARMS))
     healthy = faults.FaultModel(models, faults.none(N_ARMS))
     keys = jax.random.split(jax.random.key(2), N_ARMS)
@@ -83,7 +86,9 @@ def test_faulted_arms_identical_before_fault(runs):
     rec_h, rec_f = runs["healthy"][1], runs["faulted"][1]
     for a in CASES:
         for name in ("label", "p_pred", "added", "tension_max", "dl_max"):
-            np.testing.assert_array_equal(getattr(rec_h, name)[a, :T0], getattr(rec_f, name)[a, :T0], err_msg=f"{name} arm {a}")
+            np.testing.assert_array_equal(
+                getattr(rec_h, name)[a, :T0], getattr(rec_f, name)[a, :T0], err_msg=f"{name} arm {a}"
+            )
 
 
 def test_commands_finite_and_bounded(runs):
@@ -130,7 +135,7 @@ def test_stuck_motor_holds_length(runs):
 def test_slow_motor_is_rate_limited(runs):
     """A slow motor moves the applied length at most 0.05 mm per step."""
     applied = runs["faulted"][1].extras.applied[7, :, 0]
-    assert np.abs(np.diff(applied[T0 - 1:T1])).max() <= 0.05 + 1e-4
+    assert np.abs(np.diff(applied[T0 - 1 : T1])).max() <= 0.05 + 1e-4
 
 
 def test_slack_wire_carries_no_tension(runs):
@@ -159,6 +164,7 @@ def test_without_faults_the_wrapper_is_transparent():
         def body(s, x):
             s, meas = p.step(x[0], x[1], s, mdl)
             return s, (meas.tension, meas.theta)
+
         return jax.lax.scan(body, p.init(jax.random.key(6), mdl), (keys, cmds))[1]
 
     plain = jax.jit(lambda: run(tp.PLANT, model))()
@@ -180,6 +186,7 @@ def test_random_faults_are_seeded_episodes():
         def body(s, k):
             s, meas = jax.vmap(plant.step, in_axes=(0, None, 0, 0))(k, jnp.full(M, 300.0), s, model)
             return s, meas.extras.fault
+
         s0 = jax.vmap(plant.init)(jax.random.split(jax.random.key(0), 8), model)
         return jax.lax.scan(body, s0, keys)[1].T
 

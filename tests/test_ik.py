@@ -42,7 +42,8 @@ def _rot(axis: int, q, v):
 def fk(q):
     """Shoulder yaw/pitch, upper arm 0.3 m, roll, elbow, forearm 0.25 m, roll, hand 0.05 m.
 
-    Hanging arm, theta [rad] -> x [m]; written inside-out on vectors (a tiny program).
+    Hanging arm, theta [rad] -> x [m]
+    written inside-out on vectors (a tiny program).
     """
     v = _rot(2, q[4], jnp.array([0.0, 0.0, -0.05])) + jnp.array([0.0, 0.0, -0.25])
     v = _rot(0, q[2], _rot(1, q[3], v)) + jnp.array([0.0, 0.0, -0.3])
@@ -129,8 +130,13 @@ def _halfspace_danger():
 
 
 def _range_task(A, lower, upper, mask):
-    return ik.LinearTask(jnp.asarray(A, jnp.float32), jnp.asarray(lower, jnp.float32),
-                         jnp.asarray(upper, jnp.float32), jnp.asarray(mask, bool), "range")
+    return ik.LinearTask(
+        jnp.asarray(A, jnp.float32),
+        jnp.asarray(lower, jnp.float32),
+        jnp.asarray(upper, jnp.float32),
+        jnp.asarray(mask, bool),
+        "range",
+    )
 
 
 @pytest.fixture(scope="module")
@@ -158,9 +164,11 @@ def test_lower_level_never_degrades_higher_linear(hierarchy2):
 
 def test_inequality_at_level_one_caps_equality_at_level_two(hierarchy2):
     """Mixed levels: an inequality at level 1 caps a level-2 equality that asks for more."""
-    A1 = np.zeros((3, 6)); A1[0, 0] = 1.0  # x0 <= 0.3
+    A1 = np.zeros((3, 6))
+    A1[0, 0] = 1.0  # x0 <= 0.3
     t1 = _range_task(A1, np.full(3, -np.inf), np.array([0.3, 1.0, 1.0]), [True, False, False])
-    A2 = np.zeros((4, 6)); A2[0, 0] = A2[1, 1] = 1.0  # x0 = 0.8, x1 = 0.8
+    A2 = np.zeros((4, 6))
+    A2[0, 0] = A2[1, 1] = 1.0  # x0 = 0.8, x1 = 0.8
     b2 = np.array([0.8, 0.8, 0.0, 0.0])
     t2 = _range_task(A2, b2, b2, [True, True, False, False])
     dx, info = hierarchy2(t1, t2)
@@ -288,8 +296,9 @@ def test_known_avoid_bad_shape_raises():
     with pytest.raises(ValueError, match="known_mask"):
         ik.solve_avoiding(THETA0, x, GEO, never, F_TARGET, PARAMS, known_mask=jnp.ones(2, bool))
     with pytest.raises(ValueError, match="known_mask"):
-        ik.solve_avoiding(THETA0, x, GEO, never, F_TARGET, PARAMS,
-                          known_avoid=jnp.zeros((2, N_JOINTS)), known_mask=jnp.ones(3, bool))
+        ik.solve_avoiding(
+            THETA0, x, GEO, never, F_TARGET, PARAMS, known_avoid=jnp.zeros((2, N_JOINTS)), known_mask=jnp.ones(3, bool)
+        )
 
 
 def test_gradient_variant_reduces_p(plain):
@@ -365,8 +374,9 @@ def test_box_level1_frees_level2_within_the_slack(box_case):
 def test_box_without_avoidance_reaches_inside_the_box():
     """Without lower levels, the box is reached (0.7 rad away) and the status says so."""
     x = _fk2(jnp.array([0.9, 0.4]))
-    theta, info = _jit(lambda: ik.solve(jnp.array([0.3, 1.5]), x, _fk2, LO2, HI2, jnp.zeros((0, 2)),
-                                        jnp.zeros(0, bool), BOX))()
+    theta, info = _jit(
+        lambda: ik.solve(jnp.array([0.3, 1.5]), x, _fk2, LO2, HI2, jnp.zeros((0, 2)), jnp.zeros(0, bool), BOX)
+    )()
     assert int(info.status) == ik.Status.CONVERGED and float(info.ee_error) <= BOX.target_slack + BOX.tolerance
 
 
@@ -415,5 +425,6 @@ def test_retry_starts_bad_shape_raises():
     """retry_starts must be (max_tries - 1, n)."""
     x = _fk2(jnp.array([0.5, 1.2]))
     with pytest.raises(ValueError, match="retry_starts"):
-        ik.solve_avoiding(jnp.zeros(2), x, GEO2, ELBOW_UP, jnp.full(4, 10.0), ik.IKParams(max_tries=3),
-                          retry_starts=jnp.zeros((3, 2)))
+        ik.solve_avoiding(
+            jnp.zeros(2), x, GEO2, ELBOW_UP, jnp.full(4, 10.0), ik.IKParams(max_tries=3), retry_starts=jnp.zeros((3, 2))
+        )

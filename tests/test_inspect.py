@@ -103,8 +103,10 @@ def test_table_and_json_from_the_command_line(tmp_path, capsys):
 
 def test_a_model_without_tendons_is_one_line(tmp_path, capsys):
     path = tmp_path / "bare.xml"
-    path.write_text('<mujoco><worldbody><body><joint type="hinge" range="-1 1" limited="true"/>'
-                    '<geom type="sphere" size="0.1"/></body></worldbody></mujoco>')
+    path.write_text(
+        '<mujoco><worldbody><body><joint type="hinge" range="-1 1" limited="true"/>'
+        '<geom type="sphere" size="0.1"/></body></worldbody></mujoco>'
+    )
     with pytest.raises(SystemExit) as e:
         inspect.main([str(path)])
     err = capsys.readouterr().err
@@ -140,7 +142,9 @@ def test_auto_scale_applies_the_suggestion_unless_a_value_is_typed(capsys):
     ol = load_script(root / "examples" / "online_learning.py")
     s = inspect.suggest(inspect.measure(MODEL))
     args = ol.parse_args(["--model", MODEL, "--auto-scale"])
-    assert args.f_thre == pytest.approx(200.0 + s["tension_shift_N"]) and args.c_diff == pytest.approx(20.0 * s["length_scale"])
+    assert args.f_thre == pytest.approx(200.0 + s["tension_shift_N"]) and args.c_diff == pytest.approx(
+        20.0 * s["length_scale"]
+    )
     assert args.pretrain_noise == pytest.approx(s["noise_std"])
     assert "auto-scale" in capsys.readouterr().out
     typed = ol.parse_args(["--model", MODEL, "--auto-scale", "--f-thre", "200"])  # typed, though equal to the default

@@ -5,8 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dan_jax import testing as tp
 from dan_jax import ModifyParams, ik, judge, loop, modify, network
+from dan_jax import testing as tp
 from dan_jax.loop import LoopParams
 
 GEO = tp.GEOMETRIC
@@ -36,8 +36,13 @@ def test_lookahead_flags_a_command_into_the_wall(pressed):
 def test_lookahead_leaves_the_arm_state_untouched(pressed):
     """The judge steps a copy: the loop state's leaves are bit-identical after any number of calls."""
     model, state, safe, into_wall = pressed
-    host = lambda t: [np.array(jax.random.key_data(x) if jnp.issubdtype(x.dtype, jax.dtypes.prng_key) else x)  # noqa: E731
-                      for x in jax.tree.leaves(t)]
+
+    def host(t):
+        return [
+            np.array(jax.random.key_data(x) if jnp.issubdtype(x.dtype, jax.dtypes.prng_key) else x)
+            for x in jax.tree.leaves(t)
+        ]
+
     before = host(state)
     h = jax.jit(judge.lookahead(tp.PLANT, horizon=5)(state, model, PARAMS, jax.random.key(2)))
     for l in (safe, into_wall, into_wall):
@@ -51,8 +56,11 @@ def test_every_judge_plugs_into_modification(pressed):
     model, state, safe, into_wall = pressed
     mp = ModifyParams(method="approach", n_iter=10)
     wall = lambda l: (l[0] > 300.0 + 30.0 * 0.5).astype(jnp.float32)  # noqa: E731  user's rule: theta_0 > 0.5 rad
-    for name, build in (("dan", judge.dan()), ("user", judge.constant(wall)),
-                        ("lookahead", judge.lookahead(tp.PLANT, horizon=20))):
+    for name, build in (
+        ("dan", judge.dan()),
+        ("user", judge.constant(wall)),
+        ("lookahead", judge.lookahead(tp.PLANT, horizon=20)),
+    ):
         h = build(state, model, PARAMS, jax.random.key(3))
         out, info = jax.jit(lambda a, b: modify.modify(h, a, b, mp))(into_wall, safe)
         assert out.shape == safe.shape and bool(jnp.all(jnp.isfinite(out)))
@@ -66,8 +74,10 @@ def test_every_judge_plugs_into_ik(pressed):
     model, state, _, _ = pressed
     f = jnp.full((tp.M,), 10.0)
     x_ref = GEO.forward_kinematics(jnp.array([0.9, 0.2]))  # reached first at a posture past the actual limit
-    for build in (judge.constant(lambda l: (l[0] > 300.0 + 30.0 * 0.5).astype(jnp.float32)),
-                  judge.lookahead(tp.PLANT, horizon=20)):
+    for build in (
+        judge.constant(lambda l: (l[0] > 300.0 + 30.0 * 0.5).astype(jnp.float32)),
+        judge.lookahead(tp.PLANT, horizon=20),
+    ):
         h = build(state, model, PARAMS, jax.random.key(4))
         theta, info = ik.solve_avoiding(jnp.zeros(2), x_ref, GEO, h, f, ik.IKParams())
         assert bool(jnp.all(jnp.isfinite(theta))) and float(info.p_history[0]) == 1.0
@@ -103,8 +113,9 @@ def test_a_judge_that_never_flags_changes_nothing(loop_case):
     from dan_jax.loop import LoopConfig
 
     s0, r0 = loop_case(LoopConfig(learn=False, record_vectors=True))
-    s1, r1 = loop_case(LoopConfig(learn=False, modify=True, record_vectors=True,
-                                  judge=judge.constant(lambda l: jnp.zeros(()))))
+    s1, r1 = loop_case(
+        LoopConfig(learn=False, modify=True, record_vectors=True, judge=judge.constant(lambda l: jnp.zeros(())))
+    )
     np.testing.assert_array_equal(np.asarray(r0.vectors["sent"]), np.asarray(r1.vectors["sent"]))
     np.testing.assert_array_equal(np.asarray(r0.label), np.asarray(r1.label))
     np.testing.assert_array_equal(np.asarray(r0.p_pred), np.asarray(r1.p_pred))  # still the DAN's view

@@ -35,8 +35,12 @@ def test_full_support_set_evicts_the_most_redundant_point():
     # two safe points close together (each redundant given the other), one far dangerous point
     for x, p in (([0.0, 0.0], 0.0), ([5.0, 5.0], 1.0)):
         s, _ = kernel.step(jnp.array(x), p, s, kernel.KernelParams(gamma=0.05))
-    s = s._replace(support=s.support.at[2].set(jnp.array([0.1, 0.0])), alpha=s.alpha.at[2].set(-1.0),
-                   label=s.label.at[2].set(-1.0), used=s.used.at[2].set(True))
+    s = s._replace(
+        support=s.support.at[2].set(jnp.array([0.1, 0.0])),
+        alpha=s.alpha.at[2].set(-1.0),
+        label=s.label.at[2].set(-1.0),
+        used=s.used.at[2].set(True),
+    )
     new = kernel.add(jnp.array([-5.0, 5.0]), 1.0, 0.0, s, kernel.KernelParams(gamma=0.05))
     assert int(new.used.sum()) == 3
     kept = {tuple(np.round(np.asarray(v), 2)) for v in new.support}

@@ -55,8 +55,9 @@ def test_ahead_looks_forward_within_the_horizon_only():
     import pytest
 
     over = jnp.array([[0, 0, 0, 0, 1, 0, 0, 1], [1, 0, 0, 0, 0, 0, 0, 0]], bool)
-    np.testing.assert_array_equal(np.asarray(labels.ahead(over, 3)).astype(int),
-                                  [[0, 0, 1, 1, 1, 1, 1, 1], [1, 0, 0, 0, 0, 0, 0, 0]])
+    np.testing.assert_array_equal(
+        np.asarray(labels.ahead(over, 3)).astype(int), [[0, 0, 1, 1, 1, 1, 1, 1], [1, 0, 0, 0, 0, 0, 0, 0]]
+    )
     np.testing.assert_array_equal(np.asarray(labels.ahead(over, 1)), np.asarray(over))
     with pytest.raises(ValueError, match="horizon"):
         labels.ahead(over, 0)

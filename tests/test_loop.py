@@ -6,8 +6,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dan_jax import testing as tp
 from dan_jax import CommandParams, OnlineParams, PretrainParams, labels, loop, metrics, pretrain, runner, stack
+from dan_jax import testing as tp
 from dan_jax.loop import LoopConfig, LoopParams
 
 GEO = tp.GEOMETRIC
@@ -73,7 +73,9 @@ def test_resume_is_bit_exact(learn_fn, dan, models, tmp_path):
     s0 = init_states(dan, models, 4)
     full, _ = runner.run(learn_fn, s0, models, PARAMS, 4 * CHUNK, chunk=CHUNK, progress=False)
     runner.run(learn_fn, s0, models, PARAMS, 2 * CHUNK, chunk=CHUNK, checkpoint_dir=tmp_path, progress=False)
-    resumed, kept = runner.run(learn_fn, s0, models, PARAMS, 4 * CHUNK, chunk=CHUNK, checkpoint_dir=tmp_path, progress=False)
+    resumed, kept = runner.run(
+        learn_fn, s0, models, PARAMS, 4 * CHUNK, chunk=CHUNK, checkpoint_dir=tmp_path, progress=False
+    )
     assert len(kept) == 2  # only the missing chunks ran
     for a, b in zip(jax.tree.leaves(jax.random.key_data(full.key)), jax.tree.leaves(jax.random.key_data(resumed.key))):
         np.testing.assert_array_equal(a, b)
@@ -95,7 +97,9 @@ def test_sweep_equals_separate_runs(dan, models):
 
 def test_learning_improves_agreement(learn_fn, eval_fn, dan, models):
     """After online learning, DAN agrees with the danger label more often on new motions."""
-    learned, _ = runner.run(learn_fn, init_states(dan, models, 6), models, PARAMS, 30 * CHUNK, chunk=CHUNK, progress=False)
+    learned, _ = runner.run(
+        learn_fn, init_states(dan, models, 6), models, PARAMS, 30 * CHUNK, chunk=CHUNK, progress=False
+    )
     agree = {}
     for name, variables in (("initial", None), ("learned", learned.learner.variables)):
         s = init_states(dan, models, 7)
@@ -158,8 +162,11 @@ def compact_case(dan, models):
     s = init_states(dan, models, 11, params)
     n = 6 * CHUNK
     runs = {}
-    for name, cfg in (("masked", LoopConfig()), ("slots4", LoopConfig(update_slots=4)),
-                      ("slots1", LoopConfig(update_slots=1))):
+    for name, cfg in (
+        ("masked", LoopConfig()),
+        ("slots4", LoopConfig(update_slots=4)),
+        ("slots1", LoopConfig(update_slots=1)),
+    ):
         runs[name] = loop.batched_rollout(tp.PLANT, GEO, cfg)(s, models, params, n)
     return runs
 

@@ -10,7 +10,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from dan_jax import testing as tp
 
 from dan_jax import (
     CommandParams,
@@ -23,6 +22,7 @@ from dan_jax import (
     pretrain,
     safety,
 )
+from dan_jax import testing as tp
 from dan_jax.loop import LoopConfig, LoopParams
 
 GEO = tp.GEOMETRIC

@@ -92,8 +92,16 @@ def test_tally_reports_auc_per_arm():
     def rec(sl):
         n = p[:, sl].shape
         z = np.zeros(n)
-        return SimpleNamespace(label=y[:, sl], p_pred=p[:, sl], added=z, updated=z, modified=z.astype(bool),
-                               mod_dist=z, tension_max=z, finite=np.ones(n, bool))
+        return SimpleNamespace(
+            label=y[:, sl],
+            p_pred=p[:, sl],
+            added=z,
+            updated=z,
+            modified=z.astype(bool),
+            mod_dist=z,
+            tension_max=z,
+            finite=np.ones(n, bool),
+        )
 
     t, prev = experiments.Tally.zeros(2), np.zeros(2, bool)
     for sl in (slice(0, 1), slice(1, 4)):

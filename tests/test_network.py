@@ -4,10 +4,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import toy_geometric
 
 from dan_jax import DANConfig, PretrainParams, network, pretrain
-
-from conftest import toy_geometric
 
 
 @pytest.fixture(scope="module")

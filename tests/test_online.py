@@ -162,7 +162,9 @@ def test_vmap_over_learners_equals_one_by_one():
     for i in range(3):
         out_i, added_i = run(states[i], SMALL, ls[i], ps[i])
         np.testing.assert_array_equal(added_b[i], added_i)
-        for a, b in zip(jax.tree.leaves(out_i.variables), jax.tree.leaves(jax.tree.map(lambda x: x[i], out_b.variables))):
+        for a, b in zip(
+            jax.tree.leaves(out_i.variables), jax.tree.leaves(jax.tree.map(lambda x: x[i], out_b.variables))
+        ):
             np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
 
 
@@ -177,7 +179,10 @@ def test_sweep_over_params_equals_separate_runs():
         out, add_i = RUN(s0, c, ls, ps)
         np.testing.assert_array_equal(added[i], add_i)
         np.testing.assert_allclose(
-            out.variables["params"]["Dense_2"]["kernel"], swept.variables["params"]["Dense_2"]["kernel"][i], rtol=1e-5, atol=1e-6
+            out.variables["params"]["Dense_2"]["kernel"],
+            swept.variables["params"]["Dense_2"]["kernel"][i],
+            rtol=1e-5,
+            atol=1e-6,
         )
     assert int(added[0].sum()) > int(added[1].sum())  # the larger c_diff keeps less
 

@@ -28,8 +28,11 @@ def test_fit_learns_a_stream():
 def test_fleet_prior_knows_the_geometric_model_and_the_streams():
     """The prior flags joint-limit postures (geometric samples) and the other arms' danger."""
     l, p = _stream(jax.random.key(0))
-    v, _ = jax.jit(lambda k: pretrain.fleet_prior(k, GEO, l, p, PretrainParams(n_samples=2000),
-                                                  FitParams(batch_size=100, epochs=15)))(jax.random.key(1))
+    v, _ = jax.jit(
+        lambda k: pretrain.fleet_prior(
+            k, GEO, l, p, PretrainParams(n_samples=2000), FitParams(batch_size=100, epochs=15)
+        )
+    )(jax.random.key(1))
     lt, pt = _stream(jax.random.key(3), 1000)
     assert float(metrics.roc_auc(network.predict(v, lt), pt)) > 0.9
     outside = GEO.muscle_length(jnp.array([1.3, 0.0]), jnp.full(4, 10.0))

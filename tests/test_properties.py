@@ -14,20 +14,39 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from dan_jax import (CommandParams, DANConfig, ModifyParams, OnlineParams, PretrainParams, SafetyParams, labels, metrics,
-                     modify, network, online, safety, stack)
+from dan_jax import (
+    CommandParams,
+    DANConfig,
+    ModifyParams,
+    OnlineParams,
+    PretrainParams,
+    SafetyParams,
+    labels,
+    metrics,
+    modify,
+    network,
+    online,
+    safety,
+    stack,
+)
 from dan_jax.loop import LoopConfig, LoopParams
 
 SETTINGS = settings(max_examples=25, deadline=None, database=None, derandomize=True)
 M = 4
+
+
 #: any float32, NaN and +-inf included, with the extremes over-represented
 def _f32(*xs):
     """Exactly representable float32 values (hypothesis refuses e.g. 3e38, which rounds)."""
     return [float(np.float32(x)) for x in xs]
 
 
-ANY_F32 = st.one_of(st.floats(width=32), st.sampled_from(_f32(0.0, -0.0, 3e38, -3e38, 1e30, -1e30, np.nan, np.inf, -np.inf)))
-FINITE_F32 = st.one_of(st.floats(width=32, allow_nan=False, allow_infinity=False), st.sampled_from(_f32(3e38, -3e38, 1e-38)))
+ANY_F32 = st.one_of(
+    st.floats(width=32), st.sampled_from(_f32(0.0, -0.0, 3e38, -3e38, 1e30, -1e30, np.nan, np.inf, -np.inf))
+)
+FINITE_F32 = st.one_of(
+    st.floats(width=32, allow_nan=False, allow_infinity=False), st.sampled_from(_f32(3e38, -3e38, 1e-38))
+)
 
 
 def vec(elements, n=M):
@@ -40,8 +59,12 @@ SAFETY_RUN = jax.jit(lambda f, p: safety.run(safety.init(M), f, p))
 
 
 @SETTINGS
-@given(f=hnp.arrays(np.float32, (6, M), elements=ANY_F32),
-       f_thre=st.floats(1.0, 1000.0), gain=st.floats(0.1, 10.0), plus=st.floats(1e-4, 0.1))
+@given(
+    f=hnp.arrays(np.float32, (6, M), elements=ANY_F32),
+    f_thre=st.floats(1.0, 1000.0),
+    gain=st.floats(0.1, 10.0),
+    plus=st.floats(1e-4, 0.1),
+)
 def test_safety_relaxation_bounded_for_any_reading(f, f_thre, gain, plus):
     """Whatever the readings (NaN, inf, 3e38), 0 <= dl <= c_gain (f_clip - f_thre) and the command is finite."""
     p = SafetyParams(f_thre=f_thre, c_gain=gain, c_plus=plus, f_fault=f_thre + 100.0)
@@ -55,8 +78,10 @@ def test_safety_relaxation_bounded_for_any_reading(f, f_thre, gain, plus):
 
 
 @SETTINGS
-@given(f=hnp.arrays(np.float32, (5, M), elements=st.floats(-4000.0, 4000.0, width=32)),
-       dl0=vec(st.floats(0.0, 50.0, width=32)))
+@given(
+    f=hnp.arrays(np.float32, (5, M), elements=st.floats(-4000.0, 4000.0, width=32)),
+    dl0=vec(st.floats(0.0, 50.0, width=32)),
+)
 def test_safety_in_range_matches_paper_equation(f, dl0):
     """Readings within the sensor range follow the paper's update exactly (NumPy reference)."""
     p = SafetyParams()
@@ -136,9 +161,12 @@ def test_online_wrong_shape_names_l(shape):
 def filled(rows, labels_, params=SMALL):
     s = learner(params)
     n = len(rows)
-    return s._replace(buffer_l=s.buffer_l.at[:n].set(jnp.asarray(rows, jnp.float32)),
-                      buffer_p=s.buffer_p.at[:n].set(jnp.asarray(labels_, jnp.float32)),
-                      count=jnp.int32(n), head=jnp.int32(n % params.n_max))
+    return s._replace(
+        buffer_l=s.buffer_l.at[:n].set(jnp.asarray(rows, jnp.float32)),
+        buffer_p=s.buffer_p.at[:n].set(jnp.asarray(labels_, jnp.float32)),
+        count=jnp.int32(n),
+        head=jnp.int32(n % params.n_max),
+    )
 
 
 UPDATE = jax.jit(online.update, static_argnames=("config",))
@@ -210,6 +238,7 @@ def test_modify_refuses_mismatched_shapes():
 
 # --- labels and metrics -------------------------------------------------------------------------------
 
+
 @SETTINGS
 @given(f=vec(ANY_F32), f_max=st.floats(1.0, 1000.0))
 def test_tension_label_is_binary_and_counts_nan_as_danger(f, f_max):
@@ -221,8 +250,10 @@ def test_tension_label_is_binary_and_counts_nan_as_danger(f, f_max):
 
 
 @SETTINGS
-@given(p_pred=hnp.arrays(np.float32, (16,), elements=ANY_F32),
-       label=hnp.arrays(np.float32, (16,), elements=st.sampled_from([0.0, 1.0])))
+@given(
+    p_pred=hnp.arrays(np.float32, (16,), elements=ANY_F32),
+    label=hnp.arrays(np.float32, (16,), elements=st.sampled_from([0.0, 1.0])),
+)
 def test_scores_are_rates_for_any_predictions(p_pred, label):
     """Agreement and balanced accuracy are in [0, 1] for any predictions, NaN ones included."""
     n = p_pred.shape[0]
@@ -245,10 +276,21 @@ def test_scores_refuse_shape_mismatch(a, b):
 
 # --- params validation --------------------------------------------------------------------------------
 
-TRACED = [(cls, f.name) for cls in (SafetyParams, OnlineParams, ModifyParams, CommandParams, PretrainParams)
-          for f in dataclasses.fields(cls) if f.metadata.get("pytree_node", True)]
-STATIC_INT = [(OnlineParams, "n_max"), (OnlineParams, "batch_size"), (OnlineParams, "epochs"), (ModifyParams, "n_batch"),
-              (PretrainParams, "n_samples"), (PretrainParams, "batch_size"), (PretrainParams, "epochs")]
+TRACED = [
+    (cls, f.name)
+    for cls in (SafetyParams, OnlineParams, ModifyParams, CommandParams, PretrainParams)
+    for f in dataclasses.fields(cls)
+    if f.metadata.get("pytree_node", True)
+]
+STATIC_INT = [
+    (OnlineParams, "n_max"),
+    (OnlineParams, "batch_size"),
+    (OnlineParams, "epochs"),
+    (ModifyParams, "n_batch"),
+    (PretrainParams, "n_samples"),
+    (PretrainParams, "batch_size"),
+    (PretrainParams, "epochs"),
+]
 
 
 @SETTINGS
@@ -269,11 +311,19 @@ def test_invalid_static_size_names_itself(field, bad):
         cls(**{name: bad})
 
 
-@pytest.mark.parametrize("kwargs,match", [
-    (dict(hidden=()), "hidden"), (dict(hidden=(8, 0)), "hidden"), (dict(hidden=(8.5,)), "hidden"), (dict(hidden=5), "hidden"),
-    (dict(bn_momentum=1.0), "bn_momentum"), (dict(bn_momentum=float("nan")), "bn_momentum"),
-    (dict(bn_epsilon=0.0), "bn_epsilon"), (dict(bn_epsilon=float("inf")), "bn_epsilon"),
-])
+@pytest.mark.parametrize(
+    "kwargs,match",
+    [
+        (dict(hidden=()), "hidden"),
+        (dict(hidden=(8, 0)), "hidden"),
+        (dict(hidden=(8.5,)), "hidden"),
+        (dict(hidden=5), "hidden"),
+        (dict(bn_momentum=1.0), "bn_momentum"),
+        (dict(bn_momentum=float("nan")), "bn_momentum"),
+        (dict(bn_epsilon=0.0), "bn_epsilon"),
+        (dict(bn_epsilon=float("inf")), "bn_epsilon"),
+    ],
+)
 def test_invalid_dan_config_names_itself(kwargs, match):
     """Bad network shapes or BatchNorm constants are refused by name."""
     with pytest.raises(ValueError, match=match):
@@ -285,18 +335,28 @@ def test_dan_config_accepts_a_list_and_stays_hashable():
     assert hash(DANConfig(hidden=[8, 8])) == hash(DANConfig(hidden=(8, 8)))
 
 
-@pytest.mark.parametrize("kwargs,match", [
-    (dict(update_every=0), "update_every"), (dict(update_every=1.5), "update_every"), (dict(dan_input="x"), "dan_input"),
-])
+@pytest.mark.parametrize(
+    "kwargs,match",
+    [
+        (dict(update_every=0), "update_every"),
+        (dict(update_every=1.5), "update_every"),
+        (dict(dan_input="x"), "dan_input"),
+    ],
+)
 def test_invalid_loop_config_names_itself(kwargs, match):
     """Static loop switches out of range are refused by name."""
     with pytest.raises(ValueError, match=match):
         LoopConfig(**kwargs)
 
 
-@pytest.mark.parametrize("kwargs,match", [
-    (dict(f_thre=300.0, f_fault=250.0), "f_fault"), (dict(f_fault=6000.0), "f_clip"), (dict(f_clip=0.0), "f_clip"),
-])
+@pytest.mark.parametrize(
+    "kwargs,match",
+    [
+        (dict(f_thre=300.0, f_fault=250.0), "f_fault"),
+        (dict(f_fault=6000.0), "f_clip"),
+        (dict(f_clip=0.0), "f_clip"),
+    ],
+)
 def test_inconsistent_safety_params_name_the_field(kwargs, match):
     """f_fault must exceed f_thre and fit within the sensor range f_clip."""
     with pytest.raises(ValueError, match=match):

@@ -5,8 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dan_jax import testing as tp
 from dan_jax import CommandParams, OnlineParams, PretrainParams, loop, online, pretrain, replay
+from dan_jax import testing as tp
 from dan_jax.loop import LoopConfig, LoopParams
 
 GEO = tp.GEOMETRIC
@@ -33,8 +33,11 @@ def closed_loop():
 @pytest.fixture(scope="module")
 def replayed(closed_loop):
     state0, _, _, rec, p_learn = closed_loop
-    fn = jax.jit(jax.vmap(lambda s, x, p: replay.replay(replay.dan(), s, x, p, (0, N_STEPS // 2, N_STEPS),
-                                                         PARAMS.online, window=64)))
+    fn = jax.jit(
+        jax.vmap(
+            lambda s, x, p: replay.replay(replay.dan(), s, x, p, (0, N_STEPS // 2, N_STEPS), PARAMS.online, window=64)
+        )
+    )
     return fn(state0.learner, rec.vectors["l_target"], p_learn)
 
 

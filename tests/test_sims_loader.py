@@ -75,7 +75,9 @@ def test_loader_geometric_model_matches_its_tendons(arm2):
     mujoco.mj_fwdPosition(arm2.mj_model, d)
     np.testing.assert_allclose(np.asarray(l + stretch_for_tension(s, arm2.muscle)), d.ten_length * 1e3, atol=0.05)
     tip = np.asarray(arm2.geometric.forward_kinematics(theta))
-    np.testing.assert_allclose(tip, d.site_xpos[mujoco.mj_name2id(arm2.mj_model, mujoco.mjtObj.mjOBJ_SITE, "tip")], atol=1e-5)
+    np.testing.assert_allclose(
+        tip, d.site_xpos[mujoco.mj_name2id(arm2.mj_model, mujoco.mjtObj.mjOBJ_SITE, "tip")], atol=1e-5
+    )
 
 
 def test_loader_arm_randomizes_and_reaches_target(arm2):
@@ -85,14 +87,27 @@ def test_loader_arm_randomizes_and_reaches_target(arm2):
     models, _ = randomize(arm2.nominal, jax.random.split(jax.random.key(0), 2))
     assert all(getattr(models.mjx, f).shape[0] == 2 for f in MJX_FIELDS)
     assert not np.array_equal(np.asarray(models.mjx.site_pos[0]), np.asarray(models.mjx.site_pos[1]))
-    zero = RandomizeParams(site_std=0.0, wire_std=0.0, stiffness_log_std=0.0, foam_lo=1.0, foam_hi=1.0,
-                           body_grow=0.0, jam_shift=0.0, friction_lo=0.02, friction_hi=0.02,
-                           damping_lo=1.0, damping_hi=1.0, payload=0.0)
+    zero = RandomizeParams(
+        site_std=0.0,
+        wire_std=0.0,
+        stiffness_log_std=0.0,
+        foam_lo=1.0,
+        foam_hi=1.0,
+        body_grow=0.0,
+        jam_shift=0.0,
+        friction_lo=0.02,
+        friction_hi=0.02,
+        damping_lo=1.0,
+        damping_hi=1.0,
+        payload=0.0,
+    )
     models, in_axes = randomize(arm2.nominal, jax.random.split(jax.random.key(0), 2), zero)
     target = jnp.array([0.5, 1.2], jnp.float32)
     l = arm2.geometric.muscle_length(target, jnp.float32(15.0))
     cmds = jnp.tile(l, (2, 150, 1))
     states = jax.vmap(arm2.plant.init, in_axes=(0, in_axes))(jax.random.split(jax.random.key(1), 2), models)
-    _, meas = jax.jit(batched_rollout(arm2.plant, in_axes))(jax.random.split(jax.random.key(2), 2), cmds, states, models)
+    _, meas = jax.jit(batched_rollout(arm2.plant, in_axes))(
+        jax.random.split(jax.random.key(2), 2), cmds, states, models
+    )
     assert bool(np.all(meas.extras.finite))
     assert np.all(np.abs(np.asarray(meas.theta[:, -1]) - np.asarray(target)) < 0.25)

@@ -165,7 +165,8 @@ def test_tiled_warp_loop_state_steps(warp_arm):
     models, axes = randomize(arm.nominal, jax.random.split(jax.random.key(1), n))
     v = network.init(jax.random.key(0), arm.plant.n_muscles)
     state = jax.vmap(lambda k, m: loop.init(k, arm.plant, arm.geometric, v, m, LoopParams()), in_axes=(0, axes))(
-        jax.random.split(jax.random.key(2), n), models)
+        jax.random.split(jax.random.key(2), n), models
+    )
     tiled = experiments.tile_state(state, 2)
     assert tiled.plant.data._impl.contact__dist.shape == state.plant.data._impl.contact__dist.shape
     assert tiled.plant.data.qpos.shape == (2 * n, arm.plant.n_joints)

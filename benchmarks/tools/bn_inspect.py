@@ -29,8 +29,12 @@ def build_parser():
     p = cli.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("checkpoint_dir", type=cli.checkpoint_dir(), help="the long run's --checkpoint-dir")
     p.add_argument("--arms", type=cli.arms, default=64)
-    p.add_argument("--impl", choices=["jax", "warp"], default="jax", help="physics backend the run used (its state tree)")
-    p.add_argument("--out", type=cli.out_file(new=True), default=None, help="write the JSON here (refused if the file exists)")
+    p.add_argument(
+        "--impl", choices=["jax", "warp"], default="jax", help="physics backend the run used (its state tree)"
+    )
+    p.add_argument(
+        "--out", type=cli.out_file(new=True), default=None, help="write the JSON here (refused if the file exists)"
+    )
     return p
 
 
@@ -57,9 +61,13 @@ def main(argv=None):
         for name, s in variables["batch_stats"].items():
             var = np.asarray(s["var"]).reshape(args.arms, -1)
             mean = np.abs(np.asarray(s["mean"])).reshape(args.arms, -1)
-            row[name] = {"max_var": float(var.max()), "median_arm_max_var": float(np.median(var.max(1))),
-                         "max_var_arm": int(var.max(1).argmax()), "max_abs_mean": float(mean.max()),
-                         "median_arm_max_abs_mean": float(np.median(mean.max(1)))}
+            row[name] = {
+                "max_var": float(var.max()),
+                "median_arm_max_var": float(np.median(var.max(1))),
+                "max_var_arm": int(var.max(1).argmax()),
+                "max_abs_mean": float(mean.max()),
+                "median_arm_max_abs_mean": float(np.median(mean.max(1))),
+            }
         for name, leaf in variables["params"].items():
             if "kernel" in leaf:
                 norm = np.linalg.norm(np.asarray(leaf["kernel"]).reshape(args.arms, -1), axis=1)

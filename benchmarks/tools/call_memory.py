@@ -42,21 +42,37 @@ def main(argv=None):
     pop = bench.population("sims", args.arms, 0, impl="jax")
     params = LoopParams(safety=SafetyParams(), online=OnlineParams(), commands=CommandParams())
     state = bench.init_states(pop, bench.initial_dan(pop, 0, True), params, 1, args.arms)
-    fn = loop.batched_rollout(pop.plant, pop.geometric, LoopConfig(update_slots=loop.auto_update_slots(args.arms)),
-                              model_axes=pop.axes)
+    fn = loop.batched_rollout(
+        pop.plant, pop.geometric, LoopConfig(update_slots=loop.auto_update_slots(args.arms)), model_axes=pop.axes
+    )
     trace = []
     for _ in range(args.calls // args.every):
-        state = runner.run(fn, state, pop.model, params, args.every * args.chunk, chunk=args.chunk,
-                           reduce=lambda r: jax.device_get(bench.chunk_sums(r)), progress=False)[0]
+        state = runner.run(
+            fn,
+            state,
+            pop.model,
+            params,
+            args.every * args.chunk,
+            chunk=args.chunk,
+            reduce=lambda r: jax.device_get(bench.chunk_sums(r)),
+            progress=False,
+        )[0]
         trimmed = bench.malloc_trim()
         trace.append(bench.memory_bytes()["rss_bytes"])
     # from the second point on: the first includes compilation and first allocations
     per_call = (trace[-1] - trace[1]) / (args.every * (len(trace) - 2))
-    out = {"benchmark": "call_memory", "config": vars(args), "trimmed": trimmed,
-           "rss_after_trim_MiB": [round(t / 2**20, 2) for t in trace], "held_bytes_per_call": per_call,
-           **bench.facts()}
-    print(f"RSS after trim every {args.every} calls: {' '.join(f'{t / 2**20:.1f}' for t in trace)} MiB; "
-          f"{per_call / 1024:.1f} KiB held per call of {args.chunk} steps x {args.arms} arms")
+    out = {
+        "benchmark": "call_memory",
+        "config": vars(args),
+        "trimmed": trimmed,
+        "rss_after_trim_MiB": [round(t / 2**20, 2) for t in trace],
+        "held_bytes_per_call": per_call,
+        **bench.facts(),
+    }
+    print(
+        f"RSS after trim every {args.every} calls: {' '.join(f'{t / 2**20:.1f}' for t in trace)} MiB; "
+        f"{per_call / 1024:.1f} KiB held per call of {args.chunk} steps x {args.arms} arms"
+    )
     path = bench.write(args.out, "call_memory.json", out)
     if path:
         print(f"wrote {path}")

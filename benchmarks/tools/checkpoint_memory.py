@@ -53,8 +53,14 @@ def run(mode: str, leaves: int, saves: int, every: int, fresh: bool = False) -> 
         shutil.rmtree(d, ignore_errors=True)
     first, last = trace[0], trace[-1]
     per_save = (last["rss_mib"] - first["rss_mib"]) / max(last["saves"] - first["saves"], 1)
-    return {"mode": mode, "fresh": fresh, "leaves": leaves, "bytes": leaves * 64 * 50 * 4, "trace": trace,
-            "mib_per_save_after_first_point": per_save}
+    return {
+        "mode": mode,
+        "fresh": fresh,
+        "leaves": leaves,
+        "bytes": leaves * 64 * 50 * 4,
+        "trace": trace,
+        "mib_per_save_after_first_point": per_save,
+    }
 
 
 def build_parser():
@@ -62,11 +68,20 @@ def build_parser():
     p.add_argument("--leaves", type=cli.count(1, 10**6), default=400)
     p.add_argument("--saves", type=cli.count(1, 10**6), default=160)
     p.add_argument("--every", type=cli.count(), default=20, help="record RSS every this many saves")
-    p.add_argument("--modes", nargs="+", default=["dan_jax"], choices=["dan_jax", "raw", "reuse"],
-                   help="several share one process (later ones start from the earlier ones' memory): "
-                        "for comparable figures run one per process, as docs/reliability.md does")
-    p.add_argument("--fresh", action="store_true", help="new arrays before every save (a run's state is new "
-                   "after every window); without it the same arrays are saved again")
+    p.add_argument(
+        "--modes",
+        nargs="+",
+        default=["dan_jax"],
+        choices=["dan_jax", "raw", "reuse"],
+        help="several share one process (later ones start from the earlier ones' memory): "
+        "for comparable figures run one per process, as docs/reliability.md does",
+    )
+    p.add_argument(
+        "--fresh",
+        action="store_true",
+        help="new arrays before every save (a run's state is new "
+        "after every window); without it the same arrays are saved again",
+    )
     p.add_argument("--out", type=cli.out_dir(), default=None)
     return p
 
@@ -86,10 +101,15 @@ def main(argv=None):
     for mode in args.modes:
         r = run(mode, args.leaves, args.saves, args.every, args.fresh)
         results.append(r)
-        print(f"{mode:8s}: {' '.join(str(round(t['rss_mib'])) for t in r['trace'])} MiB; "
-              f"{r['mib_per_save_after_first_point']:.3f} MiB per save")
-    bench.write(args.out, "checkpoint_memory.json", {"benchmark": "checkpoint_memory", "config": vars(args),
-                                                      "results": results, **bench.facts()})
+        print(
+            f"{mode:8s}: {' '.join(str(round(t['rss_mib'])) for t in r['trace'])} MiB; "
+            f"{r['mib_per_save_after_first_point']:.3f} MiB per save"
+        )
+    bench.write(
+        args.out,
+        "checkpoint_memory.json",
+        {"benchmark": "checkpoint_memory", "config": vars(args), "results": results, **bench.facts()},
+    )
 
 
 if __name__ == "__main__":

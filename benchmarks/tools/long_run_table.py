@@ -48,17 +48,21 @@ def ran_on(h: dict) -> str:
 
 
 def table(history: list) -> str:
-    rows = ["| t [s] | ran on | wall [s] | agreement | balanced acc. | data kept | updates | loss mean / max | BN max \\|mean\\| "
-            "| BN var range | median arm's max var | RSS [MiB] | RSS after trim [MiB] |",
-            "|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    rows = [
+        "| t [s] | ran on | wall [s] | agreement | balanced acc. | data kept | updates | loss mean / max | BN max \\|mean\\| "
+        "| BN var range | median arm's max var | RSS [MiB] | RSS after trim [MiB] |",
+        "|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
     for h in history:
         bn = h["bn"]
         loss = f"{fmt(h['loss_mean'], '.3f')} / {fmt(h['loss_max'], '.3f')}"
-        rows.append(f"| {h['t_robot_s']:.0f} | {ran_on(h)} | {h['wall_s']:.0f} | {h['agreement']:.3f} | {h['balanced_accuracy']:.3f} "
-                    f"| {h['data_kept']} | {h['updates']} | {loss} | {bn['max_abs_mean']:.2f} "
-                    f"| {bn['min_var']:.3f}–{bn['max_var']:.2f} | {fmt(bn.get('median_arm_max_var'), '.2f')} "
-                    f"| {h['rss_bytes'] / 2**20:.0f} "
-                    f"| {fmt(h['rss_after_trim_bytes'] / 2**20 if 'rss_after_trim_bytes' in h else None, '.0f')} |")
+        rows.append(
+            f"| {h['t_robot_s']:.0f} | {ran_on(h)} | {h['wall_s']:.0f} | {h['agreement']:.3f} | {h['balanced_accuracy']:.3f} "
+            f"| {h['data_kept']} | {h['updates']} | {loss} | {bn['max_abs_mean']:.2f} "
+            f"| {bn['min_var']:.3f}–{bn['max_var']:.2f} | {fmt(bn.get('median_arm_max_var'), '.2f')} "
+            f"| {h['rss_bytes'] / 2**20:.0f} "
+            f"| {fmt(h['rss_after_trim_bytes'] / 2**20 if 'rss_after_trim_bytes' in h else None, '.0f')} |"
+        )
     return "\n".join(rows)
 
 
@@ -68,32 +72,41 @@ def summary(history: list, labels: list) -> dict:
         procs.setdefault(lab, []).append(h)
     out = {}
     for lab, ws in procs.items():
-        out[lab] = {"windows": f"{history.index(ws[0]) + 1}-{history.index(ws[-1]) + 1}",
-                    # older windows do not record it (in long_run_hour those all ran on the CPU)
-                    "device": ws[0].get("device", "not recorded"),
-                    "rss_first_MiB": round(ws[0]["rss_bytes"] / 2**20),
-                    "rss_last_MiB": round(ws[-1]["rss_bytes"] / 2**20),
-                    "rss_growth_MiB": round((ws[-1]["rss_bytes"] - ws[0]["rss_bytes"]) / 2**20),
-                    **({"rss_after_trim_first_last_MiB": [round(t[0] / 2**20), round(t[-1] / 2**20)]}
-                       if (t := [h["rss_after_trim_bytes"] for h in ws if "rss_after_trim_bytes" in h]) else {}),
-                    "wall_s": round(sum(h["wall_s"] for h in ws)),
-                    # a process's first window includes its compile
-                    "wall_s_first": round(ws[0]["wall_s"]),
-                    "wall_s_median_after_first": round(statistics.median(h["wall_s"] for h in ws[1:])) if ws[1:] else None}
+        out[lab] = {
+            "windows": f"{history.index(ws[0]) + 1}-{history.index(ws[-1]) + 1}",
+            # older windows do not record it (in long_run_hour those all ran on the CPU)
+            "device": ws[0].get("device", "not recorded"),
+            "rss_first_MiB": round(ws[0]["rss_bytes"] / 2**20),
+            "rss_last_MiB": round(ws[-1]["rss_bytes"] / 2**20),
+            "rss_growth_MiB": round((ws[-1]["rss_bytes"] - ws[0]["rss_bytes"]) / 2**20),
+            **(
+                {"rss_after_trim_first_last_MiB": [round(t[0] / 2**20), round(t[-1] / 2**20)]}
+                if (t := [h["rss_after_trim_bytes"] for h in ws if "rss_after_trim_bytes" in h])
+                else {}
+            ),
+            "wall_s": round(sum(h["wall_s"] for h in ws)),
+            # a process's first window includes its compile
+            "wall_s_first": round(ws[0]["wall_s"]),
+            "wall_s_median_after_first": round(statistics.median(h["wall_s"] for h in ws[1:])) if ws[1:] else None,
+        }
     late = [h for h in history if h["t_robot_s"] > 120]
     out["since t > 120 s"] = {
         "agreement": [min(h["agreement"] for h in late), max(h["agreement"] for h in late)] if late else None,
         "balanced_accuracy": [min(h["balanced_accuracy"] for h in late), max(h["balanced_accuracy"] for h in late)]
-        if late else None,
-        "all_finite": all(h["loss_nonfinite"] == 0 and h["learner_nonfinite_arms"] == 0 and h["bn"]["finite"]
-                          for h in history),
+        if late
+        else None,
+        "all_finite": all(
+            h["loss_nonfinite"] == 0 and h["learner_nonfinite_arms"] == 0 and h["bn"]["finite"] for h in history
+        ),
     }
     return out
 
 
 def build_parser():
     p = cli.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("run", type=cli.directory(containing="long_run.json"), help="long_run.py --out folder (long_run.json, log*.txt)")
+    p.add_argument(
+        "run", type=cli.directory(containing="long_run.json"), help="long_run.py --out folder (long_run.json, log*.txt)"
+    )
     p.add_argument("--summary", action="store_true", help="also print per-process memory and wall time")
     return p
 
