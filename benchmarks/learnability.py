@@ -46,7 +46,6 @@ from __future__ import annotations
 import argparse
 import functools
 import json
-import os
 import time
 from pathlib import Path
 
@@ -73,6 +72,7 @@ from dan_jax import (
 from dan_jax import labels as dj_labels
 from dan_jax.loop import LoopConfig, LoopParams
 from dan_jax.params import DANConfig
+from sims.scripts import write_json
 
 LABELS = ("paper", "tension", "within")
 INPUTS = ("l", "l+f", "l+dl")
@@ -834,17 +834,7 @@ def merge(p, paths, out):
 
 
 def _write(out, result, timing):
-    tmp = out / "learnability.json.tmp"
-    tmp.write_text(json.dumps({**result, "timing": timing}, indent=1, default=_json))
-    os.replace(tmp, out / "learnability.json")
-
-
-def _json(o):
-    if isinstance(o, (np.floating, np.integer)):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    return str(o)
+    write_json(out / "learnability.json", {**result, "timing": timing})
 
 
 if __name__ == "__main__":

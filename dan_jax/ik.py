@@ -38,8 +38,7 @@ where ``w_j*`` is level ``j``'s optimal slack (its signed violation). Since ``w*
 unique, this is exactly "a lower level never degrades a higher one". Frozen
 *equality* rows are eliminated rather than passed to the QP: ``dtheta =
 dtheta_{k-1} + N z`` with ``N`` the orthogonal projector onto their null space
-(SVD
-singular values below ``rank_tol`` count as null, which only lets a lower
+(SVD; singular values below ``rank_tol`` count as null, which only lets a lower
 level move a higher one along directions it barely sees). What remains is an
 inequality-only QP in ``(z, w)``, solved by :func:`dan_jax.qp.solve_qp`.
 
@@ -65,11 +64,9 @@ arms. A fixed-iteration dense primal-dual interior point is ~100 lines, has no
 data-dependent control flow, takes masked rows as ``0 <= 1`` and never returns NaN
 (refused steps keep the last iterate). ``qpax`` (PyPI, 0.1.x) is the same method
 family (primal-dual IPM, jit/vmap-able) plus implicit differentiation we do not
-need
-its KKT reduction follows cvxopt, whose documented condition is a full-row-
+need; its KKT reduction follows cvxopt, whose documented condition is a full-row-
 rank equality matrix, which frozen priority levels violate as soon as a Jacobian is
-singular or two levels share a direction (we did not test qpax on such stacks
-we
+singular or two levels share a direction (we did not test qpax on such stacks; we
 remove equalities with an SVD null-space projector instead, and the IPM then sees
 inequalities only). Getting float32 right also needed choices a generic solver
 does not make for us (augmented KKT with LU, no absolute stopping test, see
@@ -81,16 +78,13 @@ The DAN loop (:func:`solve_avoiding`)
 -------------------------------------
 solve -> ``l = geometric.muscle_length(theta, f_target)`` [mm] -> ``p = danger_fn(l)``;
 if ``p > p_threshold`` (0.1) add ``theta`` to the avoidance set and re-solve from the
-same ``theta0``
-stop when safe or after ``max_tries`` solves. Everything has fixed
-shapes (``lax.while_loop`` over tries
-avoidance set of capacity ``max_tries``).
+same ``theta0``; stop when safe or after ``max_tries`` solves. Everything has fixed
+shapes (``lax.while_loop`` over tries; avoidance set of capacity ``max_tries``).
 
 The paper's avoidance row says only "be ``d`` away from there", not in which
 direction the danger falls, so with a small null space a re-solve can land on
 another dangerous posture (seen on a planar 3-link arm). ``level2="gradient"``
-pushes down the predicted danger itself and usually needs no re-solve
-pass the
+pushes down the predicted danger itself and usually needs no re-solve; pass the
 DAN's logit (``logit_fn``) so that saturated predictions keep a gradient.
 ``retry_starts`` [ours] starts each re-solve elsewhere instead, so it may reach
 another branch of the target's solutions: on the randomized arms of
@@ -99,8 +93,7 @@ first solutions, but seldom within the local reach of the avoidance rows.
 
 Units: angles [rad], positions in the task's units ([m] for ``fk``), lengths [mm].
 
-Example (a planar 3-link arm
-the DAN stand-in calls the first solution dangerous)::
+Example (a planar 3-link arm; the DAN stand-in calls the first solution dangerous)::
 
     >>> import jax, jax.numpy as jnp
     >>> from dan_jax import ik
@@ -179,8 +172,7 @@ class IKParams:
         direction counts as null (free for lower levels).
       iterations: static, maximum Gauss-Newton iterations per solve.
       qp_iterations: static, interior-point iterations per level QP.
-      max_tries: static, solves in :func:`solve_avoiding` (1 + re-solves)
-      also the
+      max_tries: static, solves in :func:`solve_avoiding` (1 + re-solves); also the
         avoidance-set capacity.
       level2: static, ``"posture"`` (the paper) or ``"gradient"`` (posture rows plus
         the linearised DAN danger) [ours].
@@ -344,11 +336,9 @@ def solve_hierarchy(
     """One strictly prioritized linear step (Kanoun's cascade of QPs).
 
     Args:
-      tasks: levels, highest priority first
-      each a :class:`LinearTask` with ``n``
+      tasks: levels, highest priority first; each a :class:`LinearTask` with ``n``
         columns (row counts may differ).
-      dx_lower, dx_upper: (n,) hard bounds on the step, kept at every level
-      must
+      dx_lower, dx_upper: (n,) hard bounds on the step, kept at every level; must
         contain 0 (the step "stay" is always feasible).
       damping: ridge ``1/2 damping |dx - dx_{k-1}|^2`` per level.
       rank_tol: singular value below which a frozen equality direction is free.
@@ -533,20 +523,17 @@ def solve(
       x_ref: (k,) target of ``fk`` [m].
       fk: ``theta (n,) -> x (k,)``, differentiable (``jax.jacfwd`` gives ``J``).
       lower, upper: (n,) [rad] joint limits, hard at every level.
-      avoid: (K, n) [rad] avoidance postures
-      ``avoid_mask`` (K,) bool says which
+      avoid: (K, n) [rad] avoidance postures; ``avoid_mask`` (K,) bool says which
         are stored (K may be 0).
       params: :class:`IKParams`.
       danger: ``theta (n,) -> p ()`` in [0, 1]; ``level2="gradient"`` needs it or
         ``danger_logit``.
-      danger_logit: optional ``theta (n,) -> logit p ()``
-      preferred by the gradient
+      danger_logit: optional ``theta (n,) -> logit p ()``; preferred by the gradient
         variant because a float32 sigmoid saturates (p rounds to 1) beyond logit ~17.
 
     Returns:
       ``(theta, info)``: ``theta`` within ``[lower, upper]``, never NaN for finite
-      inputs
-      ``info.status`` a :class:`Status`. An unreachable target returns the
+      inputs; ``info.status`` a :class:`Status`. An unreachable target returns the
       best least-squares posture with ``Status.LEVEL1_INFEASIBLE``.
 
     Jit/vmap: close over ``fk``/``danger`` (callables are static), e.g.
@@ -773,18 +760,15 @@ def solve_avoiding(
       f_target: (m,) [N] target tensions passed to ``muscle_length``.
       params: :class:`IKParams`.
       logit_fn: optional ``l (m,) -> logit p`` (e.g. ``network.logit``) for the
-        gradient variant, which linearises the logit
-        without it the logit is taken
+        gradient variant, which linearises the logit; without it the logit is taken
         from ``danger_fn``'s p, exact until p rounds to 1 in float32.
       known_avoid: optional (K0, n) [rad] postures known to be dangerous.
       known_mask: optional (K0,) bool, which rows of ``known_avoid`` are stored
         (default: all).
       retry_starts: optional (max_tries - 1, n) [rad] start posture of each re-solve
-        [ours]
-        default ``theta0`` every time (the paper). The avoidance rows are
+        [ours]; default ``theta0`` every time (the paper). The avoidance rows are
         linearised where the solve starts, so they push the posture along the
-        target's solution set only locally
-        a re-solve from elsewhere can land on
+        target's solution set only locally; a re-solve from elsewhere can land on
         another branch of it (elbow up instead of down, another swivel), which is where
         the safe postures of a dangerous target often are. Clipped to the limits;
         non-finite rows fall back to ``theta0``.

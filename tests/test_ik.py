@@ -42,8 +42,7 @@ def _rot(axis: int, q, v):
 def fk(q):
     """Shoulder yaw/pitch, upper arm 0.3 m, roll, elbow, forearm 0.25 m, roll, hand 0.05 m.
 
-    Hanging arm, theta [rad] -> x [m]
-    written inside-out on vectors (a tiny program).
+    Hanging arm, theta [rad] -> x [m]; written inside-out on vectors (a tiny program).
     """
     v = _rot(2, q[4], jnp.array([0.0, 0.0, -0.05])) + jnp.array([0.0, 0.0, -0.25])
     v = _rot(0, q[2], _rot(1, q[3], v)) + jnp.array([0.0, 0.0, -0.3])
