@@ -72,12 +72,11 @@ from dan_jax import (
 from dan_jax import labels as dj_labels
 from dan_jax.loop import LoopConfig, LoopParams
 from dan_jax.params import DANConfig
-from sims.scripts import write_json
+from sims.scripts import CONTROL_DT, write_json
 
 LABELS = ("paper", "tension", "within")
 INPUTS = ("l", "l+f", "l+dl")
 CAUSES = ("pulley_jam", "foam", "torso", "joint_limit", "antagonist")
-CONTROL_DT = 0.008  # [s] the built-in arm's control period (checked against the plant in main)
 THRESHOLDS = np.concatenate([[0.005, 0.01, 0.02, 0.03], np.arange(0.05, 0.96, 0.05), [0.97, 0.98, 0.99, 0.995]])
 
 
