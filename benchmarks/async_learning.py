@@ -1,4 +1,4 @@
-"""How much does the asynchronous learner's delay change what the DAN learns? (issue 24, item 2)
+"""How much the asynchronous learner's delay changes what the DAN learns: sync vs async on one recorded stream.
 
 One recorded stream per arm, replayed through ``dan_jax.controller`` under each schedule:
 
@@ -17,10 +17,10 @@ MuJoCo C (``sims.mjc``), the paper's random motion, the safety mechanism in the 
 network, so every schedule sees exactly the same stream and differs only in learning.
 Each network snapshot (0, 1/3, 2/3, 3/3 of the training time) is scored on another
 random motion of the same arm (its own recorded stream): agreement of ``p_pred > 0.1``
-with the label (the paper's number), balanced accuracy, and ROC-AUC (rank statistic).
+with the label (the paper's number), balanced accuracy, and ROC-AUC (``dan_jax.metrics.roc_auc``).
 
     python benchmarks/async_learning.py --quick --out runs/async   # 2 arms, 60 s (CPU, minutes)
-    python benchmarks/async_learning.py --out runs/async           # 8 arms, 300 s (the issue's question)
+    python benchmarks/async_learning.py --out runs/async           # 8 arms, 300 s (resolves a 2-point difference)
 """
 
 from __future__ import annotations
@@ -45,25 +45,6 @@ from dan_jax import (
 )
 from dan_jax.controller import ControllerConfig, ControllerParams
 from sims import bench
-
-
-def roc_auc(score: np.ndarray, label: np.ndarray) -> float:
-    """Area under the ROC curve by ranks (Mann-Whitney U; ties get their mean rank). NaN if one class is absent."""
-    score, pos = np.asarray(score, np.float64), np.asarray(label) > 0.5
-    n_pos, n_neg = int(pos.sum()), int((~pos).sum())
-    if n_pos == 0 or n_neg == 0:
-        return float("nan")
-    order = np.argsort(score, kind="mergesort")
-    ranks = np.empty(len(score))
-    s = score[order]
-    i = 0
-    while i < len(s):  # mean rank over each run of ties
-        j = i
-        while j + 1 < len(s) and s[j + 1] == s[i]:
-            j += 1
-        ranks[order[i : j + 1]] = 0.5 * (i + j) + 1.0
-        i = j + 1
-    return float((ranks[pos].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
 
 
 def motion(arm, key, n: int) -> np.ndarray:
@@ -204,7 +185,7 @@ def main(argv=None):
                         t_s=step * dt,
                         agreement=float(sc.agreement),
                         balanced_accuracy=float(sc.balanced_accuracy),
-                        roc_auc=roc_auc(pr, s["y_ev"]),
+                        roc_auc=float(metrics.roc_auc(jnp.asarray(pr), jnp.asarray(s["y_ev"]))),
                     )
                 )
             rows[name].append(dict(arm=s["arm"], updates=n_upd, snapshots=per))
