@@ -31,6 +31,8 @@
 # determinism runs benchmarks/determinism.py (DET_ARMS 256 x DET_STEPS 5000) in four processes:
 # two as they are, two with XLA_FLAGS=--xla_gpu_deterministic_ops=true; compare their digests.
 # learnability_ceilings + learnability_online: benchmarks/learnability.py (LEARN_ARMS, 256).
+# modification_tension / online_learning_tension: --dan-input length+tension [ours];
+# modification_lookahead: --judge lookahead (LOOKAHEAD steps, 10), the simulation-only ceiling.
 set -u
 OUT=${1:?usage: gpu_experiments.sh OUT [JOB ...]}
 shift
@@ -60,6 +62,15 @@ for job in $JOBS; do
                        --eval-seconds "${MOD_EVAL:-60}" --chunk 250 --no-progress --out "$OUT/$job" ;;
     modification_approach) run "$job" python examples/muscle_modification.py --arms 256 --seconds 300 ${DAN_ARGS[@]+"${DAN_ARGS[@]}"} \
                        --eval-seconds "${MOD_EVAL:-60}" --chunk 250 --method approach --slew 2 --no-progress --out "$OUT/$job" ;;
+    # [ours] the DAN on lengths and the tension before the command, learned here for 300 s (no --dan: its
+    # networks have 2m inputs), and the look-ahead judge: the ceiling of the same method on the same arms
+    modification_tension) run "$job" python examples/muscle_modification.py --arms 256 --seconds 300 --dan-input length+tension \
+                       --eval-seconds "${MOD_EVAL:-60}" --chunk 250 --method approach --slew 2 --no-progress --out "$OUT/$job" ;;
+    modification_lookahead) run "$job" python examples/muscle_modification.py --arms 256 --seconds 300 ${DAN_ARGS[@]+"${DAN_ARGS[@]}"} \
+                       --eval-seconds "${MOD_EVAL:-60}" --chunk 250 --method approach --slew 2 --judge lookahead \
+                       --horizon "${LOOKAHEAD:-10}" --no-progress --out "$OUT/$job" ;;
+    online_learning_tension) run "$job" python examples/online_learning.py --arms 256 --seconds 300 --eval-seconds "${OL_EVAL:-60}" \
+                       --dan-input length+tension --chunk 500 --no-progress --out "$OUT/$job" ;;
     # prioritized_ik runs every variant in one process; _posture (with the executed-feedback
     # variant) and _gradient split it in two processes that compile side by side.
     prioritized_ik|prioritized_ik_posture|prioritized_ik_gradient)

@@ -438,6 +438,15 @@ def online_curves(args, rec, labels, dan0, arm, key):
     A = x.shape[0]
     xva, xte = rec["l"][:, val], rec["l"][:, test]
     base = jax.tree.map(lambda a: np.broadcast_to(np.asarray(a), (A,) + np.shape(a)), dan0)
+    wide = jax.tree.map(lambda a: np.asarray(a), network.with_tension(base))
+    inputs = {
+        "l": (x, xva, xte),
+        "l+f": (
+            features(rec, "l+f", list(range(S - 1))).reshape(A, -1, 2 * x.shape[-1]),
+            features(rec, "l+f", [val])[:, 0],
+            features(rec, "l+f", [test])[:, 0],
+        ),
+    }
 
     # fleet prior: 2 folds; each arm starts from the prior of the other fold's streams (training part)
     t0 = time.perf_counter()
@@ -474,22 +483,30 @@ def online_curves(args, rec, labels, dan0, arm, key):
         ],
         [("n_max=300", OnlineParams(n_max=300), base, ps["paper"])],
         [("n_max=1000", OnlineParams(n_max=1000), base, ps["paper"])],
+        # [ours] the DAN on [l, f before the command] (LoopConfig(dan_input="length+tension")),
+        # from the same pretrained DAN with zero tension weights
+        [
+            ("input=l+f", paper, wide, ps["paper"]),
+            ("input=l+f,balanced", balanced, wide, ps["paper"]),
+            ("input=l+f,label=tension", paper, wide, ps["tension"]),
+        ],
     ]
     curves, timing = {}, {"fleet_prior_s": t_prior}
     learner = replay.dan()
     for group in groups:
-        states, params, p = replay_dan(group, x, args.window)
-        res, wall = run_replay(learner, states, x, p, params, snaps, args.window)
+        xs, xva_g, xte_g = inputs["l+f" if group[0][0].startswith("input=l+f") else "l"]
+        states, params, p = replay_dan(group, xs, args.window)
+        res, wall = run_replay(learner, states, xs, p, params, snaps, args.window)
         timing["+".join(g[0] for g in group)] = {"wall_s": wall, "iterations_max": int(np.max(res.iterations))}
         print(f"  replay {[g[0] for g in group]}: {wall:.0f} s, {int(np.max(res.iterations))} iterations", flush=True)
         for vi, (name, _, _, _) in enumerate(group):
-            lab = name.split("=")[1] if name.startswith("label=") else "paper"
+            lab = dict(kv.split("=") for kv in name.split(",") if "=" in kv).get("label", "paper")
             kept = np.asarray(res.kept[vi]).reshape(A, -1)
             curves[name] = curve(
                 res.snapshots,
                 vi,
-                xva,
-                xte,
+                xva_g,
+                xte_g,
                 labels[lab][:, val],
                 labels[lab][:, test],
                 times,
@@ -593,13 +610,13 @@ def table(result) -> str:
     t = result["online_times_s"]
     i300 = t.index(min(t, key=lambda v: abs(v - 300.0)))  # the paper's 300 s of learning (or the nearest snapshot)
     last = len(t) - 1
-    ceil = result["ceilings"]["per_arm/l/paper/64x64"]
     base = result["baseline_test"]["paper"]
     names = [n for n in c if c[n]["label"] == "paper" and n != "kernel_peer"]
     best = max(names, key=lambda n: c[n]["balanced@t"][i300] or 0.0)
     lines = [
         f"Test motion: {result['config']['segment_seconds']:g} s per arm, {result['config']['arms']} arms, "
-        f"label `dl > 0` (the paper's), input `l`; device {result['device']}.",
+        f"label `dl > 0` (the paper's), input `l` unless named (`l+f`: with the tension measured before the command); "
+        f"device {result['device']}.",
         "",
         "| | agreement @0.1 | balanced acc. @0.1 | recall @0.1 | precision @0.1 | ROC-AUC | PR-AUC |",
         "|---|---:|---:|---:|---:|---:|---:|",
@@ -619,11 +636,15 @@ def table(result) -> str:
             f"| {label} | {_fmt(r['agreement@t'][i])} | {_fmt(r['balanced@t'][i])} | {_fmt(r['recall@t'][i])} | "
             f"{_fmt(r['precision@t'][i])} | {_fmt(r['roc_auc'][i])} | {_fmt(r['pr_auc'][i])} |"
         )
-    lines.append(
-        f"| ceiling: offline per arm (m-64-64-1, {result['config']['train_seconds']:g} s) | "
-        f"{_fmt(ceil['agreement@0.1'])} | {_fmt(ceil['balanced_accuracy@0.1'])} | {_fmt(ceil['recall@0.1'])} | "
-        f"{_fmt(ceil['precision@0.1'])} | {_fmt(ceil['roc_auc'])} | {_fmt(ceil['pr_auc'])} |"
-    )
+    for what, name in (("input `l`", "per_arm/l/paper/64x64"), ("input `l+f` [ours]", "per_arm/l+f/paper/64x64")):
+        ceil = result["ceilings"].get(name)
+        if ceil is None:
+            continue
+        lines.append(
+            f"| ceiling: offline per arm, {what} (64-64, {result['config']['train_seconds']:g} s) | "
+            f"{_fmt(ceil['agreement@0.1'])} | {_fmt(ceil['balanced_accuracy@0.1'])} | {_fmt(ceil['recall@0.1'])} | "
+            f"{_fmt(ceil['precision@0.1'])} | {_fmt(ceil['roc_auc'])} | {_fmt(ceil['pr_auc'])} |"
+        )
     lines += [
         "",
         "Ceilings by input and label (offline per arm unless named; best threshold chosen on the validation motion):",

@@ -34,9 +34,9 @@ this study only]:
   search nor the snap back to ``l_ref`` when the flag clears can jump.
 
 With the defaults (``n_iter = 30``, everything else off) it is the library's modify step
-(checked at start-up against :func:`dan_jax.modify.modify`). The closed loop's call of
-``modify.modify`` is redirected to :func:`study_modify` while the rollout is traced (the
-library itself is not changed).
+(checked at start-up against :func:`dan_jax.modify.modify`). The closed loop runs it as its
+pluggable modification (``LoopConfig(modifier=study_modify)``, with the stacked
+:class:`StudyParams` as ``LoopParams.modify``).
 
     # one batch ("off" is prepended); on a 2-core CPU keep it to ~4 settings (~2 min each)
     python benchmarks/modification_study.py --dan out/online_learning_v3/dan \
@@ -52,14 +52,12 @@ an accelerator.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import dataclasses
 import itertools
 import json
 import math
 import sys
 import time
-import types
 from pathlib import Path
 from typing import Any
 
@@ -180,17 +178,6 @@ def study_modify(h, l_ref, l_current, sp: StudyParams):
         finite=jnp.all(jnp.isfinite(out)),
     )
     return out, info
-
-
-@contextlib.contextmanager
-def redirected_modify():
-    """While tracing, the loop's ``modify.modify`` is :func:`study_modify`."""
-    saved = loop.modify
-    loop.modify = types.SimpleNamespace(modify=study_modify)
-    try:
-        yield
-    finally:
-        loop.modify = saved
 
 
 def check_equivalence():
@@ -624,7 +611,7 @@ def main(argv=None):
     tiled_models = experiments._tile(models, S, axes)
     params = stack_params(settings, N, base)
 
-    cfg = LoopConfig(learn=False, modify=True, record_vectors=True)
+    cfg = LoopConfig(learn=False, modify=True, record_vectors=True, modifier=study_modify)
     fn = loop.batched(loop.make_rollout(arm.plant, arm.geometric, cfg), model_axes=axes, params_axes=0)
     n_steps = int(round(args.eval_seconds / dt))
     n_steps -= n_steps % args.chunk
@@ -632,22 +619,19 @@ def main(argv=None):
     t0 = time.perf_counter()
     t_compile = None
     done = 0
-    # The redirect stays on for the whole run: a retrace outside it would silently use the
-    # library's modify (StudyParams has its field names) and ignore this study's knobs.
-    with redirected_modify():
-        while done < n_steps:
-            state, rec = fn(state, tiled_models, params, args.chunk)
-            col(rec)
-            done += args.chunk
-            el = time.perf_counter() - t0
-            if t_compile is None:
-                t_compile = el
-                t0 = time.perf_counter()
-                el = 0.0
-            print(f"  {done * dt:6.1f} / {n_steps * dt:.0f} s robot time, {el:6.0f} s wall", flush=True)
-            if args.max_wall and time.perf_counter() - t_start > args.max_wall:
-                print("stopping early (--max-wall)", flush=True)
-                break
+    while done < n_steps:
+        state, rec = fn(state, tiled_models, params, args.chunk)
+        col(rec)
+        done += args.chunk
+        el = time.perf_counter() - t0
+        if t_compile is None:
+            t_compile = el
+            t0 = time.perf_counter()
+            el = 0.0
+        print(f"  {done * dt:6.1f} / {n_steps * dt:.0f} s robot time, {el:6.0f} s wall", flush=True)
+        if args.max_wall and time.perf_counter() - t_start > args.max_wall:
+            print("stopping early (--max-wall)", flush=True)
+            break
     print(f"compiled programs: {fn.n_compiled}", flush=True)
     t_run = time.perf_counter() - t0
     eval_s = done * dt

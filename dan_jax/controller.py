@@ -48,7 +48,7 @@ Example::
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable, NamedTuple
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -78,6 +78,11 @@ class ControllerConfig:
         (the paper; its worst case is the latency tail); ``"async"`` [ours]: the step only
         buffers and marks ``learner.pending``; :class:`dan_jax.driver.AsyncLearner` trains
         on a snapshot in a worker thread and swaps the weights in between periods.
+      dan_input: ``"length"`` (the paper) or ``"length+tension"`` [ours]: the DAN (2m
+        inputs, :func:`dan_jax.network.with_tension`) sees the target and the reading the
+        call got (see :class:`dan_jax.loop.LoopConfig`).
+      modifier: ``None`` (the paper's modification) or a pluggable length-space search,
+        as :attr:`dan_jax.loop.LoopConfig.modifier`.
     """
 
     learn: bool = True
@@ -85,18 +90,30 @@ class ControllerConfig:
     label: Callable = labels.safety_active
     dan: DANConfig = DANConfig()
     schedule: str = "sync"
+    dan_input: str = "length"
+    modifier: Callable | None = None
 
     def __post_init__(self):
+        if self.dan_input not in ("length", "length+tension"):
+            raise ValueError(f"ControllerConfig.dan_input must be 'length' or 'length+tension', got {self.dan_input!r}")
         if self.schedule not in SCHEDULES:
             raise ValueError(f"ControllerConfig.schedule must be one of {SCHEDULES}, got {self.schedule!r}")
         if not callable(self.label):
             raise ValueError(
                 f"ControllerConfig.label must be a function (safety_info, reading) -> p, got {self.label!r}"
             )
+        self.loop_config()  # the loop's own checks (e.g. of modifier), at construction
 
     def loop_config(self) -> LoopConfig:
         """The :class:`dan_jax.loop.LoopConfig` whose step this controller reproduces."""
-        return LoopConfig(learn=self.learn, modify=self.modify, label=self.label, dan=self.dan)
+        return LoopConfig(
+            learn=self.learn,
+            modify=self.modify,
+            label=self.label,
+            dan=self.dan,
+            dan_input=self.dan_input,
+            modifier=self.modifier,
+        )
 
 
 class ControllerState(NamedTuple):
@@ -106,6 +123,8 @@ class ControllerState(NamedTuple):
     p_pred: jax.Array  # () the DAN's prediction for l_target when it was chosen
     has_prev: jax.Array  # () bool, a command was sent: the next reading labels it
     t: jax.Array  # () int32 steps taken
+    # (m,) [N] the reading l_target was chosen with, for a DAN on [l, f]; () for a length DAN
+    f_prev: Any = ()
 
 
 class Extras(NamedTuple):
@@ -147,7 +166,8 @@ def init(
       key: PRNG key of the learner (shuffling).
       variables: DAN variables (:func:`dan_jax.pretrain.pretrain`, or a DAN learned in
         simulation: see docs/robot.md).
-      n_muscles: ``m``; must match the network's input.
+      n_muscles: ``m``; the network takes ``m`` inputs, or ``2m`` (lengths and tensions,
+        for ``ControllerConfig(dan_input="length+tension")``).
       params: controller parameters (only ``online`` is read here).
       l_current: (m,) [mm] the robot's current commanded lengths: where the first
         modification search starts, and what a non-finite first ``l_ref`` holds.
@@ -155,8 +175,10 @@ def init(
     if not isinstance(n_muscles, int) or isinstance(n_muscles, bool) or n_muscles < 1:
         raise ValueError(f"n_muscles must be a positive int, got {n_muscles!r}")
     m_net = int(variables["norm"]["mean"].shape[-1])
-    if m_net != n_muscles:
-        raise ValueError(f"the DAN takes {m_net} muscle lengths, but n_muscles={n_muscles}")
+    if m_net not in (n_muscles, 2 * n_muscles):
+        raise ValueError(
+            f"the DAN takes {m_net} inputs, but n_muscles={n_muscles} (a DAN takes m lengths, or 2m: lengths and tensions)"
+        )
     if l_current is None:
         l0 = jnp.full((n_muscles,), jnp.nan, jnp.float32)
     else:
@@ -170,6 +192,7 @@ def init(
         p_pred=jnp.full((), jnp.nan, jnp.float32),
         has_prev=jnp.zeros((), bool),
         t=jnp.zeros((), jnp.int32),
+        f_prev=jnp.zeros((n_muscles,), jnp.float32) if m_net == 2 * n_muscles else (),
     )
 
 
@@ -178,6 +201,7 @@ def make_step(config: ControllerConfig = ControllerConfig()):
     for ``config``; :func:`step` is it jitted. Wrap it yourself to count traces or vmap it."""
     lc = config.loop_config()
     sync = config.schedule == "sync"
+    with_f = config.dan_input == "length+tension"
 
     def step_fn(
         state: ControllerState,
@@ -200,6 +224,12 @@ def make_step(config: ControllerConfig = ControllerConfig()):
         code = jnp.zeros((), jnp.int32) if fault is None else jnp.asarray(fault, jnp.int32)
         if code.shape != ():
             raise ValueError(f"fault must be a scalar int bitmask, got shape {code.shape}")
+        if with_f == isinstance(state.f_prev, tuple):
+            raise ValueError(
+                "ControllerConfig(dan_input='length+tension') needs a state from controller.init with a 2m-input "
+                "DAN (network.with_tension), and a 2m-input DAN needs dan_input='length+tension'"
+            )
+        x_prev = jnp.concatenate([state.l_target, state.f_prev]) if with_f else state.l_target
 
         # 1. sense: the label belongs to the previous command
         sensed = loop.sense(lc, state.safety, Reading(tension, Extras(code, flags)), params)
@@ -208,7 +238,7 @@ def make_step(config: ControllerConfig = ControllerConfig()):
         # and the learner is left untouched then (its key included), as the closed loop's
         p_learn = jnp.where(state.has_prev, sensed.label_learn, jnp.nan)
         learner, added, updated, loss = loop.learn(
-            lc, state.l_target, p_learn, state.learner, params, state.p_pred, update=sync
+            lc, x_prev, p_learn, state.learner, params, state.p_pred, update=sync
         )
         if config.learn and sync:
             # a NaN label is never buffered, so only the key (split by every sync update call) needs keeping
@@ -217,7 +247,9 @@ def make_step(config: ControllerConfig = ControllerConfig()):
         # 3. modify, with the network after this step's update; a non-finite l_ref holds the last target
         ref_ok = jnp.all(jnp.isfinite(l_ref))
         l_ref_used = jnp.where(ref_ok, l_ref, state.l_target)
-        l_target, p_ref, p_pred, modified = loop.propose(lc, learner.variables, l_ref_used, state.l_target, params)
+        l_target, p_ref, p_pred, modified = loop.propose(
+            lc, learner.variables, l_ref_used, state.l_target, params, tension=sensed.info.tension
+        )
 
         # 4. send with the relaxation from this reading
         sent = safety.command(l_target, sensed.safety)
@@ -244,6 +276,7 @@ def make_step(config: ControllerConfig = ControllerConfig()):
             p_pred=p_pred,
             has_prev=jnp.ones((), bool),
             t=state.t + 1,
+            f_prev=sensed.info.tension if with_f else state.f_prev,
         )
         return new, sent, info
 
@@ -303,6 +336,9 @@ def describe(config: ControllerConfig, n_muscles: int) -> dict:
         "label": label,
         "dan_hidden": list(config.dan.hidden),
         "schedule": config.schedule,
+        # written only when not the paper's, so checkpoints from before the option still match
+        **({"dan_input": config.dan_input} if config.dan_input != "length" else {}),
+        **({"modifier": getattr(config.modifier, "__qualname__", repr(config.modifier))} if config.modifier else {}),
     }
 
 

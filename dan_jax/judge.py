@@ -44,10 +44,14 @@ Builder = Callable  # (loop_state, model, loop_params, key) -> Judge
 
 
 def dan(config: DANConfig = DANConfig()) -> Builder:
-    """The arm's current DAN: ``h(l) = network.predict(state.learner.variables, l)``."""
+    """The arm's current DAN: ``h(l) = network.predict(state.learner.variables, l)``
+    (``h([l, f])`` with the newest reading ``f`` for a DAN on lengths and tension)."""
 
     def build(state, model, params, key) -> Judge:
-        return lambda l: network.predict(state.learner.variables, l, config)
+        v = state.learner.variables
+        if isinstance(state.f_last, tuple):
+            return lambda l: network.predict(v, l, config)
+        return lambda l: network.predict(v, jnp.concatenate([l, state.f_last], -1), config)
 
     return build
 

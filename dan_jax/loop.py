@@ -51,6 +51,9 @@ from dan_jax import commands, faults, labels, modify, network, online, safety, s
 from dan_jax.params import CommandParams, DANConfig, ModifyParams, OnlineParams, SafetyParams
 from dan_jax.plant import GeometricModel, Plant
 
+#: What the DAN sees (:attr:`LoopConfig.dan_input`).
+DAN_INPUTS = ("length", "joint", "length+tension")
+
 
 @struct.dataclass
 class LoopParams:
@@ -74,8 +77,12 @@ class LoopConfig:
         ``g(theta, f)``, staying on the geometric model's manifold
         (:func:`dan_jax.modify.modify_joint`).
       label: ``(safety_info, measurement) -> p`` danger label.
-      dan_input: ``"length"`` (the paper: DAN sees ``l_ref``) or ``"joint"``
-        (ablation: DAN sees the joint target instead).
+      dan_input: ``"length"`` (the paper: DAN sees ``l_ref``), ``"joint"``
+        (ablation: DAN sees the joint target instead) or ``"length+tension"`` [ours]:
+        DAN sees ``[l, f]``, the command and the tension measured before it (the reading
+        the safety mechanism's relaxation for this command comes from), a 2m-input
+        network from :func:`dan_jax.network.with_tension`. Modification then asks
+        ``l -> h([l, f])`` with ``f`` held at the newest reading.
       dan: network shape.
       record_vectors: also record per-step vectors (``l_ref``, ``l_target``,
         joint targets/angles, tensions) for figures; off for long runs.
@@ -95,6 +102,10 @@ class LoopConfig:
         e.g. ``judge.lookahead(plant)``, the simulation-only ceiling. The DAN still
         learns and is scored: ``StepRecord.p_pred`` stays its prediction for the command
         sent, ``p_ref`` is the judge's for ``l_ref`` (what modification acted on).
+      modifier: the length-space modification [ours: pluggable]: ``None`` (the paper's,
+        :func:`dan_jax.modify.modify`) or any ``(h, l_ref, l_current, params.modify) ->
+        (l_out, ModifyInfo)``; ``LoopParams.modify`` may then be any pytree of the
+        modifier's traced knobs (stack it for a sweep). ``h`` is the DAN or the judge.
     """
 
     learn: bool = True
@@ -108,14 +119,15 @@ class LoopConfig:
     update_slots: int = 0
     modify_space: str = "length"
     judge: Callable | None = None
+    modifier: Callable | None = None
 
     def __post_init__(self):
         if not isinstance(self.update_every, int) or self.update_every < 1:
             raise ValueError(f"LoopConfig.update_every must be an int >= 1, got {self.update_every!r}")
         if not isinstance(self.update_slots, int) or self.update_slots < 0:
             raise ValueError(f"LoopConfig.update_slots must be an int >= 0, got {self.update_slots!r}")
-        if self.dan_input not in ("length", "joint"):
-            raise ValueError(f"LoopConfig.dan_input must be 'length' or 'joint', got {self.dan_input!r}")
+        if self.dan_input not in DAN_INPUTS:
+            raise ValueError(f"LoopConfig.dan_input must be one of {DAN_INPUTS}, got {self.dan_input!r}")
         if self.modify_space not in ("length", "joint"):
             raise ValueError(f"LoopConfig.modify_space must be 'length' or 'joint', got {self.modify_space!r}")
         if self.judge is not None and not (self.modify and self.modify_space == "length"):
@@ -123,8 +135,15 @@ class LoopConfig:
                 "LoopConfig.judge judges modification in muscle-length space: it needs modify=True, "
                 "modify_space='length'"
             )
-        if self.modify and self.dan_input != "length":
-            raise ValueError("LoopConfig.modify needs dan_input='length' (it edits muscle lengths)")
+        if self.modifier is not None and not (
+            callable(self.modifier) and self.modify and self.modify_space == "length"
+        ):
+            raise ValueError(
+                "LoopConfig.modifier is a function (h, l_ref, l_current, params.modify) -> (l_out, ModifyInfo) "
+                "of the length-space search: it needs modify=True, modify_space='length'"
+            )
+        if self.modify and self.dan_input == "joint":
+            raise ValueError("LoopConfig.modify needs dan_input='length' or 'length+tension' (it edits muscle lengths)")
 
 
 class LoopState(NamedTuple):
@@ -135,6 +154,9 @@ class LoopState(NamedTuple):
     l_sent: jax.Array  # (m,) [mm] previous target command (l_ref_current)
     key: jax.Array
     t: jax.Array  # () int32 control steps taken
+    # (m,) [N] the tension the safety mechanism used last, for a DAN on [l, f]; () otherwise,
+    # so a length DAN's state (and its checkpoints) keep their layout
+    f_last: Any = ()
 
 
 class StepRecord(NamedTuple):
@@ -154,8 +176,22 @@ class StepRecord(NamedTuple):
     extras: Any = ()  # the plant's Measurement.extras when LoopConfig.record_extras
 
 
-def _dan_x(config: LoopConfig, l, theta):
-    return l if config.dan_input == "length" else theta
+def _dan_x(config: LoopConfig, l, theta, f_last=()):
+    if config.dan_input == "joint":
+        return theta
+    if config.dan_input == "length+tension":
+        return jnp.concatenate([l, f_last], -1)
+    return l
+
+
+def _check_state(config: LoopConfig, state: LoopState):
+    """Trace-time check that the state was built for the config's DAN input."""
+    has_f = not isinstance(state.f_last, tuple)
+    if (config.dan_input == "length+tension") != has_f:
+        raise ValueError(
+            "LoopConfig(dan_input='length+tension') needs a state built by loop.init with a 2m-input DAN "
+            "(network.with_tension), and a 2m-input DAN needs dan_input='length+tension'"
+        )
 
 
 def init(
@@ -166,10 +202,16 @@ def init(
     model,
     params: LoopParams = LoopParams(),
 ) -> LoopState:
-    """Initial state of one arm: plant at rest, no relaxation, empty buffer."""
+    """Initial state of one arm: plant at rest, no relaxation, empty buffer.
+
+    A DAN of ``2 * n_muscles`` inputs (:func:`dan_jax.network.with_tension`) gets a
+    last-tension slot (zero: no reading yet) for ``LoopConfig(dan_input="length+tension")``.
+    """
     k_plant, k_cmd, k_learn, k_loop = jax.random.split(key, 4)
     cmd = commands.init(k_cmd, geometric, params.commands)
     l0 = geometric.muscle_length(cmd.theta_from, cmd.f_from)
+    m = geometric.n_muscles
+    f_last = jnp.zeros((m,), jnp.float32) if network.n_inputs(variables) == 2 * m else ()
     return LoopState(
         plant=plant.init(k_plant, model),
         safety=safety.init(geometric.n_muscles),
@@ -178,6 +220,7 @@ def init(
         l_sent=jnp.asarray(l0, jnp.float32),
         key=k_loop,
         t=jnp.zeros((), jnp.int32),
+        f_last=f_last,
     )
 
 
@@ -191,19 +234,25 @@ def propose(
     f_target=None,
     geometric: GeometricModel | None = None,
     judge: Callable | None = None,
+    tension=(),
 ):
     """Step 2 of the loop: the target command ``l_target`` for ``l_ref`` (modified or not).
 
     Shared by :func:`make_step` and :mod:`dan_jax.controller`. ``theta``/``f_target``
     (the posture and tension behind ``l_ref``) are needed by ``dan_input="joint"`` and
-    ``modify_space="joint"`` only. Returns ``(l_target, p_ref, p_pred, modified)`` with
+    ``modify_space="joint"`` only, ``tension`` (m,) [N] (the newest reading) by
+    ``dan_input="length+tension"`` only. Returns ``(l_target, p_ref, p_pred, modified)`` with
     ``p_pred`` the DAN's prediction for ``l_target`` before this step's update.
     ``judge`` (``l -> p``, from ``LoopConfig.judge``) replaces the DAN in the length-space
     search; ``p_pred`` is then the DAN's own prediction for the result.
     """
-    dan = lambda x: network.predict(variables, x, config.dan)  # noqa: E731
+    if config.dan_input == "length+tension":
+        dan = lambda l: network.predict(variables, jnp.concatenate([l, tension], -1), config.dan)  # noqa: E731
+    else:
+        dan = lambda x: network.predict(variables, x, config.dan)  # noqa: E731
+    search = modify.modify if config.modifier is None else config.modifier
     if config.modify and judge is not None:
-        l_target, minfo = modify.modify(judge, l_ref, l_prev, params.modify)
+        l_target, minfo = search(judge, l_ref, l_prev, params.modify)
         return l_target, minfo.p_ref, dan(l_target), minfo.modified
     if config.modify and config.modify_space == "joint":
         l_target, minfo = modify.modify_joint(
@@ -218,9 +267,9 @@ def propose(
         )
         return l_target, minfo.p_ref, minfo.p_safe, minfo.modified
     if config.modify:
-        l_target, minfo = modify.modify(dan, l_ref, l_prev, params.modify)
+        l_target, minfo = search(dan, l_ref, l_prev, params.modify)
         return l_target, minfo.p_ref, minfo.p_safe, minfo.modified
-    p = dan(_dan_x(config, l_ref, theta))
+    p = dan(theta if config.dan_input == "joint" else l_ref)
     return l_ref, p, p, jnp.zeros((), bool)
 
 
@@ -296,6 +345,7 @@ def make_step(plant: Plant, geometric: GeometricModel, config: LoopConfig = Loop
     """``step(state, model, params) -> (state, StepRecord)`` for one arm."""
 
     def step(state: LoopState, model, params: LoopParams):
+        _check_state(config, state)
         key, k_cmd, k_plant = jax.random.split(state.key, 3)
 
         # 1. command
@@ -306,7 +356,16 @@ def make_step(plant: Plant, geometric: GeometricModel, config: LoopConfig = Loop
         # a judge gets the step's key unsplit: a look-ahead replays the plant noise this arm will see
         h = None if config.judge is None else config.judge(state, model, params, state.key)
         l_target, p_ref, p_pred, modified = propose(
-            config, state.learner.variables, l_ref, state.l_sent, params, cmd.theta, cmd.f_target, geometric, judge=h
+            config,
+            state.learner.variables,
+            l_ref,
+            state.l_sent,
+            params,
+            cmd.theta,
+            cmd.f_target,
+            geometric,
+            judge=h,
+            tension=state.f_last,
         )
 
         # 3. safety: relaxation from the last tension, 4. physics
@@ -319,7 +378,7 @@ def make_step(plant: Plant, geometric: GeometricModel, config: LoopConfig = Loop
 
         # 6. learn
         learner, added, updated, loss = learn(
-            config, _dan_x(config, l_target, cmd.theta), sensed.label_learn, state.learner, params, p_pred
+            config, _dan_x(config, l_target, cmd.theta, state.f_last), sensed.label_learn, state.learner, params, p_pred
         )
 
         # 7. metrics
@@ -358,6 +417,7 @@ def make_step(plant: Plant, geometric: GeometricModel, config: LoopConfig = Loop
             l_sent=l_target,
             key=key,
             t=state.t + 1,
+            f_last=sinfo.tension if config.dan_input == "length+tension" else state.f_last,
         )
         return new, record
 

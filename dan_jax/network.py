@@ -11,6 +11,11 @@ Variables are a plain dict ``{"params", "batch_stats", "norm"}``:
 * :func:`loss_fn` / :func:`train_step` run in train mode (batch statistics, and the
   running averages are updated).
 
+Beyond the paper [ours]: :func:`with_tension` widens a length DAN to
+``h(l, f)`` on the commanded lengths *and* the tension measured before the command
+(``LoopConfig(dan_input="length+tension")``), starting from exactly the length DAN's
+predictions.
+
 Example::
 
     >>> import jax, jax.numpy as jnp
@@ -103,7 +108,7 @@ def _check_input(variables: Variables, l) -> jax.Array:
     m = int(variables["norm"]["mean"].shape[-1])
     if l.ndim < 1 or l.shape[-1] != m:
         # never broadcast a wrong-sized command against the m-muscle normalisation
-        raise ValueError(f"l must have shape (..., {m}) [mm], one length per muscle, got {l.shape}")
+        raise ValueError(f"l must have shape (..., {m}), one input per DAN feature (lengths [mm]), got {l.shape}")
     return l
 
 
@@ -157,3 +162,46 @@ def train_step(
     updates, opt_state = tx.update(grads, opt_state, variables["params"])
     params = optax.apply_updates(variables["params"], updates)
     return {**variables, "params": params, "batch_stats": batch_stats}, opt_state, loss
+
+
+#: [N] default scale of the tension inputs of :func:`with_tension` (about half the paper's f_thre).
+F_SCALE = 100.0
+
+
+def with_tension(variables: Variables, f_scale: float = F_SCALE) -> Variables:
+    """A DAN on ``x = [l, f]`` (2m inputs: lengths [mm], then tensions [N]) that predicts
+    exactly what ``variables`` predicts on ``l``, for any ``f`` [ours].
+
+    The tension inputs are normalised by ``(f - 0) / f_scale`` and enter the first layer
+    with zero weights, so a pretrained length DAN keeps its judgement until the online
+    learner (which sees ``[l, f]``) gives the tension a weight. Works on one network or
+    a stack of them (leading axes are kept).
+
+    >>> import jax, jax.numpy as jnp
+    >>> v = init(jax.random.key(0), 3, l_mean=jnp.full(3, 300.0), l_scale=jnp.full(3, 20.0))
+    >>> w = with_tension(v)
+    >>> l = jnp.array([290.0, 300.0, 310.0])
+    >>> bool(predict(w, jnp.concatenate([l, jnp.array([0.0, 250.0, 9.0])])) == predict(v, l))
+    True
+    """
+    if not (isinstance(f_scale, (int, float)) and f_scale > 0):
+        raise ValueError(f"f_scale must be a positive number [N], got {f_scale!r}")
+    norm, params = variables["norm"], variables["params"]
+    first = params.get("Dense_0")
+    if first is None:
+        raise ValueError("variables are not a DAN's (no first Dense layer 'Dense_0')")
+    m = norm["mean"].shape[-1]
+    lead = norm["mean"].shape[:-1]
+    kernel = first["kernel"]  # (..., m, width)
+    new_norm = {
+        **norm,
+        "mean": jnp.concatenate([norm["mean"], jnp.zeros(lead + (m,), norm["mean"].dtype)], -1),
+        "scale": jnp.concatenate([norm["scale"], jnp.full(lead + (m,), f_scale, norm["scale"].dtype)], -1),
+    }
+    new_first = {**first, "kernel": jnp.concatenate([kernel, jnp.zeros_like(kernel)], -2)}
+    return {**variables, "norm": new_norm, "params": {**params, "Dense_0": new_first}}
+
+
+def n_inputs(variables: Variables) -> int:
+    """The DAN's input size (``m`` for a length DAN, ``2m`` after :func:`with_tension`)."""
+    return int(variables["norm"]["mean"].shape[-1])

@@ -66,6 +66,12 @@ def build_parser():
         help="who judges modification's candidates: the DAN (the paper) or the simulation-only look-ahead [ours]",
     )
     p.add_argument("--horizon", type=cli.count(1, 1000), default=10, help="--judge lookahead: control steps held")
+    p.add_argument(
+        "--dan-input",
+        choices=["length", "length+tension"],
+        default="length",
+        help="what the DAN sees: the command (paper) or [ours] the command and the tension measured before it",
+    )
     return p
 
 
@@ -98,13 +104,15 @@ def main(argv=None):
     c_loss = ModifyParams().c_loss if args.c_loss is None else args.c_loss
     params = params.replace(modify=ModifyParams(c_loss=c_loss, slew=args.slew, method=args.method))
 
-    v_one, _ = common.initial_dan(arm, args.seed, noise_std=args.pretrain_noise)
+    v_one, _ = common.initial_dan(
+        arm, args.seed, noise_std=args.pretrain_noise, tension=args.dan_input == "length+tension"
+    )
     v0 = common.broadcast(v_one, args.arms)
     if saved is not None:
         step, variables = common.restore_dans(args, v_one, saved)
         source = f"{args.dan} step {step}" + (f", first {args.arms} of {saved} arms" if args.arms < saved else "")
     else:
-        learn_fn = common.learn_rollout(arm, LoopConfig(), axes, args)
+        learn_fn = common.learn_rollout(arm, LoopConfig(dan_input=args.dan_input), axes, args)
         state = common.init_states(arm, v0, models, axes, params, args.seed + 1, args.arms)
         state, snaps, _, _ = experiments.learn(
             learn_fn, state, models, params, args.seconds, [args.seconds], dt, args.chunk, progress=not args.no_progress
@@ -117,7 +125,14 @@ def main(argv=None):
     runs = {}
     for name, modify in (("without", False), ("with", True)):
         judged = judge.lookahead(arm.plant, args.horizon) if modify and args.judge == "lookahead" else None
-        cfg = LoopConfig(learn=False, modify=modify, record_vectors=True, modify_space=args.modify_space, judge=judged)
+        cfg = LoopConfig(
+            learn=False,
+            modify=modify,
+            record_vectors=True,
+            modify_space=args.modify_space,
+            judge=judged,
+            dan_input=args.dan_input,
+        )
         fn = loop.batched(loop.make_rollout(arm.plant, arm.geometric, cfg), model_axes=axes)
         tallier = experiments.Tallier(args.arms, keep_arms=args.arms)
         s = loop.set_variables(state0, jax.tree.map(jax.numpy.asarray, variables))
@@ -171,6 +186,7 @@ def main(argv=None):
             "modify_space": args.modify_space,
             "method": args.method,
             "judge": args.judge,
+            "dan_input": args.dan_input,
             "horizon": args.horizon if args.judge == "lookahead" else None,
             "slew_mm_per_step": args.slew if np.isfinite(args.slew) else None,
             "model": args.model or "built-in",

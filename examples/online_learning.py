@@ -22,7 +22,7 @@ import time
 
 import numpy as np
 
-from dan_jax import CommandParams, OnlineParams, SafetyParams, checkpoint, cli, experiments, loop
+from dan_jax import CommandParams, OnlineParams, SafetyParams, checkpoint, cli, experiments, loop, network
 from dan_jax.loop import LoopConfig, LoopParams
 from sims import scripts as common
 
@@ -36,7 +36,13 @@ def build_parser():
         help="evaluation run per snapshot [s] (default: --seconds / 4, in whole chunks)",
     )
     p.add_argument("--no-online", action="store_true", help="ablation: no online learning (initial training only)")
-    p.add_argument("--dan-input", choices=["length", "joint"], default="length", help="ablation: DAN on joint targets")
+    p.add_argument(
+        "--dan-input",
+        choices=list(loop.DAN_INPUTS),
+        default="length",
+        help="what the DAN sees: the command (paper), the joint target (ablation) or [ours] the command and the "
+        "tension measured before it",
+    )
     p.add_argument("--own-dan", action="store_true", help="each arm pretrains its own initial DAN")
     p.add_argument("--learning-rate", type=cli.positive(10.0), default=OnlineParams().learning_rate)
     p.add_argument("--c-diff", type=cli.nonnegative(1e4), default=OnlineParams().c_diff, help="[mm]")
@@ -87,6 +93,8 @@ def main(argv=None):
     if args.fleet_prior:
         variables, prior_facts = common.fleet_prior(args, arm, params, args.chunk)
         t_pre = prior_facts["prior_wall_s"]
+        if args.dan_input == "length+tension":  # the prior is a length DAN; the tension weights start at zero
+            variables = network.with_tension(variables)
     else:
         variables, t_pre = common.initial_dan(
             arm,
@@ -94,6 +102,7 @@ def main(argv=None):
             args.arms if args.own_dan else None,
             joint=args.dan_input == "joint",
             noise_std=args.pretrain_noise,
+            tension=args.dan_input == "length+tension",
         )
     print(f"initial training: {t_pre:.1f} s")
     if not args.own_dan:

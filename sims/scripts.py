@@ -267,10 +267,18 @@ def make_arms(args, randomize_params=None, max_batch: int | None = None):
     return arm, models, axes
 
 
-def initial_dan(arm, seed: int, n_arms: int | None = None, joint: bool = False, noise_std: float | None = None):
+def initial_dan(
+    arm,
+    seed: int,
+    n_arms: int | None = None,
+    joint: bool = False,
+    noise_std: float | None = None,
+    tension: bool = False,
+):
     """Initial training on the geometric model (one network, or one per arm); ``noise_std``
-    [mm] overrides ``PretrainParams.noise_std`` (``C_st``, e.g. from ``--auto-scale``)."""
-    from dan_jax import PretrainParams, pretrain
+    [mm] overrides ``PretrainParams.noise_std`` (``C_st``, e.g. from ``--auto-scale``);
+    ``tension``: widened to lengths and tensions (:func:`dan_jax.network.with_tension`)."""
+    from dan_jax import PretrainParams, network, pretrain
     from dan_jax.plant import GeometricModel
 
     geo = arm.geometric
@@ -285,6 +293,8 @@ def initial_dan(arm, seed: int, n_arms: int | None = None, joint: bool = False, 
         v = jax.jit(jax.vmap(lambda k: pretrain.pretrain(k, geo, pp)[0]))(
             jax.random.split(jax.random.key(seed + 1000), n_arms)
         )
+    if tension:
+        v = network.with_tension(v)
     jax.block_until_ready(v)
     return v, time.perf_counter() - t
 

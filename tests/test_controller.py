@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dan_jax import CommandParams, OnlineParams, PretrainParams, controller, faults, loop, pretrain
+from dan_jax import CommandParams, OnlineParams, PretrainParams, controller, faults, loop, network, pretrain
 from dan_jax import testing as tp
 from dan_jax.controller import ControllerConfig
 from dan_jax.loop import LoopConfig, LoopParams
@@ -21,14 +21,14 @@ def dan():
     return jax.jit(lambda k: pretrain.pretrain(k, GEO, PretrainParams(n_samples=2000, epochs=20))[0])(jax.random.key(0))
 
 
-def closed_loop(dan, modify: bool, seed: int = 5):
+def closed_loop(dan, modify: bool, seed: int = 5, dan_input: str = "length"):
     """One toy arm in the jitted closed loop, its vectors recorded."""
     m = tp.models(jax.random.key(1), 1)
     # actual limits well inside the model's: danger is frequent, so the learner keeps data and updates
     model = jax.tree.map(lambda x: x[0], {**m, "limit": jnp.array([[0.5, 0.6]])})
     key = jax.random.key(seed)
     s0 = loop.init(key, tp.PLANT, GEO, dan, model, PARAMS)
-    cfg = LoopConfig(modify=modify, record_vectors=True)
+    cfg = LoopConfig(modify=modify, record_vectors=True, dan_input=dan_input)
     s, rec = jax.jit(loop.make_rollout(tp.PLANT, GEO, cfg), static_argnums=3)(s0, model, PARAMS, T)
     return key, s0, s, jax.device_get(rec)
 
@@ -56,14 +56,16 @@ def replay(dan, key, s0, rec, config, n=None):
     return state, np.stack(sent), infos, fn
 
 
-@pytest.mark.parametrize("modify", [False, True])
-def test_commands_bit_identical_to_closed_loop(dan, plain_run, modify):
+@pytest.mark.parametrize("modify,dan_input", [(False, "length"), (True, "length"), (True, "length+tension")])
+def test_commands_bit_identical_to_closed_loop(dan, plain_run, modify, dan_input):
     """Same commands, same labels, same learner as loop.make_step, on the plant's measurements replayed."""
-    key, s0, s_loop, rec = closed_loop(dan, True) if modify else plain_run
+    if dan_input == "length+tension":
+        dan = network.with_tension(dan)
+    key, s0, s_loop, rec = closed_loop(dan, True, dan_input=dan_input) if modify else plain_run
     assert rec.updated.sum() >= 3, "the run must exercise online updates"
     if modify:
         assert rec.modified.any()
-    state, sent, infos, fn = replay(dan, key, s0, rec, ControllerConfig(modify=modify))
+    state, sent, infos, fn = replay(dan, key, s0, rec, ControllerConfig(modify=modify, dan_input=dan_input))
     np.testing.assert_array_equal(sent, rec.vectors["sent"])
     labels = np.array([i.label for i in infos])
     assert np.isnan(labels[0])

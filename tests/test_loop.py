@@ -6,7 +6,20 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dan_jax import CommandParams, OnlineParams, PretrainParams, labels, loop, metrics, pretrain, runner, stack
+from dan_jax import (
+    CommandParams,
+    ModifyParams,
+    OnlineParams,
+    PretrainParams,
+    labels,
+    loop,
+    metrics,
+    modify,
+    network,
+    pretrain,
+    runner,
+    stack,
+)
 from dan_jax import testing as tp
 from dan_jax.loop import LoopConfig, LoopParams
 
@@ -197,3 +210,56 @@ def test_update_slots_config_is_checked():
         LoopConfig(update_slots=-1)
     with pytest.raises(ValueError, match="update_slots"):
         loop.make_batched_rollout(tp.PLANT, GEO, LoopConfig(learn=False, update_slots=2))
+
+
+def test_tension_input_sees_the_reading_before_each_command(dan, models):
+    """dan_input='length+tension': the learner's rows are [l_target, f before it]; the state keeps the last reading."""
+    wide = network.with_tension(dan)
+    cfg = LoopConfig(dan_input="length+tension", record_vectors=True)
+    s0 = init_states(wide, models, 8)
+    s, rec = jax.jit(jax.vmap(loop.make_rollout(tp.PLANT, GEO, cfg), in_axes=(0, 0, None, None)), static_argnums=3)(
+        s0, models, PARAMS, 200
+    )
+    v = jax.device_get(rec.vectors)
+    np.testing.assert_array_equal(s.f_last, v["tension"][:, -1])
+    arm = int(np.argmax(np.asarray(s.learner.count)))
+    n = int(s.learner.count[arm])
+    assert n >= 3, "the run must keep data"
+    rows = np.asarray(s.learner.buffer_l[arm, :n])
+    m = GEO.n_muscles
+    prev = np.concatenate([np.zeros((1, m), np.float32), v["tension"][arm, :-1]])  # reading before command t
+    x = np.concatenate([v["l_target"][arm], prev], -1)
+    for r in rows:  # every kept row is one step's [command, reading before it]
+        assert np.any(np.all(x == r, axis=1))
+    assert np.any(rows[:, m:] != 0.0)
+
+
+def test_tension_input_needs_a_matching_dan(dan, models):
+    """A length DAN's state under dan_input='length+tension' (and the reverse) is refused with a clear error."""
+    s0 = init_states(dan, models, 8)
+    step = loop.make_step(tp.PLANT, GEO, LoopConfig(dan_input="length+tension"))
+    with pytest.raises(ValueError, match="with_tension"):
+        jax.eval_shape(lambda s, m: step(s, m, PARAMS), take(s0, 0), take(models, 0))
+
+
+def test_pluggable_modifier_runs_in_place_of_the_papers(dan, models):
+    """LoopConfig.modifier gets (h, l_ref, l_current, params.modify): a user 'hold' equals the built-in one."""
+
+    def hold(h, l_ref, l_current, knobs):
+        flagged = h(l_ref) > knobs["p_threshold"]
+        out = jnp.where(flagged, l_current, l_ref)
+        return out, modify.ModifyInfo(h(l_ref), h(out), flagged, jnp.zeros(()), jnp.ones((), bool))
+
+    s0 = init_states(dan, models, 8)
+    runs = {}
+    for name, cfg, params in (
+        ("built-in", LoopConfig(modify=True, learn=False), PARAMS.replace(modify=ModifyParams(method="hold"))),
+        ("plugged", LoopConfig(modify=True, learn=False, modifier=hold), PARAMS.replace(modify={"p_threshold": 0.1})),
+    ):
+        _, rec = loop.batched(loop.make_rollout(tp.PLANT, GEO, cfg))(s0, models, params, CHUNK)
+        runs[name] = rec
+    assert bool(runs["plugged"].modified.any())
+    np.testing.assert_array_equal(runs["plugged"].modified, runs["built-in"].modified)
+    np.testing.assert_allclose(runs["plugged"].mod_dist, runs["built-in"].mod_dist, atol=1e-5)
+    with pytest.raises(ValueError, match="modifier"):
+        LoopConfig(modifier=hold)  # modification is off

@@ -100,3 +100,18 @@ def test_bad_config_raises():
         network.init(jax.random.key(0), 0)
     with pytest.raises(ValueError, match="l_mean"):
         network.init(jax.random.key(0), 3, l_mean=jnp.zeros(4))
+
+
+def test_with_tension_starts_from_the_length_dans_predictions(trained):
+    """A DAN widened to [l, f] predicts what the length DAN predicts, whatever the tension."""
+    v = trained[2]
+    w = network.with_tension(v)
+    m = network.n_inputs(v)
+    assert network.n_inputs(w) == 2 * m
+    l = 300.0 + 20.0 * jax.random.normal(jax.random.key(3), (16, m))
+    f = 400.0 * jax.random.uniform(jax.random.key(4), (16, m))
+    np.testing.assert_array_equal(network.predict(w, jnp.concatenate([l, f], -1)), network.predict(v, l))
+    stacked = jax.tree.map(lambda x: jnp.stack([x, x]), v)
+    assert network.n_inputs(network.with_tension(stacked)) == 2 * m
+    with pytest.raises(ValueError, match="f_scale"):
+        network.with_tension(v, f_scale=0.0)
