@@ -33,8 +33,13 @@ static = lambda default: struct.field(pytree_node=False, default=default)  # noq
 
 
 def _concrete(value: Any):
-    """The value as a NumPy array, or None if it is traced (inside jit/vmap) or not numeric."""
+    """The value as a NumPy array, or None if it is traced (inside jit/vmap), not numeric,
+    or an array spanning several processes (``shard.put`` on a multi-process mesh rebuilds
+    params from their leaves; this process cannot read the other processes' rows, and the
+    values were checked where they were made)."""
     if isinstance(value, jax.core.Tracer):
+        return None
+    if isinstance(value, jax.Array) and not value.is_fully_addressable:
         return None
     try:
         return np.asarray(value, dtype=np.float64)
