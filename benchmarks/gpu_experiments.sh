@@ -17,7 +17,8 @@
 # the first 64 of them (at their f_thre, 200 N); IK_TARGETS sets its targets per arm (64).
 # prioritized_ik_posture + prioritized_ik_gradient are prioritized_ik split in two processes
 # (posture + executed feedback + the safe-posture search from IK_SEARCH starts (8) / posture +
-# gradient), each within one call's time limit.
+# gradient), each within one call's time limit; _posture also runs the multi-start variant from the
+# search's IK_SEARCH random starts (the DAN chooses among the same candidates the search executes).
 # Compiled programs are cached in $JAX_CACHE (default /tmp/jax_cache), so a job repeated on
 # the same warm machine skips most of its compile.
 # The sweep is 3 c_diff x 3 lr x 2 n_thre x 2 f_thre x 2 buffer rules = 72 configs x 8 arms
@@ -74,7 +75,7 @@ for job in $JOBS; do
     # prioritized_ik runs every variant in one process; _posture (with the executed-feedback
     # variant) and _gradient split it in two processes that compile side by side.
     prioritized_ik|prioritized_ik_posture|prioritized_ik_gradient)
-                    IKV=(); [ "$job" = prioritized_ik_posture ] && IKV=(--no-gradient --search-starts "${IK_SEARCH:-8}")
+                    IKV=(); [ "$job" = prioritized_ik_posture ] && IKV=(--no-gradient --search-starts "${IK_SEARCH:-8}" --multistart "${IK_SEARCH:-8}")
                     [ "$job" = prioritized_ik_gradient ] && IKV=(--exec-resolves 0)
                     run "$job" python examples/prioritized_ik.py --arms 64 --targets "${IK_TARGETS:-64}" --seconds 300 \
                        ${DAN_ARGS[@]+"${DAN_ARGS[@]}" --dan-arms 64 --f-thre 200} ${IKV[@]+"${IKV[@]}"} \

@@ -25,6 +25,12 @@ runs with two level-2 variants:
 
 ``--no-restarts`` skips the two restart variants.
 
+``--multistart K`` [ours]: plain IK from ``theta0`` and ``K`` random starts solved at once
+(:func:`dan_jax.ik.solve_multistart`, vmapped over the starts), keeping the reaching
+posture of lowest predicted danger: no re-solve, the DAN only chooses. Its random starts
+are the safe-posture search's (below), so with ``--search-starts K`` too the search's IK
+candidates are the same postures judged by execution instead of by the DAN.
+
 ``--search-starts K`` [ours] puts them in perspective: for every target it
 executes the joint angles the target was made from and plain IK from ``K`` random
 starts, and reports how many dangerous first solutions have *some* safe posture
@@ -132,6 +138,20 @@ def make_solver(geo, f_target, ikp: ik.IKParams):
     return jax.jit(jax.vmap(jax.vmap(one, in_axes=(None, 0, 0, 0, 0, 0))))
 
 
+def make_multistart(geo, f_target, ikp: ik.IKParams):
+    """``jit(vmap_arms(vmap_targets(solve_multistart)))``: ``(variables, starts (A, T, K, n), x_ref)``."""
+
+    def one(v, starts, x_ref):
+        return ik.solve_multistart(starts, x_ref, geo, lambda l: network.predict(v, l), f_target, ikp)
+
+    return jax.jit(jax.vmap(jax.vmap(one, in_axes=(None, 0, 0))))
+
+
+def search_starts(key, k: int, lo, hi, shape) -> jax.Array:
+    """(A, T, k, n) random start postures within the limits; start ``s`` from ``fold_in(key, s)``."""
+    return jnp.stack([lo + jax.random.uniform(jax.random.fold_in(key, s), shape) * (hi - lo) for s in range(k)], 2)
+
+
 def execution_feedback(
     solver,
     executor,
@@ -206,9 +226,9 @@ def safe_posture_search(
     known = jnp.full((A, T, rounds, n), jnp.nan, jnp.float32)
     mask = jnp.zeros((A, T, rounds), bool)
     cands = [(np.asarray(theta_goal), np.ones((A, T), bool))]  # x_ref = FK(theta_goal): reached
+    all_starts = search_starts(key, starts, lo, hi, (A, T, n))
     for s in range(starts):
-        th0 = lo + jax.random.uniform(jax.random.fold_in(key, s), (A, T, n)) * (hi - lo)
-        th, info = solver(variables, th0, x_ref, known, mask, jnp.zeros((A, T, 0, n)))
+        th, info = solver(variables, all_starts[:, :, s], x_ref, known, mask, jnp.zeros((A, T, 0, n)))
         cands.append((np.asarray(th), np.asarray(info.status) != ik.AvoidStatus.LEVEL1_INFEASIBLE))
     reached, safe = [], []
     for th, ok in cands:
@@ -218,6 +238,7 @@ def safe_posture_search(
     reached, safe = np.stack(reached), np.stack(safe)  # (1 + starts, A, T)
     return {
         "safe_any": safe.any(axis=0),
+        "ik_safe_any": safe[1:].any(axis=0),  # among the plain-IK candidates only
         "goal_safe": safe[0],
         "n_safe": safe.sum(axis=0),
         "n_reached": reached.sum(axis=0),
@@ -408,6 +429,13 @@ def build_parser():
         help="[ours] also search for any safe posture reaching each target: the target's own joint "
         "angles and plain IK from this many random starts, each executed (an upper bound for "
         "posture-choosing methods; 0: skip)",
+    )
+    p.add_argument(
+        "--multistart",
+        type=cli.count(0, 10**4),
+        default=0,
+        help="[ours] also solve plain IK from theta0 and this many random starts at once and keep the reaching "
+        "posture of lowest predicted danger (0: skip)",
     )
     p.add_argument("--render", action="store_true", help="also render the two postures offscreen (MuJoCo)")
     return p
@@ -610,6 +638,44 @@ def main(argv=None):
             f"within 3 {m['made_safe_within_3']}, re-solves {m['resolves_mean']}, ee max {m['ee_error_max_m']}"
         )
         common.write_json(out / "metrics.json", metrics)
+    if args.multistart > 0:
+        t0 = time.perf_counter()
+        ms_starts = jnp.concatenate(
+            [theta0[:, :, None], search_starts(jax.random.fold_in(k_start, 1), args.multistart, lo, hi, (A, T, n))], 2
+        )
+        th_ms, info_ms = make_multistart(geo, f_t, ik.IKParams(d=args.d, **level1))(variables, ms_starts, x_ref)
+        info_ms = jax.tree.map(np.asarray, jax.block_until_ready(info_ms))
+        timing["solve_multistart_s"] = time.perf_counter() - t0  # incl. compile
+        k_ms = jax.random.split(jax.random.fold_in(k_exec, 4), A * T).reshape(A, T)
+        ex_ms = jax.tree.map(np.asarray, executor(models, variables, th_ms, k_ms))
+        D, safe = dang_first, ~ex_ms["danger_hold"]
+        sel = lambda x: float(np.mean(x[D])) if D.any() else None  # noqa: E731
+        ee = info_ms.ee_error
+        metrics["multistart"] = {
+            "what": "[ours] plain IK from theta0 and K random starts at once (ik.solve_multistart); the reaching "
+            "posture of lowest predicted danger is kept (no re-solve)",
+            "starts": 1 + args.multistart,
+            "pairs": int(D.size),
+            "dangerous_first": int(D.sum()),
+            "made_safe_fraction": sel(safe),
+            "predicted_safe_fraction": sel(info_ms.status == ik.AvoidStatus.SAFE),
+            "chose_other_than_first_fraction": sel(info_ms.chosen != 0),
+            "reaching_starts_mean": sel(info_ms.n_reached),
+            "ee_error_mean_m": sel(ee),
+            "ee_error_max_m": float(ee[D].max()) if D.any() else None,
+            "ee_error_within_1cm_fraction": sel(ee <= 0.01),
+            "all_pairs_executed_dangerous_fraction": float((~safe).mean()),
+            "solve_s": timing["solve_multistart_s"],
+        }
+        made_safe_extra = {"multistart": safe}
+        m = metrics["multistart"]
+        print(
+            f"multistart x{1 + args.multistart}: dangerous first {m['dangerous_first']}/{m['pairs']}, made safe "
+            f"{m['made_safe_fraction']}, ee max {m['ee_error_max_m']}, solve {timing['solve_multistart_s']:.1f} s"
+        )
+        common.write_json(out / "metrics.json", metrics)
+    else:
+        made_safe_extra = {}
     if args.search_starts > 0:
         t0 = time.perf_counter()
         sr = safe_posture_search(
@@ -631,12 +697,16 @@ def main(argv=None):
         sel = lambda x, m=D: float(np.mean(x[m])) if m.any() else None  # noqa: E731
         made_safe = {v: ~ex_final[v]["danger_hold"] for v in infos}
         made_safe.update({name: ~fb["ex"]["danger_hold"] for name, fb in fbs.items()})
+        made_safe.update(made_safe_extra)
         metrics["safe_posture_search"] = {
             "what": "[ours] some posture reaching the target executes safely (target's own angles or plain IK "
             "from random starts): what a posture-choosing method could make safe with these candidates",
             "candidates": 1 + args.search_starts,
             "dangerous_first": int(D.sum()),
             "safe_posture_exists_fraction": sel(fixable),
+            # execution as the judge over the plain-IK candidates only (the multistart variant's random
+            # starts, when --multistart equals --search-starts): the ceiling of choosing among them
+            "ik_candidate_safe_exists_fraction": sel(sr["ik_safe_any"]),
             "goal_posture_safe_fraction": sel(sr["goal_safe"]),
             "safe_candidates_mean": sel(sr["n_safe"]),
             "reaching_candidates_mean": sel(sr["n_reached"]),

@@ -427,3 +427,42 @@ def test_retry_starts_bad_shape_raises():
         ik.solve_avoiding(
             jnp.zeros(2), x, GEO2, ELBOW_UP, jnp.full(4, 10.0), ik.IKParams(max_tries=3), retry_starts=jnp.zeros((3, 2))
         )
+
+
+# ------------------------------------------------------- solve_multistart [ours]
+
+
+@pytest.fixture(scope="module")
+def multistart_case():
+    """solve_multistart on the 2-link arm: starts on both elbow branches, the elbow-up one first."""
+    x = _fk2(jnp.array([0.5, 1.2]))
+    starts = jnp.array([[0.3, 0.8], [1.2, -0.8], [jnp.nan, 0.0]])  # up, down, poisoned
+    f = jnp.full(4, 10.0)
+    run = _jit(lambda s, x: ik.solve_multistart(s, x, GEO2, ELBOW_UP, f, ik.IKParams()))
+    return x, run(starts, x), run(starts[:1], x)
+
+
+def test_multistart_picks_the_reaching_posture_of_lowest_danger(multistart_case):
+    """Of K parallel solves the safe branch is chosen; a poisoned start is replaced by the first."""
+    x, (theta, info), _ = multistart_case
+    assert int(info.status) == ik.AvoidStatus.SAFE and int(info.chosen) == 1
+    assert float(theta[1]) < 0.0  # elbow down
+    assert float(jnp.linalg.norm(_fk2(theta) - x)) <= ik.IKParams().tolerance
+    assert int(info.n_reached) == 3 and bool(jnp.all(jnp.isfinite(info.thetas)))
+    np.testing.assert_allclose(info.thetas[2], info.thetas[0])  # the NaN row ran from the first start
+    assert float(info.p_all[0]) > 0.5 > float(info.p_all[1])
+
+
+def test_multistart_with_one_start_is_plain_ik(multistart_case):
+    """With one start it returns that start's solution, flagged UNSAFE when the judge says so."""
+    _, (_, many), (theta, info) = multistart_case
+    assert int(info.status) == ik.AvoidStatus.UNSAFE and int(info.chosen) == 0
+    np.testing.assert_allclose(theta, many.thetas[0])
+
+
+def test_multistart_bad_starts_raise():
+    """starts must be (K >= 1, n)."""
+    x = _fk2(jnp.array([0.5, 1.2]))
+    for bad in (jnp.zeros(2), jnp.zeros((0, 2)), jnp.zeros((2, 3))):
+        with pytest.raises(ValueError, match="starts"):
+            ik.solve_multistart(bad, x, GEO2, ELBOW_UP, jnp.full(4, 10.0))

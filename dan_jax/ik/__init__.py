@@ -9,7 +9,8 @@ The package, one job a module (every name below is importable from ``dan_jax.ik`
 as linear rows, :class:`LinearTask` and its builders, and the level-2 rows),
 :mod:`dan_jax.ik.hierarchy` (:func:`solve_hierarchy`, one prioritized linear step),
 :mod:`dan_jax.ik.gauss_newton` (:func:`solve`) and :mod:`dan_jax.ik.avoid`
-(:func:`solve_avoiding`, the DAN loop).
+(:func:`solve_avoiding`, the DAN loop); :mod:`dan_jax.ik.multistart`
+(:func:`solve_multistart` [ours]: many starts at once, the judge picks).
 
 The hierarchy
 -------------
@@ -130,6 +131,7 @@ from dan_jax.ik.avoid import _Tries as _Tries
 from dan_jax.ik.gauss_newton import IKInfo, Status, solve
 from dan_jax.ik.hierarchy import HierarchyInfo, solve_hierarchy
 from dan_jax.ik.hierarchy import _null_projector as _null_projector
+from dan_jax.ik.multistart import MultiStartInfo, solve_multistart
 from dan_jax.ik.params import IKParams
 from dan_jax.ik.params import static as static
 from dan_jax.ik.tasks import Array as Array
@@ -147,11 +149,13 @@ __all__ = [
     "IKInfo",
     "IKParams",
     "LinearTask",
+    "MultiStartInfo",
     "Status",
     "equality_task",
     "inequality_task",
     "solve",
     "solve_avoiding",
     "solve_hierarchy",
+    "solve_multistart",
     "stack_tasks",
 ]
