@@ -70,6 +70,11 @@ for job in $JOBS; do
     modification_lookahead) run "$job" python examples/muscle_modification.py --arms 256 --seconds 300 ${DAN_ARGS[@]+"${DAN_ARGS[@]}"} \
                        --eval-seconds "${MOD_EVAL:-60}" --chunk 250 --method approach --slew 2 --judge lookahead \
                        --horizon "${LOOKAHEAD:-10}" --no-progress --out "$OUT/$job" ;;
+    # the paper's search with the loss's length unit x step cap x C_loss (modification_study --grid units):
+    # 22 settings x MOD_STUDY_ARMS (32) arms in one program; needs DAN=DIR (learned DANs)
+    modification_units) run "$job" python benchmarks/modification_study.py --dan "${DAN:?modification_units needs DAN=DIR}" \
+                       --arms "${MOD_STUDY_ARMS:-32}" --grid units --eval-seconds "${MOD_EVAL:-60}" --max-wall $((T - 30)) \
+                       --out "$OUT/$job/study.json" ;;
     online_learning_tension) run "$job" python examples/online_learning.py --arms 256 --seconds 300 --eval-seconds "${OL_EVAL:-60}" \
                        --dan-input length+tension --chunk 500 --no-progress --out "$OUT/$job" ;;
     # prioritized_ik runs every variant in one process; _posture (with the executed-feedback

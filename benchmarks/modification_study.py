@@ -212,6 +212,17 @@ def grid(name: str) -> list[dict]:
             dict(hold=1.0),
             dict(elongate=1.0, start_ref=1.0, cap=10.0),
         ]
+    if name == "units":
+        # the paper's search as written, the loss's length unit (mm / m) swept with the step cap: in
+        # metres the 10 rates' moves are hundreds of mm and all clip to max_step; in millimetres
+        # they differ (gamma_max scaled so the largest rate's move is of the cap's order)
+        out = []
+        for unit, gamma in ((1.0, 100.0), (1.0, 1000.0), (1000.0, 0.1)):
+            for step, c in itertools.product((2.0, 5.0, 20.0), (0.01, 0.1, 1.0)):
+                out.append(dict(length_unit=unit, gamma_max=gamma, max_step=step, c_loss=c))
+        for step in (2.0, 5.0, 20.0):
+            out.append(dict(normalized=1.0, max_step=step))
+        return out
     if name not in ("main", "factorial", "structural"):
         raise ValueError(f"unknown grid {name!r}")
     out = []
@@ -244,6 +255,7 @@ _NUMBERS = {
     "n_iter": "iters",
     "cap": "cap",
     "slew": "slew",
+    "length_unit": "unit",
 }
 _SWITCHES = {
     "start_ref": "from_ref",
@@ -538,9 +550,9 @@ def build_parser():
     p.add_argument("--eval-seconds", type=cli.seconds, default=60.0)
     p.add_argument(
         "--grid",
-        type=cli.choice("main", "factorial", "structural", "smoke"),
+        type=cli.choice("main", "factorial", "structural", "smoke", "units"),
         default="main",
-        help="main | factorial | structural | smoke",
+        help="main | factorial | structural | smoke | units (the loss's length unit x step cap x C_loss)",
     )
     p.add_argument("--settings", type=SETTINGS, default=None, help="JSON list of StudyParams dicts (replaces --grid)")
     p.add_argument("--f-thre", type=cli.positive(1e5), default=SafetyParams().f_thre)
