@@ -9,7 +9,11 @@ For each arm count, in one process and with the same arms and steps:
 * ``loop_full_u8``: full loop with the learner's update amortised over 8 steps;
 * ``loop_full_compact``: full loop, update every step, but at most ``ceil(arms / 64)``
   updates computed per step across the batch (`LoopConfig.update_slots`; pending arms
-  beyond wait a step; ~0.4 % of arms have a pending datum per step in the paper's motion).
+  beyond wait a step; ~0.4 % of arms have a pending datum per step in the paper's motion);
+* ``loop_full_compact_mod``: ``loop_full_compact`` with the modification search run for at
+  most ``ceil(arms / 4)`` flagged arms per step (`LoopConfig.modify_slots`; the rows of the
+  modification variants record the flagged share and the most arms flagged in one step,
+  so a row shows whether the slots sufficed, where the commands are the full loop's).
 
 Throughput is arm-control-steps per second (each step = 8 ms of robot time);
 ``overhead = physics time / loop time`` ratio is reported as loop/physics cost
@@ -48,6 +52,8 @@ VARIANTS = {
     # (online.update_some); the slot count is set per arm count in `variant`.
     "loop_full_compact": LoopConfig(learn=True, modify=True, update_slots=1),
     "loop_learn_compact": LoopConfig(learn=True, update_slots=1),
+    # [ours] + at most ceil(arms / 4) modification searches per step (set per arm count in `variant`)
+    "loop_full_compact_mod": LoopConfig(learn=True, modify=True, update_slots=1, modify_slots=1),
 }
 
 
@@ -55,6 +61,8 @@ def variant(name: str, n_arms: int) -> LoopConfig:
     cfg = VARIANTS[name]
     if cfg.update_slots:
         cfg = dataclasses.replace(cfg, update_slots=loop.auto_update_slots(n_arms))
+    if cfg.modify_slots:
+        cfg = dataclasses.replace(cfg, modify_slots=loop.auto_modify_slots(n_arms))
     return cfg
 
 
@@ -164,10 +172,19 @@ def main(argv=None):
                 )
             )(keys, v, models)
             for name in loop_variants:
-                fn = loop.batched_rollout(arm.plant, arm.geometric, variant(name, n), model_axes=axes)
+                cfg = variant(name, n)
+                fn = loop.batched_rollout(arm.plant, arm.geometric, cfg, model_axes=axes)
                 t = time.perf_counter()
-                jax.block_until_ready(fn(state, models, params, args.steps))
+                _, rec = jax.block_until_ready(fn(state, models, params, args.steps))
                 t_comp = time.perf_counter() - t
+                flags = {}
+                if cfg.modify:
+                    flagged = jax.device_get(rec.modified)  # (arms, steps)
+                    flags = dict(
+                        flagged_fraction=float(flagged.mean()),
+                        flagged_per_step_max=int(flagged.sum(0).max()),
+                        modify_slots=cfg.modify_slots or None,
+                    )
                 t_loop, _ = bench.timed(lambda: fn(state, models, params, args.steps), repeats=args.repeats)
                 rows.append(
                     dict(
@@ -178,6 +195,7 @@ def main(argv=None):
                         seconds=t_loop,
                         arm_steps_per_s=n * args.steps / t_loop,
                         ratio=t_loop / t_phys,
+                        **flags,
                     )
                 )
                 print(

@@ -106,6 +106,13 @@ class LoopConfig:
         :func:`dan_jax.modify.modify`) or any ``(h, l_ref, l_current, params.modify) ->
         (l_out, ModifyInfo)``; ``LoopParams.modify`` may then be any pytree of the
         modifier's traced knobs (stack it for a sweep). ``h`` is the DAN or the judge.
+      modify_slots: with :func:`batched_rollout`, run the modification search for at most
+        this many flagged arms per step across the batch [ours]; the rest of the batch
+        takes the search's cheap path (the unflagged arms' command is exactly the
+        full computation's). A flagged arm beyond the slots is *held* (``method="hold"``:
+        the previous command again, as modification does while a search is pending), so
+        the result equals the uncompacted loop whenever the slots suffice. Slots rotate
+        over the arms from step to step. 0 (default): every arm's search is computed.
     """
 
     learn: bool = True
@@ -120,6 +127,7 @@ class LoopConfig:
     modify_space: str = "length"
     judge: Callable | None = None
     modifier: Callable | None = None
+    modify_slots: int = 0
 
     def __post_init__(self):
         if not isinstance(self.update_every, int) or self.update_every < 1:
@@ -134,6 +142,15 @@ class LoopConfig:
             raise ValueError(
                 "LoopConfig.judge judges modification in muscle-length space: it needs modify=True, "
                 "modify_space='length'"
+            )
+        if not isinstance(self.modify_slots, int) or self.modify_slots < 0:
+            raise ValueError(f"LoopConfig.modify_slots must be an int >= 0, got {self.modify_slots!r}")
+        if self.modify_slots and not (
+            self.modify and self.modify_space == "length" and self.judge is None and self.modifier is None
+        ):
+            raise ValueError(
+                "LoopConfig.modify_slots compacts the paper's length-space search judged by the DAN: it needs "
+                "modify=True, modify_space='length', judge=None, modifier=None"
             )
         if self.modifier is not None and not (
             callable(self.modifier) and self.modify and self.modify_space == "length"
@@ -341,32 +358,46 @@ def plant_keys(key: jax.Array, n: int) -> jax.Array:
     return jax.lax.scan(body, key, None, length=n)[1]
 
 
-def make_step(plant: Plant, geometric: GeometricModel, config: LoopConfig = LoopConfig()):
-    """``step(state, model, params) -> (state, StepRecord)`` for one arm."""
+class Commanded(NamedTuple):
+    """Step 1 of :func:`make_step`'s step for one arm: its keys and the new command."""
 
-    def step(state: LoopState, model, params: LoopParams):
+    key: jax.Array  # the loop key after this step
+    k_plant: jax.Array  # the plant's key for this step
+    command: commands.CommandState
+    cmd: Any  # commands.step's output: l_ref, theta, f_target
+
+
+def _parts(plant: Plant, geometric: GeometricModel, config: LoopConfig):
+    """The step cut around modification: ``command(state, params)``, ``proposal(state, model,
+    params, c)`` and ``finish(state, model, params, c, proposal)``, so a batched rollout can
+    compute the proposal of only some arms (``LoopConfig.modify_slots``)."""
+
+    def command(state: LoopState, params: LoopParams) -> Commanded:
         _check_state(config, state)
         key, k_cmd, k_plant = jax.random.split(state.key, 3)
-
-        # 1. command
         cmd_state, cmd = commands.step(k_cmd, state.command, geometric, params.commands, plant.dt)
-        l_ref = cmd.l_ref
+        return Commanded(key, k_plant, cmd_state, cmd)
 
-        # 2. modify
+    def proposal(state: LoopState, model, params: LoopParams, c: Commanded, config: LoopConfig = config):
         # a judge gets the step's key unsplit: a look-ahead replays the plant noise this arm will see
         h = None if config.judge is None else config.judge(state, model, params, state.key)
-        l_target, p_ref, p_pred, modified = propose(
+        return propose(
             config,
             state.learner.variables,
-            l_ref,
+            c.cmd.l_ref,
             state.l_sent,
             params,
-            cmd.theta,
-            cmd.f_target,
+            c.cmd.theta,
+            c.cmd.f_target,
             geometric,
             judge=h,
             tension=state.f_last,
         )
+
+    def finish(state: LoopState, model, params: LoopParams, c: Commanded, prop):
+        key, k_plant, cmd_state, cmd = c
+        l_ref = cmd.l_ref
+        l_target, p_ref, p_pred, modified = prop
 
         # 3. safety: relaxation from the last tension, 4. physics
         sent = safety.command(l_target, state.safety)
@@ -421,6 +452,21 @@ def make_step(plant: Plant, geometric: GeometricModel, config: LoopConfig = Loop
         )
         return new, record
 
+    return command, proposal, finish
+
+
+def make_step(plant: Plant, geometric: GeometricModel, config: LoopConfig = LoopConfig()):
+    """``step(state, model, params) -> (state, StepRecord)`` for one arm."""
+    command, proposal, finish = _parts(plant, geometric, config)
+
+    def step(state: LoopState, model, params: LoopParams):
+        # 1. command
+        c = command(state, params)
+        # 2. modify
+        prop = proposal(state, model, params, c)
+        # 3.-7. safety, physics, label, learn, metrics
+        return finish(state, model, params, c, prop)
+
     return step
 
 
@@ -456,9 +502,60 @@ def _block_records(rec, updated, loss):
     return rec._replace(updated=rec.updated.at[-1].set(updated), loss=rec.loss.at[-1].set(loss))
 
 
+def _compacted_step(plant: Plant, geometric: GeometricModel, config: LoopConfig, model_axes, params_axes):
+    """One step of a batch of arms with the modification search run for at most
+    ``config.modify_slots`` flagged arms (:attr:`LoopConfig.modify_slots`) [ours]."""
+    if params_axes not in (None, 0):
+        raise ValueError(f"LoopConfig.modify_slots needs params_axes None or 0, got {params_axes!r}")
+    command, proposal, finish = _parts(plant, geometric, config)
+    vcommand = jax.vmap(command, in_axes=(0, params_axes))
+    vfinish = jax.vmap(finish, in_axes=(0, model_axes, params_axes, 0, 0))
+
+    def cheap(state, model, params, c):
+        # "hold" searches nothing; its result for an unflagged arm is every method's
+        held = params.replace(modify=params.modify.replace(method="hold"))
+        return proposal(state, model, held, c)
+
+    vcheap = jax.vmap(cheap, in_axes=(0, model_axes, params_axes, 0))
+
+    def slot(variables, l_prev, f_last, cmd, params):
+        return propose(config, variables, cmd.l_ref, l_prev, params, cmd.theta, cmd.f_target, geometric, tension=f_last)
+
+    vslot = jax.vmap(slot, in_axes=(0, 0, 0, 0, params_axes))
+
+    def step(states: LoopState, models, params: LoopParams):
+        c = vcommand(states, params)
+        held = vcheap(states, models, params, c)
+        flagged = held[3]
+        n = flagged.shape[0]
+        arms = jnp.arange(n)
+        # flagged arms first, in an order that rotates with the step so none is always last
+        order = jnp.where(flagged, (arms - states.t) % n, n + arms)
+        idx = jnp.argsort(order)[: min(config.modify_slots, n)]
+        take = lambda tree: jax.tree.map(lambda x: x[idx], tree)  # noqa: E731
+        full = vslot(
+            take(states.learner.variables),
+            states.l_sent[idx],
+            take(states.f_last),
+            take(c.cmd),
+            params if params_axes is None else take(params),
+        )
+        use = flagged[idx]
+
+        def merge(a, b):
+            mask = use.reshape(use.shape + (1,) * (b.ndim - 1))
+            return a.at[idx].set(jnp.where(mask, b, a[idx]))
+
+        prop = tuple(merge(a, b) for a, b in zip(held, full))
+        return vfinish(states, models, params, c, prop)
+
+    return step
+
+
 def make_batched_rollout(plant: Plant, geometric: GeometricModel, config: LoopConfig, model_axes=0, params_axes=None):
     """``rollout(states, models, params, n_steps)`` over a batch of arms, with the
-    learner's updates compacted into ``config.update_slots`` per block [ours].
+    learner's updates compacted into ``config.update_slots`` per block and/or the
+    modification search into ``config.modify_slots`` per step [ours].
 
     Steps are vmapped over arms inside a ``lax.scan`` over time (the transpose of
     ``vmap(make_rollout(...))``); after every block of ``update_every`` steps,
@@ -466,21 +563,37 @@ def make_batched_rollout(plant: Plant, geometric: GeometricModel, config: LoopCo
     Inputs and outputs have the layout of ``vmap(make_rollout(...))``: a leading arm
     axis, then time for the records.
     """
-    if not (config.learn and config.update_slots):
-        raise ValueError("make_batched_rollout needs LoopConfig(learn=True, update_slots >= 1)")
-    vstep = jax.vmap(make_step(plant, geometric, config), in_axes=(0, model_axes, params_axes))
+    compact_learn = bool(config.learn and config.update_slots)
+    if not (compact_learn or config.modify_slots):
+        raise ValueError(
+            "make_batched_rollout needs LoopConfig(learn=True, update_slots >= 1) or LoopConfig(modify_slots >= 1)"
+        )
+    if config.modify_slots:
+        vstep = _compacted_step(plant, geometric, config, model_axes, params_axes)
+    else:
+        vstep = jax.vmap(make_step(plant, geometric, config), in_axes=(0, model_axes, params_axes))
     U, S = config.update_every, config.update_slots
+    blocks = config.learn and (U > 1 or S > 0)  # otherwise the update runs inside the step (the paper)
 
     def rollout(states: LoopState, models, params: LoopParams, n_steps: int):
         if n_steps % U:
             raise ValueError(f"n_steps ({n_steps}) must be a multiple of update_every ({U})")
         n_arms = states.t.shape[0]
+        body = lambda s, _: vstep(s, models, params)  # noqa: E731
+        if not blocks:
+            states, rec = jax.lax.scan(body, states, None, length=n_steps)
+            return states, jax.tree.map(lambda x: jnp.moveaxis(x, 0, 1), rec)
 
         def block(s, _):
-            s, rec = jax.lax.scan(lambda s, _: vstep(s, models, params), s, None, length=U)
-            learner, updated, _, loss = online.update_some(
-                s.learner, params.online, min(S, n_arms), config.dan, params_batched=params_axes is not None
-            )
+            s, rec = jax.lax.scan(body, s, None, length=U)
+            if S:
+                learner, updated, _, loss = online.update_some(
+                    s.learner, params.online, min(S, n_arms), config.dan, params_batched=params_axes is not None
+                )
+            else:
+                learner, updated, _, loss = jax.vmap(
+                    lambda ls, po: online.update_pending(ls, po, config.dan), in_axes=(0, params_axes)
+                )(s.learner, params.online)
             return s._replace(learner=learner), _block_records(rec, updated, loss)
 
         states, rec = jax.lax.scan(block, states, None, length=n_steps // U)
@@ -558,6 +671,12 @@ def auto_update_slots(n_arms: int) -> int:
     return -(-int(n_arms) // 64)
 
 
+def auto_modify_slots(n_arms: int) -> int:
+    """``ceil(n_arms / 4)`` modification slots [ours]: the DANs of the paper's motion flag
+    about 10-16 % of steps, so a quarter of the batch leaves room for bursts."""
+    return -(-int(n_arms) // 4)
+
+
 def batched_rollout(
     plant: Plant,
     geometric: GeometricModel,
@@ -573,13 +692,14 @@ def batched_rollout(
     own arms (:func:`dan_jax.shard.local`); ``update_slots`` are then per device. Place
     the inputs with :func:`dan_jax.shard.put`.
     """
+    compacted = bool((config.learn and config.update_slots) or config.modify_slots)
     if mesh is not None:
-        if config.learn and config.update_slots:
+        if compacted:
             inner = make_batched_rollout(plant, geometric, config, model_axes, params_axes)
         else:
             inner = jax.vmap(make_rollout(plant, geometric, config), in_axes=(0, model_axes, params_axes, None))
         return Batched(shard.local(inner, mesh, model_axes, params_axes), prebatched=True, mesh=mesh)
-    if config.learn and config.update_slots:
+    if compacted:
         return Batched(make_batched_rollout(plant, geometric, config, model_axes, params_axes), prebatched=True)
     return Batched(make_rollout(plant, geometric, config), model_axes, params_axes)
 

@@ -263,3 +263,45 @@ def test_pluggable_modifier_runs_in_place_of_the_papers(dan, models):
     np.testing.assert_allclose(runs["plugged"].mod_dist, runs["built-in"].mod_dist, atol=1e-5)
     with pytest.raises(ValueError, match="modifier"):
         LoopConfig(modifier=hold)  # modification is off
+
+
+@pytest.mark.parametrize("method", ["gradient", "approach"])
+def test_modify_slots_covering_all_arms_equals_the_full_batch(dan, models, method):
+    """modify_slots >= arms: the compacted batch gives exactly vmap(make_rollout)'s commands and states."""
+    params = PARAMS.replace(modify=ModifyParams(method=method))
+    s0 = init_states(dan, models, 8)
+    full = loop.batched_rollout(tp.PLANT, GEO, LoopConfig(modify=True, learn=False, record_vectors=True))
+    comp = loop.batched_rollout(
+        tp.PLANT, GEO, LoopConfig(modify=True, learn=False, record_vectors=True, modify_slots=4)
+    )
+    (s_a, r_a), (s_b, r_b) = full(s0, models, params, CHUNK), comp(s0, models, params, CHUNK)
+    assert bool(r_a.modified.any())
+    chex.assert_trees_all_equal(r_a, r_b)
+    chex.assert_trees_all_equal(s_a, s_b)
+
+
+def test_modify_slots_bound_searches_and_hold_the_rest(dan, models):
+    """With one slot, at most one flagged arm per step moves its command; the other flagged arms hold theirs."""
+    s0 = init_states(dan, models, 8)
+    cfg = LoopConfig(modify=True, learn=False, record_vectors=True, modify_slots=1)
+    params = PARAMS.replace(modify=ModifyParams(p_threshold=0.01))  # flag often, so arms compete for the slot
+    _, rec = loop.batched_rollout(tp.PLANT, GEO, cfg)(s0, models, params, CHUNK)
+    l_t = np.asarray(rec.vectors["l_target"])  # (arms, T, m)
+    prev = np.concatenate([np.asarray(s0.l_sent)[:, None], l_t[:, :-1]], 1)
+    moved = np.any(l_t != prev, axis=-1) & np.asarray(rec.modified)
+    flagged = np.asarray(rec.modified).sum(0)
+    assert (flagged >= 2).any(), "the run must flag several arms at once"
+    assert (moved.sum(0) <= 1).all()
+
+
+@pytest.mark.parametrize("update_slots", [0, 4])
+def test_modify_slots_with_learning_equals_the_full_batch(dan, models, update_slots):
+    """Compacted modification beside in-step (or compacted) learner updates: the same learners and records."""
+    s0 = init_states(dan, models, 8)
+    full = loop.batched_rollout(tp.PLANT, GEO, LoopConfig(modify=True, update_slots=update_slots))
+    comp = loop.batched_rollout(tp.PLANT, GEO, LoopConfig(modify=True, update_slots=update_slots, modify_slots=4))
+    (s_a, r_a), (s_b, r_b) = full(s0, models, PARAMS, CHUNK), comp(s0, models, PARAMS, CHUNK)
+    chex.assert_trees_all_equal(r_a, r_b)
+    chex.assert_trees_all_equal(s_a.learner, s_b.learner)
+    with pytest.raises(ValueError, match="modify_slots"):
+        LoopConfig(modify_slots=2)  # modification is off
