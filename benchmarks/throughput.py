@@ -86,6 +86,14 @@ def build_parser():
         help="physics backends of the plant, timed in this order in one process",
     )
     p.add_argument("--sweep", action="store_true", help="also time configs x arms against arms of one config")
+    p.add_argument(
+        "--flag-share",
+        type=cli.real(0.0, 1.0),
+        default=None,
+        help="set the modification threshold so that the DAN flags this share of the timed steps (e.g. 0.15, "
+        "what learned DANs flag); default the paper's p_threshold 0.1, which the pretrained DAN seldom "
+        "passes in the first steps from rest, so modification would be timed on its unflagged path only",
+    )
     p.add_argument("--quick", action="store_true", help="small CPU run (arms 1 4, 80 steps)")
     p.add_argument("--out", type=cli.out_dir(), default=None)
     return p
@@ -171,11 +179,19 @@ def main(argv=None):
                     lambda k, v, m, arm=arm: loop.init(k, arm.plant, arm.geometric, v, m, params), in_axes=(0, 0, axes)
                 )
             )(keys, v, models)
+            run_params = params
+            if args.flag_share is not None:
+                # the threshold the DAN's predictions for these arms' l_ref pass on that share of the steps
+                probe = loop.batched_rollout(arm.plant, arm.geometric, LoopConfig(learn=False), model_axes=axes)
+                p_ref = jax.device_get(probe(state, models, params, args.steps)[1].p_ref)
+                thr = float(jnp.quantile(jnp.asarray(p_ref), 1.0 - args.flag_share))
+                run_params = params.replace(modify=params.modify.replace(p_threshold=thr))
+                print(f"  flag threshold {thr:.3g} (DAN flags {args.flag_share:.0%} of these steps)", flush=True)
             for name in loop_variants:
                 cfg = variant(name, n)
                 fn = loop.batched_rollout(arm.plant, arm.geometric, cfg, model_axes=axes)
                 t = time.perf_counter()
-                _, rec = jax.block_until_ready(fn(state, models, params, args.steps))
+                _, rec = jax.block_until_ready(fn(state, models, run_params, args.steps))
                 t_comp = time.perf_counter() - t
                 flags = {}
                 if cfg.modify:
@@ -184,8 +200,9 @@ def main(argv=None):
                         flagged_fraction=float(flagged.mean()),
                         flagged_per_step_max=int(flagged.sum(0).max()),
                         modify_slots=cfg.modify_slots or None,
+                        p_threshold=float(run_params.modify.p_threshold),
                     )
-                t_loop, _ = bench.timed(lambda: fn(state, models, params, args.steps), repeats=args.repeats)
+                t_loop, _ = bench.timed(lambda: fn(state, models, run_params, args.steps), repeats=args.repeats)
                 rows.append(
                     dict(
                         arms=n,
