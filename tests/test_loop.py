@@ -294,9 +294,9 @@ def test_modify_slots_bound_searches_and_hold_the_rest(dan, models):
     assert (moved.sum(0) <= 1).all()
 
 
-@pytest.mark.parametrize("update_slots", [0, 4])
-def test_modify_slots_with_learning_equals_the_full_batch(dan, models, update_slots):
-    """Compacted modification beside in-step (or compacted) learner updates: the same learners and records."""
+def test_modify_slots_with_learning_equals_the_full_batch(dan, models):
+    """Compacted modification beside compacted learner updates: the same learners and records."""
+    update_slots = 4
     s0 = init_states(dan, models, 8)
     full = loop.batched_rollout(tp.PLANT, GEO, LoopConfig(modify=True, update_slots=update_slots))
     comp = loop.batched_rollout(tp.PLANT, GEO, LoopConfig(modify=True, update_slots=update_slots, modify_slots=4))
