@@ -472,29 +472,36 @@ def online_curves(args, rec, labels, dan0, arm, key):
     print(f"  fleet prior: 2 folds, {len(lp)} rows each ({t_prior:.0f} s)", flush=True)
 
     paper, balanced = OnlineParams(), OnlineParams(balance=1.0)
+    # (input, variants): one replay per group (one buffer size, one input width)
     groups = [
-        [
-            ("paper", paper, base, ps["paper"]),
-            ("balanced", balanced, base, ps["paper"]),
-            ("fleet_prior", paper, prior, ps["paper"]),
-            ("fleet_prior+balanced", balanced, prior, ps["paper"]),
-            ("label=tension", paper, base, ps["tension"]),
-            ("label=within", paper, base, ps["within"]),
-        ],
-        [("n_max=300", OnlineParams(n_max=300), base, ps["paper"])],
-        [("n_max=1000", OnlineParams(n_max=1000), base, ps["paper"])],
+        (
+            "l",
+            [
+                ("paper", paper, base, ps["paper"]),
+                ("balanced", balanced, base, ps["paper"]),
+                ("fleet_prior", paper, prior, ps["paper"]),
+                ("fleet_prior+balanced", balanced, prior, ps["paper"]),
+                ("label=tension", paper, base, ps["tension"]),
+                ("label=within", paper, base, ps["within"]),
+            ],
+        ),
+        ("l", [("n_max=300", OnlineParams(n_max=300), base, ps["paper"])]),
+        ("l", [("n_max=1000", OnlineParams(n_max=1000), base, ps["paper"])]),
         # [ours] the DAN on [l, f before the command] (LoopConfig(dan_input="length+tension")),
         # from the same pretrained DAN with zero tension weights
-        [
-            ("input=l+f", paper, wide, ps["paper"]),
-            ("input=l+f,balanced", balanced, wide, ps["paper"]),
-            ("input=l+f,label=tension", paper, wide, ps["tension"]),
-        ],
+        (
+            "l+f",
+            [
+                ("input=l+f", paper, wide, ps["paper"]),
+                ("input=l+f,balanced", balanced, wide, ps["paper"]),
+                ("input=l+f,label=tension", paper, wide, ps["tension"]),
+            ],
+        ),
     ]
     curves, timing = {}, {"fleet_prior_s": t_prior}
     learner = replay.dan()
-    for group in groups:
-        xs, xva_g, xte_g = inputs["l+f" if group[0][0].startswith("input=l+f") else "l"]
+    for kind, group in groups:
+        xs, xva_g, xte_g = inputs[kind]
         states, params, p = replay_dan(group, xs, args.window)
         res, wall = run_replay(learner, states, xs, p, params, snaps, args.window)
         timing["+".join(g[0] for g in group)] = {"wall_s": wall, "iterations_max": int(np.max(res.iterations))}

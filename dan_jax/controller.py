@@ -229,7 +229,7 @@ def make_step(config: ControllerConfig = ControllerConfig()):
                 "ControllerConfig(dan_input='length+tension') needs a state from controller.init with a 2m-input "
                 "DAN (network.with_tension), and a 2m-input DAN needs dan_input='length+tension'"
             )
-        x_prev = jnp.concatenate([state.l_target, state.f_prev]) if with_f else state.l_target
+        x_prev = loop.dan_inputs(lc, state.l_target, None, state.f_prev)  # what the DAN saw when l_target was chosen
 
         # 1. sense: the label belongs to the previous command
         sensed = loop.sense(lc, state.safety, Reading(tension, Extras(code, flags)), params)

@@ -193,7 +193,9 @@ class StepRecord(NamedTuple):
     extras: Any = ()  # the plant's Measurement.extras when LoopConfig.record_extras
 
 
-def _dan_x(config: LoopConfig, l, theta, f_last=()):
+def dan_inputs(config: LoopConfig, l, theta, f_last=()):
+    """What the DAN sees for command ``l`` [mm] (:attr:`LoopConfig.dan_input`): ``l``, the joint
+    target ``theta`` [rad], or ``[l, f_last]`` with the reading before the command [N]."""
     if config.dan_input == "joint":
         return theta
     if config.dan_input == "length+tension":
@@ -263,10 +265,8 @@ def propose(
     ``judge`` (``l -> p``, from ``LoopConfig.judge``) replaces the DAN in the length-space
     search; ``p_pred`` is then the DAN's own prediction for the result.
     """
-    if config.dan_input == "length+tension":
-        dan = lambda l: network.predict(variables, jnp.concatenate([l, tension], -1), config.dan)  # noqa: E731
-    else:
-        dan = lambda x: network.predict(variables, x, config.dan)  # noqa: E731
+    # h(l): the DAN on what it sees for command l (l, [l, f], or the joint target, which ignores l)
+    dan = lambda l: network.predict(variables, dan_inputs(config, l, theta, tension), config.dan)  # noqa: E731
     search = modify.modify if config.modifier is None else config.modifier
     if config.modify and judge is not None:
         l_target, minfo = search(judge, l_ref, l_prev, params.modify)
@@ -286,7 +286,7 @@ def propose(
     if config.modify:
         l_target, minfo = search(dan, l_ref, l_prev, params.modify)
         return l_target, minfo.p_ref, minfo.p_safe, minfo.modified
-    p = dan(theta if config.dan_input == "joint" else l_ref)
+    p = dan(l_ref)
     return l_ref, p, p, jnp.zeros((), bool)
 
 
@@ -378,7 +378,7 @@ def _parts(plant: Plant, geometric: GeometricModel, config: LoopConfig):
         cmd_state, cmd = commands.step(k_cmd, state.command, geometric, params.commands, plant.dt)
         return Commanded(key, k_plant, cmd_state, cmd)
 
-    def proposal(state: LoopState, model, params: LoopParams, c: Commanded, config: LoopConfig = config):
+    def proposal(state: LoopState, model, params: LoopParams, c: Commanded):
         # a judge gets the step's key unsplit: a look-ahead replays the plant noise this arm will see
         h = None if config.judge is None else config.judge(state, model, params, state.key)
         return propose(
@@ -409,7 +409,12 @@ def _parts(plant: Plant, geometric: GeometricModel, config: LoopConfig):
 
         # 6. learn
         learner, added, updated, loss = learn(
-            config, _dan_x(config, l_target, cmd.theta, state.f_last), sensed.label_learn, state.learner, params, p_pred
+            config,
+            dan_inputs(config, l_target, cmd.theta, state.f_last),
+            sensed.label_learn,
+            state.learner,
+            params,
+            p_pred,
         )
 
         # 7. metrics

@@ -149,7 +149,8 @@ def make_multistart(geo, f_target, ikp: ik.IKParams):
 
 def search_starts(key, k: int, lo, hi, shape) -> jax.Array:
     """(A, T, k, n) random start postures within the limits; start ``s`` from ``fold_in(key, s)``."""
-    return jnp.stack([lo + jax.random.uniform(jax.random.fold_in(key, s), shape) * (hi - lo) for s in range(k)], 2)
+    u = jax.vmap(lambda s: jax.random.uniform(jax.random.fold_in(key, s), shape))(jnp.arange(k))
+    return jnp.moveaxis(lo + u * (hi - lo), 0, 2)
 
 
 def execution_feedback(

@@ -51,6 +51,16 @@ class _Tries(NamedTuple):
     safe: Array
 
 
+def posture_danger(danger_fn: Callable[[Array], Array], geometric: GeometricModel, f_target: Array, dtype):
+    """``theta -> danger_fn(g(theta, f_target))`` as a scalar of ``dtype`` (differentiable)."""
+    return lambda theta: jnp.reshape(danger_fn(geometric.muscle_length(theta, f_target)), ()).astype(dtype)
+
+
+def judged(p: Array) -> Array:
+    """A prediction as a judgement: an undefined (non-finite) one counts as danger (1)."""
+    return jnp.where(jnp.isfinite(p), p, 1.0)
+
+
 def solve_avoiding(
     theta0: Array,
     x_ref: Array,
@@ -133,8 +143,7 @@ def solve_avoiding(
     retry_starts = jnp.asarray(retry_starts, dtype)
     _check_shape("solve_avoiding retry_starts", retry_starts, (K - 1, n))
 
-    def danger_theta(theta):
-        return jnp.reshape(danger_fn(geometric.muscle_length(theta, f_target)), ()).astype(dtype)
+    danger_theta = posture_danger(danger_fn, geometric, f_target, dtype)
 
     grad_danger = danger_theta if params.level2 == "gradient" else None
     grad_logit = None
@@ -151,8 +160,7 @@ def solve_avoiding(
         avoid = jnp.concatenate([known_avoid, c.thetas])
         mask = jnp.concatenate([known_mask, c.mask])
         theta, info = solve(starts[c.k], x_ref, fk, lower, upper, avoid, mask, params, grad_danger, grad_logit)
-        p = danger_theta(theta)
-        p = jnp.where(jnp.isfinite(p), p, 1.0)  # an undefined prediction counts as danger
+        p = judged(danger_theta(theta))
         dangerous = p > params.p_threshold
         return _Tries(
             k=c.k + 1,

@@ -18,7 +18,7 @@ from typing import Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from dan_jax.ik.avoid import AvoidStatus
+from dan_jax.ik.avoid import AvoidStatus, judged, posture_danger
 from dan_jax.ik.gauss_newton import Status, solve
 from dan_jax.ik.params import IKParams
 from dan_jax.ik.tasks import Array, _check_shape
@@ -82,11 +82,11 @@ def solve_multistart(
     starts = jnp.clip(jnp.where(ok, starts, starts[:1]).astype(dtype), lower, upper)
     no_avoid, no_mask = jnp.zeros((1, n), dtype), jnp.zeros((1,), bool)
     fk = geometric.forward_kinematics
+    danger = posture_danger(danger_fn, geometric, f_target, dtype)
 
     def one(theta0):
         theta, info = solve(theta0, x_ref, fk, lower, upper, no_avoid, no_mask, params)
-        p = jnp.reshape(danger_fn(geometric.muscle_length(theta, f_target)), ()).astype(dtype)
-        return theta, jnp.where(jnp.isfinite(p), p, 1.0), info.ee_error, info.status
+        return theta, judged(danger(theta)), info.ee_error, info.status
 
     thetas, ps, ees, status = jax.vmap(one)(starts)
     reached = status != Status.LEVEL1_INFEASIBLE
