@@ -33,7 +33,8 @@
 # two as they are, two with XLA_FLAGS=--xla_gpu_deterministic_ops=true; compare their digests.
 # learnability_ceilings + learnability_online: benchmarks/learnability.py (LEARN_ARMS, 256).
 # modification_tension / online_learning_tension: --dan-input length+tension [ours];
-# modification_lookahead: --judge lookahead (LOOKAHEAD steps, 10), the simulation-only ceiling.
+# modification_lookahead: --judge lookahead (LOOKAHEAD steps, 10), the simulation-only ceiling, with the
+# search run for at most MOD_SLOTS (64) flagged arms per step (its metrics say how often more were flagged).
 set -u
 OUT=${1:?usage: gpu_experiments.sh OUT [JOB ...]}
 shift
@@ -69,7 +70,7 @@ for job in $JOBS; do
                        --eval-seconds "${MOD_EVAL:-60}" --chunk 250 --method approach --slew 2 --no-progress --out "$OUT/$job" ;;
     modification_lookahead) run "$job" python examples/muscle_modification.py --arms 256 --seconds 300 ${DAN_ARGS[@]+"${DAN_ARGS[@]}"} \
                        --eval-seconds "${MOD_EVAL:-60}" --chunk 250 --method approach --slew 2 --judge lookahead \
-                       --horizon "${LOOKAHEAD:-10}" --no-progress --out "$OUT/$job" ;;
+                       --horizon "${LOOKAHEAD:-10}" --modify-slots "${MOD_SLOTS:-64}" --no-progress --out "$OUT/$job" ;;
     # the paper's search with the loss's length unit x step cap x C_loss (modification_study --grid units):
     # 22 settings x MOD_STUDY_ARMS (32) arms in one program; needs DAN=DIR (learned DANs)
     modification_units) run "$job" python benchmarks/modification_study.py --dan "${DAN:?modification_units needs DAN=DIR}" \

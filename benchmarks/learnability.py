@@ -90,7 +90,7 @@ def record(args, arm, models, axes, variables):
     dt = arm.plant.dt
     params = LoopParams(safety=SafetyParams(f_thre=args.f_thre, f_fault=max(400.0, 2 * args.f_thre)))
     cfg = LoopConfig(learn=False, record_vectors=True, record_extras=True)
-    fn = loop.batched(loop.make_rollout(arm.plant, arm.geometric, cfg), model_axes=axes)
+    fn = loop.batched_rollout(arm.plant, arm.geometric, cfg, model_axes=axes)
     tiled = experiments._tile(models, S, axes)  # instance j * A + i: arm i, segment j
     keys = jax.random.split(jax.random.key(args.seed + 1), A * S)
     v = jax.tree.map(lambda x: jnp.broadcast_to(x, (A * S,) + x.shape), variables)

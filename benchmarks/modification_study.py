@@ -624,7 +624,7 @@ def main(argv=None):
     params = stack_params(settings, N, base)
 
     cfg = LoopConfig(learn=False, modify=True, record_vectors=True, modifier=study_modify)
-    fn = loop.batched(loop.make_rollout(arm.plant, arm.geometric, cfg), model_axes=axes, params_axes=0)
+    fn = loop.batched_rollout(arm.plant, arm.geometric, cfg, model_axes=axes, params_axes=0)
     n_steps = int(round(args.eval_seconds / dt))
     n_steps -= n_steps % args.chunk
     col = Collector(S, N)

@@ -145,12 +145,10 @@ def main(argv=None):
     jax.block_until_ready(v)
     t_pre = time.perf_counter() - t
     state = bench.init_states(pop, v, params, args.seed + 1, args.arms)
-    fn = loop.batched(
-        loop.make_rollout(
-            pop.plant,
-            pop.geometric,
-            LoopConfig(modify=not args.no_modify, update_every=args.update_every, record_extras=True),
-        ),
+    fn = loop.batched_rollout(
+        pop.plant,
+        pop.geometric,
+        LoopConfig(modify=not args.no_modify, update_every=args.update_every, record_extras=True),
         model_axes=pop.axes,
     )
     reduce = make_reduce(pop, params.safety.f_thre)

@@ -242,8 +242,8 @@ def main(argv=None):
         )
         grid = jax.tree.map(lambda x: jnp.repeat(x, n // c, axis=0), grid)
         cfg = VARIANTS["loop_full_u8"]
-        one = loop.batched(loop.make_rollout(arm.plant, arm.geometric, cfg), model_axes=axes)
-        many = loop.batched(loop.make_rollout(arm.plant, arm.geometric, cfg), model_axes=axes, params_axes=0)
+        one = loop.batched_rollout(arm.plant, arm.geometric, cfg, model_axes=axes)
+        many = loop.batched_rollout(arm.plant, arm.geometric, cfg, model_axes=axes, params_axes=0)
         t_one, _ = bench.timed(lambda: one(state, models, params, args.steps), repeats=args.repeats)
         t_many, _ = bench.timed(lambda: many(state, models, grid, args.steps), repeats=args.repeats)
         sweep = dict(

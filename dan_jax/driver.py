@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import dataclasses
+import functools
 import gc
 import time
 from typing import Callable, Iterable, Protocol, runtime_checkable
@@ -77,6 +78,12 @@ class Robot(Protocol):
         """The command for the next period: (m,) muscle lengths [mm]. Must not block."""
 
 
+@functools.lru_cache(maxsize=None)
+def _update_fn(dan: DANConfig):
+    """The jitted online update, one per DAN config: a new learner (a resumed run) compiles nothing."""
+    return jax.jit(lambda s, p: online.update_pending(s, p, dan))
+
+
 class AsyncLearner:
     """The online update beside the control loop (impure: one worker thread).
 
@@ -109,7 +116,7 @@ class AsyncLearner:
         if not isinstance(lag, int) or lag < 0:
             raise ValueError(f"lag must be an int >= 0, got {lag!r}")
         self.params, self.lag, self.block = params, lag, block
-        self._update = jax.jit(lambda s, p: online.update_pending(s, p, dan))
+        self._update = _update_fn(dan)
         self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="dan-learner")
         self._future: concurrent.futures.Future | None = None
         self._submitted = 0

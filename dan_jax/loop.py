@@ -113,6 +113,8 @@ class LoopConfig:
         the previous command again, as modification does while a search is pending), so
         the result equals the uncompacted loop whenever the slots suffice. Slots rotate
         over the arms from step to step. 0 (default): every arm's search is computed.
+        With a ``judge``, a slot's judge is built from that arm's whole state and model
+        (the look-ahead steps its plant), so the cost saved is the judge's too.
     """
 
     learn: bool = True
@@ -145,12 +147,10 @@ class LoopConfig:
             )
         if not isinstance(self.modify_slots, int) or self.modify_slots < 0:
             raise ValueError(f"LoopConfig.modify_slots must be an int >= 0, got {self.modify_slots!r}")
-        if self.modify_slots and not (
-            self.modify and self.modify_space == "length" and self.judge is None and self.modifier is None
-        ):
+        if self.modify_slots and not (self.modify and self.modify_space == "length" and self.modifier is None):
             raise ValueError(
-                "LoopConfig.modify_slots compacts the paper's length-space search judged by the DAN: it needs "
-                "modify=True, modify_space='length', judge=None, modifier=None"
+                "LoopConfig.modify_slots compacts the paper's length-space search (judged by the DAN or "
+                "LoopConfig.judge): it needs modify=True, modify_space='length', modifier=None"
             )
         if self.modifier is not None and not (
             callable(self.modifier) and self.modify and self.modify_space == "length"
@@ -527,6 +527,7 @@ def _compacted_step(plant: Plant, geometric: GeometricModel, config: LoopConfig,
         return propose(config, variables, cmd.l_ref, l_prev, params, cmd.theta, cmd.f_target, geometric, tension=f_last)
 
     vslot = jax.vmap(slot, in_axes=(0, 0, 0, 0, params_axes))
+    # a judge (e.g. the look-ahead) may read the whole arm: its slots get the arm's state and model
 
     def step(states: LoopState, models, params: LoopParams):
         c = vcommand(states, params)
@@ -538,13 +539,13 @@ def _compacted_step(plant: Plant, geometric: GeometricModel, config: LoopConfig,
         order = jnp.where(flagged, (arms - states.t) % n, n + arms)
         idx = jnp.argsort(order)[: min(config.modify_slots, n)]
         take = lambda tree: jax.tree.map(lambda x: x[idx], tree)  # noqa: E731
-        full = vslot(
-            take(states.learner.variables),
-            states.l_sent[idx],
-            take(states.f_last),
-            take(c.cmd),
-            params if params_axes is None else take(params),
-        )
+        p_slots = params if params_axes is None else take(params)
+        if config.judge is None:
+            full = vslot(take(states.learner.variables), states.l_sent[idx], take(states.f_last), take(c.cmd), p_slots)
+        else:
+            rows, rows_axes = _take_arms(states, idx, n)
+            vjudged = jax.vmap(proposal, in_axes=(rows_axes, model_axes, params_axes, 0))
+            full = vjudged(rows, _take_axes(models, model_axes, idx), p_slots, take(c))
         use = flagged[idx]
 
         def merge(a, b):
@@ -557,7 +558,33 @@ def _compacted_step(plant: Plant, geometric: GeometricModel, config: LoopConfig,
     return step
 
 
-def make_batched_rollout(plant: Plant, geometric: GeometricModel, config: LoopConfig, model_axes=0, params_axes=None):
+def _take_arms(tree, idx, n_arms: int):
+    """``(rows, in_axes)``: rows ``idx`` of the leaves with a leading arm axis; shared leaves
+    (e.g. MuJoCo Warp's one contact buffer for all arms, ``contact__*``) are kept whole
+    (axis ``None``)."""
+
+    def shared(path, x):
+        return "contact__" in jax.tree_util.keystr(path) or jnp.ndim(x) == 0 or jnp.shape(x)[0] != n_arms
+
+    axes = jax.tree_util.tree_map_with_path(lambda p, x: None if shared(p, x) else 0, tree)
+    rows = jax.tree.map(lambda a, x: x if a is None else x[idx], axes, tree, is_leaf=lambda a: a is None)
+    return rows, axes
+
+
+def _take_axes(tree, axes, idx):
+    """Rows ``idx`` of the leaves whose ``in_axes``-style entry in ``axes`` is 0."""
+    if axes == 0:
+        return jax.tree.map(lambda x: x[idx], tree)
+    leaves, treedef = jax.tree.flatten(tree, is_leaf=lambda x: x is None)
+    ax = jax.tree.flatten(axes, is_leaf=lambda x: x is None)[0]
+    if len(ax) != len(leaves):
+        raise ValueError("model_axes must have the structure of the models")
+    return jax.tree.unflatten(treedef, [x[idx] if a == 0 else x for x, a in zip(leaves, ax)])
+
+
+def _make_compacted_rollout(
+    plant: Plant, geometric: GeometricModel, config: LoopConfig, model_axes=0, params_axes=None
+):
     """``rollout(states, models, params, n_steps)`` over a batch of arms, with the
     learner's updates compacted into ``config.update_slots`` per block and/or the
     modification search into ``config.modify_slots`` per step [ours].
@@ -571,7 +598,7 @@ def make_batched_rollout(plant: Plant, geometric: GeometricModel, config: LoopCo
     compact_learn = bool(config.learn and config.update_slots)
     if not (compact_learn or config.modify_slots):
         raise ValueError(
-            "make_batched_rollout needs LoopConfig(learn=True, update_slots >= 1) or LoopConfig(modify_slots >= 1)"
+            "a compacted rollout needs LoopConfig(learn=True, update_slots >= 1) or LoopConfig(modify_slots >= 1)"
         )
     if config.modify_slots:
         vstep = _compacted_step(plant, geometric, config, model_axes, params_axes)
@@ -609,13 +636,16 @@ def make_batched_rollout(plant: Plant, geometric: GeometricModel, config: LoopCo
 
 
 class Batched:
-    """``jit(vmap(rollout))`` over arms, compiled ahead of time once per input signature.
+    """The compiled callable :func:`batched_rollout` returns:
+    ``fn(states, models, params, n_steps) -> (states, records)``.
 
-    Plain ``jax.jit`` may compile a second time when a state produced outside the
-    compiled function (e.g. by ``loop.init``) is replaced by one it produced
-    itself, although shapes and dtypes agree; for a closed loop that costs a
-    minute of compile. This wrapper lowers and compiles once per
-    ``(n_steps, tree structure, shapes, dtypes)`` and then calls the executable.
+    It compiles ahead of time once per ``(n_steps, tree structure, shapes, dtypes)``
+    and then calls the executable: plain ``jax.jit`` may compile a second time when a
+    state produced outside the compiled function (e.g. by ``loop.init``) is replaced
+    by one it produced itself, although shapes and dtypes agree; for a closed loop
+    that costs a minute of compile. Build one with :func:`batched_rollout`; the
+    constructor (``Batched(rollout, model_axes, params_axes)`` vmaps a one-arm
+    ``rollout``) is there for wrapping an instrumented rollout, as the tests do.
     """
 
     def __init__(self, rollout, model_axes=0, params_axes=None, prebatched: bool = False, mesh=None):
@@ -665,11 +695,6 @@ class Batched:
         return len(self._compiled)
 
 
-def batched(rollout, model_axes=0, params_axes=None) -> Batched:
-    """``jit(vmap(rollout))`` over arms (and configs if ``params_axes=0``), compiled once."""
-    return Batched(rollout, model_axes, params_axes)
-
-
 def auto_update_slots(n_arms: int) -> int:
     """``ceil(n_arms / 64)`` learner-update slots [ours]: in the paper's motion ~0.4 % of
     arms have a pending datum on a step, so this many rarely make one wait."""
@@ -690,22 +715,37 @@ def batched_rollout(
     params_axes=None,
     mesh=None,
 ) -> Batched:
-    """The compiled batched closed loop for ``config``: ``batched(make_rollout(...))``,
-    or, when ``config.update_slots`` is set, :func:`make_batched_rollout`.
+    """The closed loop over a batch of arms, compiled: the one way to batch it.
 
-    With a ``mesh`` (:func:`dan_jax.shard.arm_mesh`) every device runs the loop on its
-    own arms (:func:`dan_jax.shard.local`); ``update_slots`` are then per device. Place
-    the inputs with :func:`dan_jax.shard.put`.
+    ``fn = batched_rollout(plant, geometric, config, model_axes=axes)`` then
+    ``states, records = fn(states, models, params, n_steps)``, every input and
+    output with a leading arm axis (records: arm, then time). ``model_axes`` is the
+    ``in_axes`` of the randomized models (``sims.randomize``); ``params_axes=0``
+    stacks one :class:`LoopParams` per arm, so a hyperparameter sweep is one call.
+
+    Which program it builds follows from ``config``: ``vmap(make_rollout(...))``, the
+    paper's per-step loop, by default; with ``config.update_slots`` and/or
+    ``config.modify_slots`` [ours] the steps are vmapped inside the scan over time,
+    so the learner's updates and the modification search run only for the arms
+    that need them (same results when the slots suffice). With a ``mesh``
+    (:func:`dan_jax.shard.arm_mesh`) every device runs the loop on its own arms
+    (``jax.shard_map``); slots are then per device. Place the inputs with
+    :func:`dan_jax.shard.put`.
+
+    Example::
+
+        fn = loop.batched_rollout(arm.plant, arm.geometric, LoopConfig(), model_axes=axes)
+        states, records = fn(states, models, LoopParams(), 250)
     """
     compacted = bool((config.learn and config.update_slots) or config.modify_slots)
     if mesh is not None:
         if compacted:
-            inner = make_batched_rollout(plant, geometric, config, model_axes, params_axes)
+            inner = _make_compacted_rollout(plant, geometric, config, model_axes, params_axes)
         else:
             inner = jax.vmap(make_rollout(plant, geometric, config), in_axes=(0, model_axes, params_axes, None))
-        return Batched(shard.local(inner, mesh, model_axes, params_axes), prebatched=True, mesh=mesh)
+        return Batched(shard._local(inner, mesh, model_axes, params_axes), prebatched=True, mesh=mesh)
     if compacted:
-        return Batched(make_batched_rollout(plant, geometric, config, model_axes, params_axes), prebatched=True)
+        return Batched(_make_compacted_rollout(plant, geometric, config, model_axes, params_axes), prebatched=True)
     return Batched(make_rollout(plant, geometric, config), model_axes, params_axes)
 
 

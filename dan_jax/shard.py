@@ -58,12 +58,12 @@ def specs(axes: Any):
     )
 
 
-def local(rollout: Callable, mesh: Mesh, model_axes: Any = 0, params_axes: Any = None) -> Callable:
+def _local(rollout: Callable, mesh: Mesh, model_axes: Any = 0, params_axes: Any = None) -> Callable:
     """``rollout(states, models, params, n_steps)`` over a batch of arms, run by every device
     of ``mesh`` on its own arms (``jax.shard_map``; ``n_steps`` static).
 
     ``rollout`` takes and returns arrays with a leading arm axis (records too), e.g.
-    :func:`dan_jax.loop.make_batched_rollout`; it sees ``arms / devices`` arms, so
+    :func:`dan_jax.loop.batched_rollout`'s compacted rollout; it sees ``arms / devices`` arms, so
     anything it does across its batch (the compacted learner updates) stays on one device.
     """
     in_specs = (PartitionSpec(AXIS), specs(model_axes), specs(params_axes))

@@ -130,7 +130,7 @@ TOY_ARMS, TOY_CHUNK = 4, 40
 @functools.lru_cache(maxsize=None)
 def toy_loop():
     """``(fn, models)``: the compiled batched learning rollout and 4 randomized toy arms."""
-    return loop.batched(loop.make_rollout(PLANT, GEOMETRIC, LoopConfig())), models(jax.random.key(1), TOY_ARMS)
+    return loop.batched_rollout(PLANT, GEOMETRIC, LoopConfig()), models(jax.random.key(1), TOY_ARMS)
 
 
 @functools.lru_cache(maxsize=None)

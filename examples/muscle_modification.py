@@ -67,6 +67,13 @@ def build_parser():
     )
     p.add_argument("--horizon", type=cli.count(1, 1000), default=10, help="--judge lookahead: control steps held")
     p.add_argument(
+        "--modify-slots",
+        type=cli.count(0),
+        default=0,
+        help="[ours] run the modification search for at most this many flagged arms per step "
+        "(LoopConfig.modify_slots; 0: every arm, the plain vmap); the look-ahead judge's cost is in the search",
+    )
+    p.add_argument(
         "--dan-input",
         choices=["length", "length+tension"],
         default="length",
@@ -132,8 +139,9 @@ def main(argv=None):
             modify_space=args.modify_space,
             judge=judged,
             dan_input=args.dan_input,
+            modify_slots=min(args.modify_slots, args.arms) if modify else 0,
         )
-        fn = loop.batched(loop.make_rollout(arm.plant, arm.geometric, cfg), model_axes=axes)
+        fn = loop.batched_rollout(arm.plant, arm.geometric, cfg, model_axes=axes)
         tallier = experiments.Tallier(args.arms, keep_arms=args.arms)
         s = loop.set_variables(state0, jax.tree.map(jax.numpy.asarray, variables))
         runner.run(
@@ -174,6 +182,11 @@ def main(argv=None):
         "mod_dist_modified_steps_max": float(dist[mod].max()) if mod.any() else None,
         "peak_tension_without": experiments.spread(t_wo.peak_tension),
         "peak_tension_with": experiments.spread(t_w.peak_tension),
+        # with --modify-slots, flagged arms beyond the slots on a step held their command instead of searching
+        "flagged_arms_per_step_max": int(mod.sum(0).max()),
+        "steps_with_more_flagged_than_slots": (
+            float((mod.sum(0) > args.modify_slots).mean()) if 0 < args.modify_slots < args.arms else 0.0
+        ),
         "config": {
             "arms": args.arms,
             "seconds": args.seconds,
@@ -188,6 +201,7 @@ def main(argv=None):
             "judge": args.judge,
             "dan_input": args.dan_input,
             "horizon": args.horizon if args.judge == "lookahead" else None,
+            "modify_slots": min(args.modify_slots, args.arms),
             "slew_mm_per_step": args.slew if np.isfinite(args.slew) else None,
             "model": args.model or "built-in",
             "chunk": args.chunk,

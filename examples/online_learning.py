@@ -109,8 +109,8 @@ def main(argv=None):
         variables = common.broadcast(variables, args.arms)
     cfg = LoopConfig(learn=not args.no_online, dan_input=args.dan_input)
     learn_fn = common.learn_rollout(arm, cfg, axes, args)
-    eval_fn = loop.batched(
-        loop.make_rollout(arm.plant, arm.geometric, LoopConfig(learn=False, dan_input=args.dan_input)), model_axes=axes
+    eval_fn = loop.batched_rollout(
+        arm.plant, arm.geometric, LoopConfig(learn=False, dan_input=args.dan_input), model_axes=axes
     )
 
     state = common.init_states(arm, variables, models, axes, params, args.seed + 1, args.arms)

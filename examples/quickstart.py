@@ -46,7 +46,7 @@ def states(seed):
 
 
 def run(config, state, seconds):
-    fn = loop.batched(loop.make_rollout(plant, geometric, config))  # jit(vmap) over the arms, compiled once
+    fn = loop.batched_rollout(plant, geometric, config)  # jit(vmap) over the arms, compiled once
     state, kept = runner.run(fn, state, models, params, int(seconds / plant.dt), chunk=125, progress=False)
     return state, runner.concat(kept)
 

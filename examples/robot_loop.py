@@ -31,7 +31,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dan_jax import CommandParams, OnlineParams, PretrainParams, checkpoint, cli, commands, controller, driver, pretrain
+from dan_jax import (
+    CommandParams,
+    OnlineParams,
+    PretrainParams,
+    checkpoint,
+    cli,
+    commands,
+    controller,
+    driver,
+    network,
+    pretrain,
+)
 from dan_jax.controller import ControllerConfig, ControllerParams
 
 
@@ -114,9 +125,12 @@ def main(argv=None, arm=None) -> dict:
     m = arm.info.n_muscles
     params = ControllerParams(online=OnlineParams(c_diff=args.c_diff))
     config = ControllerConfig(schedule=args.schedule)
-    state = controller.init(jax.random.key(args.seed), initial_variables(arm, args), m, params, l_current=arm.wire0)
+    resume = bool(args.checkpoint and checkpoint.steps(args.checkpoint))
+    # resuming restores the learned network: a fresh one only gives the checkpoint's layout (no initial training)
+    variables = network.init(jax.random.key(0), m) if resume else initial_variables(arm, args)
+    state = controller.init(jax.random.key(args.seed), variables, m, params, l_current=arm.wire0)
     resumed_from = None
-    if args.checkpoint and checkpoint.steps(args.checkpoint):
+    if resume:
         state = controller.restore(args.checkpoint, state, config, l_current=arm.wire0)  # the arm restarts at rest
         resumed_from = int(state.t)
         print(

@@ -91,9 +91,7 @@ def main(argv=None):
     learn_fn = common.learn_rollout(
         arm, LoopConfig(update_every=args.update_every), axes, args, params_axes=0, n_arms=C * A
     )
-    eval_fn = loop.batched(
-        loop.make_rollout(arm.plant, arm.geometric, LoopConfig(learn=False)), model_axes=axes, params_axes=0
-    )
+    eval_fn = loop.batched_rollout(arm.plant, arm.geometric, LoopConfig(learn=False), model_axes=axes, params_axes=0)
 
     t0 = time.perf_counter()
     state, snaps, tally_learn, _ = experiments.learn(

@@ -23,7 +23,7 @@ import numpy as np  # noqa: E402
 from sims import scenarios  # noqa: E402
 from sims.arm import make_arm  # noqa: E402
 from sims.randomize import stack  # noqa: E402
-from sims.rollout import batched_rollout  # noqa: E402
+from sims.rollout import open_loop  # noqa: E402
 
 
 def simulate(arm, cases, steps: int = 100):
@@ -32,9 +32,7 @@ def simulate(arm, cases, steps: int = 100):
     cmds = scenarios.ramp_commands(arm, [c.target for c in cases], steps=steps, ramp=steps // 2)
     n = len(cases)
     states = jax.vmap(arm.plant.init, in_axes=(0, in_axes))(jax.random.split(jax.random.key(0), n), models)
-    final, meas = jax.jit(batched_rollout(arm.plant, in_axes))(
-        jax.random.split(jax.random.key(1), n), cmds, states, models
-    )
+    final, meas = jax.jit(open_loop(arm.plant, in_axes))(jax.random.split(jax.random.key(1), n), cmds, states, models)
     return np.asarray(final.data.qpos), np.asarray(meas.extras.tension_true[:, -1])
 
 

@@ -25,6 +25,8 @@ def rollout(plant: Plant, key, commands, state, model):
     return jax.lax.scan(body, state, (keys, commands))
 
 
-def batched_rollout(plant: Plant, in_axes):
-    """``(keys[N], commands[N, T, m], states[N], models) -> (states, meas[N, T])``, vmapped."""
+def open_loop(plant: Plant, in_axes):
+    """:func:`rollout` vmapped over arms: ``(keys[N], commands[N, T, m], states[N], models)
+    -> (states, meas[N, T])``. The plant alone (no safety mechanism, no DAN); the closed
+    loop on many arms is :func:`dan_jax.loop.batched_rollout`."""
     return jax.vmap(lambda k, c, s, m: rollout(plant, k, c, s, m), in_axes=(0, 0, 0, in_axes))

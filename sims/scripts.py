@@ -338,9 +338,7 @@ def fleet_prior(args, arm, params, chunk: int):
     geometric_dan, _ = initial_dan(arm, other.seed)
     state = init_states(arm, broadcast(geometric_dan, n), models, axes, params, other.seed + 1, n)
     stride = 25  # 0.2 s apart: consecutive 8-ms commands are nearly the same datum
-    fn = loop.batched(
-        loop.make_rollout(arm.plant, arm.geometric, LoopConfig(learn=False, record_vectors=True)), model_axes=axes
-    )
+    fn = loop.batched_rollout(arm.plant, arm.geometric, LoopConfig(learn=False, record_vectors=True), model_axes=axes)
     rec = experiments.record(
         fn,
         state,

@@ -101,7 +101,7 @@ def main(argv=None) -> None:
     mine = lambda t: jax.tree.map(lambda x: x[rows], t)  # noqa: E731
     arms = lambda t: jax.tree.map(lambda x: jnp.concatenate([x[: N_ARMS // 2]] * 2), t)  # noqa: E731
     placed = [shard.put(mine(t), mesh, process_local=True) for t in (arms(state), arms(models), grid)]
-    sweep = loop.batched(loop.make_rollout(tp.PLANT, tp.GEOMETRIC, LoopConfig(learn=False)), params_axes=0)
+    sweep = loop.batched_rollout(tp.PLANT, tp.GEOMETRIC, LoopConfig(learn=False), params_axes=0)
     s, rec = sweep(*placed, N_STEPS)
     _write(args.out / f"sweep_{me}.npz", dict(state=s, records=rec))
 

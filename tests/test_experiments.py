@@ -17,8 +17,8 @@ def test_learn_evaluate_and_metrics_keys():
     v = network.init(jax.random.key(0), tp.M)
     init = jax.vmap(lambda k, m: loop.init(k, tp.PLANT, tp.GEOMETRIC, v, m, PARAMS))
     state = init(jax.random.split(jax.random.key(2), 2), models)
-    learn_fn = loop.batched(loop.make_rollout(tp.PLANT, tp.GEOMETRIC, LoopConfig()))
-    eval_fn = loop.batched(loop.make_rollout(tp.PLANT, tp.GEOMETRIC, LoopConfig(learn=False)))
+    learn_fn = loop.batched_rollout(tp.PLANT, tp.GEOMETRIC, LoopConfig())
+    eval_fn = loop.batched_rollout(tp.PLANT, tp.GEOMETRIC, LoopConfig(learn=False))
     dt, chunk = tp.PLANT.dt, 25
     _, snaps, tally, timeline = experiments.learn(
         learn_fn, state, models, PARAMS, 1.2, [0.0, 0.6, 1.2], dt, chunk, progress=False

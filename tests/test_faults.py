@@ -50,7 +50,7 @@ def runs():
     keys = jax.random.split(jax.random.key(2), N_ARMS)
     v = untrained_dan()
     init = jax.jit(jax.vmap(lambda k, m: loop.init(k, plant, GEO, v, m, PARAMS)))
-    fn = loop.batched(loop.make_rollout(plant, GEO, LoopConfig(record_vectors=True, record_extras=True)))
+    fn = loop.batched_rollout(plant, GEO, LoopConfig(record_vectors=True, record_extras=True))
     out = {}
     for name, model in (("healthy", healthy), ("faulted", faulted)):
         out[name] = jax.device_get(fn(init(keys, model), model, PARAMS, STEPS))

@@ -1,5 +1,7 @@
 """The closed loop on a toy pure-JAX plant: compiles once, batches exactly, resumes bit-exactly, learns."""
 
+import dataclasses
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -11,6 +13,7 @@ from dan_jax import (
     ModifyParams,
     OnlineParams,
     PretrainParams,
+    judge,
     labels,
     loop,
     metrics,
@@ -48,12 +51,12 @@ def init_states(dan, models, seed, params=PARAMS):
 @pytest.fixture(scope="module")
 def learn_fn():
     rollout = chex.assert_max_traces(loop.make_rollout(tp.PLANT, GEO, LoopConfig()), n=1)
-    return loop.batched(rollout)
+    return loop.Batched(rollout)
 
 
 @pytest.fixture(scope="module")
 def eval_fn():
-    return loop.batched(loop.make_rollout(tp.PLANT, GEO, LoopConfig(learn=False)))
+    return loop.batched_rollout(tp.PLANT, GEO, LoopConfig(learn=False))
 
 
 def take(tree, i):
@@ -128,7 +131,7 @@ def test_learning_improves_agreement(learn_fn, eval_fn, dan, models):
 def test_modification_runs_in_loop(dan, models, space):
     """With modification on, commands stay finite and are only changed when DAN predicts danger."""
     cfg = LoopConfig(modify=True, learn=False, record_vectors=True, modify_space=space)
-    fn = loop.batched(loop.make_rollout(tp.PLANT, GEO, cfg))
+    fn = loop.batched_rollout(tp.PLANT, GEO, cfg)
     _, rec = fn(init_states(dan, models, 8), models, PARAMS, CHUNK)
     assert bool(jnp.all(jnp.isfinite(rec.vectors["sent"])))
     unmodified = ~rec.modified
@@ -138,7 +141,7 @@ def test_modification_runs_in_loop(dan, models, space):
 def test_custom_label(dan, models):
     """A user label function replaces the paper's."""
     cfg = LoopConfig(learn=False, label=labels.tension_over(1e-3))
-    fn = loop.batched(loop.make_rollout(tp.PLANT, GEO, cfg))
+    fn = loop.batched_rollout(tp.PLANT, GEO, cfg)
     _, rec = fn(init_states(dan, models, 9), models, PARAMS, 10)
     assert float(rec.label.mean()) > 0.9  # any tension at all counts as danger here
 
@@ -157,7 +160,7 @@ def test_update_every_amortises_updates(dan, models):
     """With update_every=5 the learner keeps the same data and updates at block ends only."""
     params = PARAMS.replace(online=PARAMS.online.replace(n_thre=2))
     s = init_states(dan, models, 10, params)
-    fn5 = loop.batched(loop.make_rollout(tp.PLANT, GEO, LoopConfig(update_every=5)))
+    fn5 = loop.batched_rollout(tp.PLANT, GEO, LoopConfig(update_every=5))
     s5, r5 = runner.run(fn5, s, models, params, 8 * CHUNK, chunk=CHUNK, progress=False)
     r5 = runner.concat(r5)
     assert int(s5.learner.n_updates.sum()) > 0
@@ -205,11 +208,9 @@ def test_update_slots_bound_updates_per_step_and_defer_the_rest(compact_case):
 
 
 def test_update_slots_config_is_checked():
-    """A negative slot count is refused; slots without learning cannot build a compacted rollout."""
+    """A negative slot count is refused."""
     with pytest.raises(ValueError, match="update_slots"):
         LoopConfig(update_slots=-1)
-    with pytest.raises(ValueError, match="update_slots"):
-        loop.make_batched_rollout(tp.PLANT, GEO, LoopConfig(learn=False, update_slots=2))
 
 
 def test_tension_input_sees_the_reading_before_each_command(dan, models):
@@ -256,7 +257,7 @@ def test_pluggable_modifier_runs_in_place_of_the_papers(dan, models):
         ("built-in", LoopConfig(modify=True, learn=False), PARAMS.replace(modify=ModifyParams(method="hold"))),
         ("plugged", LoopConfig(modify=True, learn=False, modifier=hold), PARAMS.replace(modify={"p_threshold": 0.1})),
     ):
-        _, rec = loop.batched(loop.make_rollout(tp.PLANT, GEO, cfg))(s0, models, params, CHUNK)
+        _, rec = loop.batched_rollout(tp.PLANT, GEO, cfg)(s0, models, params, CHUNK)
         runs[name] = rec
     assert bool(runs["plugged"].modified.any())
     np.testing.assert_array_equal(runs["plugged"].modified, runs["built-in"].modified)
@@ -274,6 +275,19 @@ def test_modify_slots_covering_all_arms_equals_the_full_batch(dan, models, metho
     comp = loop.batched_rollout(
         tp.PLANT, GEO, LoopConfig(modify=True, learn=False, record_vectors=True, modify_slots=4)
     )
+    (s_a, r_a), (s_b, r_b) = full(s0, models, params, CHUNK), comp(s0, models, params, CHUNK)
+    assert bool(r_a.modified.any())
+    chex.assert_trees_all_equal(r_a, r_b)
+    chex.assert_trees_all_equal(s_a, s_b)
+
+
+def test_modify_slots_with_the_lookahead_judge_equals_the_full_batch(dan, models):
+    """A judge that reads the arm's plant (the look-ahead) sees the same arm in a slot as in the full batch."""
+    params = PARAMS.replace(modify=ModifyParams(method="approach"))
+    s0 = init_states(dan, models, 8)
+    cfg = LoopConfig(modify=True, learn=False, judge=judge.lookahead(tp.PLANT, 2))
+    full = loop.batched_rollout(tp.PLANT, GEO, cfg)
+    comp = loop.batched_rollout(tp.PLANT, GEO, dataclasses.replace(cfg, modify_slots=4))
     (s_a, r_a), (s_b, r_b) = full(s0, models, params, CHUNK), comp(s0, models, params, CHUNK)
     assert bool(r_a.modified.any())
     chex.assert_trees_all_equal(r_a, r_b)

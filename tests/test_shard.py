@@ -21,7 +21,7 @@ SCRIPT = textwrap.dedent(
     params = LoopParams()
     keys = jax.random.split(jax.random.key(2), 8)
     state = jax.vmap(lambda k, m: loop.init(k, tp.PLANT, tp.GEOMETRIC, v, m, params))(keys, models)
-    fn = loop.batched(loop.make_rollout(tp.PLANT, tp.GEOMETRIC, LoopConfig()))
+    fn = loop.batched_rollout(tp.PLANT, tp.GEOMETRIC, LoopConfig())
     ref_state, ref = fn(state, models, params, 20)
     mesh = shard.arm_mesh()
     s_state, s_models = shard.put(state, mesh), shard.put(models, mesh)
@@ -57,7 +57,7 @@ SCRIPT = textwrap.dedent(
     assert loc.n_compiled == 1, loc.n_compiled  # the returned state keeps its layout
     # a sweep: configs x arms with params split over devices too
     grid = jax.tree.map(lambda x: jnp.repeat(x, 4, axis=0), stack([params, params.replace(safety=params.safety.replace(f_thre=50.0))]))
-    sweep = loop.batched(loop.make_rollout(tp.PLANT, tp.GEOMETRIC, LoopConfig()), params_axes=0)
+    sweep = loop.batched_rollout(tp.PLANT, tp.GEOMETRIC, LoopConfig(), params_axes=0)
     _, r1 = sweep(state, models, grid, 20)
     _, r2 = sweep(s_state, s_models, shard.put(grid, mesh), 20)
     np.testing.assert_array_equal(np.asarray(r1.label), np.asarray(r2.label))

@@ -13,7 +13,7 @@ from sims.arm import Extras, make_arm
 from sims.config import ArmConfig
 from sims.muscle import default_params, stretch_for_tension, tension
 from sims.randomize import MJX_FIELDS, MUSCLE_FIELDS, RandomizeParams, randomize, stack
-from sims.rollout import batched_rollout
+from sims.rollout import open_loop
 
 F_THRE = 200.0  # [N] the paper's safety threshold
 
@@ -33,7 +33,7 @@ def runs(arm):
     cmds = scenarios.ramp_commands(arm, targets, steps=100, ramp=50)
     n = len(targets)
     states = jax.vmap(arm.plant.init, in_axes=(0, in_axes))(jax.random.split(jax.random.key(0), n), models)
-    run = jax.jit(batched_rollout(arm.plant, in_axes))
+    run = jax.jit(open_loop(arm.plant, in_axes))
     _, meas = run(jax.random.split(jax.random.key(1), n), cmds, states, models)
     meas = jax.device_get(meas)
     names = [c.name for c in cases] + ["broken"]

@@ -9,7 +9,7 @@ import pytest
 from sims.arm import make_arm
 from sims.config import ArmConfig
 from sims.randomize import MJX_FIELDS, RandomizeParams, randomize
-from sims.rollout import batched_rollout
+from sims.rollout import open_loop
 
 # A planar 2-DOF arm: shoulder and elbow hinges, 4 tendons (one biarticular, one wrapping a
 # cylinder at the elbow), an old position actuator that the loader must replace.
@@ -106,8 +106,6 @@ def test_loader_arm_randomizes_and_reaches_target(arm2):
     l = arm2.geometric.muscle_length(target, jnp.float32(15.0))
     cmds = jnp.tile(l, (2, 150, 1))
     states = jax.vmap(arm2.plant.init, in_axes=(0, in_axes))(jax.random.split(jax.random.key(1), 2), models)
-    _, meas = jax.jit(batched_rollout(arm2.plant, in_axes))(
-        jax.random.split(jax.random.key(2), 2), cmds, states, models
-    )
+    _, meas = jax.jit(open_loop(arm2.plant, in_axes))(jax.random.split(jax.random.key(2), 2), cmds, states, models)
     assert bool(np.all(meas.extras.finite))
     assert np.all(np.abs(np.asarray(meas.theta[:, -1]) - np.asarray(target)) < 0.25)

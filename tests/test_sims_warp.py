@@ -17,7 +17,7 @@ from sims import scenarios
 from sims.arm import Extras, make_arm
 from sims.config import ArmConfig
 from sims.randomize import randomize, stack
-from sims.rollout import batched_rollout
+from sims.rollout import open_loop
 
 
 def _warp_importable() -> bool:
@@ -77,7 +77,7 @@ def _danger_runs(arm):
     n = len(sel)
     cmds = scenarios.ramp_commands(arm, [c.target for c in sel], steps=STEPS, ramp=RAMP)
     states = jax.vmap(arm.plant.init, in_axes=(0, in_axes))(jax.random.split(jax.random.key(0), n), models)
-    run = jax.jit(batched_rollout(arm.plant, in_axes))
+    run = jax.jit(open_loop(arm.plant, in_axes))
     _, meas = run(jax.random.split(jax.random.key(1), n), cmds, states, models)
     return jax.device_get(meas)
 
@@ -170,7 +170,7 @@ def test_tiled_warp_loop_state_steps(warp_arm):
     tiled = experiments.tile_state(state, 2)
     assert tiled.plant.data._impl.contact__dist.shape == state.plant.data._impl.contact__dist.shape
     assert tiled.plant.data.qpos.shape == (2 * n, arm.plant.n_joints)
-    fn = loop.batched(loop.make_rollout(arm.plant, arm.geometric, LoopConfig(learn=False)), model_axes=axes)
+    fn = loop.batched_rollout(arm.plant, arm.geometric, LoopConfig(learn=False), model_axes=axes)
     out, rec = fn(tiled, experiments._tile(models, 2, axes), LoopParams(), 3)
     assert bool(jnp.all(jnp.isfinite(out.plant.data.qpos)))
     # the copies of an arm start alike and see the same keys: they stay identical
