@@ -53,37 +53,45 @@ class Physics:
         k1, k2 = self.k_lin, self.k_quad
         return 2.0 * f / (k1 + np.sqrt(k1 * k1 + 4.0 * k2 * f))
 
+    def muscle(self, wire, cmd, ten_length, ten_velocity):
+        """The muscle law of one substep: ``(new wire [mm], ctrl, tension [N])``.
+
+        ``wire``, ``cmd``: (..., m) [mm]; ``ten_length``, ``ten_velocity``: (..., n_tendons)
+        [m, m/s] of the substep's current state (``mj_step1``). Leading axes broadcast,
+        so several arms of one model go through it at once.
+        """
+        ten_len = ten_length * 1e3
+        ten_vel = ten_velocity * 1e3
+        path, prox = ten_len[..., self.mt], ten_len[..., self.pt]
+        path_rate, prox_rate = ten_vel[..., self.mt], ten_vel[..., self.pt]
+        # motor_step: speed limit, back-driven at f_max
+        wire_cmd = wire + np.clip(cmd - wire, -self.v_max * self.dt, self.v_max * self.dt)
+        l_free = path - self.offset - self._stretch_for(self.f_max)
+        jam_at = prox + self.jam_length - self.offset
+        cap = path - prox - self.jam_length
+        l_jam = jam_at - np.maximum(self.f_max - self._elastic(cap), 0.0) / self.k_jam
+        new_wire = np.maximum(wire_cmd, np.where(l_free >= jam_at, l_free, l_jam))
+        wire_rate = (new_wire - wire) / self.dt
+        # forces: elastic unit (+ pulley jam)
+        free = path - new_wire - self.offset
+        jammed = free > cap
+        stretch = np.minimum(free, cap)
+        rate = np.where(jammed, path_rate - prox_rate, path_rate - wire_rate)
+        f_el = self._elastic(stretch) + self.damping * rate
+        f_el = np.where(stretch > 0.0, np.maximum(f_el, 0.0), 0.0)
+        f_jam = np.where(
+            jammed, np.maximum(self.k_jam * (free - cap) + self.damping * (prox_rate - wire_rate), 0.0), 0.0
+        )
+        ctrl = -np.concatenate([f_el, f_jam[..., self.jam_idx]], axis=-1)  # negative pulls
+        return new_wire, ctrl, f_el + f_jam
+
     def step(self, cmd):
         """One 8 ms control period; returns the measured tension (m,) [N]."""
         m, d = self.m, self.d
         for _ in range(self.substeps):
             mujoco.mj_step1(m, d)  # kinematics, tendons, velocities at the current state
-            ten_len = d.ten_length * 1e3
-            ten_vel = d.ten_velocity * 1e3
-            path, prox = ten_len[self.mt], ten_len[self.pt]
-            path_rate, prox_rate = ten_vel[self.mt], ten_vel[self.pt]
-            # motor_step: speed limit, back-driven at f_max
-            wire = self.wire + np.clip(cmd - self.wire, -self.v_max * self.dt, self.v_max * self.dt)
-            l_free = path - self.offset - self._stretch_for(self.f_max)
-            jam_at = prox + self.jam_length - self.offset
-            cap = path - prox - self.jam_length
-            l_jam = jam_at - np.maximum(self.f_max - self._elastic(cap), 0.0) / self.k_jam
-            new_wire = np.maximum(wire, np.where(l_free >= jam_at, l_free, l_jam))
-            wire_rate = (new_wire - self.wire) / self.dt
-            # forces: elastic unit (+ pulley jam)
-            free = path - new_wire - self.offset
-            jammed = free > cap
-            stretch = np.minimum(free, cap)
-            rate = np.where(jammed, path_rate - prox_rate, path_rate - wire_rate)
-            f_el = self._elastic(stretch) + self.damping * rate
-            f_el = np.where(stretch > 0.0, np.maximum(f_el, 0.0), 0.0)
-            f_jam = np.where(
-                jammed, np.maximum(self.k_jam * (free - cap) + self.damping * (prox_rate - wire_rate), 0.0), 0.0
-            )
-            d.ctrl[:] = -np.concatenate([f_el, f_jam[self.jam_idx]])  # negative pulls
+            self.wire, d.ctrl[:], tension = self.muscle(self.wire, cmd, d.ten_length, d.ten_velocity)
             mujoco.mj_step2(m, d)  # actuation, constraints, implicitfast integration
-            self.wire = new_wire
-            tension = f_el + f_jam
         return tension + self.tension_noise * self.rng.standard_normal(tension.shape)
 
     @property
