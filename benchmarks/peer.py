@@ -84,79 +84,13 @@ try:
 except ImportError:  # the peer is an optional extra: one line, not a traceback
     sys.exit("benchmarks/peer.py needs PyTorch: pip install -e '.[peer]'")
 
-from dan_jax import cli, commands, pretrain  # noqa: E402
-from dan_jax.params import CommandParams, ModifyParams, OnlineParams, PretrainParams, SafetyParams  # noqa: E402
+from dan_jax import cli, pretrain  # noqa: E402
+from dan_jax.params import ModifyParams, OnlineParams, PretrainParams, SafetyParams  # noqa: E402
 from sims.arm import make_arm  # noqa: E402
 from sims.config import ArmConfig  # noqa: E402
 from sims.mjc import Physics  # noqa: E402  (MuJoCo C + the NumPy muscle law, shared with the stand-in robot)
 from sims.mjcf import prepare  # noqa: E402
-
-# ----------------------------------------------------------------------------- setup (JAX)
-
-
-def make_commands(arm, n_steps: int, seed: int):
-    """(T, m) l_ref [mm] of the paper's random motion, plus the initial command l_sent."""
-    geo, params = arm.geometric, CommandParams()
-    k_init, k_steps = jax.random.split(jax.random.key(seed))
-
-    @jax.jit
-    def gen(k_init, keys):
-        s0 = commands.init(k_init, geo, params)
-        l0 = geo.muscle_length(s0.theta_from, s0.f_from)
-
-        def body(s, k):
-            s, cmd = commands.step(k, s, geo, params, arm.plant.dt)
-            return s, cmd.l_ref
-
-        _, l_refs = jax.lax.scan(body, s0, keys)
-        return l0, l_refs
-
-    l0, l_refs = gen(k_init, jax.random.split(k_steps, n_steps))
-    return np.array(l0, np.float32), np.array(l_refs, np.float32)  # writable copies
-
-
-class DAN(nn.Module):
-    """The paper's DAN with dan_jax's fixed input normalisation; returns the logit."""
-
-    def __init__(self, m: int, mean, scale):
-        super().__init__()
-        self.register_buffer("mean", torch.tensor(np.array(mean), dtype=torch.float32))
-        self.register_buffer("scale", torch.tensor(np.array(scale), dtype=torch.float32))
-        # Flax BatchNorm momentum 0.9 (weight of the old average) == torch momentum 0.1.
-        self.net = nn.Sequential(
-            nn.Linear(m, 64),
-            nn.BatchNorm1d(64, eps=1e-5, momentum=0.1),
-            nn.ReLU(),
-            nn.Linear(64, 64),
-            nn.BatchNorm1d(64, eps=1e-5, momentum=0.1),
-            nn.ReLU(),
-            nn.Linear(64, 1),
-        )
-
-    def forward(self, l):
-        return self.net((l - self.mean) / self.scale)[:, 0]
-
-
-def dan_from_flax(variables) -> DAN:
-    """Copy Flax DAN variables (Dense_i, BatchNorm_i, norm) into the torch module."""
-    norm = variables["norm"]
-    m = int(norm["mean"].shape[-1])
-    dan = DAN(m, norm["mean"], norm["scale"])
-    P, S = variables["params"], variables["batch_stats"]
-    lin = [dan.net[0], dan.net[3], dan.net[6]]
-    bns = [dan.net[1], dan.net[4]]
-    t = lambda x: torch.as_tensor(np.array(x), dtype=torch.float32)  # noqa: E731
-    with torch.no_grad():
-        for i, layer in enumerate(lin):
-            layer.weight.copy_(t(P[f"Dense_{i}"]["kernel"]).T)
-            layer.bias.copy_(t(P[f"Dense_{i}"]["bias"]))
-        for i, bn in enumerate(bns):
-            bn.weight.copy_(t(P[f"BatchNorm_{i}"]["scale"]))
-            bn.bias.copy_(t(P[f"BatchNorm_{i}"]["bias"]))
-            bn.running_mean.copy_(t(S[f"BatchNorm_{i}"]["mean"]))
-            bn.running_var.copy_(t(S[f"BatchNorm_{i}"]["var"]))
-    return dan.eval()
-
+from sims.peer import DAN, dan_from_flax, make_commands  # noqa: E402  (shared with benchmarks/strong_peer.py)
 
 # ----------------------------------------------------------------------------- the peer
 
