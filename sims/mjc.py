@@ -3,8 +3,9 @@
 :class:`Physics` steps one arm with the same MJCF, timestep, substeps, solver and muscle
 law as the MJX plant (:mod:`sims.arm`, :mod:`sims.muscle`), in NumPy and float64: each
 substep is ``mj_step1`` (tendon lengths and velocities at the current state), the
-muscle law, ``ctrl = -force``, ``mj_step2``. It is the physics of the sequential peer
-(``benchmarks/peer.py``) and of the stand-in robot.
+muscle law, ``ctrl = -force``, ``mj_step2``. It is the physics of the PyTorch peers
+(``benchmarks/peer.py``; ``benchmarks/strong_peer.py`` runs :meth:`Physics.muscle` over
+many arms at once) and of the stand-in robot.
 
 :class:`RealTimeArm` (impure: a thread and the wall clock) runs :class:`Physics` at
 real time, one control period per ``dt``, and implements :class:`dan_jax.driver.Robot`:
