@@ -114,7 +114,7 @@ def test_a_model_without_tendons_is_one_line(tmp_path, capsys):
 
 
 def test_lengths_and_tensions_are_the_geometric_models():
-    """The C-library evaluation equals sims.geometric's MJX model at a posture (eager, no compile)."""
+    """The C-library evaluation equals sims.geometric's MJX model at a posture."""
     import jax
     import jax.numpy as jnp
     from mujoco import mjx
@@ -128,8 +128,8 @@ def test_lengths_and_tensions_are_the_geometric_models():
     mx = mjx.put_model(m)
     fns = geometric.make_geometric(mx, mjx.make_data(mx), info, nominal_muscle_params(info, cfg), cfg)
     th = np.array([0.3, 1.0])
-    with jax.disable_jit():
-        l_mjx = np.asarray(fns.muscle_length(jnp.asarray(th, jnp.float32), jnp.float32(10.0)))
+    # compiled: a few seconds, where op-by-op evaluation of the MJX model takes half a minute
+    l_mjx = np.asarray(jax.jit(fns.muscle_length)(jnp.asarray(th, jnp.float32), jnp.float32(10.0)))
     g = inspect._Geometric(m, info, cfg)
     length, jac, tau = g.lengths_jac_grav(th)
     l_c = length - inspect._stretch(g.holding(jac, tau, 10.0), cfg.k_lin, cfg.k_quad)

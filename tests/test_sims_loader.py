@@ -66,15 +66,16 @@ def test_loader_replaces_actuators_with_muscle_motors(arm2):
 def test_loader_geometric_model_matches_its_tendons(arm2):
     """The second model's g + stretch equals its own MuJoCo tendon lengths."""
     theta = jnp.array([0.4, 1.0], jnp.float32)
-    l = arm2.geometric.muscle_length(theta, jnp.float32(15.0))
-    s = arm2.fns.holding_tension(theta, jnp.float32(15.0))
+    # compiled: op-by-op evaluation of the MJX model takes most of a minute
+    l = jax.jit(arm2.geometric.muscle_length)(theta, jnp.float32(15.0))
+    s = jax.jit(arm2.fns.holding_tension)(theta, jnp.float32(15.0))
     from sims.muscle import stretch_for_tension
 
     d = mujoco.MjData(arm2.mj_model)
     d.qpos[:] = np.asarray(theta)
     mujoco.mj_fwdPosition(arm2.mj_model, d)
     np.testing.assert_allclose(np.asarray(l + stretch_for_tension(s, arm2.muscle)), d.ten_length * 1e3, atol=0.05)
-    tip = np.asarray(arm2.geometric.forward_kinematics(theta))
+    tip = np.asarray(jax.jit(arm2.geometric.forward_kinematics)(theta))
     np.testing.assert_allclose(
         tip, d.site_xpos[mujoco.mj_name2id(arm2.mj_model, mujoco.mjtObj.mjOBJ_SITE, "tip")], atol=1e-5
     )
@@ -103,7 +104,7 @@ def test_loader_arm_randomizes_and_reaches_target(arm2):
     )
     models, in_axes = randomize(arm2.nominal, jax.random.split(jax.random.key(0), 2), zero)
     target = jnp.array([0.5, 1.2], jnp.float32)
-    l = arm2.geometric.muscle_length(target, jnp.float32(15.0))
+    l = jax.jit(arm2.geometric.muscle_length)(target, jnp.float32(15.0))
     cmds = jnp.tile(l, (2, 150, 1))
     states = jax.vmap(arm2.plant.init, in_axes=(0, in_axes))(jax.random.split(jax.random.key(1), 2), models)
     _, meas = jax.jit(open_loop(arm2.plant, in_axes))(jax.random.split(jax.random.key(2), 2), cmds, states, models)
