@@ -69,7 +69,6 @@ import copy
 import datetime
 import json
 import os
-import platform
 import sys
 import time
 
@@ -86,11 +85,12 @@ except ImportError:  # the peer is an optional extra: one line, not a traceback
 
 from dan_jax import cli, pretrain  # noqa: E402
 from dan_jax.params import ModifyParams, OnlineParams, PretrainParams, SafetyParams  # noqa: E402
+from sims import peer as peer_lib  # noqa: E402  (shared with benchmarks/strong_peer.py)
 from sims.arm import make_arm  # noqa: E402
 from sims.config import ArmConfig  # noqa: E402
 from sims.mjc import Physics  # noqa: E402  (MuJoCo C + the NumPy muscle law, shared with the stand-in robot)
 from sims.mjcf import prepare  # noqa: E402
-from sims.peer import DAN, dan_from_flax, make_commands  # noqa: E402  (shared with benchmarks/strong_peer.py)
+from sims.peer import DAN, dan_from_flax, make_commands  # noqa: E402
 
 # ----------------------------------------------------------------------------- the peer
 
@@ -153,12 +153,7 @@ class Controller:
 
     # --- safety mechanism (dan_jax/safety.py)
     def safety(self, f):
-        sp = self.sp
-        f = np.where(np.isfinite(f), f, float(sp.f_fault))
-        over = f > float(sp.f_thre)
-        d = np.abs(f - float(sp.f_thre))
-        target = np.where(over, float(sp.c_gain) * d, 0.0)
-        self.dl = self.dl + np.maximum(-float(sp.c_minus) * d, np.minimum(target - self.dl, float(sp.c_plus) * d))
+        self.dl = peer_lib.relaxation(self.dl, f, self.sp)
         return float(np.any(self.dl > 0.0))
 
     # --- online learning (dan_jax/online.py)
@@ -390,16 +385,10 @@ def main(argv=None):
     names = ("modify", "physics", "safety", "online")
     res = {
         "device": "cpu",
-        "cpu": platform.processor() or platform.machine(),
+        "cpu": peer_lib.cpu_name(),
         "cpu_count": os.cpu_count(),
         "torch_threads": torch.get_num_threads(),
-        "versions": {
-            "torch": torch.__version__,
-            "mujoco": mujoco.__version__,
-            "numpy": np.__version__,
-            "jax": jax.__version__,
-            "python": platform.python_version(),
-        },
+        "versions": peer_lib.versions(),
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "command": " ".join([os.path.basename(sys.executable)] + sys.argv),
         "config": {

@@ -63,7 +63,6 @@ Writes ``DIR/strong_peer.json``. Needs ``torch`` (benchmark-only extra: ``pip in
 from __future__ import annotations
 
 import os
-import platform
 import shlex
 import sys
 import time
@@ -236,6 +235,9 @@ class Controller:
     """Safety mechanism, modification and online learning of N arms, each batched over the arms that need it."""
 
     def __init__(self, dan: BatchedDAN, m: int, device, seed: int, sp, op, mp):
+        from sims.peer import relaxation  # needs torch: imported once it is loaded
+
+        self._relaxation = relaxation
         n = dan.n_arms
         self.dan, self.sp, self.op, self.mp, self.device = dan, sp, op, mp, device
         self.dl = np.zeros((n, m))
@@ -300,12 +302,7 @@ class Controller:
 
     # --- safety mechanism (dan_jax/safety.py), NumPy over (N, m)
     def safety(self, f):
-        sp = self.sp
-        f = np.where(np.isfinite(f), f, float(sp.f_fault))
-        over = f > float(sp.f_thre)
-        d = np.abs(f - float(sp.f_thre))
-        target = np.where(over, float(sp.c_gain) * d, 0.0)
-        self.dl = self.dl + np.maximum(-float(sp.c_minus) * d, np.minimum(target - self.dl, float(sp.c_plus) * d))
+        self.dl = self._relaxation(self.dl, f, self.sp)
         return np.any(self.dl > 0.0, axis=1).astype(np.float32)
 
     # --- online learning (dan_jax/online.py)
@@ -443,17 +440,6 @@ def time_full_update(ctl: Controller, l_refs, sync, repeats: int = 3):
     return np.asarray(out)
 
 
-def cpu_name() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
 def build_parser():
     ap = cli.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--arms", type=cli.arms, nargs="+", default=[1, 16, 64, 256], help="arm counts N, timed in turn")
@@ -518,6 +504,7 @@ def main(argv=None):
     from dan_jax import network, pretrain
     from dan_jax.params import ModifyParams, OnlineParams, PretrainParams, SafetyParams
     from sims import bench
+    from sims import peer as peer_lib
     from sims.arm import make_arm
     from sims.config import ArmConfig
     from sims.mjcf import prepare
@@ -612,18 +599,12 @@ def main(argv=None):
     res = {
         **facts,
         "jax_device": facts["device"],  # JAX only generated the commands and the initial DAN
-        "device": f"{device.type}:{torch.cuda.get_device_name(device) if device.type == 'cuda' else cpu_name()}",
-        "cpu": cpu_name(),
+        "device": f"{device.type}:{torch.cuda.get_device_name(device) if device.type == 'cuda' else peer_lib.cpu_name()}",
+        "cpu": peer_lib.cpu_name(),
         "usable_cpu_cores": n_cores,
         "physics_threads": n_workers,
         "torch_threads": torch.get_num_threads(),
-        "versions": {
-            "torch": torch.__version__,
-            "mujoco": mujoco.__version__,
-            "numpy": np.__version__,
-            "jax": jax.__version__,
-            "python": platform.python_version(),
-        },
+        "versions": peer_lib.versions(),
         "command": shlex.join(["python", "benchmarks/strong_peer.py", *argv]),
         "config": {
             "arms": args.arms,

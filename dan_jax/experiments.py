@@ -161,33 +161,10 @@ def evaluate(fn, state0, model, params, variables, seconds: float, dt: float, ch
 
 def _tile(tree, k: int, axes=0):
     """``k`` copies stacked along the arm axis of the leaves whose ``axes`` entry is 0."""
-    leaves, treedef = jax.tree.flatten(tree, is_leaf=lambda x: x is None)
-    if axes == 0:
-        ax = [0] * len(leaves)
-    else:
-        ax = jax.tree.flatten(axes, is_leaf=lambda x: x is None)[0]
-        if len(ax) != len(leaves):
-            raise ValueError("model_axes must have the structure of model")
-    tiled = [jnp.concatenate([x] * k) if a == 0 else x for x, a in zip(leaves, ax)]
-    return jax.tree.unflatten(treedef, tiled)
+    return loop.map_arm_leaves(lambda x: jnp.concatenate([x] * k), tree, axes)
 
 
-def state_axes(state):
-    """``0`` for the leaves of a batched loop state that carry the arm axis, ``None`` for
-    those the batch shares.
-
-    The one shared part today is MuJoCo Warp's contact buffer (``_impl.contact__*``
-    of the plant's ``mjx.Data``: one buffer for all arms, rewritten every step), which
-    must be neither copied per arm nor tiled. Anything whose leading size is not the arm
-    count is shared too.
-    """
-    n_arms = jax.tree.leaves(state.t)[0].shape[0]
-
-    def axis(path, x):
-        shared = "contact__" in jax.tree_util.keystr(path) or jnp.ndim(x) == 0 or jnp.shape(x)[0] != n_arms
-        return None if shared else 0
-
-    return jax.tree_util.tree_map_with_path(axis, state)
+state_axes = loop.state_axes
 
 
 def tile_state(state, k: int):

@@ -543,9 +543,10 @@ def _compacted_step(plant: Plant, geometric: GeometricModel, config: LoopConfig,
         if config.judge is None:
             full = vslot(take(states.learner.variables), states.l_sent[idx], take(states.f_last), take(c.cmd), p_slots)
         else:
-            rows, rows_axes = _take_arms(states, idx, n)
+            rows_axes = state_axes(states)
+            rows = map_arm_leaves(lambda x: x[idx], states, rows_axes)
             vjudged = jax.vmap(proposal, in_axes=(rows_axes, model_axes, params_axes, 0))
-            full = vjudged(rows, _take_axes(models, model_axes, idx), p_slots, take(c))
+            full = vjudged(rows, map_arm_leaves(lambda x: x[idx], models, model_axes), p_slots, take(c))
         use = flagged[idx]
 
         def merge(a, b):
@@ -558,28 +559,35 @@ def _compacted_step(plant: Plant, geometric: GeometricModel, config: LoopConfig,
     return step
 
 
-def _take_arms(tree, idx, n_arms: int):
-    """``(rows, in_axes)``: rows ``idx`` of the leaves with a leading arm axis; shared leaves
-    (e.g. MuJoCo Warp's one contact buffer for all arms, ``contact__*``) are kept whole
-    (axis ``None``)."""
+def state_axes(state):
+    """``0`` for the leaves of a batched loop state that carry the arm axis, ``None`` for
+    those the batch shares.
 
-    def shared(path, x):
-        return "contact__" in jax.tree_util.keystr(path) or jnp.ndim(x) == 0 or jnp.shape(x)[0] != n_arms
+    The one shared part today is MuJoCo Warp's contact buffer (``_impl.contact__*``
+    of the plant's ``mjx.Data``: one buffer for all arms, rewritten every step), which
+    must be neither copied per arm nor tiled. Anything whose leading size is not the arm
+    count is shared too.
+    """
+    n_arms = jax.tree.leaves(state.t)[0].shape[0]
 
-    axes = jax.tree_util.tree_map_with_path(lambda p, x: None if shared(p, x) else 0, tree)
-    rows = jax.tree.map(lambda a, x: x if a is None else x[idx], axes, tree, is_leaf=lambda a: a is None)
-    return rows, axes
+    def axis(path, x):
+        shared = "contact__" in jax.tree_util.keystr(path) or jnp.ndim(x) == 0 or jnp.shape(x)[0] != n_arms
+        return None if shared else 0
+
+    return jax.tree_util.tree_map_with_path(axis, state)
 
 
-def _take_axes(tree, axes, idx):
-    """Rows ``idx`` of the leaves whose ``in_axes``-style entry in ``axes`` is 0."""
-    if axes == 0:
-        return jax.tree.map(lambda x: x[idx], tree)
+def map_arm_leaves(fn: Callable, tree, axes=0):
+    """``fn`` applied to the leaves of ``tree`` whose ``in_axes``-style entry in ``axes`` is 0
+    (those with an arm axis); the shared ones are kept as they are."""
     leaves, treedef = jax.tree.flatten(tree, is_leaf=lambda x: x is None)
-    ax = jax.tree.flatten(axes, is_leaf=lambda x: x is None)[0]
-    if len(ax) != len(leaves):
-        raise ValueError("model_axes must have the structure of the models")
-    return jax.tree.unflatten(treedef, [x[idx] if a == 0 else x for x, a in zip(leaves, ax)])
+    if axes == 0:
+        ax = [0] * len(leaves)
+    else:
+        ax = jax.tree.flatten(axes, is_leaf=lambda x: x is None)[0]
+        if len(ax) != len(leaves):
+            raise ValueError("model_axes must have the structure of model")
+    return jax.tree.unflatten(treedef, [fn(x) if a == 0 else x for x, a in zip(leaves, ax)])
 
 
 def _make_compacted_rollout(

@@ -11,13 +11,16 @@ library imports this module.
 
 from __future__ import annotations
 
+import platform
+
 import jax
+import mujoco
 import numpy as np
 import torch
 from torch import nn
 
 from dan_jax import commands
-from dan_jax.params import CommandParams
+from dan_jax.params import CommandParams, SafetyParams
 
 
 def make_commands(arm, n_steps: int, seed: int, n_arms: int | None = None):
@@ -92,3 +95,36 @@ def dan_from_flax(variables) -> DAN:
             bn.running_mean.copy_(t(S[f"BatchNorm_{i}"]["mean"]))
             bn.running_var.copy_(t(S[f"BatchNorm_{i}"]["var"]))
     return dan.eval()
+
+
+def relaxation(dl, f, sp: SafetyParams):
+    """The safety mechanism (:mod:`dan_jax.safety`) in NumPy for one arm (m,) or many (N, m):
+    the relaxation ``dl`` [mm] after the measured tension ``f`` [N] (non-finite: ``f_fault``)."""
+    f = np.where(np.isfinite(f), f, float(sp.f_fault))
+    over = f > float(sp.f_thre)
+    d = np.abs(f - float(sp.f_thre))
+    target = np.where(over, float(sp.c_gain) * d, 0.0)
+    return dl + np.maximum(-float(sp.c_minus) * d, np.minimum(target - dl, float(sp.c_plus) * d))
+
+
+def cpu_name() -> str:
+    """The CPU's model name (``/proc/cpuinfo``), else what ``platform`` knows."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def versions() -> dict:
+    """The versions a peer's figures depend on."""
+    return {
+        "torch": torch.__version__,
+        "mujoco": mujoco.__version__,
+        "numpy": np.__version__,
+        "jax": jax.__version__,
+        "python": platform.python_version(),
+    }
