@@ -57,6 +57,8 @@ class ReplayRobot:
         self.i = 0
         self.missed = 0
         self.boundary = 0.0
+        self.late_read = []  # [s] per read: how long after its period's boundary read() returned
+        self.response = []  # [s] per write: period boundary -> command written
 
     def start(self):
         self.t0 = time.perf_counter()
@@ -68,12 +70,15 @@ class ReplayRobot:
         if self.pace:
             driver.wait_until(self.t0 + self.i * self.dt)
         self.boundary = self.t0 + self.i * self.dt if self.pace else time.perf_counter()
+        self.late_read.append(time.perf_counter() - self.boundary)
         f = np.zeros(self.n_muscles, np.float32) if self.i == 0 else self.tensions[self.i - 1]
         self.i += 1
         return f
 
     def write(self, lengths):
-        if time.perf_counter() > self.boundary + self.dt:
+        now = time.perf_counter()
+        self.response.append(now - self.boundary)
+        if now > self.boundary + self.dt:
             self.missed += 1
 
 
@@ -91,10 +96,22 @@ def build_parser():
     p.add_argument(
         "--c-diff",
         type=cli.nonnegative(1e4),
-        default=5.0,
-        help="[mm] OnlineParams.c_diff: smaller keeps more data, so more updates (the sync tail)",
+        default=0.5,
+        help="[mm] OnlineParams.c_diff: smaller keeps more data, so more updates (the sync tail; 5 mm keeps "
+        "so few that 1e5 steps see only 2-4 updates)",
     )
     p.add_argument("--no-pace", action="store_true", help="back to back instead of one step per 8 ms")
+    p.add_argument(
+        "--prewarm-ms",
+        type=cli.nonnegative(7.0),
+        default=1.0,
+        help="[ms] driver.run(prewarm_s=...): a throw-away step this long before each measurement (0: off)",
+    )
+    p.add_argument(
+        "--jax-async-dispatch",
+        action="store_true",
+        help="keep JAX's asynchronous CPU dispatch (default: driver.cpu_inline_dispatch())",
+    )
     p.add_argument("--out", type=cli.out_dir(), default=None)
     return p
 
@@ -109,6 +126,8 @@ def parse_args(argv=None):
 
 def main(argv=None):
     args = parse_args(argv)
+    if not args.jax_async_dispatch:
+        driver.cpu_inline_dispatch()  # before the first JAX computation
     from sims import arm as arm_lib
     from sims.config import ArmConfig
 
@@ -138,6 +157,8 @@ def main(argv=None):
         c_diff=args.c_diff,
         paced=not args.no_pace,
         modify=not args.no_modify,
+        prewarm_ms=args.prewarm_ms,
+        jax_async_dispatch=args.jax_async_dispatch,
         schedules={},
         **info,
     )
@@ -148,23 +169,26 @@ def main(argv=None):
         learner = driver.AsyncLearner(params.online, config.dan) if schedule == "async" else None
         exchange_s = []
         if learner is not None:  # time the exchange too: it runs in the period's slack, after the write
-            inner = learner.exchange
+            inner = learner.exchange_packed
 
-            def timed_exchange(s, inner=inner):
+            def timed_exchange(*a, inner=inner):
                 t = time.perf_counter()
-                out = inner(s)
+                out = inner(*a)
                 exchange_s.append(time.perf_counter() - t)
                 return out
 
-            learner.exchange = timed_exchange
+            learner.exchange_packed = timed_exchange
         t0 = time.perf_counter()
-        state, stats = driver.run(robot, state, iter(l_refs), n, params, config, learner=learner)
+        prewarm = args.prewarm_ms * 1e-3 if args.prewarm_ms > 0 else None
+        state, stats = driver.run(robot, state, iter(l_refs), n, params, config, learner=learner, prewarm_s=prewarm)
         wall = time.perf_counter() - t0
         if learner is not None:
             state = learner.finish(state)
             learner.close()
         lat = stats.latency_s[warm:] * 1e3
         pct = lambda q: float(np.percentile(lat, q))  # noqa: E731
+        resp = np.asarray(robot.response[warm:]) * 1e3
+        late_read = np.asarray(robot.late_read[warm:]) * 1e3
         row = dict(
             median_ms=pct(50),
             p99_ms=pct(99),
@@ -175,6 +199,12 @@ def main(argv=None):
             wall_s=wall,
             updates=int(state.learner.n_updates),
             buffered=int(state.learner.count),
+            # from the period boundary (the measurement is due) to the command written: the step
+            # plus how late the sleeping driver's read() returned
+            response_median_ms=float(np.median(resp)),
+            response_p99_9_ms=float(np.percentile(resp, 99.9)),
+            response_max_ms=float(resp.max()),
+            read_late_median_ms=float(np.median(late_read)),
         )
         if learner is not None:
             ex = np.asarray(exchange_s[warm:]) * 1e3
@@ -196,7 +226,8 @@ def main(argv=None):
         print(
             f"[{schedule}] device {info['device']}: median {row['median_ms']:.3f} ms, p99 {row['p99_ms']:.3f} ms, "
             f"p99.9 {row['p99_9_ms']:.3f} ms, max {row['max_ms']:.2f} ms, missed 8 ms deadlines "
-            f"{row['missed_deadlines']} of {args.steps} steps ({row['updates']} updates)"
+            f"{row['missed_deadlines']} of {args.steps} steps ({row['updates']} updates); from the period boundary: "
+            f"median {row['response_median_ms']:.3f} ms, p99.9 {row['response_p99_9_ms']:.3f} ms"
         )
     path = bench.write(args.out, "latency.json", res)
     if path:

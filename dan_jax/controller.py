@@ -48,12 +48,13 @@ Example::
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
 
-from dan_jax import checkpoint, faults, labels, loop, online, safety
+from dan_jax import checkpoint, faults, labels, loop, online, packing, safety
 from dan_jax.loop import LoopConfig, LoopParams
 from dan_jax.params import DANConfig
 
@@ -315,6 +316,132 @@ def step(
     return fn(state, l_ref, tension, params, fault, sensor_fault)
 
 
+class _PackedFns(NamedTuple):
+    info_layout: packing.Layout
+    step: Callable  # (state buffers, l_ref, tension, params buffers, fault, sensor_fault) -> (buffers, sent, info buffers)
+    pack: Callable
+    unpack: Callable
+    learner: Callable
+    replace: Callable
+
+
+@functools.lru_cache(maxsize=32)
+def _packed_fns(config: ControllerConfig, state_l: packing.Layout, params_l: packing.Layout, m: int) -> _PackedFns:
+    """The jitted programs of one :class:`PackedStep` layout (cached: a second driver run compiles nothing)."""
+    raw = make_step(config)
+
+    def inner(sb, l_ref, tension, pb, fault, sensor_fault):
+        state, sent, info = raw(state_l.unpack(sb), l_ref, tension, params_l.unpack(pb), fault, sensor_fault)
+        return state_l.pack(state), sent, info
+
+    buf = lambda layout: tuple(jax.ShapeDtypeStruct((n,), d) for n, d in zip(layout.sizes, layout.dtypes))  # noqa: E731
+    f32 = jax.ShapeDtypeStruct((m,), jnp.float32)
+    code, flags = jax.ShapeDtypeStruct((), jnp.int32), jax.ShapeDtypeStruct((m,), bool)
+    info_l = packing.Layout.of(jax.eval_shape(inner, buf(state_l), f32, f32, buf(params_l), code, flags)[2])
+
+    def step_fn(sb, l_ref, tension, pb, fault, sensor_fault):
+        sb, sent, info = inner(sb, l_ref, tension, pb, fault, sensor_fault)
+        return sb, sent, info_l.pack(info)
+
+    def replace_fn(sb, fields):
+        s = state_l.unpack(sb)
+        return state_l.pack(s._replace(learner=s.learner._replace(**fields)))
+
+    return _PackedFns(
+        info_l,
+        jax.jit(step_fn),
+        jax.jit(state_l.pack),
+        jax.jit(state_l.unpack),
+        jax.jit(lambda sb: state_l.unpack(sb).learner),
+        jax.jit(replace_fn),
+    )
+
+
+class PackedStep:
+    """:func:`step` on a state held as a few flat buffers (:mod:`dan_jax.packing`): same commands, less dispatch.
+
+    On a CPU a jitted call pays for every array it returns; the state's 41 leaves cost
+    about 0.2 ms per period, more than the control law. This step takes and returns the
+    state as one buffer per dtype (4) and the info as 3, and unpacks them inside ``jit``:
+    the same arithmetic, so the same commands and states bit for bit
+    (``tests/test_controller.py``). :func:`dan_jax.driver.run` uses it.
+
+    Args:
+      state: a state of the layout to run (:func:`init`, :func:`restore`); only its
+        structure, shapes and dtypes are read.
+      params: the controller's parameters, fixed for this object (make a new one to change them).
+      config: static switches, as for :func:`step`.
+
+    Example::
+
+        >>> import jax, jax.numpy as jnp, numpy as np
+        >>> from dan_jax import controller, network
+        >>> v = network.init(jax.random.key(0), 3, l_mean=jnp.full(3, 300.0), l_scale=jnp.full(3, 20.0))
+        >>> s = controller.init(jax.random.key(1), v, 3, l_current=jnp.full(3, 300.0))
+        >>> fast = controller.PackedStep(s)
+        >>> packed = fast.pack(s)
+        >>> packed, sent, info = fast(packed, np.full(3, 301.0, np.float32), np.array([10.0, 250.0, 10.0], np.float32))
+        >>> [round(x, 2) for x in np.asarray(sent).tolist()], int(fast.unpack(packed).t)
+        ([301.0, 301.0, 301.0], 1)
+        >>> bool(fast.info(info).added)  # host copies of StepInfo
+        False
+    """
+
+    def __init__(
+        self,
+        state: ControllerState,
+        params: ControllerParams = ControllerParams(),
+        config: ControllerConfig = ControllerConfig(),
+    ):
+        if not isinstance(state, ControllerState):
+            raise ValueError(f"PackedStep needs a ControllerState (controller.init), got {type(state).__name__}")
+        self.config = config
+        params = jax.tree.map(jnp.asarray, params)
+        m = int(state.l_target.shape[0])
+        self.state_layout = packing.Layout.of(state)
+        self.params_layout = packing.Layout.of(params)
+        fns = _packed_fns(config, self.state_layout, self.params_layout, m)
+        self.info_layout = fns.info_layout
+        self._step, self.pack, self.unpack, self.learner, self._replace = (
+            fns.step,
+            fns.pack,
+            fns.unpack,
+            fns.learner,
+            fns.replace,
+        )
+        self._params = jax.device_put(self.params_layout.pack(params))
+        self._no_fault = (jnp.zeros((), jnp.int32), jnp.zeros((m,), bool))
+
+    def __call__(self, packed, l_ref, tension, fault=None, sensor_fault=None):
+        """One period: ``(packed, sent, info_buffers)``; decode the info with :meth:`info` after the write."""
+        code, flags = self._no_fault
+        return self._step(
+            packed,
+            l_ref,
+            tension,
+            self._params,
+            code if fault is None else fault,
+            flags if sensor_fault is None else sensor_fault,
+        )
+
+    def info(self, buffers) -> StepInfo:
+        """The step's :class:`StepInfo` as NumPy values (host copies: waits for the step)."""
+        return self.info_layout.host(buffers)
+
+    def replace_learner(self, packed, **fields):
+        """``packed`` with the learner's ``fields`` replaced (e.g. an update's ``variables``)."""
+        return self._replace(packed, fields)
+
+    def warmup(self, packed, *field_sets: tuple) -> None:
+        """Compile the step, the learner's extraction and the replacement of each set of learner
+        fields (e.g. ``("pending",)``), before the robot starts."""
+        l_target = self.unpack(packed).l_target
+        jax.block_until_ready(self(packed, l_target, jnp.zeros_like(l_target)))
+        learner = self.learner(packed)
+        for fields in field_sets:
+            jax.block_until_ready(self.replace_learner(packed, **{k: getattr(learner, k) for k in fields}))
+
+
 def set_variables(state: ControllerState, variables) -> ControllerState:
     """Swap a network in (e.g. a DAN learned in simulation), keeping buffer and optimizer state."""
     old = jax.tree.structure(state.learner.variables)
@@ -411,6 +538,7 @@ __all__ = [
     "ControllerParams",
     "ControllerState",
     "Extras",
+    "PackedStep",
     "Reading",
     "StepInfo",
     "init",

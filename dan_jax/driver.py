@@ -139,7 +139,10 @@ class AsyncLearner:
         jax.block_until_ready(new)
         return new, bool(applied), bool(rejected), float(loss), time.perf_counter() - t
 
-    def _swap(self, state: ControllerState) -> ControllerState:
+    #: the learner fields an update replaces (the buffer stays the controller's)
+    SWAPPED = ("variables", "opt_state", "key", "n_updates")
+
+    def _result(self):
         new, applied, rejected, loss, dur = self._future.result()  # re-raises the worker's exception
         self._future = None
         self.durations.append(dur)
@@ -147,25 +150,35 @@ class AsyncLearner:
         self.losses.append(loss)
         self.rejected += int(rejected)
         self.swapped += 1
-        lr = state.learner._replace(
-            variables=new.variables, opt_state=new.opt_state, key=new.key, n_updates=new.n_updates
-        )
-        return state._replace(learner=lr)
+        return {k: getattr(new, k) for k in self.SWAPPED}
 
-    def exchange(self, state: ControllerState) -> ControllerState:
-        """Swap in a finished update, submit a pending one; call once per period (impure)."""
+    def _exchange(self, state, pending: bool, learner_of, replace):
         self._calls += 1
         if self._future is not None and self._calls - self._submitted >= self.lag:
             if self.block or self._future.done():
-                state = self._swap(state)
-        if self._future is None and bool(state.learner.pending):
-            self._future = self._pool.submit(self._work, state.learner)
+                state = replace(state, self._result())
+        if self._future is None and pending:
+            self._future = self._pool.submit(self._work, learner_of(state))
             self._submitted = self._calls
             self.submitted += 1
-            state = state._replace(learner=state.learner._replace(pending=self._false))
+            state = replace(state, {"pending": self._false})
             if self.block and self.lag == 0:
-                state = self._swap(state)
+                state = replace(state, self._result())
         return state
+
+    def exchange(self, state: ControllerState) -> ControllerState:
+        """Swap in a finished update, submit a pending one; call once per period (impure)."""
+        return self._exchange(
+            state,
+            bool(state.learner.pending),
+            lambda s: s.learner,
+            lambda s, fields: s._replace(learner=s.learner._replace(**fields)),
+        )
+
+    def exchange_packed(self, packed, step: controller.PackedStep, pending: bool):
+        """:meth:`exchange` on a packed state (:class:`dan_jax.controller.PackedStep`); ``pending``
+        is the step's ``info.pending`` (impure)."""
+        return self._exchange(packed, bool(pending), step.learner, lambda p, fields: step.replace_learner(p, **fields))
 
     @property
     def busy(self) -> bool:
@@ -174,7 +187,8 @@ class AsyncLearner:
     def finish(self, state: ControllerState) -> ControllerState:
         """Wait for an update in flight and swap it in (before saving a checkpoint)."""
         if self._future is not None:
-            state = self._swap(state)
+            fields = self._result()
+            state = state._replace(learner=state.learner._replace(**fields))
         return state
 
     def close(self) -> None:
@@ -229,12 +243,17 @@ def run(
     budget_s: float | None = None,
     on_step: Callable | None = None,
     freeze_gc: bool = True,
+    prewarm_s: float | None = None,
 ) -> tuple[ControllerState, RunStats]:
     """The driver loop (impure: robot I/O, clock): ``n_steps`` periods of read, step, write.
 
-    Compiles the step (and the learner's update) before starting the robot, so the
-    first period does not wait for XLA. After each write, and only then, the
-    asynchronous learner exchanges weights and ``on_step(i, state, info)`` may log.
+    Runs :class:`dan_jax.controller.PackedStep` (the same commands as
+    :func:`dan_jax.controller.step`, with the state held in a few flat buffers), compiled
+    with the learner's update before ``robot.start()``, so the first period does not wait
+    for XLA. After each write, and only then, the asynchronous learner exchanges weights
+    and ``on_step(i, state, info)`` may log (``info``: :class:`~dan_jax.controller.StepInfo`
+    as NumPy values; with ``on_step`` the state is unpacked every period, about 0.2 ms
+    after the write).
 
     Args:
       robot: a :class:`Robot`.
@@ -248,45 +267,90 @@ def run(
       freeze_gc: move every object alive before the loop out of the garbage collector's
         reach (``gc.freeze``) for the run: a full collection over JAX's and MuJoCo's
         object graphs can stall a period for tens of milliseconds.
+      prewarm_s: [s] if set, run a throw-away step (result discarded, state untouched)
+        this long before the next measurement is expected (the last one's arrival +
+        ``robot.dt``), so that the real step finds its code and data in the caches: on a
+        host whose core idles between periods a step after 7 ms of sleep runs several
+        times slower (docs/robot.md). Costs one extra step of CPU per period; skipped
+        when there is no time left for it.
     """
     if config.schedule == "async" and config.learn and learner is None:
         raise ValueError("ControllerConfig(schedule='async') needs an AsyncLearner to run the updates")
     if learner is not None and config.schedule != "async":
         raise ValueError("an AsyncLearner needs ControllerConfig(schedule='async') (the sync step updates itself)")
+    if prewarm_s is not None and not 0.0 < float(prewarm_s) < robot.dt:
+        raise ValueError(f"prewarm_s must be in (0, robot.dt = {robot.dt}) [s], got {prewarm_s!r}")
     m = robot.n_muscles
     if state.l_target.shape != (m,):
         raise ValueError(f"the controller has {state.l_target.shape[0]} muscles, the robot {m}")
     budget = float(robot.dt if budget_s is None else budget_s)
     refs = iter(references)
-    # compile outside the timed loop, on a throw-away result
-    jax.block_until_ready(controller.step(state, state.l_target, np.zeros(m, np.float32), params, config))
+    # compile outside the timed loop, on throw-away results
+    fast = controller.PackedStep(state, params, config)
+    packed = fast.pack(state)
+    fast.warmup(packed, ("pending",), AsyncLearner.SWAPPED)
     if learner is not None:
         learner.warmup(state)
     lat = np.empty(n_steps)
     labels = np.full(n_steps, np.nan)
     updated = np.zeros(n_steps, bool)
+    f_last = np.zeros(m, np.float32)
+    l_last = np.asarray(state.l_target, np.float32)
+    t_read = None
     if freeze_gc:
         gc.collect()
         gc.freeze()
     robot.start()
     try:
         for i in range(n_steps):
+            if prewarm_s is not None and t_read is not None:
+                at = t_read + robot.dt - prewarm_s
+                if time.perf_counter() < at:
+                    wait_until(at)
+                    jax.block_until_ready(fast(packed, l_last, f_last)[1])  # discarded: warms the caches
             f = robot.read()  # impure: blocks until the robot's period ends
-            t0 = time.perf_counter()
+            t0 = t_read = time.perf_counter()
             l_ref = next(refs)
-            state, sent, info = controller.step(state, l_ref, f, params, config)
+            packed, sent, info_buffers = fast(packed, l_ref, f)
             robot.write(np.asarray(sent))  # waits for the step's result
             lat[i] = time.perf_counter() - t0
-            labels[i], updated[i] = float(info.label), bool(info.updated)  # host copies, after the write
+            info = fast.info(info_buffers)  # host copies, after the write
+            labels[i], updated[i] = info.label, info.updated
+            f_last, l_last = f, l_ref
             if learner is not None:
-                state = learner.exchange(state)
+                packed = learner.exchange_packed(packed, fast, info.pending)
             if on_step is not None:
-                on_step(i, state, info)
+                on_step(i, fast.unpack(packed), info)
     finally:
         robot.stop()
         if freeze_gc:
             gc.unfreeze()
+    state = fast.unpack(packed)
     return state, RunStats(steps=n_steps, latency_s=lat, budget_s=budget, labels=labels, updated=updated)
+
+
+def cpu_inline_dispatch() -> None:
+    """Run jitted calls on a CPU on the calling thread, not on JAX's dispatch thread (impure: global JAX setting).
+
+    With asynchronous dispatch (JAX's default) each call hands its computation to another
+    thread; after a period of sleep that hand-off alone costs about 0.1-0.2 ms on a
+    shared 2-core host (docs/robot.md). A driver waits for every result anyway, so it
+    gains nothing from it. Call this before the process's first JAX computation (the
+    setting is read when JAX starts its CPU backend), or set the environment variable
+    ``JAX_CPU_ENABLE_ASYNC_DISPATCH=false``; the worker thread of :class:`AsyncLearner`
+    then runs its update on its own thread, as before.
+
+    Raises ``RuntimeError`` if JAX's backends are already running (the call would have no effect).
+    """
+    try:
+        from jax._src import xla_bridge  # no public query; without it the check is skipped
+
+        started = xla_bridge.backends_are_initialized()
+    except (ImportError, AttributeError):
+        started = False
+    if started and jax.config.jax_cpu_enable_async_dispatch:
+        raise RuntimeError("cpu_inline_dispatch() must run before the first JAX computation of the process")
+    jax.config.update("jax_cpu_enable_async_dispatch", False)
 
 
 def wait_until(t: float) -> None:
@@ -295,4 +359,4 @@ def wait_until(t: float) -> None:
         time.sleep(left)
 
 
-__all__ = ["AsyncLearner", "Robot", "RunStats", "run", "wait_until"]
+__all__ = ["AsyncLearner", "Robot", "RunStats", "cpu_inline_dispatch", "run", "wait_until"]

@@ -102,6 +102,12 @@ def build_parser():
     p.add_argument("--dan-arm", type=cli.integer(0), default=0, help="which arm's DAN of a saved population")
     p.add_argument("--pretrain-epochs", type=cli.count(1, 10**5), default=100, help="initial training without --dan")
     p.add_argument("--c-diff", type=cli.nonnegative(1e4), default=20.0, help="[mm] OnlineParams.c_diff")
+    p.add_argument(
+        "--prewarm-ms",
+        type=cli.nonnegative(7.0),
+        default=1.0,
+        help="[ms] driver.run(prewarm_s=...): a throw-away step this long before each measurement (0: off)",
+    )
     p.add_argument("--seed", type=cli.integer(0), default=0)
     p.add_argument("--out", type=cli.out_dir(), default=None, help="folder for robot_loop.json")
     return p
@@ -144,7 +150,14 @@ def main(argv=None, arm=None) -> dict:
     stats = None
     try:
         state, stats = driver.run(
-            robot, state, references(arm, args.seed, int(state.t), n_steps), n_steps, params, config, learner=learner
+            robot,
+            state,
+            references(arm, args.seed, int(state.t), n_steps),
+            n_steps,
+            params,
+            config,
+            learner=learner,
+            prewarm_s=args.prewarm_ms * 1e-3 if args.prewarm_ms > 0 else None,
         )
     finally:  # Ctrl-C included: keep what was learned
         if learner is not None:
@@ -158,6 +171,7 @@ def main(argv=None, arm=None) -> dict:
         "steps": n_steps,
         "wall_s": wall,
         "schedule": args.schedule,
+        "prewarm_ms": args.prewarm_ms,
         "resumed_from": resumed_from,
         "latency": stats.summary(),
         "robot": {
@@ -197,4 +211,5 @@ def main(argv=None, arm=None) -> dict:
 
 
 if __name__ == "__main__":
+    driver.cpu_inline_dispatch()  # before the first JAX computation: each step runs on the driver's thread
     main()

@@ -75,6 +75,30 @@ def test_commands_bit_identical_to_closed_loop(dan, plain_run, modify, dan_input
     state, _, _ = fn(state, rec.vectors["l_ref"][-1], rec.vectors["tension"][-1], PARAMS)
     chex.assert_trees_all_equal(state.learner, s_loop.learner)
     chex.assert_trees_all_equal(state.safety, s_loop.safety)
+    # the packed step (driver.run's) gives the same commands and, unpacked, the same state
+    packed_state, packed_sent, packed_labels = replay_packed(
+        dan, key, s0, rec, ControllerConfig(modify=modify, dan_input=dan_input)
+    )
+    np.testing.assert_array_equal(packed_sent, rec.vectors["sent"])
+    np.testing.assert_array_equal(packed_labels, labels)
+    chex.assert_trees_all_equal(packed_state, state)
+
+
+def replay_packed(dan, key, s0, rec, config):
+    """replay() through controller.PackedStep, plus the reading that labels the last command."""
+    k_learn = jax.random.split(key, 4)[2]
+    state = controller.init(k_learn, dan, GEO.n_muscles, PARAMS, l_current=s0.l_sent)
+    fast = controller.PackedStep(state, PARAMS, config)
+    packed = fast.pack(state)
+    v = rec.vectors
+    sent, labels = [], []
+    for t in range(T + 1):
+        f = np.zeros(GEO.n_muscles, np.float32) if t == 0 else v["tension"][t - 1]
+        packed, out, info = fast(packed, v["l_ref"][min(t, T - 1)], f)
+        if t < T:
+            sent.append(np.asarray(out))
+            labels.append(fast.info(info).label)
+    return fast.unpack(packed), np.stack(sent), np.array(labels)
 
 
 def test_async_schedule_buffers_without_updating(dan, plain_run):

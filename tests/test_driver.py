@@ -167,3 +167,58 @@ def test_run_refuses_mismatched_schedules(dan):
         driver.run(robot, state, iter([]), 1, PARAMS, ASYNC)
     with driver.AsyncLearner(PARAMS.online) as learner, pytest.raises(ValueError, match="schedule='async'"):
         driver.run(robot, state, iter([]), 1, PARAMS, ControllerConfig(), learner=learner)
+
+
+def test_packed_exchange_equals_exchange(dan, stream):
+    """The driver's packed state with exchange_packed learns exactly what exchange does on the state."""
+    l_refs, tensions, l0 = stream
+    with driver.AsyncLearner(PARAMS.online, lag=2, block=True) as learner:
+        want = replay_async(dan, stream, learner)
+    state = controller.init(jax.random.key(2), dan, M, PARAMS, l_current=l0)
+    fast = controller.PackedStep(state, PARAMS, ASYNC)
+    packed = fast.pack(state)
+    with driver.AsyncLearner(PARAMS.online, lag=2, block=True) as learner:
+        for t in range(200):
+            f = np.zeros(M, np.float32) if t == 0 else tensions[t - 1]
+            packed, _, info = fast(packed, l_refs[t], f)
+            packed = learner.exchange_packed(packed, fast, fast.info(info).pending)
+        got = learner.finish(fast.unpack(packed))
+        assert learner.swapped >= 3
+    tp.assert_trees_equal(got, want)
+
+
+class ListRobot:
+    """A robot answering at once with recorded tensions, keeping every command (no clock)."""
+
+    def __init__(self, tensions, dt=0.004):
+        self.tensions, self.dt, self.n_muscles = tensions, dt, tensions.shape[1]
+        self.i, self.sent = 0, []
+
+    def start(self):
+        pass
+
+    def stop(self):
+        pass
+
+    def read(self, timeout=1.0):
+        f = np.zeros(self.n_muscles, np.float32) if self.i == 0 else self.tensions[self.i - 1]
+        self.i += 1
+        return f
+
+    def write(self, lengths):
+        self.sent.append(np.array(lengths))
+
+
+def test_prewarm_changes_no_command(dan, stream):
+    """driver.run with prewarm_s sends the same commands and ends in the same state as without."""
+    l_refs, tensions, l0 = stream
+    runs = []
+    for prewarm in (None, 0.002):
+        robot = ListRobot(tensions)
+        state = controller.init(jax.random.key(2), dan, M, PARAMS, l_current=l0)
+        state, stats = driver.run(robot, state, iter(l_refs), 60, PARAMS, ControllerConfig(), prewarm_s=prewarm)
+        runs.append((np.stack(robot.sent), state))
+    np.testing.assert_array_equal(runs[0][0], runs[1][0])
+    tp.assert_trees_equal(runs[0][1], runs[1][1])
+    with pytest.raises(ValueError, match="prewarm_s"):
+        driver.run(ListRobot(tensions), state, iter(l_refs), 1, PARAMS, ControllerConfig(), prewarm_s=0.01)
