@@ -64,35 +64,39 @@ def record(physics, l_refs, v, params):
     """Closed loop on the C arm with the safety mechanism, learning off: (tensions, labels)."""
     m = l_refs.shape[1]
     state = controller.init(jax.random.key(0), v, m, params, l_current=physics.wire)
-    cfg = ControllerConfig(learn=False)
+    fast = controller.PackedStep(state, params, ControllerConfig(learn=False))  # driver.run's step
+    packed = fast.pack(state)
     f = np.zeros(m, np.float32)
     tensions, labels = np.empty_like(l_refs), np.full(len(l_refs), np.nan)
     for t in range(len(l_refs)):
-        state, sent, info = controller.step(state, l_refs[t], f, params, cfg)
+        packed, sent, info = fast(packed, l_refs[t], f)
         f = physics.step(np.asarray(sent, np.float64)).astype(np.float32)
         tensions[t] = f
         if t:
-            labels[t - 1] = float(info.label)
-    _, _, info = controller.step(state, l_refs[-1], f, params, cfg)
-    labels[-1] = float(info.label)
+            labels[t - 1] = fast.info(info).label
+    _, _, info = fast(packed, l_refs[-1], f)
+    labels[-1] = fast.info(info).label
     return tensions, labels
 
 
 def replay(v, l_refs, tensions, l0, params, schedule: str, lag: int, seed: int, snaps):
-    """Learn on the recorded stream; the network at each snapshot step."""
+    """Learn on the recorded stream (through driver.run's packed step); the network at each snapshot step."""
     m = l_refs.shape[1]
     state = controller.init(jax.random.key(seed), v, m, params, l_current=l0)
     cfg = ControllerConfig(schedule=schedule)
+    fast = controller.PackedStep(state, params, cfg)
+    packed = fast.pack(state)
     learner = driver.AsyncLearner(params.online, cfg.dan, lag=lag, block=True) if schedule == "async" else None
     out = {0: v}
     try:
         for t in range(len(l_refs)):
             f = np.zeros(m, np.float32) if t == 0 else tensions[t - 1]
-            state, _, _ = controller.step(state, l_refs[t], f, params, cfg)
+            packed, _, info = fast(packed, l_refs[t], f)
             if learner is not None:
-                state = learner.exchange(state)
+                packed = learner.exchange_packed(packed, fast, fast.info(info).pending)
             if t + 1 in snaps:
-                out[t + 1] = state.learner.variables
+                out[t + 1] = fast.unpack(packed).learner.variables
+        state = fast.unpack(packed)
     finally:
         if learner is not None:
             learner.close()

@@ -271,8 +271,9 @@ def run(
         this long before the next measurement is expected (the last one's arrival +
         ``robot.dt``), so that the real step finds its code and data in the caches: on a
         host whose core idles between periods a step after 7 ms of sleep runs several
-        times slower (docs/robot.md). Costs one extra step of CPU per period; skipped
-        when there is no time left for it.
+        times slower (docs/robot.md). Its readings are all marked invalid, so it keeps
+        no datum and never runs an update. Costs one extra step of CPU per period;
+        skipped when there is no time left for it.
     """
     if config.schedule == "async" and config.learn and learner is None:
         raise ValueError("ControllerConfig(schedule='async') needs an AsyncLearner to run the updates")
@@ -295,6 +296,7 @@ def run(
     labels = np.full(n_steps, np.nan)
     updated = np.zeros(n_steps, bool)
     f_last = np.zeros(m, np.float32)
+    all_invalid = jnp.ones((m,), bool)
     l_last = np.asarray(state.l_target, np.float32)
     t_read = None
     if freeze_gc:
@@ -307,7 +309,9 @@ def run(
                 at = t_read + robot.dt - prewarm_s
                 if time.perf_counter() < at:
                     wait_until(at)
-                    jax.block_until_ready(fast(packed, l_last, f_last)[1])  # discarded: warms the caches
+                    # discarded: warms the caches. Every reading marked invalid, so it keeps no datum and
+                    # never runs the (sync) update: it must end well before the measurement comes
+                    jax.block_until_ready(fast(packed, l_last, f_last, sensor_fault=all_invalid)[1])
             f = robot.read()  # impure: blocks until the robot's period ends
             t0 = t_read = time.perf_counter()
             l_ref = next(refs)

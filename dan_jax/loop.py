@@ -22,9 +22,9 @@ bitmask of :mod:`dan_jax.faults` kinds; a real driver's error flags) and
 invalid are given to the safety mechanism as NaN, so it relaxes those muscles
 (``f_fault``); a reading that is non-finite or beyond the sensor's full scale
 (``SafetyParams.f_clip``) adds :data:`dan_jax.faults.READING_INVALID` to the step's
-fault code. On any step with a fault code, or with non-finite physics, the learner
-is given no datum (its label would be poisoned); the code is recorded per arm and
-step in :attr:`StepRecord.fault`.
+fault code. On any step with a fault code, a flagged reading, or non-finite physics,
+the learner is given no datum (its label would be poisoned); the code is recorded per
+arm and step in :attr:`StepRecord.fault`.
 
 :func:`make_rollout` wraps the step in ``lax.scan``; the caller vmaps it over arms
 (and over stacked :class:`LoopParams` for a sweep) and jits it once::
@@ -320,9 +320,10 @@ def sense(config: LoopConfig, safety_state: safety.SafetyState, meas, params: Lo
     fault = jnp.asarray(getattr(meas.extras, "fault", 0), jnp.int32) | jnp.where(
         plausible, 0, faults.READING_INVALID
     ).astype(jnp.int32)
-    # A label measured during a fault is not evidence about the arm: give the
-    # learner NaN, which it never buffers.
-    p_learn = jnp.where((fault == 0) & finite, p, jnp.nan)
+    # A label measured during a fault, or from a reading flagged invalid, is not evidence
+    # about the arm: give the learner NaN, which it never buffers.
+    clean = (fault == 0) & finite & (True if flagged is None else ~jnp.any(flagged))
+    p_learn = jnp.where(clean, p, jnp.nan)
     return Sensed(safety=safety_state, info=sinfo, label=p, label_learn=p_learn, fault=fault, finite=finite)
 
 

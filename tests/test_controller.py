@@ -125,6 +125,22 @@ def test_nan_tension_relaxes_and_is_not_learned(dan):
     assert not bool(info.added) and int(s.learner.count) == 0
 
 
+def test_flagged_reading_relaxes_and_is_not_learned(dan):
+    """A reading the driver flags (sensor_fault, no fault code) relaxes its muscle and gives no datum."""
+    cfg = ControllerConfig()
+    l0 = jnp.full((GEO.n_muscles,), 300.0)
+    f = jnp.array([250.0, 10.0, 10.0, 10.0])  # over f_thre: a danger label the learner would keep
+    added = []
+    for flags in (None, jnp.array([False, True, False, False])):
+        s = controller.init(jax.random.key(0), dan, GEO.n_muscles, PARAMS, l_current=l0)
+        s, _, _ = controller.step(s, l0, jnp.zeros(GEO.n_muscles), PARAMS, cfg)
+        s, sent, info = controller.step(s, l0 + 1.0, f, PARAMS, cfg, sensor_fault=flags)
+        added.append(bool(info.added))
+        if flags is not None:
+            assert float(sent[1]) > 301.0 and bool(jnp.all(jnp.isfinite(sent)))  # relaxed where flagged
+    assert added == [True, False]
+
+
 def test_nan_command_holds_previous_target(dan):
     """A non-finite l_ref holds the last target (COMMAND_INVALID), even on the first call."""
     l0 = jnp.full((GEO.n_muscles,), 300.0)

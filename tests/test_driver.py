@@ -222,3 +222,19 @@ def test_prewarm_changes_no_command(dan, stream):
     tp.assert_trees_equal(runs[0][1], runs[1][1])
     with pytest.raises(ValueError, match="prewarm_s"):
         driver.run(ListRobot(tensions), state, iter(l_refs), 1, PARAMS, ControllerConfig(), prewarm_s=0.01)
+
+
+def test_prewarm_step_never_learns(dan, stream):
+    """The pre-warm call (every reading marked invalid) keeps no datum and never updates, even where the real step does."""
+    l_refs, tensions, l0 = stream
+    state = controller.init(jax.random.key(2), dan, M, PARAMS, l_current=l0)
+    fast = controller.PackedStep(state, PARAMS, ControllerConfig())
+    packed = fast.pack(state)
+    checked = 0
+    for t in range(200):
+        f = np.zeros(M, np.float32) if t == 0 else tensions[t - 1]
+        warm = fast.info(fast(packed, l_refs[t], f, sensor_fault=jnp.ones(M, bool))[2])
+        packed, _, info = fast(packed, l_refs[t], f)
+        assert not warm.added and not warm.updated
+        checked += bool(fast.info(info).updated)
+    assert checked >= 3  # the real step updated at some of these states
