@@ -108,6 +108,11 @@ def build_parser():
         help="[ms] driver.run(prewarm_s=...): a throw-away step this long before each measurement (0: off)",
     )
     p.add_argument(
+        "--no-pack",
+        action="store_true",
+        help="driver.run(packed=False): controller.step on the plain state (the comparison for the packed state)",
+    )
+    p.add_argument(
         "--jax-async-dispatch",
         action="store_true",
         help="keep JAX's asynchronous CPU dispatch (default: driver.cpu_inline_dispatch())",
@@ -159,6 +164,7 @@ def main(argv=None):
         modify=not args.no_modify,
         prewarm_ms=args.prewarm_ms,
         jax_async_dispatch=args.jax_async_dispatch,
+        packed=not args.no_pack,
         schedules={},
         **info,
     )
@@ -180,7 +186,9 @@ def main(argv=None):
             learner.exchange_packed = timed_exchange
         t0 = time.perf_counter()
         prewarm = args.prewarm_ms * 1e-3 if args.prewarm_ms > 0 else None
-        state, stats = driver.run(robot, state, iter(l_refs), n, params, config, learner=learner, prewarm_s=prewarm)
+        state, stats = driver.run(
+            robot, state, iter(l_refs), n, params, config, learner=learner, prewarm_s=prewarm, packed=not args.no_pack
+        )
         wall = time.perf_counter() - t0
         if learner is not None:
             state = learner.finish(state)

@@ -167,7 +167,10 @@ def main(argv=None):
     k = args.sim_copies
     tiled = loop.map_arm_leaves(lambda x: jnp.concatenate([x[args.arm : args.arm + 1]] * k), models, axes)
     params = LoopParams(online=online)
-    fn = loop.batched_rollout(arm.plant, arm.geometric, LoopConfig(), model_axes=axes)
+    # compacted updates: the same results as the paper's per-step loop when the slots suffice (tested), faster
+    fn = loop.batched_rollout(
+        arm.plant, arm.geometric, LoopConfig(update_slots=loop.auto_update_slots(k)), model_axes=axes
+    )
     init = jax.jit(
         jax.vmap(lambda key, mm: loop.init(key, arm.plant, arm.geometric, v0, mm, params), in_axes=(0, axes))
     )

@@ -232,6 +232,33 @@ class RunStats:
         }
 
 
+class _TreeStep:
+    """:func:`dan_jax.controller.step` behind :class:`~dan_jax.controller.PackedStep`'s interface,
+    on the plain state (``run(packed=False)``: the comparison for the packed state)."""
+
+    def __init__(self, state, params, config):
+        self.params, self.config = params, config
+        self.pack = self.unpack = lambda s: s
+
+    def __call__(self, state, l_ref, tension, fault=None, sensor_fault=None):
+        return controller.step(state, l_ref, tension, self.params, self.config, fault, sensor_fault)
+
+    def info(self, info):
+        return jax.device_get(info)
+
+    def learner(self, state):
+        return state.learner
+
+    def replace_learner(self, state, **fields):
+        return state._replace(learner=state.learner._replace(**fields))
+
+    def warmup(self, state, *field_sets):
+        jax.block_until_ready(self(state, state.l_target, jnp.zeros_like(state.l_target)))
+        jax.block_until_ready(
+            self(state, state.l_target, jnp.zeros_like(state.l_target), None, jnp.ones(state.l_target.shape, bool))
+        )
+
+
 def run(
     robot: Robot,
     state: ControllerState,
@@ -244,6 +271,7 @@ def run(
     on_step: Callable | None = None,
     freeze_gc: bool = True,
     prewarm_s: float | None = None,
+    packed: bool = True,
 ) -> tuple[ControllerState, RunStats]:
     """The driver loop (impure: robot I/O, clock): ``n_steps`` periods of read, step, write.
 
@@ -274,6 +302,8 @@ def run(
         times slower (docs/robot.md). Its readings are all marked invalid, so it keeps
         no datum and never runs an update. Costs one extra step of CPU per period;
         skipped when there is no time left for it.
+      packed: run the packed step (default); ``False`` runs :func:`dan_jax.controller.step`
+        on the plain state (same commands, slower dispatch: for comparison).
     """
     if config.schedule == "async" and config.learn and learner is None:
         raise ValueError("ControllerConfig(schedule='async') needs an AsyncLearner to run the updates")
@@ -287,9 +317,9 @@ def run(
     budget = float(robot.dt if budget_s is None else budget_s)
     refs = iter(references)
     # compile outside the timed loop, on throw-away results
-    fast = controller.PackedStep(state, params, config)
-    packed = fast.pack(state)
-    fast.warmup(packed, ("pending",), AsyncLearner.SWAPPED)
+    fast = (controller.PackedStep if packed else _TreeStep)(state, params, config)
+    held = fast.pack(state)  # the state as the step holds it
+    fast.warmup(held, ("pending",), AsyncLearner.SWAPPED)
     if learner is not None:
         learner.warmup(state)
     lat = np.empty(n_steps)
@@ -311,25 +341,25 @@ def run(
                     wait_until(at)
                     # discarded: warms the caches. Every reading marked invalid, so it keeps no datum and
                     # never runs the (sync) update: it must end well before the measurement comes
-                    jax.block_until_ready(fast(packed, l_last, f_last, sensor_fault=all_invalid)[1])
+                    jax.block_until_ready(fast(held, l_last, f_last, sensor_fault=all_invalid)[1])
             f = robot.read()  # impure: blocks until the robot's period ends
             t0 = t_read = time.perf_counter()
             l_ref = next(refs)
-            packed, sent, info_buffers = fast(packed, l_ref, f)
+            held, sent, info_buffers = fast(held, l_ref, f)
             robot.write(np.asarray(sent))  # waits for the step's result
             lat[i] = time.perf_counter() - t0
             info = fast.info(info_buffers)  # host copies, after the write
             labels[i], updated[i] = info.label, info.updated
             f_last, l_last = f, l_ref
             if learner is not None:
-                packed = learner.exchange_packed(packed, fast, info.pending)
+                held = learner.exchange_packed(held, fast, info.pending)
             if on_step is not None:
-                on_step(i, fast.unpack(packed), info)
+                on_step(i, fast.unpack(held), info)
     finally:
         robot.stop()
         if freeze_gc:
             gc.unfreeze()
-    state = fast.unpack(packed)
+    state = fast.unpack(held)
     return state, RunStats(steps=n_steps, latency_s=lat, budget_s=budget, labels=labels, updated=updated)
 
 

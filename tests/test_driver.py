@@ -209,17 +209,21 @@ class ListRobot:
         self.sent.append(np.array(lengths))
 
 
-def test_prewarm_changes_no_command(dan, stream):
-    """driver.run with prewarm_s sends the same commands and ends in the same state as without."""
+def test_prewarm_and_packing_change_no_command(dan, stream):
+    """driver.run with prewarm_s, or on the plain state, sends the same commands and ends in the same state."""
     l_refs, tensions, l0 = stream
     runs = []
-    for prewarm in (None, 0.002):
+    for prewarm, packed in ((None, True), (0.002, True), (None, False)):
         robot = ListRobot(tensions)
         state = controller.init(jax.random.key(2), dan, M, PARAMS, l_current=l0)
-        state, stats = driver.run(robot, state, iter(l_refs), 60, PARAMS, ControllerConfig(), prewarm_s=prewarm)
+        state, stats = driver.run(
+            robot, state, iter(l_refs), 60, PARAMS, ControllerConfig(), prewarm_s=prewarm, packed=packed
+        )
         runs.append((np.stack(robot.sent), state))
-    np.testing.assert_array_equal(runs[0][0], runs[1][0])
-    tp.assert_trees_equal(runs[0][1], runs[1][1])
+    assert int(runs[0][1].learner.n_updates) >= 1
+    for sent, state in runs[1:]:  # pre-warmed, and the plain state (controller.step)
+        np.testing.assert_array_equal(sent, runs[0][0])
+        tp.assert_trees_equal(state, runs[0][1])
     with pytest.raises(ValueError, match="prewarm_s"):
         driver.run(ListRobot(tensions), state, iter(l_refs), 1, PARAMS, ControllerConfig(), prewarm_s=0.01)
 
