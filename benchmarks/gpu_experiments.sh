@@ -31,7 +31,8 @@
 # physics backend with --impl (default auto: MuJoCo Warp when warp-lang is installed on a GPU).
 # determinism runs benchmarks/determinism.py (DET_ARMS 256 x DET_STEPS 5000) in four processes:
 # two as they are, two with XLA_FLAGS=--xla_gpu_deterministic_ops=true; compare their digests.
-# learnability_ceilings + learnability_online: benchmarks/learnability.py (LEARN_ARMS, 256).
+# learnability_ceilings + learnability_online: benchmarks/learnability.py (LEARN_ARMS, 256); with
+# LEARN_REC=FILE.npz they share one recording: run the first alone (it records and writes FILE), then the other.
 # modification_tension / online_learning_tension: --dan-input length+tension [ours];
 # modification_lookahead: --judge lookahead (LOOKAHEAD steps, 10), the simulation-only ceiling, with the
 # search run for at most MOD_SLOTS (64) flagged arms per step (its metrics say how often more were flagged).
@@ -107,7 +108,7 @@ for job in $JOBS; do
     # online learners in two processes side by side; merge with learnability.py --merge
     learnability_ceilings|learnability_online)
                     run "$job" python benchmarks/learnability.py --arms "${LEARN_ARMS:-256}" --phases "${job#learnability_}" \
-                       --chunk 500 --no-progress --out "$OUT/$job" ;;
+                       --chunk 500 --no-progress ${LEARN_REC:+--recording "$LEARN_REC"} --out "$OUT/$job" ;;
     *) echo "unknown job $job" >&2 ;;
   esac
 done

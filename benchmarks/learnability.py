@@ -740,9 +740,46 @@ def build_parser() -> argparse.ArgumentParser:
         help="no run: merge learnability.json files of one recording (e.g. --phases ceilings and "
         "--phases online run side by side) into OUT",
     )
+    p.add_argument(
+        "--recording",
+        type=cli.out_file(),
+        default=None,
+        metavar="NPZ",
+        help="streams file: read if it exists (recorded with the same arms, motions and seed), else "
+        "recorded and written there, so --phases ceilings and online can run one after the other on one recording",
+    )
     p.add_argument("--out", type=cli.out_dir(), default="out/learnability", help="output folder")
     p.add_argument("--no-progress", action="store_true")
     return p
+
+
+RECORDING_KEYS = ("arms", "segments", "segment_seconds", "seed", "f_thre")
+
+
+def load_or_record(p, args, record_fn):
+    """The streams from ``--recording`` when it holds this config's, else recorded (impure: file I/O).
+
+    A recording of another config is an error, never replaced: the file is the user's.
+    """
+    want = {k: getattr(args, k) for k in RECORDING_KEYS}
+    path = None if args.recording is None else Path(args.recording)
+    if path is not None and path.exists():
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                have = json.loads(str(z["config"]))
+                rec = {k: z[k] for k in z.files if k != "config"}
+        except (OSError, ValueError, KeyError) as e:
+            p.error(f"--recording: cannot read {path}: {e}")
+        if have != want:
+            p.error(f"--recording: {path} holds {have}, not this run's {want}")
+        print(f"streams read from {path}", flush=True)
+        return rec, True
+    rec = record_fn()
+    if path is not None:
+        tmp = path.with_name(path.name + ".part.npz")
+        np.savez(tmp, config=np.asarray(json.dumps(want)), **rec)
+        tmp.replace(path)  # whole or absent, never half a file under the name
+    return rec, False
 
 
 def parse_args(argv=None):
@@ -789,10 +826,11 @@ def main(argv=None):
     timing = {"pretrain_s": time.perf_counter() - t0}
 
     t0 = time.perf_counter()
-    rec = record(args, arm, models, axes, dan0)
-    timing["record_s"] = time.perf_counter() - t0
+    rec, was_read = load_or_record(p, args, lambda: record(args, arm, models, axes, dan0))
+    timing["read_recording_s" if was_read else "record_s"] = time.perf_counter() - t0
     print(
-        f"recorded {rec['l'].shape[0]} x {rec['l'].shape[1]} x {rec['l'].shape[2]} steps ({timing['record_s']:.0f} s)",
+        f"streams {rec['l'].shape[0]} x {rec['l'].shape[1]} x {rec['l'].shape[2]} steps "
+        f"({time.perf_counter() - t0:.0f} s)",
         flush=True,
     )
     labels, over = derived_labels(rec, args.f_thre, args.horizon)
@@ -840,7 +878,11 @@ def merge(p, paths, out):
             parts.append(json.loads(Path(path).read_text()))
         except (OSError, ValueError) as e:
             p.error(f"--merge: cannot read {path}: {e}")
-    same = lambda r: {k: v for k, v in r["config"].items() if k not in ("phases", "out", "merge", "no_progress")}  # noqa: E731
+    ignored = ("phases", "out", "merge", "no_progress", "recording")
+
+    def same(r):
+        return {k: v for k, v in r["config"].items() if k not in ignored}
+
     if any(same(r) != same(parts[0]) for r in parts[1:]):
         p.error("--merge: the files come from runs of different configs")
     result = {}
