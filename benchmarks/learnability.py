@@ -428,7 +428,9 @@ def run_replay(learner, states, x, p, params, snaps, window):
     return res, time.perf_counter() - t0
 
 
-def online_curves(args, rec, labels, dan0, arm, key):
+def online_curves(args, rec, labels, dan0, arm, key, which=("dan", "peer"), on_group=None):
+    """Curves of the DAN learners (``"dan"`` in ``which``) and of the kernel peer (``"peer"``);
+    ``on_group(curves, timing, times)`` after each replay (impure callers write partial results)."""
     S, T = args.segments, rec["l"].shape[2]
     val, test = S - 2, S - 1
     x, ps = stream(rec, labels, S)
@@ -438,7 +440,18 @@ def online_curves(args, rec, labels, dan0, arm, key):
     A = x.shape[0]
     xva, xte = rec["l"][:, val], rec["l"][:, test]
     base = jax.tree.map(lambda a: np.broadcast_to(np.asarray(a), (A,) + np.shape(a)), dan0)
-    wide = jax.tree.map(lambda a: np.asarray(a), network.with_tension(base))
+    curves, timing, peer = {}, {}, {}
+    if "dan" in which:
+        dan_curves(args, rec, labels, arm, key, x, ps, xva, xte, base, snaps, times, curves, timing, on_group)
+    if "peer" in which:
+        peer = peer_curves(args, labels, x, ps, xva, xte, base, snaps, times, fracs, curves, timing)
+    return curves, peer, timing, times
+
+
+def dan_curves(args, rec, labels, arm, key, x, ps, xva, xte, base, snaps, times, curves, timing, on_group):
+    """The DAN learners' curves into ``curves`` (one replay per group of one buffer size and input)."""
+    S, A = args.segments, x.shape[0]
+    val, test = S - 2, S - 1
     inputs = {
         "l": (x, xva, xte),
         "l+f": (
@@ -447,7 +460,7 @@ def online_curves(args, rec, labels, dan0, arm, key):
             features(rec, "l+f", [test])[:, 0],
         ),
     }
-
+    wide = jax.tree.map(lambda a: np.asarray(a), network.with_tension(base))
     # fleet prior: 2 folds; each arm starts from the prior of the other fold's streams (training part)
     t0 = time.perf_counter()
     prior = jax.tree.map(lambda a: np.array(a), base)
@@ -498,7 +511,7 @@ def online_curves(args, rec, labels, dan0, arm, key):
             ],
         ),
     ]
-    curves, timing = {}, {"fleet_prior_s": t_prior}
+    timing["fleet_prior_s"] = t_prior
     learner = replay.dan()
     for kind, group in groups:
         xs, xva_g, xte_g = inputs[kind]
@@ -523,7 +536,14 @@ def online_curves(args, rec, labels, dan0, arm, key):
                 threshold=0.1,
             )
             curves[name]["label"] = lab
-    # the kernel peer: a small grid, chosen on the validation motion
+        if on_group is not None:
+            on_group(curves, timing, times)
+
+
+def peer_curves(args, labels, x, ps, xva, xte, base, snaps, times, fracs, curves, timing):
+    """The kernel peer on the same stream: a small grid, chosen on the validation motion."""
+    S, A = args.segments, x.shape[0]
+    val, test = S - 2, S - 1
     grid = [(g, c) for g in args.kernel_gamma for c in (0.0, 20.0)]
     kp = kernel.KernelParams(
         gamma=jnp.asarray([g for g, _ in grid]),
@@ -559,7 +579,7 @@ def online_curves(args, rec, labels, dan0, arm, key):
     i_sel = fracs.index(float(S - 2))
     best = max(peer, key=lambda n: peer[n]["val_balanced@own"][i_sel] or 0.0)
     curves["kernel_peer"] = {**peer[best], "chosen": best, "label": "paper"}
-    return curves, peer, timing, times
+    return peer
 
 
 def curve(snapshots, vi, xva, xte, yva, yte, times, kept, snaps, predict, threshold):
@@ -612,75 +632,114 @@ def _fmt(x):
 
 
 def table(result) -> str:
-    """The docs table: paper | ours (paper rule) | best option | ceiling | kernel peer."""
-    c = result["online"]
-    t = result["online_times_s"]
-    i300 = t.index(min(t, key=lambda v: abs(v - 300.0)))  # the paper's 300 s of learning (or the nearest snapshot)
-    last = len(t) - 1
+    """The docs table: paper | ours (paper rule) | best option | ceiling | kernel peer; then the
+    ceilings by input and label, the causes, and the online curves (each part where it was run)."""
+    c = result.get("online", {})
+    t = result.get("online_times_s", [])
+    ceil = result.get("ceilings", {})
     base = result["baseline_test"]["paper"]
-    names = [n for n in c if c[n]["label"] == "paper" and n != "kernel_peer"]
-    best = max(names, key=lambda n: c[n]["balanced@t"][i300] or 0.0)
+    cfg = result["config"]
     lines = [
-        f"Test motion: {result['config']['segment_seconds']:g} s per arm, {result['config']['arms']} arms, "
+        f"Test motion: {cfg['segment_seconds']:g} s per arm, {cfg['arms']} arms, "
         f"label `dl > 0` (the paper's), input `l` unless named (`l+f`: with the tension measured before the command); "
-        f"device {result['device']}.",
+        f"device {result['device']}, {result.get('date', '')[:10]}.",
         "",
         "| | agreement @0.1 | balanced acc. @0.1 | recall @0.1 | precision @0.1 | ROC-AUC | PR-AUC |",
         "|---|---:|---:|---:|---:|---:|---:|",
         "| paper (Musashi, 300 s) | 0.72 | - | - | - | - | - |",
         f"| never-danger | {_fmt(base['never_danger_agreement'])} | 0.500 | 0.000 | - | 0.500 | {_fmt(base['danger_fraction'])} |",
     ]
-    for label, n, i in (
-        (f"ours, paper rule, {t[i300]:g} s", "paper", i300),
-        (f"ours, paper rule, {t[last]:g} s", "paper", last),
-        (f"ours, best option ({best}), {t[i300]:g} s", best, i300),
-        (f"ours, best option ({best}), {t[last]:g} s", best, last),
-        (f"kernel peer ({c['kernel_peer']['chosen']}; @ f > 0), {t[i300]:g} s", "kernel_peer", i300),
-        (f"kernel peer, {t[last]:g} s", "kernel_peer", last),
-    ):
+    r0 = result.get("initial_dan")
+    if r0 is not None:
+        lines.append(
+            f"| the geometric model's DAN (0 s) | {_fmt(r0['agreement@0.1'])} | {_fmt(r0['balanced_accuracy@0.1'])} | "
+            f"{_fmt(r0['recall@0.1'])} | {_fmt(r0['precision@0.1'])} | {_fmt(r0['roc_auc'])} | {_fmt(r0['pr_auc'])} |"
+        )
+    rows = []
+    if t and "paper" in c:
+        i300 = t.index(min(t, key=lambda v: abs(v - 300.0)))  # the paper's 300 s of learning (or the nearest)
+        last = len(t) - 1
+        names = [n for n in c if c[n]["label"] == "paper" and n != "kernel_peer"]
+        best = max(names, key=lambda n: c[n]["balanced@t"][i300] or 0.0)
+        rows += [
+            (f"ours, paper rule, {t[i300]:g} s", "paper", i300),
+            (f"ours, paper rule, {t[last]:g} s", "paper", last),
+            (f"ours, best option ({best}), {t[i300]:g} s", best, i300),
+            (f"ours, best option ({best}), {t[last]:g} s", best, last),
+        ]
+    if t and "kernel_peer" in c:
+        i300 = t.index(min(t, key=lambda v: abs(v - 300.0)))
+        rows += [
+            (f"kernel peer ({c['kernel_peer']['chosen']}; @ f > 0), {t[i300]:g} s", "kernel_peer", i300),
+            (f"kernel peer, {t[-1]:g} s", "kernel_peer", len(t) - 1),
+        ]
+    for label, n, i in rows:
         r = c[n]
         lines.append(
             f"| {label} | {_fmt(r['agreement@t'][i])} | {_fmt(r['balanced@t'][i])} | {_fmt(r['recall@t'][i])} | "
             f"{_fmt(r['precision@t'][i])} | {_fmt(r['roc_auc'][i])} | {_fmt(r['pr_auc'][i])} |"
         )
     for what, name in (("input `l`", "per_arm/l/paper/64x64"), ("input `l+f` [ours]", "per_arm/l+f/paper/64x64")):
-        ceil = result["ceilings"].get(name)
-        if ceil is None:
+        r = ceil.get(name)
+        if r is None:
             continue
         lines.append(
-            f"| ceiling: offline per arm, {what} (64-64, {result['config']['train_seconds']:g} s) | "
-            f"{_fmt(ceil['agreement@0.1'])} | {_fmt(ceil['balanced_accuracy@0.1'])} | {_fmt(ceil['recall@0.1'])} | "
-            f"{_fmt(ceil['precision@0.1'])} | {_fmt(ceil['roc_auc'])} | {_fmt(ceil['pr_auc'])} |"
+            f"| ceiling: offline per arm, {what} (64-64, {cfg['train_seconds']:g} s) | "
+            f"{_fmt(r['agreement@0.1'])} | {_fmt(r['balanced_accuracy@0.1'])} | {_fmt(r['recall@0.1'])} | "
+            f"{_fmt(r['precision@0.1'])} | {_fmt(r['roc_auc'])} | {_fmt(r['pr_auc'])} |"
         )
-    lines += [
-        "",
-        "Ceilings by input and label (offline per arm unless named; best threshold chosen on the validation motion):",
-        "",
-        "| model | ROC-AUC | PR-AUC | agreement @0.1 | balanced @0.1 | agreement @best | balanced @best "
-        "| onset recall @best | danger frac. |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
-    ]
-    for n, r in result["ceilings"].items():
-        lab = n.split("/")[2]
-        lines.append(
-            f"| {n} | {_fmt(r['roc_auc'])} | {_fmt(r['pr_auc'])} | {_fmt(r['agreement@0.1'])} | "
-            f"{_fmt(r['balanced_accuracy@0.1'])} | {_fmt(r.get('agreement@best'))} | {_fmt(r.get('balanced_accuracy@best'))} | "
-            f"{_fmt(r.get('onset_recall@best'))} | "
-            f"{_fmt(result['baseline_test'][lab]['danger_fraction'])} |"
-        )
-    lines += [
-        "",
-        "Online learning curves (test motion; balanced accuracy at the learner's threshold / ROC-AUC):",
-        "",
-        "| learner | label | " + " | ".join(f"{x:g} s" for x in t) + " |",
-        "|---|---|" + "---:|" * len(t),
-    ]
-    for n, r in c.items():
-        lines.append(
-            f"| {n} | {r['label']} | "
-            + " | ".join(f"{_fmt(b)} / {_fmt(a)}" for b, a in zip(r["balanced@t"], r["roc_auc"]))
-            + " |"
-        )
+    if ceil:
+        lines += [
+            "",
+            "Ceilings by input and label (offline per arm unless named; best threshold chosen on the validation motion):",
+            "",
+            "| model | ROC-AUC | PR-AUC | agreement @0.1 | balanced @0.1 | agreement @best | balanced @best "
+            "| onset recall @best | danger frac. |",
+            "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+        ]
+        for n, r in ceil.items():
+            lab = n.split("/")[2]
+            lines.append(
+                f"| {n} | {_fmt(r['roc_auc'])} | {_fmt(r['pr_auc'])} | {_fmt(r['agreement@0.1'])} | "
+                f"{_fmt(r['balanced_accuracy@0.1'])} | {_fmt(r.get('agreement@best'))} | "
+                f"{_fmt(r.get('balanced_accuracy@best'))} | {_fmt(r.get('onset_recall@best'))} | "
+                f"{_fmt(result['baseline_test'][lab]['danger_fraction'])} |"
+            )
+    causes = result.get("causes")
+    if causes:
+        tail = result.get("tail_share", {}).get("overall")
+        lines += [
+            "",
+            "Danger episodes of the test motion by cause (the l-only 64-64 ceiling; onset = the episode's first "
+            "step flagged)"
+            + (
+                f"; {100 * tail:.0f} % of the paper's positive labels lie where no tension is above `f_thre` any more:"
+                if tail is not None
+                else ":"
+            ),
+            "",
+            "| cause | episodes | onset caught @0.1 | onset caught @best | steps caught @0.1 |",
+            "|---|---:|---:|---:|---:|",
+        ]
+        for n, r in causes.items():
+            lines.append(
+                f"| {n} | {r['episodes']} | {_fmt(r['onset_recall@0.1'])} | {_fmt(r['onset_recall@best'])} | "
+                f"{_fmt(r['step_recall@0.1'])} |"
+            )
+    if t and c:
+        lines += [
+            "",
+            "Online learning curves (test motion; balanced accuracy at the learner's threshold / ROC-AUC):",
+            "",
+            "| learner | label | " + " | ".join(f"{x:g} s" for x in t) + " |",
+            "|---|---|" + "---:|" * len(t),
+        ]
+        for n, r in c.items():
+            lines.append(
+                f"| {n} | {r['label']} | "
+                + " | ".join(f"{_fmt(b)} / {_fmt(a)}" for b, a in zip(r["balanced@t"], r["roc_auc"]))
+                + " |"
+            )
     return "\n".join(lines) + "\n"
 
 
@@ -727,9 +786,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="CPU check: 6 arms, 7 x 20 s, 8 epochs")
     p.add_argument(
         "--phases",
-        type=cli.choice("all", "ceilings", "online"),
+        type=cli.choice("all", "ceilings", "online", "peer"),
         default="all",
-        help="after recording: the offline ceilings, the online learners, or both",
+        help="after recording: the offline ceilings, the online DAN learners, the kernel peer, or all",
     )
     p.add_argument(
         "--merge",
@@ -737,8 +796,8 @@ def build_parser() -> argparse.ArgumentParser:
         nargs="+",
         default=None,
         metavar="JSON",
-        help="no run: merge learnability.json files of one recording (e.g. --phases ceilings and "
-        "--phases online run side by side) into OUT",
+        help="no run: merge learnability.json files of one recording (e.g. --phases ceilings, online and "
+        "peer run one by one) into OUT",
     )
     p.add_argument(
         "--recording",
@@ -857,15 +916,24 @@ def main(argv=None):
         result["ceilings"], result["causes"] = ceilings(args, rec, labels, over, jax.random.key(args.seed + 2))
         timing["ceilings_s"] = time.perf_counter() - t0
         _write(out, result, timing)
-    if args.phases in ("all", "online"):
+    if args.phases in ("all", "online", "peer"):
+        which = {"all": ("dan", "peer"), "online": ("dan",), "peer": ("peer",)}[args.phases]
+
+        def partial(curves, rtiming, times):  # impure: a timed-out run keeps its finished learners
+            _write(out, {**result, "online": curves, "online_times_s": times, "replay_timing": rtiming}, timing)
+
         t0 = time.perf_counter()
-        curves, peer, rtiming, times = online_curves(args, rec, labels, dan0, arm, jax.random.key(args.seed + 3))
-        timing["online_s"] = time.perf_counter() - t0
-        result.update(online=curves, kernel_grid=peer, online_times_s=times, replay_timing=rtiming)
+        curves, peer, rtiming, times = online_curves(
+            args, rec, labels, dan0, arm, jax.random.key(args.seed + 3), which=which, on_group=partial
+        )
+        timing["online_s" if "dan" in which else "peer_s"] = time.perf_counter() - t0
+        result.update(online=curves, online_times_s=times, replay_timing=rtiming)
+        if peer:
+            result["kernel_grid"] = peer
     result["timing"] = timing
     _write(out, result, timing)
+    (out / "learnability.md").write_text(table(result))
     if "ceilings" in result and "online" in result:
-        (out / "learnability.md").write_text(table(result))
         print(table(result))
     print(f"wrote {out / 'learnability.json'}")
 
@@ -891,11 +959,12 @@ def merge(p, paths, out):
             **result.get("timing", {}),
             **{f"{r['config']['phases']}/{k}": v for k, v in r.get("timing", {}).items()},
         }
+        merged = {k: {**result.get(k, {}), **r[k]} for k in ("online", "replay_timing") if k in r}
         result.update(r)
-        result["timing"] = timing
-    if "ceilings" not in result or "online" not in result:
-        p.error("--merge: need the ceilings and the online learners")
-    result["config"]["phases"] = "all"
+        result.update(merged, timing=timing)
+    if "ceilings" not in result and "online" not in result:
+        p.error("--merge: need the ceilings or the online learners")
+    result["config"]["phases"] = "all" if "ceilings" in result and "online" in result else result["config"]["phases"]
     _write(out, result, result["timing"])
     (out / "learnability.md").write_text(table(result))
     print(table(result))
