@@ -49,16 +49,28 @@ from sims import bench
 
 
 class ReplayRobot:
-    """A :class:`dan_jax.driver.Robot` replaying recorded tensions (impure: wall clock)."""
+    """A :class:`dan_jax.driver.Robot` replaying recorded tensions (impure: wall clock).
 
-    def __init__(self, tensions: np.ndarray, dt: float = 0.008, pace: bool = True):
+    Its clock runs on its own, as a robot's does: period ``k`` ends at ``t0 + k dt``. ``read``
+    returns the newest measurement not read yet, waiting for the next period's end when
+    there is none (as :class:`sims.mjc.RealTimeArm`): a driver that fell behind skips the
+    periods it missed, it is never handed a backlog. A period counts as *missed* when no
+    command was written in it: one written after its period ended, or none because the
+    driver was still busy (``skipped``). Per step it keeps (preallocated, [s] from ``t0``)
+    when ``read`` was called, when it returned, the period's end and when the command came,
+    so a stall can be placed: in the step, in ``read`` (the wake-up), or before it (the driver).
+    """
+
+    def __init__(self, tensions: np.ndarray, dt: float = 0.008, pace: bool = True, n: int | None = None):
         self.tensions, self.dt, self.pace = tensions, dt, pace
         self.n_muscles = tensions.shape[1]
-        self.i = 0
+        n = len(tensions) if n is None else n
+        self.i = 0  # reads so far
+        self.k = 0  # period of the newest read measurement
         self.missed = 0
+        self.skipped = 0
         self.boundary = 0.0
-        self.late_read = []  # [s] per read: how long after its period's boundary read() returned
-        self.response = []  # [s] per write: period boundary -> command written
+        self.t_call, self.t_read, self.t_boundary, self.t_write = (np.full(n, np.nan) for _ in range(4))
 
     def start(self):
         self.t0 = time.perf_counter()
@@ -67,19 +79,51 @@ class ReplayRobot:
         pass
 
     def read(self, timeout: float = 1.0) -> np.ndarray:
+        now = time.perf_counter()
         if self.pace:
-            driver.wait_until(self.t0 + self.i * self.dt)
-        self.boundary = self.t0 + self.i * self.dt if self.pace else time.perf_counter()
-        self.late_read.append(time.perf_counter() - self.boundary)
-        f = np.zeros(self.n_muscles, np.float32) if self.i == 0 else self.tensions[self.i - 1]
+            k = max(self.k + 1, int((now - self.t0) / self.dt))  # the newest period that has ended, or the next
+            if self.i:
+                self.skipped += k - self.k - 1  # periods the driver wrote nothing in
+            driver.wait_until(self.t0 + k * self.dt)
+            self.boundary = self.t0 + k * self.dt
+        else:
+            k = self.k + 1
+            self.boundary = time.perf_counter()
+        self.k = k
+        if self.i < len(self.t_call):
+            self.t_call[self.i], self.t_read[self.i] = now - self.t0, time.perf_counter() - self.t0
+            self.t_boundary[self.i] = self.boundary - self.t0
+        f = np.zeros(self.n_muscles, np.float32) if self.i == 0 else self.tensions[(k - 1) % len(self.tensions)]
         self.i += 1
         return f
 
     def write(self, lengths):
         now = time.perf_counter()
-        self.response.append(now - self.boundary)
+        if self.i - 1 < len(self.t_write):
+            self.t_write[self.i - 1] = now - self.t0
         if now > self.boundary + self.dt:
             self.missed += 1
+
+    def summary(self, warm: int) -> dict:
+        """Where the time went, steps ``warm..`` [ms]: response from the period's end, how late
+        ``read`` returned, and how late the driver came back to call it (> 0: after the next
+        period had already ended, i.e. the time went outside the step)."""
+        resp = (self.t_write - self.t_boundary)[warm:] * 1e3
+        late = (self.t_read - self.t_boundary)[warm:] * 1e3
+        back = (self.t_call[1:] - self.t_boundary[:-1] - self.dt)[warm:] * 1e3  # after-write work, pre-warm
+        return dict(
+            missed_deadlines=self.missed + self.skipped,
+            late_writes=self.missed,
+            skipped_periods=self.skipped,
+            response_median_ms=float(np.median(resp)),
+            response_p99_9_ms=float(np.percentile(resp, 99.9)),
+            response_max_ms=float(resp.max()),
+            read_late_median_ms=float(np.median(late)),
+            read_late_max_ms=float(late.max()),
+            reads_late_over_1ms=int(np.sum(late > 1.0)),
+            call_late_max_ms=float(back.max()),
+            calls_after_period_end=int(np.sum(back > 0.0)),
+        )
 
 
 def build_parser():
@@ -171,7 +215,7 @@ def main(argv=None):
     for schedule in args.schedules.split(","):
         config = ControllerConfig(modify=not args.no_modify, schedule=schedule)
         state = controller.init(jax.random.key(3), v, geo.n_muscles, params, l_current=l_refs[0])
-        robot = ReplayRobot(tensions, pace=not args.no_pace)
+        robot = ReplayRobot(tensions, pace=not args.no_pace, n=n)
         learner = driver.AsyncLearner(params.online, config.dan) if schedule == "async" else None
         exchange_s = []
         if learner is not None:  # time the exchange too: it runs in the period's slack, after the write
@@ -195,24 +239,18 @@ def main(argv=None):
             learner.close()
         lat = stats.latency_s[warm:] * 1e3
         pct = lambda q: float(np.percentile(lat, q))  # noqa: E731
-        resp = np.asarray(robot.response[warm:]) * 1e3
-        late_read = np.asarray(robot.late_read[warm:]) * 1e3
         row = dict(
             median_ms=pct(50),
             p99_ms=pct(99),
             p99_9_ms=pct(99.9),
             max_ms=float(lat.max()),
-            missed_deadlines=robot.missed,
             over_8ms=int(np.sum(lat > 8.0)),
             wall_s=wall,
             updates=int(state.learner.n_updates),
             buffered=int(state.learner.count),
-            # from the period boundary (the measurement is due) to the command written: the step
-            # plus how late the sleeping driver's read() returned
-            response_median_ms=float(np.median(resp)),
-            response_p99_9_ms=float(np.percentile(resp, 99.9)),
-            response_max_ms=float(resp.max()),
-            read_late_median_ms=float(np.median(late_read)),
+            # missed deadlines (late writes + periods skipped while the driver was busy), the response
+            # from the period's end, how late read() returned and the driver's time between steps
+            **robot.summary(warm),
         )
         if learner is not None:
             ex = np.asarray(exchange_s[warm:]) * 1e3
@@ -235,7 +273,8 @@ def main(argv=None):
             f"[{schedule}] device {info['device']}: median {row['median_ms']:.3f} ms, p99 {row['p99_ms']:.3f} ms, "
             f"p99.9 {row['p99_9_ms']:.3f} ms, max {row['max_ms']:.2f} ms, missed 8 ms deadlines "
             f"{row['missed_deadlines']} of {args.steps} steps ({row['updates']} updates); from the period boundary: "
-            f"median {row['response_median_ms']:.3f} ms, p99.9 {row['response_p99_9_ms']:.3f} ms"
+            f"median {row['response_median_ms']:.3f} ms, p99.9 {row['response_p99_9_ms']:.3f} ms; read late max "
+            f"{row['read_late_max_ms']:.2f} ms, read called late max {row['call_late_max_ms']:.2f} ms"
         )
     path = bench.write(args.out, "latency.json", res)
     if path:
