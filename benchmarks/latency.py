@@ -123,6 +123,17 @@ class ReplayRobot:
             reads_late_over_1ms=int(np.sum(late > 1.0)),
             call_late_max_ms=float(back.max()),
             calls_after_period_end=int(np.sum(back > 0.0)),
+            # the first 200 steps that missed their period or came back late: when, and where the time went
+            events=[
+                dict(
+                    step=int(i),
+                    t_s=round(float(self.t_boundary[i]), 3),
+                    call_late_ms=round(float(back[i - warm - 1]), 3) if i > warm else None,
+                    read_late_ms=round(float(late[i - warm]), 3),
+                    response_ms=round(float(resp[i - warm]), 3),
+                )
+                for i in (warm + np.flatnonzero((resp > self.dt * 1e3) | (np.r_[0.0, back] > 0.0)))[:200]
+            ],
         )
 
 

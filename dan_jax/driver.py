@@ -296,8 +296,10 @@ def run(
         reach (``gc.freeze``) for the run: a full collection over JAX's and MuJoCo's
         object graphs can stall a period for tens of milliseconds.
       prewarm_s: [s] if set, run a throw-away step (result discarded, state untouched)
-        this long before the next measurement is expected (the last one's arrival +
-        ``robot.dt``), so that the real step finds its code and data in the caches: on a
+        this long before the next measurement is expected (the robot's next period end,
+        estimated by :class:`PeriodClock` from the reads' arrival times, so a read that
+        came late does not push the next pre-warm late too), so that the real step finds
+        its code and data in the caches: on a
         host whose core idles between periods a step after 7 ms of sleep runs several
         times slower (docs/robot.md). Its readings are all marked invalid, so it keeps
         no datum and never runs an update. Costs one extra step of CPU per period;
@@ -329,6 +331,7 @@ def run(
     all_invalid = jnp.ones((m,), bool)
     l_last = np.asarray(state.l_target, np.float32)
     t_read = None
+    clock = PeriodClock(robot.dt)
     if freeze_gc:
         gc.collect()
         gc.freeze()
@@ -336,7 +339,7 @@ def run(
     try:
         for i in range(n_steps):
             if prewarm_s is not None and t_read is not None:
-                at = t_read + robot.dt - prewarm_s
+                at = clock.boundary + robot.dt - prewarm_s
                 if time.perf_counter() < at:
                     wait_until(at)
                     # discarded: warms the caches. Every reading marked invalid, so it keeps no datum and
@@ -344,6 +347,7 @@ def run(
                     jax.block_until_ready(fast(held, l_last, f_last, sensor_fault=all_invalid)[1])
             f = robot.read()  # impure: blocks until the robot's period ends
             t0 = t_read = time.perf_counter()
+            clock.observe(t_read)
             l_ref = next(refs)
             held, sent, info_buffers = fast(held, l_ref, f)
             robot.write(np.asarray(sent))  # waits for the step's result
@@ -387,10 +391,37 @@ def cpu_inline_dispatch() -> None:
     jax.config.update("jax_cpu_enable_async_dispatch", False)
 
 
+class PeriodClock:
+    """The robot's period ends on the host's clock, estimated from when reads return (impure state).
+
+    A measurement never arrives before its period ends, and often a little after (the
+    driver's wake-up, a late call). So the estimate follows a read that comes *earlier*
+    than predicted at once, and one that comes later only by ``gain`` of the difference per
+    period (clock drift between robot and host). A read up to ``dt / 4`` before the
+    predicted end counts as that period's; one later than that as a later period's.
+
+    >>> c = PeriodClock(0.008); c.observe(1.0); c.observe(1.0131); round(c.boundary, 5)  # a 5-ms-late read
+    1.00805
+    """
+
+    def __init__(self, dt: float, gain: float = 0.01):
+        self.dt, self.gain = float(dt), float(gain)
+        self.boundary: float | None = None  # [s] the estimated end of the period last read
+
+    def observe(self, t_read: float) -> None:
+        if self.boundary is None:
+            self.boundary = t_read
+            return
+        n = max(1, int((t_read - self.boundary + 0.25 * self.dt) // self.dt))  # periods since the last read
+        predicted = self.boundary + n * self.dt
+        late = t_read - predicted
+        self.boundary = t_read if late < 0 else predicted + self.gain * late
+
+
 def wait_until(t: float) -> None:
     """Sleep until ``time.perf_counter() >= t`` (impure: clock; no busy wait, the cores are shared)."""
     while (left := t - time.perf_counter()) > 0:
         time.sleep(left)
 
 
-__all__ = ["AsyncLearner", "Robot", "RunStats", "cpu_inline_dispatch", "run", "wait_until"]
+__all__ = ["AsyncLearner", "PeriodClock", "Robot", "RunStats", "cpu_inline_dispatch", "run", "wait_until"]

@@ -242,3 +242,21 @@ def test_prewarm_step_never_learns(dan, stream):
         assert not warm.added and not warm.updated
         checked += bool(fast.info(info).updated)
     assert checked >= 3  # the real step updated at some of these states
+
+
+def test_period_clock_does_not_follow_a_late_read():
+    """A read 5 ms late moves the period estimate by only the drift gain, so the next pre-warm stays on time."""
+    c = driver.PeriodClock(0.008, gain=0.01)
+    c.observe(1.0)
+    c.observe(1.0 + 0.008 + 0.005)
+    assert c.boundary == pytest.approx(1.008 + 0.01 * 0.005)
+
+
+def test_period_clock_follows_an_earlier_read_and_skipped_periods():
+    """A read before the predicted end sets the estimate; a read after skipped periods lands on its own period."""
+    c = driver.PeriodClock(0.008)
+    c.observe(1.0)
+    c.observe(1.0075)  # 0.5 ms before the predicted end: the period ends earlier than thought
+    assert c.boundary == pytest.approx(1.0075)
+    c.observe(1.0075 + 3 * 0.008 + 0.001)  # two periods skipped, read 1 ms late
+    assert c.boundary == pytest.approx(1.0075 + 3 * 0.008 + 0.01 * 0.001)
