@@ -34,7 +34,6 @@ import numpy as np
 from dan_jax import OnlineParams, PretrainParams, cli, controller, driver, experiments, loop, metrics, network, pretrain
 from dan_jax.controller import ControllerConfig, ControllerParams
 from dan_jax.loop import LoopConfig, LoopParams
-from dan_jax.testing import load_script
 from sims import bench
 
 
@@ -99,6 +98,8 @@ def parse_args(argv=None):
 
 def main(argv=None):
     args = parse_args(argv)
+    from dan_jax.testing import load_script  # here: it builds arrays at import, after cpu_inline_dispatch()
+
     robot_loop = load_script(Path(__file__).resolve().parents[1] / "examples" / "robot_loop.py")  # its motion
     from sims import arm as arm_lib
     from sims import mjc

@@ -386,7 +386,7 @@ def cpu_inline_dispatch() -> None:
         started = xla_bridge.backends_are_initialized()
     except (ImportError, AttributeError):
         started = False
-    if started and jax.config.jax_cpu_enable_async_dispatch:
+    if started and jax.config.read("jax_cpu_enable_async_dispatch"):
         raise RuntimeError("cpu_inline_dispatch() must run before the first JAX computation of the process")
     jax.config.update("jax_cpu_enable_async_dispatch", False)
 

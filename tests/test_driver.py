@@ -260,3 +260,12 @@ def test_period_clock_follows_an_earlier_read_and_skipped_periods():
     assert c.boundary == pytest.approx(1.0075)
     c.observe(1.0075 + 3 * 0.008 + 0.001)  # two periods skipped, read 1 ms late
     assert c.boundary == pytest.approx(1.0075 + 3 * 0.008 + 0.01 * 0.001)
+
+
+def test_cpu_inline_dispatch_refuses_once_jax_has_started():
+    """After the first JAX computation the setting can no longer take effect: a clear RuntimeError."""
+    jnp.zeros(1).block_until_ready()
+    if not jax.config.read("jax_cpu_enable_async_dispatch"):
+        pytest.skip("this process already runs with inline dispatch")
+    with pytest.raises(RuntimeError, match="before the first JAX computation"):
+        driver.cpu_inline_dispatch()
