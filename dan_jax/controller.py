@@ -381,8 +381,8 @@ class PackedStep:
         >>> fast = controller.PackedStep(s)
         >>> packed = fast.pack(s)
         >>> packed, sent, info = fast(packed, np.full(3, 301.0, np.float32), np.array([10.0, 250.0, 10.0], np.float32))
-        >>> [round(x, 2) for x in np.asarray(sent).tolist()], int(fast.unpack(packed).t)
-        ([301.0, 301.0, 301.0], 1)
+        >>> [round(x, 2) for x in np.asarray(sent).tolist()], int(fast.unpack(packed).t)  # 250 N > f_thre: relaxed
+        ([301.0, 301.15, 301.0], 1)
         >>> bool(fast.info(info).added)  # host copies of StepInfo
         False
     """
