@@ -649,16 +649,22 @@ def table(result) -> str:
         "| paper (Musashi, 300 s) | 0.72 | - | - | - | - | - |",
         f"| never-danger | {_fmt(base['never_danger_agreement'])} | 0.500 | 0.000 | - | 0.500 | {_fmt(base['danger_fraction'])} |",
     ]
-    r0 = result.get("initial_dan")
-    if r0 is not None:
+
+    def row(label, r, i=None):  # one learner's scores at p > 0.1: a snapshot i of a curve, or an offline score
+        at = (lambda k: r[f"{k}@t"][i]) if i is not None else (lambda k: r[f"{k}@0.1"])
+        auc, pr = (r["roc_auc"][i], r["pr_auc"][i]) if i is not None else (r["roc_auc"], r["pr_auc"])
+        ba = at("balanced") if i is not None else r["balanced_accuracy@0.1"]
         lines.append(
-            f"| the geometric model's DAN (0 s) | {_fmt(r0['agreement@0.1'])} | {_fmt(r0['balanced_accuracy@0.1'])} | "
-            f"{_fmt(r0['recall@0.1'])} | {_fmt(r0['precision@0.1'])} | {_fmt(r0['roc_auc'])} | {_fmt(r0['pr_auc'])} |"
+            f"| {label} | {_fmt(at('agreement'))} | {_fmt(ba)} | {_fmt(at('recall'))} | {_fmt(at('precision'))} | "
+            f"{_fmt(auc)} | {_fmt(pr)} |"
         )
+
+    if result.get("initial_dan") is not None:
+        row("the geometric model's DAN (0 s)", result["initial_dan"])
     rows = []
+    i300 = t.index(min(t, key=lambda v: abs(v - 300.0))) if t else None  # the paper's 300 s (or the nearest)
+    last = len(t) - 1
     if t and "paper" in c:
-        i300 = t.index(min(t, key=lambda v: abs(v - 300.0)))  # the paper's 300 s of learning (or the nearest)
-        last = len(t) - 1
         names = [n for n in c if c[n]["label"] == "paper" and n != "kernel_peer"]
         best = max(names, key=lambda n: c[n]["balanced@t"][i300] or 0.0)
         rows += [
@@ -668,26 +674,15 @@ def table(result) -> str:
             (f"ours, best option ({best}), {t[last]:g} s", best, last),
         ]
     if t and "kernel_peer" in c:
-        i300 = t.index(min(t, key=lambda v: abs(v - 300.0)))
         rows += [
             (f"kernel peer ({c['kernel_peer']['chosen']}; @ f > 0), {t[i300]:g} s", "kernel_peer", i300),
-            (f"kernel peer, {t[-1]:g} s", "kernel_peer", len(t) - 1),
+            (f"kernel peer, {t[last]:g} s", "kernel_peer", last),
         ]
     for label, n, i in rows:
-        r = c[n]
-        lines.append(
-            f"| {label} | {_fmt(r['agreement@t'][i])} | {_fmt(r['balanced@t'][i])} | {_fmt(r['recall@t'][i])} | "
-            f"{_fmt(r['precision@t'][i])} | {_fmt(r['roc_auc'][i])} | {_fmt(r['pr_auc'][i])} |"
-        )
+        row(label, c[n], i)
     for what, name in (("input `l`", "per_arm/l/paper/64x64"), ("input `l+f` [ours]", "per_arm/l+f/paper/64x64")):
-        r = ceil.get(name)
-        if r is None:
-            continue
-        lines.append(
-            f"| ceiling: offline per arm, {what} (64-64, {cfg['train_seconds']:g} s) | "
-            f"{_fmt(r['agreement@0.1'])} | {_fmt(r['balanced_accuracy@0.1'])} | {_fmt(r['recall@0.1'])} | "
-            f"{_fmt(r['precision@0.1'])} | {_fmt(r['roc_auc'])} | {_fmt(r['pr_auc'])} |"
-        )
+        if name in ceil:
+            row(f"ceiling: offline per arm, {what} (64-64, {cfg['train_seconds']:g} s)", ceil[name])
     if ceil:
         lines += [
             "",

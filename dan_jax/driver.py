@@ -330,7 +330,6 @@ def run(
     f_last = np.zeros(m, np.float32)
     all_invalid = jnp.ones((m,), bool)
     l_last = np.asarray(state.l_target, np.float32)
-    t_read = None
     clock = PeriodClock(robot.dt)
     if freeze_gc:
         gc.collect()
@@ -338,7 +337,7 @@ def run(
     robot.start()
     try:
         for i in range(n_steps):
-            if prewarm_s is not None and t_read is not None:
+            if prewarm_s is not None and clock.boundary is not None:
                 at = clock.boundary + robot.dt - prewarm_s
                 if time.perf_counter() < at:
                     wait_until(at)
@@ -346,8 +345,8 @@ def run(
                     # never runs the (sync) update: it must end well before the measurement comes
                     jax.block_until_ready(fast(held, l_last, f_last, sensor_fault=all_invalid)[1])
             f = robot.read()  # impure: blocks until the robot's period ends
-            t0 = t_read = time.perf_counter()
-            clock.observe(t_read)
+            t0 = time.perf_counter()
+            clock.observe(t0)
             l_ref = next(refs)
             held, sent, info_buffers = fast(held, l_ref, f)
             robot.write(np.asarray(sent))  # waits for the step's result
