@@ -1,26 +1,33 @@
 """How much the asynchronous learner's delay changes what the DAN learns: sync vs async on one recorded stream.
 
-One recorded stream per arm, replayed through ``dan_jax.controller`` under each schedule:
+One recorded stream per arm, replayed under each schedule:
 
 * ``sync``: the paper; the update runs in the step that keeps the datum and the next
-  command already uses the new network;
-* ``async lag L``: ``dan_jax.driver.AsyncLearner(lag=L, block=True)``: the update trained
-  on the buffer at submit time is swapped in ``L`` periods later (deterministic stand-in
-  for a worker thread whose update takes ``L`` periods; on the CPU an update takes a few
-  ms, so lag 1-2 is the realistic case, the larger lags are the sensitivity);
-* ``sync, seed 2``: the synchronous schedule with another learner seed (shuffling) —
-  the spread that is noise, not delay (async shuffles with its own key sequence too).
+  command already uses the new network (:func:`dan_jax.replay.replay`, the controller's
+  synchronous learner);
+* ``async lag L``: ``ControllerConfig(schedule="async")`` with
+  ``dan_jax.driver.AsyncLearner(lag=L, block=True)``: the update trained on the buffer at
+  submit time is swapped in ``L`` periods later (:func:`dan_jax.replay.replay_async`,
+  tested equal to that host loop; a worker thread whose update takes ``L`` periods; on the
+  CPU an update takes a few ms, so lag 1-2 is the realistic case, the larger lags are the
+  sensitivity).
+
+Every schedule runs with ``--seeds`` learner seeds (shuffling); the same seed is given to
+sync and async, so each async run has a paired sync run, and the sync runs of different
+seeds give the spread that is noise, not delay.
 
 Streams: randomized actual arms (``sims.randomize``) of the built-in arm stepped in
-MuJoCo C (``sims.mjc``), the paper's random motion, the safety mechanism in the loop
-(learning off while recording). With modification off the commands do not depend on the
-network, so every schedule sees exactly the same stream and differs only in learning.
-Each network snapshot (0, 1/3, 2/3, 3/3 of the training time) is scored on another
-random motion of the same arm (its own recorded stream): agreement of ``p_pred > 0.1``
-with the label (the paper's number), balanced accuracy, and ROC-AUC (``dan_jax.metrics.roc_auc``).
+MuJoCo C (``sims.mjc``) through the controller's step (``driver.run``'s packed step), the
+paper's random motion, the safety mechanism in the loop (learning off while recording).
+With modification off the commands do not depend on the network, so every schedule sees
+exactly the same stream and differs only in learning. Each network snapshot (0, 1/3, 2/3,
+3/3 of the training time) is scored on another random motion of the same arm (its own
+recorded stream): agreement of ``p_pred > 0.1`` with the label (the paper's number),
+balanced accuracy, and ROC-AUC (``dan_jax.metrics.roc_auc``). Recording is the host loop
+(about 1 ms a period); the replays are one vmapped program over arms and seeds.
 
     python benchmarks/async_learning.py --quick --out runs/async   # 2 arms, 60 s (CPU, minutes)
-    python benchmarks/async_learning.py --out runs/async           # 8 arms, 300 s (resolves a 2-point difference)
+    python benchmarks/async_learning.py --out runs/async           # 8 arms x 4 seeds, 300 s
 """
 
 from __future__ import annotations
@@ -38,10 +45,10 @@ from dan_jax import (
     cli,
     commands,
     controller,
-    driver,
     metrics,
     network,
     pretrain,
+    replay,
 )
 from dan_jax.controller import ControllerConfig, ControllerParams
 from sims import bench
@@ -61,46 +68,58 @@ def motion(arm, key, n: int) -> np.ndarray:
 
 
 def record(physics, l_refs, v, params):
-    """Closed loop on the C arm with the safety mechanism, learning off: (tensions, labels)."""
+    """Closed loop on the C arm with the safety mechanism, learning off: the learner's stream
+    ``(l_target (T, m) [mm], label (T,))``, datum t's label read in the step after it."""
     m = l_refs.shape[1]
     state = controller.init(jax.random.key(0), v, m, params, l_current=physics.wire)
     fast = controller.PackedStep(state, params, ControllerConfig(learn=False))  # driver.run's step
     packed = fast.pack(state)
     f = np.zeros(m, np.float32)
-    tensions, labels = np.empty_like(l_refs), np.full(len(l_refs), np.nan)
+    targets, labels = np.empty_like(l_refs), np.full(len(l_refs), np.nan, np.float32)
     for t in range(len(l_refs)):
         packed, sent, info = fast(packed, l_refs[t], f)
         f = physics.step(np.asarray(sent, np.float64)).astype(np.float32)
-        tensions[t] = f
+        i = fast.info(info)
+        targets[t] = i.l_target
         if t:
-            labels[t - 1] = fast.info(info).label
+            labels[t - 1] = i.label
     _, _, info = fast(packed, l_refs[-1], f)
     labels[-1] = fast.info(info).label
-    return tensions, labels
+    return targets, labels
 
 
-def replay(v, l_refs, tensions, l0, params, schedule: str, lag: int, seed: int, snaps):
-    """Learn on the recorded stream (through driver.run's packed step); the network at each snapshot step."""
-    m = l_refs.shape[1]
-    state = controller.init(jax.random.key(seed), v, m, params, l_current=l0)
-    cfg = ControllerConfig(schedule=schedule)
-    fast = controller.PackedStep(state, params, cfg)
-    packed = fast.pack(state)
-    learner = driver.AsyncLearner(params.online, cfg.dan, lag=lag, block=True) if schedule == "async" else None
-    out = {0: v}
-    try:
-        for t in range(len(l_refs)):
-            f = np.zeros(m, np.float32) if t == 0 else tensions[t - 1]
-            packed, _, info = fast(packed, l_refs[t], f)
-            if learner is not None:
-                packed = learner.exchange_packed(packed, fast, fast.info(info).pending)
-            if t + 1 in snaps:
-                out[t + 1] = fast.unpack(packed).learner.variables
-        state = fast.unpack(packed)
-    finally:
-        if learner is not None:
-            learner.close()
-    return out, int(state.learner.n_updates)
+def learn(v, x, p, params, lags, seeds, snaps, window=256):
+    """Every schedule on every arm's stream: snapshots (schedule, seed, arm, snap, ...) and update counts.
+
+    Schedules: sync, then one per lag; learner seed s is ``controller.init``'s key ``s``.
+    One jitted program, vmapped over seeds and arms (and lags for the async replays).
+    """
+    A, m = x.shape[0], x.shape[-1]
+    states = jax.vmap(
+        lambda s: jax.vmap(lambda _: controller.init(jax.random.key(s), v, m, params).learner)(jnp.arange(A))
+    )(jnp.asarray(seeds))
+
+    def sync(st, xa, pa):
+        r = replay.replay(replay.dan(), st, xa, pa, snaps, params.online, window)
+        return r.snapshots, r.state.n_updates
+
+    def lagged(lag, st, xa, pa):
+        r = replay.replay_async(st, xa, pa, snaps, params.online, lag, window)
+        return r.snapshots, r.state.n_updates
+
+    over_arms_seeds = lambda f: jax.vmap(jax.vmap(f))  # noqa: E731
+    s_nets, s_upd = jax.jit(over_arms_seeds(sync))(
+        states, *(jnp.broadcast_to(a, (len(seeds),) + a.shape) for a in (x, p))
+    )
+    a_nets, a_upd = jax.jit(
+        jax.vmap(
+            lambda lag: over_arms_seeds(lambda st, xa, pa: lagged(lag, st, xa, pa))(
+                states, *(jnp.broadcast_to(a, (len(seeds),) + a.shape) for a in (x, p))
+            )
+        )
+    )(jnp.asarray(lags, jnp.int32))
+    nets = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), s_nets, a_nets)
+    return nets, jnp.concatenate([s_upd[None], a_upd])
 
 
 def _lags(text: str) -> list[int]:
@@ -125,6 +144,7 @@ def build_parser():
     p.add_argument(
         "--candidates", type=cli.count(1, 1000), default=3, help="randomized arms drawn per arm kept (most danger kept)"
     )
+    p.add_argument("--seeds", type=cli.count(1, 1000), default=4, help="learner seeds per schedule and arm")
     p.add_argument("--seed", type=cli.integer(0), default=0)
     p.add_argument("--out", type=cli.out_dir(), default=None)
     return p
@@ -159,76 +179,101 @@ def main(argv=None):
     models, _ = rnd.randomize(arm.nominal, jax.random.split(jax.random.key(args.seed), n_cand))
 
     # record: training and evaluation streams of every candidate arm; keep the arms with most danger
+    t0 = time.perf_counter()
     streams = []
     for i in range(n_cand):
         k = jax.random.fold_in(jax.random.key(args.seed + 1), i)
         l_tr, l_ev = motion(arm, jax.random.fold_in(k, 0), n_train), motion(arm, jax.random.fold_in(k, 1), n_eval)
         phys = mjc.randomized_physics(arm, models, i, seed=i)
-        l0 = phys.wire.astype(np.float32)
-        f_tr, y_tr = record(phys, l_tr, v0, params)
-        _, y_ev = record(mjc.randomized_physics(arm, models, i, seed=10_000 + i), l_ev, v0, params)
-        streams.append(dict(arm=i, l_tr=l_tr, f_tr=f_tr, y_tr=y_tr, l_ev=l_ev, y_ev=y_ev, l0=l0))
-        print(f"arm {i}: danger {np.nanmean(y_tr):.3%} (train), {np.nanmean(y_ev):.3%} (eval)")
+        x_tr, y_tr = record(phys, l_tr, v0, params)
+        x_ev, y_ev = record(mjc.randomized_physics(arm, models, i, seed=10_000 + i), l_ev, v0, params)
+        streams.append(dict(arm=i, x_tr=x_tr, y_tr=y_tr, x_ev=x_ev, y_ev=y_ev))
+        print(f"arm {i}: danger {np.nanmean(y_tr):.3%} (train), {np.nanmean(y_ev):.3%} (eval)", flush=True)
+    t_record = time.perf_counter() - t0
     streams.sort(key=lambda s: -np.nanmean(s["y_tr"]) - np.nanmean(s["y_ev"]))
     kept = streams[: args.arms]
 
-    snaps = sorted({n_train // 3, 2 * n_train // 3, n_train})
-    schedules = [("sync", "sync", 0, 1)] + [(f"async lag {L}", "async", int(L), 1) for L in args.lags]
-    schedules.append(("sync, seed 2", "sync", 0, 2))
-    predict = jax.jit(lambda v, x: network.predict(v, x))
-    rows = {name: [] for name, *_ in schedules}
-    for s in kept:
-        for name, schedule, lag, seed in schedules:
-            nets, n_upd = replay(v0, s["l_tr"], s["f_tr"], s["l0"], params, schedule, lag, seed, set(snaps))
-            per = []
-            for step in [0] + snaps:
-                pr = np.asarray(predict(nets[step], jnp.asarray(s["l_ev"])))
-                sc = metrics.scores(jnp.asarray(pr), jnp.asarray(s["y_ev"]))
-                per.append(
-                    dict(
-                        t_s=step * dt,
-                        agreement=float(sc.agreement),
-                        balanced_accuracy=float(sc.balanced_accuracy),
-                        roc_auc=float(metrics.roc_auc(jnp.asarray(pr), jnp.asarray(s["y_ev"]))),
-                    )
-                )
-            rows[name].append(dict(arm=s["arm"], updates=n_upd, snapshots=per))
-            print(
-                f"arm {s['arm']} {name:14s} updates {n_upd:4d}  BA "
-                + " ".join(f"{r['balanced_accuracy']:.3f}" for r in per)
-                + "  AUC "
-                + " ".join(f"{r['roc_auc']:.3f}" for r in per)
-            )
+    snaps = (0, n_train // 3, 2 * n_train // 3, n_train)
+    seeds = list(range(1, args.seeds + 1))
+    names = ["sync"] + [f"async lag {L}" for L in args.lags]
+    t0 = time.perf_counter()
+    nets, updates = learn(
+        v0, np.stack([s["x_tr"] for s in kept]), np.stack([s["y_tr"] for s in kept]), params, args.lags, seeds, snaps
+    )
+    jax.block_until_ready(nets)
+    t_learn = time.perf_counter() - t0
 
-    summary = {}
-    for name, arms in rows.items():
+    # score: (schedule, seed, arm, snapshot) on the arm's evaluation stream
+    x_ev = jnp.asarray(np.stack([s["x_ev"] for s in kept]))  # (A, T_ev, m)
+    y_ev = jnp.asarray(np.stack([s["y_ev"] for s in kept]))
+
+    def score(v, xa, ya):
+        pr = network.predict(v, xa)
+        sc = metrics.scores(pr, ya)
+        return sc.agreement, sc.balanced_accuracy, metrics.roc_auc(pr, ya)
+
+    per_snap = jax.vmap(score, in_axes=(0, None, None))  # snapshots of one arm
+    sc = jax.jit(jax.vmap(jax.vmap(jax.vmap(per_snap))))(
+        nets, *(jnp.broadcast_to(a, nets["norm"]["mean"].shape[:2] + a.shape) for a in (x_ev, y_ev))
+    )
+    agree, ba, auc = (np.asarray(a) for a in sc)  # (schedule, seed, arm, snapshot)
+    upd = np.asarray(updates)  # (schedule, seed, arm)
+
+    keys = ("agreement", "balanced_accuracy", "roc_auc")
+    summary, per_arm = {}, {}
+    for k, name in enumerate(names):
         summary[name] = [
-            dict(
-                t_s=arms[0]["snapshots"][j]["t_s"],
-                **{
-                    k: float(np.nanmean([a["snapshots"][j][k] for a in arms]))
-                    for k in ("agreement", "balanced_accuracy", "roc_auc")
-                },
-            )
-            for j in range(len(arms[0]["snapshots"]))
+            dict(t_s=snaps[j] * dt, **{n: float(np.nanmean(a[k, :, :, j])) for n, a in zip(keys, (agree, ba, auc))})
+            for j in range(len(snaps))
         ]
+        per_arm[name] = [
+            dict(
+                arm=s["arm"],
+                updates=[int(u) for u in upd[k, :, i]],
+                at_end={n: [float(v) for v in a[k, :, i, -1]] for n, a in zip(keys, (agree, ba, auc))},
+            )
+            for i, s in enumerate(kept)
+        ]
+
+    # paired differences at the end: the same arm and seed under async and sync [BA points]
+    def paired(a, k):
+        d = 100 * (a[k, :, :, -1] - a[0, :, :, -1])  # (seed, arm)
+        arm_mean = np.nanmean(d, axis=0)
+        half = 1.96 * np.nanstd(arm_mean, ddof=1) / np.sqrt(len(arm_mean)) if len(arm_mean) > 1 else float("nan")
+        return dict(mean=float(np.nanmean(d)), ci95_half=float(half))
+
+    differences = {name: {n: paired(a, k) for n, a in zip(keys, (agree, ba, auc))} for k, name in enumerate(names) if k}
+    # noise: how far two sync seeds of the same arm land apart (mean |BA_s - BA_s'| over pairs) [points]
+    b = 100 * ba[0, :, :, -1]
+    pairs = [abs(b[i] - b[j]) for i in range(len(seeds)) for j in range(i + 1, len(seeds))]
+    seed_spread = float(np.nanmean(pairs)) if pairs else None
+
     base = summary["sync"][-1]
-    print(f"\nmean over {len(kept)} arms at {args.seconds:g} s (device {info['device']}):")
-    print(f"{'schedule':16s} {'agreement':>10s} {'bal. acc.':>10s} {'ROC-AUC':>8s} {'dBA vs sync [pts]':>18s}")
-    for name, curve in summary.items():
-        last = curve[-1]
+    print(f"\nmean over {len(kept)} arms x {len(seeds)} seeds at {args.seconds:g} s (device {info['device']}):")
+    print(f"{'schedule':16s} {'agreement':>10s} {'bal. acc.':>10s} {'ROC-AUC':>8s} {'dBA vs sync [pts, 95% CI]':>26s}")
+    for name, c in summary.items():
+        last = c[-1]
+        d = differences.get(name, {}).get("balanced_accuracy")
+        txt = "" if d is None else f"{d['mean']:+.1f} +- {d['ci95_half']:.1f}"
         print(
-            f"{name:16s} {last['agreement']:10.3f} {last['balanced_accuracy']:10.3f} {last['roc_auc']:8.3f} "
-            f"{100 * (last['balanced_accuracy'] - base['balanced_accuracy']):18.1f}"
+            f"{name:16s} {last['agreement']:10.3f} {last['balanced_accuracy']:10.3f} {last['roc_auc']:8.3f} {txt:>26s}"
         )
+    print(f"sync seed-to-seed |dBA| (same arm): {seed_spread:.1f} pts; record {t_record:.0f} s, learn {t_learn:.0f} s")
+    del base
     res = dict(
         arms=[s["arm"] for s in kept],
         danger_train=[float(np.nanmean(s["y_tr"])) for s in kept],
         danger_eval=[float(np.nanmean(s["y_ev"])) for s in kept],
         seconds=args.seconds,
         eval_seconds=args.eval_seconds,
+        seeds=seeds,
+        lags=list(args.lags),
         summary=summary,
-        per_arm=rows,
+        differences_at_end=differences,
+        sync_seed_spread_ba_pts=seed_spread,
+        per_arm=per_arm,
+        record_s=t_record,
+        learn_s=t_learn,
         wall_s=time.perf_counter() - t_start,
         **info,
     )

@@ -31,7 +31,7 @@
 # physics backend with --impl (default auto: MuJoCo Warp when warp-lang is installed on a GPU).
 # determinism runs benchmarks/determinism.py (DET_ARMS 256 x DET_STEPS 5000) in four processes:
 # two as they are, two with XLA_FLAGS=--xla_gpu_deterministic_ops=true; compare their digests.
-# learnability_{ceilings,online,peer}: benchmarks/learnability.py --phases ... (LEARN_ARMS, 256); with
+# learnability_{ceilings,online,peer,learners}: benchmarks/learnability.py --phases ... (LEARN_ARMS, 256); with
 # LEARN_REC=FILE.npz they share one recording: run the first alone (it records and writes FILE), then the other.
 # modification_tension / online_learning_tension: --dan-input length+tension [ours];
 # modification_lookahead: --judge lookahead (LOOKAHEAD steps, 10), the simulation-only ceiling, with the
@@ -106,7 +106,7 @@ for job in $JOBS; do
                  done ;;
     # the learnability run of record: one recording (256 arms x 7 x 300 s), its ceilings, its online
     # learners and the kernel peer (with LEARN_REC: one job per call, the first records); merge with --merge
-    learnability_ceilings|learnability_online|learnability_peer)
+    learnability_ceilings|learnability_online|learnability_peer|learnability_learners)
                     run "$job" python benchmarks/learnability.py --arms "${LEARN_ARMS:-256}" --phases "${job#learnability_}" \
                        --chunk 500 --no-progress ${LEARN_REC:+--recording "$LEARN_REC"} --out "$OUT/$job" ;;
     *) echo "unknown job $job" >&2 ;;

@@ -781,9 +781,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="CPU check: 6 arms, 7 x 20 s, 8 epochs")
     p.add_argument(
         "--phases",
-        type=cli.choice("all", "ceilings", "online", "peer"),
+        type=cli.choice("all", "ceilings", "online", "peer", "learners"),
         default="all",
-        help="after recording: the offline ceilings, the online DAN learners, the kernel peer, or all",
+        help="after recording: the offline ceilings, the online DAN learners, the kernel peer, both learners "
+        "(online and peer), or all",
     )
     p.add_argument(
         "--merge",
@@ -911,8 +912,10 @@ def main(argv=None):
         result["ceilings"], result["causes"] = ceilings(args, rec, labels, over, jax.random.key(args.seed + 2))
         timing["ceilings_s"] = time.perf_counter() - t0
         _write(out, result, timing)
-    if args.phases in ("all", "online", "peer"):
-        which = {"all": ("dan", "peer"), "online": ("dan",), "peer": ("peer",)}[args.phases]
+    if args.phases in ("all", "online", "peer", "learners"):
+        which = {"all": ("dan", "peer"), "learners": ("dan", "peer"), "online": ("dan",), "peer": ("peer",)}[
+            args.phases
+        ]
 
         def partial(curves, rtiming, times):  # impure: a timed-out run keeps its finished learners
             _write(out, {**result, "online": curves, "online_times_s": times, "replay_timing": rtiming}, timing)

@@ -180,3 +180,162 @@ def replay(learner: Learner, state, x, p, snapshot_steps, params, window: int = 
     st, _, _, stack, kept, n_it = jax.lax.while_loop(cond, body, init)
     st = learner.finish(st, last_key)
     return Replayed(state=st, snapshots=jax.tree.map(lambda s: s[:n_snap], stack), kept=kept[:T], iterations=n_it)
+
+
+class AsyncReplayed(NamedTuple):
+    state: Any  # the controller's learner after the whole stream (an update still in flight swapped in)
+    snapshots: Any  # the network in use after each of snapshot_steps, stacked on a leading axis
+    kept: jax.Array  # (T,) bool, steps whose datum was kept
+    swapped: jax.Array  # (T,) bool, steps after which an update was swapped in
+    iterations: jax.Array  # () int32
+
+
+def replay_async(
+    state: online.OnlineState,
+    x,
+    p,
+    snapshot_steps,
+    params,
+    lag: int,
+    window: int = 256,
+    config: DANConfig = DANConfig(),
+) -> AsyncReplayed:
+    """The paper's learner under the asynchronous schedule, replayed on a recorded stream.
+
+    The schedule of ``ControllerConfig(schedule="async")`` with
+    ``dan_jax.driver.AsyncLearner(lag=lag, block=True)``, step for step: the control step
+    only buffers; in the period exchange after the step that keeps datum ``i`` (if no
+    update is in flight) :func:`dan_jax.online.update_pending` runs on the learner as it is
+    then, and its network, optimizer state, key and update count replace the learner's in
+    the exchange after datum ``i + lag``, whose next-but-one datum is the first scored by the
+    new network (the step after an exchange has already predicted with the old one). Data
+    kept while an update is in flight are trained on by the next one, submitted at the swap.
+    Tested equal to the host loop of the controller and the :class:`~dan_jax.driver.AsyncLearner`.
+
+    Like :func:`replay`, the stream is scored a window at a time and the loop jumps to the
+    next event (a kept datum or a swap), so it runs under ``jax.vmap`` over arms and lags in
+    about ``T / window + kept + swaps`` iterations instead of a host loop of ``T`` periods.
+
+    Args:
+      state: the learner's initial :class:`~dan_jax.online.OnlineState`.
+      x: (T, m) the commands the learner is given, in stream order [mm].
+      p: (T,) their labels; NaN where none is given.
+      snapshot_steps: static sorted step counts in ``[0, T]``: the learner's network after
+        that many data and their period exchanges.
+      params: :class:`~dan_jax.params.OnlineParams` (traced).
+      lag: traced int >= 0, periods from submit to swap.
+      window: static, steps scored per iteration.
+      config: network shape.
+    """
+    x = jnp.asarray(x, jnp.float32)
+    p = jnp.asarray(p, jnp.float32)
+    T, m = x.shape
+    if p.shape != (T,):
+        raise ValueError(f"p must have shape ({T},) to match x {x.shape}, got {p.shape}")
+    snaps = tuple(int(s) for s in snapshot_steps)
+    if list(snaps) != sorted(snaps) or any(not 0 <= s <= T for s in snaps):
+        raise ValueError(f"snapshot_steps must be sorted within [0, {T}], got {snapshot_steps}")
+    if not isinstance(window, int) or window < 1:
+        raise ValueError(f"window must be a positive int, got {window!r}")
+    if isinstance(lag, int) and lag < 0:
+        raise ValueError(f"lag must be >= 0 periods, got {lag}")
+    lag = jnp.asarray(lag, jnp.int32)
+    W, n_snap = window, len(snaps)
+    xp = jnp.concatenate([x, jnp.zeros((W, m), x.dtype)])
+    pp = jnp.concatenate([p, jnp.full((W,), jnp.nan, p.dtype)])
+    snap_at = jnp.asarray(snaps + (T + 1,), jnp.int32)
+    stack = jax.tree.map(lambda a: jnp.zeros((n_snap + 1,) + jnp.shape(a), jnp.result_type(a)), state.variables)
+    swap_fields = ("variables", "opt_state", "key", "n_updates")
+    pick = lambda c, a, b: jax.tree.map(lambda u, v: jnp.where(c, u, v), a, b)  # noqa: E731
+
+    def submit(st, flight):
+        new, *_ = online.update_pending(st, params, config)
+        return {k: getattr(new, k) for k in swap_fields}, st._replace(pending=jnp.zeros((), bool))
+
+    def exchange(st, flight, busy, due, e):
+        """The period exchange after datum e: swap a due update, submit a pending one."""
+        swap = busy & (e >= due)
+        st = st._replace(**pick(swap, flight, {k: getattr(st, k) for k in swap_fields}))
+        busy = busy & ~swap
+        go = ~busy & st.pending
+        flight, st = jax.lax.cond(go, submit, lambda s, f: (f, s), st, flight)  # one arm: trains only when due
+        busy, due = busy | go, jnp.where(go, e + lag, due)
+        now = go & (lag == 0)  # block=True, lag 0: waited for at once
+        st = st._replace(**pick(now, flight, {k: getattr(st, k) for k in swap_fields}))
+        return st, flight, busy & ~now, due, swap | now
+
+    def cond(c):
+        return (c[1] < T) | (c[2] < n_snap)
+
+    def body(c):
+        st, t, i, stack, kept, swapped, n_it, flight, busy, due, stale, score_vars = c
+        nxt = snap_at[i]
+        at_snap = t == nxt
+        stack = jax.tree.map(
+            lambda s, a: jax.lax.dynamic_update_index_in_dim(s, a, jnp.where(at_snap, i, n_snap), 0),
+            stack,
+            st.variables,
+        )
+        # the datum right after a swap was scored before it; later ones by the new network
+        end = jnp.minimum(jnp.minimum(t + W, nxt), T)
+        end = jnp.where(busy, jnp.minimum(end, due + 1), end)
+        end = jnp.where(stale, jnp.minimum(end, t + 1), end)
+        xw = jax.lax.dynamic_slice_in_dim(xp, t, W)
+        pw = jax.lax.dynamic_slice_in_dim(pp, t, W)
+        sw = network.predict(pick(stale, score_vars, st.variables), xw, config)
+        live = (t + jnp.arange(W)) < end
+        k = jax.vmap(lambda a, b, s: online.should_keep(a, b, s, st, params))(xw, pw, sw) & live & ~at_snap
+        hit = jnp.any(k)
+        j = jnp.argmax(k)
+        due_here = busy & (due < end) & ~at_snap
+        e = jnp.where(hit, t + j, due)  # a kept datum comes no later than the swap (end <= due + 1)
+        event = hit | due_here
+        acc, _ = online.accumulate(xw[j], pw[j], st, params, sw[j])
+        st1 = pick(hit, acc, st)
+        st2, flight2, busy2, due2, did_swap = exchange(st1, flight, busy, due, e)
+        st_n = pick(event, st2, st)
+        flight, busy, due = pick(event, flight2, flight), jnp.where(event, busy2, busy), jnp.where(event, due2, due)
+        score_vars = pick(event, st.variables, score_vars)
+        stale = jnp.where(at_snap, stale, event & did_swap)
+        kept = kept.at[jnp.where(hit, e, T)].set(True)
+        swapped = swapped.at[jnp.where(event & did_swap, e, T)].set(True)
+        t = jnp.where(at_snap, t, jnp.where(event, e + 1, end))
+        return (
+            st_n,
+            t,
+            i + at_snap.astype(jnp.int32),
+            stack,
+            kept,
+            swapped,
+            n_it + 1,
+            flight,
+            busy,
+            due,
+            stale,
+            score_vars,
+        )
+
+    flight0 = {k: getattr(state, k) for k in swap_fields}
+    init = (
+        state,
+        jnp.zeros((), jnp.int32),
+        jnp.zeros((), jnp.int32),
+        stack,
+        jnp.zeros((T + 1,), bool),
+        jnp.zeros((T + 1,), bool),
+        jnp.zeros((), jnp.int32),
+        flight0,
+        jnp.zeros((), bool),
+        jnp.zeros((), jnp.int32),
+        jnp.zeros((), bool),
+        state.variables,
+    )
+    st, _, _, stack, kept, swapped, n_it, flight, busy, *_ = jax.lax.while_loop(cond, body, init)
+    st = st._replace(**pick(busy, flight, {k: getattr(st, k) for k in swap_fields}))  # AsyncLearner.finish
+    return AsyncReplayed(
+        state=st,
+        snapshots=jax.tree.map(lambda s: s[:n_snap], stack),
+        kept=kept[:T],
+        swapped=swapped[:T],
+        iterations=n_it,
+    )

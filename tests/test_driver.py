@@ -269,3 +269,65 @@ def test_cpu_inline_dispatch_refuses_once_jax_has_started():
         pytest.skip("this process already runs with inline dispatch")
     with pytest.raises(RuntimeError, match="before the first JAX computation"):
         driver.cpu_inline_dispatch()
+
+
+def host_async(dan, stream, lag, n=200):
+    """The controller and a blocking AsyncLearner on the host: the stream the learner saw, and its end."""
+    l_refs, tensions, l0 = stream
+    state = controller.init(jax.random.key(2), dan, M, PARAMS, l_current=l0)
+    xs, labels, added, snaps = [], [], [], {}
+    with driver.AsyncLearner(PARAMS.online, lag=lag, block=True) as learner:
+        for t in range(n):
+            f = np.zeros(M, np.float32) if t == 0 else tensions[t - 1]
+            state, _, info = controller.step(state, l_refs[t], f, PARAMS, ASYNC)
+            state = learner.exchange(state)
+            xs.append(np.asarray(info.l_target))
+            labels.append(float(info.label))
+            added.append(bool(info.added))
+            snaps[t] = state.learner.variables  # after t data: datum t - 1 is learned in call t
+        state = learner.finish(state)
+    # datum j = (l_target of call j, its label, read in call j + 1)
+    return np.stack(xs[:-1]), np.asarray(labels[1:], np.float32), np.asarray(added[1:]), snaps, state, learner
+
+
+@pytest.fixture(scope="module")
+def async_pairs(dan, stream):
+    """Host loop and replay.replay_async for lags 0, 1 and 3 on the same stream."""
+    from dan_jax import replay
+
+    lags = (0, 1, 3)
+    hosts = [host_async(dan, stream, lag) for lag in lags]
+    x, p = hosts[0][0], hosts[0][1]
+    s0 = controller.init(jax.random.key(2), dan, M, PARAMS, l_current=stream[2]).learner
+    fn = jax.jit(
+        jax.vmap(lambda lag: replay.replay_async(s0, x, p, (0, 60, 120, len(p)), PARAMS.online, lag, window=16))
+    )
+    return hosts, fn(jnp.asarray(lags)), lags
+
+
+def test_replay_async_keeps_the_host_loops_data(async_pairs):
+    """replay_async keeps a datum exactly where the controller under the AsyncLearner kept one, for every lag."""
+    hosts, rep, lags = async_pairs
+    for i, (h, lag) in enumerate(zip(hosts, lags)):
+        np.testing.assert_array_equal(np.asarray(rep.kept[i]), h[2], err_msg=f"lag {lag}")
+        assert int(rep.swapped[i].sum()) == h[5].swapped, lag
+        assert h[5].swapped >= 3
+
+
+def test_replay_async_learns_the_host_loops_network(async_pairs):
+    """Its snapshots and final learner are the host loop's (same updates on the same buffers)."""
+    hosts, rep, lags = async_pairs
+    for i, (h, lag) in enumerate(zip(hosts, lags)):
+        for j, s in enumerate((0, 60, 120, len(h[1]))):
+            for a, b in zip(jax.tree.leaves(rep.snapshots), jax.tree.leaves(h[3][s])):
+                np.testing.assert_allclose(np.asarray(a[i, j]), np.asarray(b), rtol=1e-5, atol=1e-6, err_msg=f"{lag}")
+        for a, b in zip(jax.tree.leaves(rep.state.variables), jax.tree.leaves(h[4].learner.variables)):
+            np.testing.assert_allclose(np.asarray(a[i]), np.asarray(b), rtol=1e-5, atol=1e-6)
+        assert int(rep.state.n_updates[i]) == int(h[4].learner.n_updates)
+
+
+def test_replay_async_lag_changes_learning(async_pairs):
+    """The lag is not ignored: a longer delay gives another network (the test above would pass trivially otherwise)."""
+    _, rep, _ = async_pairs
+    a, b = (np.asarray(jax.tree.leaves(rep.state.variables)[0][i]) for i in (0, 2))
+    assert not np.array_equal(a, b)
