@@ -306,6 +306,18 @@ def run(
         skipped when there is no time left for it.
       packed: run the packed step (default); ``False`` runs :func:`dan_jax.controller.step`
         on the plain state (same commands, slower dispatch: for comparison).
+
+    If the loop is stopped by an exception (Ctrl-C, a robot's ``TimeoutError``), the
+    exception is re-raised carrying what was reached, so the caller can still save it:
+    ``exc.controller_state`` (the state after the last completed period; with an
+    :class:`AsyncLearner`, pass it to ``learner.finish`` first) and ``exc.run_stats``
+    (the completed periods)::
+
+        try:
+            state, stats = driver.run(robot, state, refs, n, params, config)
+        except KeyboardInterrupt as e:
+            state = e.controller_state
+        controller.save(folder, state, config)
     """
     if config.schedule == "async" and config.learn and learner is None:
         raise ValueError("ControllerConfig(schedule='async') needs an AsyncLearner to run the updates")
@@ -334,6 +346,7 @@ def run(
     if freeze_gc:
         gc.collect()
         gc.freeze()
+    done = 0  # completed periods
     robot.start()
     try:
         for i in range(n_steps):
@@ -358,6 +371,13 @@ def run(
                 held = learner.exchange_packed(held, fast, info.pending)
             if on_step is not None:
                 on_step(i, fast.unpack(held), info)
+            done = i + 1
+    except BaseException as e:  # Ctrl-C or a robot error: the caller keeps what was learned
+        e.controller_state = fast.unpack(held)
+        e.run_stats = RunStats(
+            steps=done, latency_s=lat[:done], budget_s=budget, labels=labels[:done], updated=updated[:done]
+        )
+        raise
     finally:
         robot.stop()
         if freeze_gc:

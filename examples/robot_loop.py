@@ -159,7 +159,10 @@ def main(argv=None, arm=None) -> dict:
             learner=learner,
             prewarm_s=args.prewarm_ms * 1e-3 if args.prewarm_ms > 0 else None,
         )
-    finally:  # Ctrl-C included: keep what was learned
+    except BaseException as e:  # Ctrl-C included: driver.run hands back the state it reached
+        state = getattr(e, "controller_state", state)
+        raise
+    finally:  # keep what was learned
         if learner is not None:
             state = learner.finish(state)
             learner.close()

@@ -228,6 +228,32 @@ def test_prewarm_and_packing_change_no_command(dan, stream):
         driver.run(ListRobot(tensions), state, iter(l_refs), 1, PARAMS, ControllerConfig(), prewarm_s=0.01)
 
 
+class InterruptedRobot(ListRobot):
+    """Ctrl-C arrives while the driver waits for the measurement of period `at`."""
+
+    def __init__(self, tensions, at):
+        super().__init__(tensions)
+        self.at = at
+
+    def read(self, timeout=1.0):
+        if self.i == self.at:
+            raise KeyboardInterrupt
+        return super().read(timeout)
+
+
+def test_interrupted_run_hands_back_the_state_it_reached(dan, stream):
+    """Ctrl-C inside driver.run re-raises with the state after the last completed period, as an uninterrupted run of that length ends."""
+    l_refs, tensions, l0 = stream
+    state0 = controller.init(jax.random.key(2), dan, M, PARAMS, l_current=l0)
+    with pytest.raises(KeyboardInterrupt) as caught:
+        driver.run(InterruptedRobot(tensions, at=90), state0, iter(l_refs), 150, PARAMS, ControllerConfig())
+    got, stats = caught.value.controller_state, caught.value.run_stats
+    want, _ = driver.run(ListRobot(tensions), state0, iter(l_refs), 90, PARAMS, ControllerConfig())
+    assert int(got.t) == 90 and stats.steps == 90 and stats.latency_s.shape == (90,)
+    assert int(want.learner.n_updates) >= 1
+    tp.assert_trees_equal(got, want)
+
+
 def test_prewarm_step_never_learns(dan, stream):
     """The pre-warm call (every reading marked invalid) keeps no datum and never updates, even where the real step does."""
     l_refs, tensions, l0 = stream
