@@ -163,8 +163,7 @@ def _per_arm_scores(p, y, threshold):
 
 def best_thresholds(p_val, y_val) -> np.ndarray:
     """Per arm, the threshold of the grid with the best balanced accuracy on the validation motion."""
-    ba = np.stack([np.asarray(_per_arm_scores(p_val, y_val, t).balanced_accuracy) for t in THRESHOLDS])
-    return THRESHOLDS[np.argmax(ba, axis=0)]
+    return np.asarray(metrics.best_threshold(p_val, y_val, THRESHOLDS, mask=np.isfinite(y_val)), np.float64)
 
 
 def score(p_test, y_test, p_val=None, y_val=None, threshold=0.1, thresholds=None) -> dict:

@@ -87,6 +87,25 @@ def scores(p_pred, label, mask=None, threshold: float = 0.1) -> Scores:
     return from_counts(counts(p_pred, label, mask, threshold))
 
 
+def best_threshold(p_pred, label, thresholds, mask=None) -> jax.Array:
+    """The threshold of ``thresholds`` whose ``p_pred > threshold`` has the best balanced
+    accuracy against ``label`` over the last axis (one per leading index; ties: the lowest).
+
+    Choose it on held-out data (another motion), never on the data it is scored on.
+
+    >>> import jax.numpy as jnp
+    >>> p = jnp.array([[0.05, 0.2, 0.4, 0.9], [0.3, 0.2, 0.02, 0.03]])
+    >>> y = jnp.array([[0.0, 0.0, 1.0, 1.0], [1.0, 1.0, 0.0, 0.0]])
+    >>> best_threshold(p, y, jnp.array([0.125, 0.25, 0.5])).tolist()
+    [0.25, 0.125]
+    """
+    t = jnp.asarray(thresholds, jnp.float32)
+    if t.ndim != 1 or t.shape[0] == 0:
+        raise ValueError(f"thresholds must be a non-empty 1-D grid, got shape {t.shape}")
+    ba = jax.vmap(lambda th: scores(p_pred, label, mask, th).balanced_accuracy)(t)  # (K, ...)
+    return t[jnp.argmax(jnp.nan_to_num(ba, nan=-1.0), axis=0)]
+
+
 def never_danger(label, mask=None) -> Scores:
     """Scores of the predictor that always says "safe" (the trivial baseline)."""
     return scores(jnp.zeros(jnp.shape(label)), label, mask)

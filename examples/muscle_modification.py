@@ -15,6 +15,11 @@ by :func:`dan_jax.judge.lookahead`: each candidate command is held for ``--horiz
 steps on a copy of the arm, and is dangerous if a tension would pass ``f_thre``. It is a
 0/1 judge without gradient, so it needs ``--method approach`` or ``hold``.
 
+``--threshold validation`` [ours] sets each arm's ``p_threshold`` to the threshold of the
+grid at which its DAN's balanced accuracy is best on a third motion run without
+modification (another seed: never the compared motion), and runs the paper's 0.1 on the
+same arms and motion too (``paper_threshold`` in the metrics).
+
 Writes ``OUT/metrics.json`` and ``OUT/modification.png``.
 """
 
@@ -25,7 +30,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from dan_jax import ModifyParams, SafetyParams, cli, experiments, judge, loop, runner
+from dan_jax import ModifyParams, SafetyParams, cli, experiments, judge, loop, metrics, runner
 from dan_jax.loop import LoopConfig, LoopParams
 from sims import scripts as common
 
@@ -74,6 +79,14 @@ def build_parser():
         "(LoopConfig.modify_slots; 0: every arm, the plain vmap); the look-ahead judge's cost is in the search",
     )
     p.add_argument(
+        "--threshold",
+        choices=["paper", "validation"],
+        default="paper",
+        help="modification's p_threshold: the paper's 0.1, or [ours] per arm the threshold of best balanced accuracy "
+        "of its DAN on another motion run without modification (never the compared one); the run then also reports "
+        "the paper's threshold on the same arms",
+    )
+    p.add_argument(
         "--dan-input",
         choices=["length", "length+tension"],
         default="length",
@@ -91,6 +104,8 @@ def parse_args(argv=None):
             "--judge lookahead is a 0/1 judge of muscle lengths: use it with --method approach or hold "
             "and --modify-space length"
         )
+    if args.judge == "lookahead" and args.threshold == "validation":
+        p.error("--threshold validation chooses the DAN's threshold; the look-ahead judge has none (--judge dan)")
     args.saved = common.adopt(p, args)
     # with --dan nothing is learned here: --seconds only sets the default --eval-seconds
     common.fit_durations(p, args, eval_fraction=0.5, snapshot_fractions=(1.0,), learn=args.saved is None)
@@ -129,8 +144,18 @@ def main(argv=None):
     print(f"device {facts['device']}; DAN: {source}")
 
     state0 = common.init_states(arm, v0, models, axes, params, args.seed + 3, args.arms)
+    params_with, params_axes, chosen = params, None, None
+    if args.threshold == "validation":
+        chosen, val_scores = validation_thresholds(args, arm, models, axes, params, v0, variables, eval_s, dt)
+        params_with = jax.tree.map(lambda x: np.broadcast_to(np.asarray(x), (args.arms,) + np.shape(x)), params)
+        params_with = params_with.replace(modify=params_with.modify.replace(p_threshold=chosen.astype(np.float32)))
+        params_axes = 0
+        print(f"p_threshold per arm (validation motion): {np.round(chosen, 3).tolist()}")
     runs = {}
-    for name, modify in (("without", False), ("with", True)):
+    plan = [("without", False, params, None), ("with", True, params_with, params_axes)]
+    if chosen is not None:
+        plan.append(("with_paper_threshold", True, params, None))
+    for name, modify, run_params, run_axes in plan:
         judged = judge.lookahead(arm.plant, args.horizon) if modify and args.judge == "lookahead" else None
         cfg = LoopConfig(
             learn=False,
@@ -141,14 +166,14 @@ def main(argv=None):
             dan_input=args.dan_input,
             modify_slots=min(args.modify_slots, args.arms) if modify else 0,
         )
-        fn = loop.batched_rollout(arm.plant, arm.geometric, cfg, model_axes=axes)
+        fn = loop.batched_rollout(arm.plant, arm.geometric, cfg, model_axes=axes, params_axes=run_axes)
         tallier = experiments.Tallier(args.arms, keep_arms=args.arms)
         s = loop.set_variables(state0, jax.tree.map(jax.numpy.asarray, variables))
         runner.run(
             fn,
             s,
             models,
-            params,
+            run_params,
             int(round(eval_s / dt)),
             chunk=args.chunk,
             reduce=tallier,
@@ -159,29 +184,9 @@ def main(argv=None):
 
     t_wo, rec_wo = runs["without"]
     t_w, rec_w = runs["with"]
-    safe_steps = np.asarray(rec_wo.label) < 0.5  # steps that were safe without modification
-    dist = np.asarray(rec_w.mod_dist)
     mod = np.asarray(rec_w.modified)
-    per_arm = lambda x, m: np.array([x[i][m[i]].mean() if m[i].any() else np.nan for i in range(x.shape[0])])  # noqa: E731
-    frac_wo = t_wo.danger / t_wo.steps
-    frac_w = t_w.danger / t_w.steps
-    metrics = {
-        "danger_fraction_without": experiments.spread(frac_wo),
-        "danger_fraction_with": experiments.spread(frac_w),
-        "danger_fraction_pooled": {
-            "without": float(t_wo.danger.sum() / t_wo.steps.sum()),
-            "with": float(t_w.danger.sum() / t_w.steps.sum()),
-        },
-        "reduction_pooled": float(t_wo.danger.sum() / max(t_w.danger.sum(), 1.0)),
-        "episodes_per_300s_without": experiments.spread(t_wo.episodes * 300 / eval_s),
-        "episodes_per_300s_with": experiments.spread(t_w.episodes * 300 / eval_s),
-        "modified_fraction": experiments.spread(t_w.modified / t_w.steps),
-        "mod_dist_safe_steps_mean": experiments.spread(per_arm(dist, safe_steps)),
-        "mod_dist_safe_steps_max": float(dist[safe_steps].max()) if safe_steps.any() else None,
-        "mod_dist_modified_steps_mean": experiments.spread(per_arm(dist, mod)),
-        "mod_dist_modified_steps_max": float(dist[mod].max()) if mod.any() else None,
-        "peak_tension_without": experiments.spread(t_wo.peak_tension),
-        "peak_tension_with": experiments.spread(t_w.peak_tension),
+    report = {
+        **compared(runs["without"], runs["with"], eval_s),
         # with --modify-slots, flagged arms beyond the slots on a step held their command instead of searching
         "flagged_arms_per_step_max": int(mod.sum(0).max()),
         "steps_with_more_flagged_than_slots": (
@@ -206,17 +211,86 @@ def main(argv=None):
             "model": args.model or "built-in",
             "chunk": args.chunk,
             "auto_scale": args.auto_scale,
+            "threshold": args.threshold,
         },
         **facts,
     }
-    common.write_json(out / "metrics.json", metrics)
+    if chosen is not None:
+        report["p_threshold_per_arm"] = [float(x) for x in chosen]
+        report["validation"] = val_scores
+        report["paper_threshold"] = compared(runs["without"], runs["with_paper_threshold"], eval_s)
+    common.write_json(out / "metrics.json", report)
     print(
-        f"danger fraction without {metrics['danger_fraction_pooled']['without']:.3f} -> with "
-        f"{metrics['danger_fraction_pooled']['with']:.3f}; mean |l_safe - l_ref| on safe steps "
-        f"{metrics['mod_dist_safe_steps_mean']['mean']}"
+        f"danger fraction without {report['danger_fraction_pooled']['without']:.3f} -> with "
+        f"{report['danger_fraction_pooled']['with']:.3f}; mean |l_safe - l_ref| on safe steps "
+        f"{report['mod_dist_safe_steps_mean']['mean']}"
     )
     figure(out, rec_wo, rec_w, dt, arm.muscle_names)
     print(f"wrote {out / 'metrics.json'}")
+
+
+THRESHOLD_GRID = np.concatenate([[0.005, 0.01, 0.02, 0.03], np.arange(0.05, 0.96, 0.05), [0.97, 0.98, 0.99, 0.995]])
+
+
+def validation_thresholds(args, arm, models, axes, params, v0, variables, seconds, dt):
+    """Per arm, the grid threshold of best balanced accuracy of its DAN (p_pred vs label) on a
+    motion of its own run without modification (seed + 5: not the compared motion's)."""
+    cfg = LoopConfig(learn=False, modify=False, dan_input=args.dan_input)
+    fn = loop.batched_rollout(arm.plant, arm.geometric, cfg, model_axes=axes)
+    tallier = experiments.Tallier(args.arms, keep_arms=args.arms)
+    s = common.init_states(arm, v0, models, axes, params, args.seed + 5, args.arms)
+    s = loop.set_variables(s, jax.tree.map(jax.numpy.asarray, variables))
+    runner.run(
+        fn,
+        s,
+        models,
+        params,
+        int(round(seconds / dt)),
+        chunk=args.chunk,
+        reduce=tallier,
+        progress=not args.no_progress,
+        desc="validation motion",
+    )
+    rec = tallier.timeline()
+    ok = (np.asarray(rec.fault) == 0) & np.asarray(rec.finite)
+    p, y = np.asarray(rec.p_pred), np.asarray(rec.label)
+    chosen = np.asarray(metrics.best_threshold(p, y, THRESHOLD_GRID, mask=ok), np.float64)
+    at = lambda thr: metrics.scores(p, y, ok, thr)  # noqa: E731
+    paper = at(params.modify.p_threshold)
+    own_ba = [float(metrics.scores(p[i], y[i], ok[i], chosen[i]).balanced_accuracy) for i in range(len(chosen))]
+    return chosen, {
+        "seconds": seconds,
+        "danger_fraction": float(np.sum(y[ok] > 0.5) / max(ok.sum(), 1)),
+        "balanced_accuracy_at_paper_threshold": experiments.spread(np.asarray(paper.balanced_accuracy)),
+        "balanced_accuracy_at_chosen": experiments.spread(np.asarray(own_ba)),
+    }
+
+
+def compared(without, with_, eval_s) -> dict:
+    """Danger and cost of one modification run against the run without, on the same motion."""
+    (t_wo, rec_wo), (t_w, rec_w) = without, with_
+    safe_steps = np.asarray(rec_wo.label) < 0.5  # steps that were safe without modification
+    dist = np.asarray(rec_w.mod_dist)
+    mod = np.asarray(rec_w.modified)
+    per_arm = lambda x, m: np.array([x[i][m[i]].mean() if m[i].any() else np.nan for i in range(x.shape[0])])  # noqa: E731
+    return {
+        "danger_fraction_without": experiments.spread(t_wo.danger / t_wo.steps),
+        "danger_fraction_with": experiments.spread(t_w.danger / t_w.steps),
+        "danger_fraction_pooled": {
+            "without": float(t_wo.danger.sum() / t_wo.steps.sum()),
+            "with": float(t_w.danger.sum() / t_w.steps.sum()),
+        },
+        "reduction_pooled": float(t_wo.danger.sum() / max(t_w.danger.sum(), 1.0)),
+        "episodes_per_300s_without": experiments.spread(t_wo.episodes * 300 / eval_s),
+        "episodes_per_300s_with": experiments.spread(t_w.episodes * 300 / eval_s),
+        "modified_fraction": experiments.spread(t_w.modified / t_w.steps),
+        "mod_dist_safe_steps_mean": experiments.spread(per_arm(dist, safe_steps)),
+        "mod_dist_safe_steps_max": float(dist[safe_steps].max()) if safe_steps.any() else None,
+        "mod_dist_modified_steps_mean": experiments.spread(per_arm(dist, mod)),
+        "mod_dist_modified_steps_max": float(dist[mod].max()) if mod.any() else None,
+        "peak_tension_without": experiments.spread(t_wo.peak_tension),
+        "peak_tension_with": experiments.spread(t_w.peak_tension),
+    }
 
 
 def figure(out: Path, rec_wo, rec_w, dt, names):

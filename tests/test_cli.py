@@ -174,6 +174,14 @@ def test_model_without_tendons_says_so(paths, capsys):
     assert "--model" in err and "tendons" in err
 
 
+def test_modification_threshold_from_validation_needs_the_dan_judge(capsys):
+    """--threshold validation chooses the DAN's threshold: with the look-ahead judge it is refused, naming both flags."""
+    mm = _load("examples/muscle_modification.py")
+    err = _refused(mm, ["--judge", "lookahead", "--method", "approach", "--threshold", "validation"], capsys)
+    assert "--threshold" in err and "--judge" in err
+    assert mm.parse_args(["--threshold", "validation"]).threshold == "validation"
+
+
 def test_huge_and_negative_counts_are_refused(capsys):
     ol = _load("examples/online_learning.py")
     for argv in (["--arms", "10000000000"], ["--arms", "-3"], ["--seconds", "1e300"], ["--seconds", "inf"]):

@@ -2,6 +2,7 @@
 
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from dan_jax import metrics
 
@@ -110,3 +111,17 @@ def test_tally_reports_auc_per_arm():
     np.testing.assert_allclose(t.roc_auc(), np.asarray(metrics.roc_auc(p, y)), rtol=1e-6)
     summary = experiments.summarize(t, 1.0)
     assert summary["roc_auc"]["n"] == 2 and summary["pr_auc"]["n"] == 2
+
+
+def test_best_threshold_picks_the_balanced_best_grid_value_per_row():
+    """best_threshold returns, per row, the grid value of best balanced accuracy; masked steps do not count."""
+    p = jnp.array([[0.05, 0.2, 0.4, 0.9, 0.1], [0.6, 0.2, 0.3, 0.3, 0.02]])
+    y = jnp.array([[0.0, 0.0, 1.0, 1.0, 0.0], [1.0, 1.0, 0.0, 0.0, 0.0]])
+    grid = jnp.array([0.125, 0.25, 0.5])
+    # row 2: 0.5 balances best (TPR 0.5, TNR 1) against 0.125 (1, 1/3) ...
+    np.testing.assert_array_equal(metrics.best_threshold(p, y, grid), [0.25, 0.5])
+    # ... until its two safe steps at 0.3 are masked: then 0.125 separates the rest
+    mask = jnp.array([[True] * 5, [True, True, False, False, True]])
+    np.testing.assert_array_equal(metrics.best_threshold(p, y, grid, mask), [0.25, 0.125])
+    with pytest.raises(ValueError, match="thresholds"):
+        metrics.best_threshold(p, y, jnp.zeros((0,)))
