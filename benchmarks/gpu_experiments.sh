@@ -34,6 +34,7 @@
 # learnability_{ceilings,online,peer,learners}: benchmarks/learnability.py --phases ... (LEARN_ARMS, 256); with
 # LEARN_REC=FILE.npz they share one recording: run the first alone (it records and writes FILE), then the other.
 # modification_tension / online_learning_tension: --dan-input length+tension [ours];
+# modification_validated: --threshold validation (per-arm p_threshold from another motion) beside the paper's 0.1;
 # modification_lookahead: --judge lookahead (LOOKAHEAD steps, 10), the simulation-only ceiling, with the
 # search run for at most MOD_SLOTS (64) flagged arms per step (its metrics say how often more were flagged).
 set -u
@@ -72,6 +73,10 @@ for job in $JOBS; do
     modification_lookahead) run "$job" python examples/muscle_modification.py --arms 256 --seconds 300 ${DAN_ARGS[@]+"${DAN_ARGS[@]}"} \
                        --eval-seconds "${MOD_EVAL:-60}" --chunk 250 --method approach --slew 2 --judge lookahead \
                        --horizon "${LOOKAHEAD:-10}" --modify-slots "${MOD_SLOTS:-64}" --no-progress --out "$OUT/$job" ;;
+    # [ours] each arm's p_threshold chosen on a third motion without modification; the paper's 0.1 beside it
+    modification_validated) run "$job" python examples/muscle_modification.py --arms 256 --seconds 300 ${DAN_ARGS[@]+"${DAN_ARGS[@]}"} \
+                       --eval-seconds "${MOD_EVAL:-60}" --chunk 250 --method approach --slew 2 --threshold validation \
+                       --no-progress --out "$OUT/$job" ;;
     # the paper's search with the loss's length unit x step cap x C_loss (modification_study --grid units):
     # 22 settings x MOD_STUDY_ARMS (32) arms in one program; needs DAN=DIR (learned DANs)
     modification_units) run "$job" python benchmarks/modification_study.py --dan "${DAN:?modification_units needs DAN=DIR}" \
