@@ -105,6 +105,21 @@ def dan(config: DANConfig = DANConfig()) -> Learner:
     )
 
 
+def _checked_stream(x, p, snapshot_steps, window: int):
+    """``(x, p, snaps)`` as float32 arrays and a tuple of ints, or a ValueError naming the bad argument."""
+    x = jnp.asarray(x, jnp.float32)
+    p = jnp.asarray(p, jnp.float32)
+    T = x.shape[0]
+    if p.shape != (T,):
+        raise ValueError(f"p must have shape ({T},) to match x {x.shape}, got {p.shape}")
+    snaps = tuple(int(s) for s in snapshot_steps)
+    if list(snaps) != sorted(snaps) or any(not 0 <= s <= T for s in snaps):
+        raise ValueError(f"snapshot_steps must be sorted within [0, {T}], got {snapshot_steps}")
+    if not isinstance(window, int) or window < 1:
+        raise ValueError(f"window must be a positive int, got {window!r}")
+    return x, p, snaps
+
+
 def replay(learner: Learner, state, x, p, snapshot_steps, params, window: int = 256) -> Replayed:
     """Run ``learner`` over the stream ``(x, p)`` of one arm, event by event.
 
@@ -119,16 +134,8 @@ def replay(learner: Learner, state, x, p, snapshot_steps, params, window: int = 
 
     Returns a :class:`Replayed`. ``jax.vmap`` over arms (and params) as usual.
     """
-    x = jnp.asarray(x, jnp.float32)
-    p = jnp.asarray(p, jnp.float32)
+    x, p, snaps = _checked_stream(x, p, snapshot_steps, window)
     T, m = x.shape
-    if p.shape != (T,):
-        raise ValueError(f"p must have shape ({T},) to match x {x.shape}, got {p.shape}")
-    snaps = tuple(int(s) for s in snapshot_steps)
-    if list(snaps) != sorted(snaps) or any(not 0 <= s <= T for s in snaps):
-        raise ValueError(f"snapshot_steps must be sorted within [0, {T}], got {snapshot_steps}")
-    if not isinstance(window, int) or window < 1:
-        raise ValueError(f"window must be a positive int, got {window!r}")
     W, n_snap = window, len(snaps)
     has_key = hasattr(state, "key")
     keys, last_key = key_chain(state.key, T) if has_key else (None, None)
@@ -227,16 +234,8 @@ def replay_async(
       window: static, steps scored per iteration.
       config: network shape.
     """
-    x = jnp.asarray(x, jnp.float32)
-    p = jnp.asarray(p, jnp.float32)
+    x, p, snaps = _checked_stream(x, p, snapshot_steps, window)
     T, m = x.shape
-    if p.shape != (T,):
-        raise ValueError(f"p must have shape ({T},) to match x {x.shape}, got {p.shape}")
-    snaps = tuple(int(s) for s in snapshot_steps)
-    if list(snaps) != sorted(snaps) or any(not 0 <= s <= T for s in snaps):
-        raise ValueError(f"snapshot_steps must be sorted within [0, {T}], got {snapshot_steps}")
-    if not isinstance(window, int) or window < 1:
-        raise ValueError(f"window must be a positive int, got {window!r}")
     if isinstance(lag, int) and lag < 0:
         raise ValueError(f"lag must be >= 0 periods, got {lag}")
     lag = jnp.asarray(lag, jnp.int32)
