@@ -248,7 +248,6 @@ def main(argv=None):
     pairs = [abs(b[i] - b[j]) for i in range(len(seeds)) for j in range(i + 1, len(seeds))]
     seed_spread = float(np.nanmean(pairs)) if pairs else None
 
-    base = summary["sync"][-1]
     print(f"\nmean over {len(kept)} arms x {len(seeds)} seeds at {args.seconds:g} s (device {info['device']}):")
     print(f"{'schedule':16s} {'agreement':>10s} {'bal. acc.':>10s} {'ROC-AUC':>8s} {'dBA vs sync [pts, 95% CI]':>26s}")
     for name, c in summary.items():
@@ -258,8 +257,8 @@ def main(argv=None):
         print(
             f"{name:16s} {last['agreement']:10.3f} {last['balanced_accuracy']:10.3f} {last['roc_auc']:8.3f} {txt:>26s}"
         )
-    print(f"sync seed-to-seed |dBA| (same arm): {seed_spread:.1f} pts; record {t_record:.0f} s, learn {t_learn:.0f} s")
-    del base
+    spread = "one seed" if seed_spread is None else f"{seed_spread:.1f} pts"
+    print(f"sync seed-to-seed |dBA| (same arm): {spread}; record {t_record:.0f} s, learn {t_learn:.0f} s")
     res = dict(
         arms=[s["arm"] for s in kept],
         danger_train=[float(np.nanmean(s["y_tr"])) for s in kept],
