@@ -32,6 +32,7 @@ balanced accuracy, and ROC-AUC (``dan_jax.metrics.roc_auc``). Recording is the h
 
 from __future__ import annotations
 
+import functools
 import time
 
 import jax
@@ -107,17 +108,11 @@ def learn(v, x, p, params, lags, seeds, snaps, window=256):
         r = replay.replay_async(st, xa, pa, snaps, params.online, lag, window)
         return r.snapshots, r.state.n_updates
 
-    over_arms_seeds = lambda f: jax.vmap(jax.vmap(f))  # noqa: E731
-    s_nets, s_upd = jax.jit(over_arms_seeds(sync))(
-        states, *(jnp.broadcast_to(a, (len(seeds),) + a.shape) for a in (x, p))
+    per_seed = lambda f: jax.vmap(jax.vmap(f), in_axes=(0, None, None))  # noqa: E731 (seeds share the streams)
+    s_nets, s_upd = jax.jit(per_seed(sync))(states, x, p)
+    a_nets, a_upd = jax.jit(jax.vmap(lambda lag: per_seed(functools.partial(lagged, lag))(states, x, p)))(
+        jnp.asarray(lags, jnp.int32)
     )
-    a_nets, a_upd = jax.jit(
-        jax.vmap(
-            lambda lag: over_arms_seeds(lambda st, xa, pa: lagged(lag, st, xa, pa))(
-                states, *(jnp.broadcast_to(a, (len(seeds),) + a.shape) for a in (x, p))
-            )
-        )
-    )(jnp.asarray(lags, jnp.int32))
     nets = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), s_nets, a_nets)
     return nets, jnp.concatenate([s_upd[None], a_upd])
 
@@ -212,10 +207,9 @@ def main(argv=None):
         sc = metrics.scores(pr, ya)
         return sc.agreement, sc.balanced_accuracy, metrics.roc_auc(pr, ya)
 
-    per_snap = jax.vmap(score, in_axes=(0, None, None))  # snapshots of one arm
-    sc = jax.jit(jax.vmap(jax.vmap(jax.vmap(per_snap))))(
-        nets, *(jnp.broadcast_to(a, nets["norm"]["mean"].shape[:2] + a.shape) for a in (x_ev, y_ev))
-    )
+    per_arm_fn = jax.vmap(jax.vmap(score, in_axes=(0, None, None)))  # arms, then the snapshots of one arm
+    shared = lambda f: jax.vmap(f, in_axes=(0, None, None))  # noqa: E731 (schedules and seeds share the streams)
+    sc = jax.jit(shared(shared(per_arm_fn)))(nets, x_ev, y_ev)
     agree, ba, auc = (np.asarray(a) for a in sc)  # (schedule, seed, arm, snapshot)
     upd = np.asarray(updates)  # (schedule, seed, arm)
 

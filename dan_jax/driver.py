@@ -140,7 +140,7 @@ class AsyncLearner:
         return new, bool(applied), bool(rejected), float(loss), time.perf_counter() - t
 
     #: the learner fields an update replaces (the buffer stays the controller's)
-    SWAPPED = ("variables", "opt_state", "key", "n_updates")
+    SWAPPED = online.UPDATED_FIELDS
 
     def _result(self):
         new, applied, rejected, loss, dur = self._future.result()  # re-raises the worker's exception

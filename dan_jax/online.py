@@ -60,6 +60,11 @@ class OnlineState(NamedTuple):
     stamp: jax.Array  # (n_max,) int32, insertion order of each row (0 = never written)
 
 
+#: the fields :func:`update_pending` produces (besides clearing ``pending``); the buffer fields
+#: belong to :func:`accumulate`. An update run elsewhere (a worker thread, a replay) swaps in these.
+UPDATED_FIELDS = ("variables", "opt_state", "key", "n_updates")
+
+
 class OnlineInfo(NamedTuple):
     p_pred: jax.Array  # () prediction for the command, before this step's update
     added: jax.Array  # () bool

@@ -244,24 +244,24 @@ def replay_async(
     pp = jnp.concatenate([p, jnp.full((W,), jnp.nan, p.dtype)])
     snap_at = jnp.asarray(snaps + (T + 1,), jnp.int32)
     stack = jax.tree.map(lambda a: jnp.zeros((n_snap + 1,) + jnp.shape(a), jnp.result_type(a)), state.variables)
-    swap_fields = ("variables", "opt_state", "key", "n_updates")
     pick = lambda c, a, b: jax.tree.map(lambda u, v: jnp.where(c, u, v), a, b)  # noqa: E731
+    updated = lambda s: {k: getattr(s, k) for k in online.UPDATED_FIELDS}  # noqa: E731
+    swap_in = lambda c, st, flight: st._replace(**pick(c, flight, updated(st)))  # noqa: E731
 
     def submit(st, flight):
         new, *_ = online.update_pending(st, params, config)
-        return {k: getattr(new, k) for k in swap_fields}, st._replace(pending=jnp.zeros((), bool))
+        return updated(new), st._replace(pending=jnp.zeros((), bool))
 
     def exchange(st, flight, busy, due, e):
         """The period exchange after datum e: swap a due update, submit a pending one."""
         swap = busy & (e >= due)
-        st = st._replace(**pick(swap, flight, {k: getattr(st, k) for k in swap_fields}))
+        st = swap_in(swap, st, flight)
         busy = busy & ~swap
         go = ~busy & st.pending
         flight, st = jax.lax.cond(go, submit, lambda s, f: (f, s), st, flight)  # one arm: trains only when due
         busy, due = busy | go, jnp.where(go, e + lag, due)
         now = go & (lag == 0)  # block=True, lag 0: waited for at once
-        st = st._replace(**pick(now, flight, {k: getattr(st, k) for k in swap_fields}))
-        return st, flight, busy & ~now, due, swap | now
+        return swap_in(now, st, flight), flight, busy & ~now, due, swap | now
 
     def cond(c):
         return (c[1] < T) | (c[2] < n_snap)
@@ -314,7 +314,6 @@ def replay_async(
             score_vars,
         )
 
-    flight0 = {k: getattr(state, k) for k in swap_fields}
     init = (
         state,
         jnp.zeros((), jnp.int32),
@@ -323,14 +322,14 @@ def replay_async(
         jnp.zeros((T + 1,), bool),
         jnp.zeros((T + 1,), bool),
         jnp.zeros((), jnp.int32),
-        flight0,
+        updated(state),
         jnp.zeros((), bool),
         jnp.zeros((), jnp.int32),
         jnp.zeros((), bool),
         state.variables,
     )
     st, _, _, stack, kept, swapped, n_it, flight, busy, *_ = jax.lax.while_loop(cond, body, init)
-    st = st._replace(**pick(busy, flight, {k: getattr(st, k) for k in swap_fields}))  # AsyncLearner.finish
+    st = swap_in(busy, st, flight)  # AsyncLearner.finish
     return AsyncReplayed(
         state=st,
         snapshots=jax.tree.map(lambda s: s[:n_snap], stack),

@@ -146,7 +146,7 @@ def main(argv=None):
     state0 = common.init_states(arm, v0, models, axes, params, args.seed + 3, args.arms)
     params_with, params_axes, chosen = params, None, None
     if args.threshold == "validation":
-        chosen, val_scores = validation_thresholds(args, arm, models, axes, params, v0, variables, eval_s, dt)
+        chosen, val_scores = validation_thresholds(args, arm, models, axes, params, v0, variables, eval_s)
         params_with = jax.tree.map(lambda x: np.broadcast_to(np.asarray(x), (args.arms,) + np.shape(x)), params)
         params_with = params_with.replace(modify=params_with.modify.replace(p_threshold=chosen.astype(np.float32)))
         params_axes = 0
@@ -166,24 +166,11 @@ def main(argv=None):
             dan_input=args.dan_input,
             modify_slots=min(args.modify_slots, args.arms) if modify else 0,
         )
-        fn = loop.batched_rollout(arm.plant, arm.geometric, cfg, model_axes=axes, params_axes=run_axes)
-        tallier = experiments.Tallier(args.arms, keep_arms=args.arms)
-        s = loop.set_variables(state0, jax.tree.map(jax.numpy.asarray, variables))
-        runner.run(
-            fn,
-            s,
-            models,
-            run_params,
-            int(round(eval_s / dt)),
-            chunk=args.chunk,
-            reduce=tallier,
-            progress=not args.no_progress,
-            desc=f"{name} modification",
+        runs[name] = run_motion(
+            args, arm, cfg, axes, state0, models, run_params, variables, eval_s, f"{name} modification", run_axes
         )
-        runs[name] = (tallier.tally, tallier.timeline())
 
-    t_wo, rec_wo = runs["without"]
-    t_w, rec_w = runs["with"]
+    rec_wo, rec_w = runs["without"][1], runs["with"][1]
     mod = np.asarray(rec_w.modified)
     report = {
         **compared(runs["without"], runs["with"], eval_s),
@@ -229,40 +216,34 @@ def main(argv=None):
     print(f"wrote {out / 'metrics.json'}")
 
 
+def run_motion(args, arm, cfg, axes, state, models, params, variables, seconds, desc, params_axes=None):
+    """One motion of every arm with fixed DANs: ``(tally, timeline)`` (impure: progress bar)."""
+    fn = loop.batched_rollout(arm.plant, arm.geometric, cfg, model_axes=axes, params_axes=params_axes)
+    tallier = experiments.Tallier(args.arms, keep_arms=args.arms)
+    s = loop.set_variables(state, jax.tree.map(jax.numpy.asarray, variables))
+    n = int(round(seconds / arm.plant.dt))
+    runner.run(fn, s, models, params, n, chunk=args.chunk, reduce=tallier, progress=not args.no_progress, desc=desc)
+    return tallier.tally, tallier.timeline()
+
+
 THRESHOLD_GRID = np.concatenate([[0.005, 0.01, 0.02, 0.03], np.arange(0.05, 0.96, 0.05), [0.97, 0.98, 0.99, 0.995]])
 
 
-def validation_thresholds(args, arm, models, axes, params, v0, variables, seconds, dt):
+def validation_thresholds(args, arm, models, axes, params, v0, variables, seconds):
     """Per arm, the grid threshold of best balanced accuracy of its DAN (p_pred vs label) on a
     motion of its own run without modification (seed + 5: not the compared motion's)."""
     cfg = LoopConfig(learn=False, modify=False, dan_input=args.dan_input)
-    fn = loop.batched_rollout(arm.plant, arm.geometric, cfg, model_axes=axes)
-    tallier = experiments.Tallier(args.arms, keep_arms=args.arms)
     s = common.init_states(arm, v0, models, axes, params, args.seed + 5, args.arms)
-    s = loop.set_variables(s, jax.tree.map(jax.numpy.asarray, variables))
-    runner.run(
-        fn,
-        s,
-        models,
-        params,
-        int(round(seconds / dt)),
-        chunk=args.chunk,
-        reduce=tallier,
-        progress=not args.no_progress,
-        desc="validation motion",
-    )
-    rec = tallier.timeline()
+    _, rec = run_motion(args, arm, cfg, axes, s, models, params, variables, seconds, "validation motion")
     ok = (np.asarray(rec.fault) == 0) & np.asarray(rec.finite)
     p, y = np.asarray(rec.p_pred), np.asarray(rec.label)
     chosen = np.asarray(metrics.best_threshold(p, y, THRESHOLD_GRID, mask=ok), np.float64)
-    at = lambda thr: metrics.scores(p, y, ok, thr)  # noqa: E731
-    paper = at(params.modify.p_threshold)
-    own_ba = [float(metrics.scores(p[i], y[i], ok[i], chosen[i]).balanced_accuracy) for i in range(len(chosen))]
+    ba = lambda thr: np.asarray(metrics.scores(p, y, ok, thr).balanced_accuracy)  # noqa: E731 (per arm)
     return chosen, {
         "seconds": seconds,
         "danger_fraction": float(np.sum(y[ok] > 0.5) / max(ok.sum(), 1)),
-        "balanced_accuracy_at_paper_threshold": experiments.spread(np.asarray(paper.balanced_accuracy)),
-        "balanced_accuracy_at_chosen": experiments.spread(np.asarray(own_ba)),
+        "balanced_accuracy_at_paper_threshold": experiments.spread(ba(params.modify.p_threshold)),
+        "balanced_accuracy_at_chosen": experiments.spread(ba(chosen[:, None])),  # each arm at its own
     }
 
 
