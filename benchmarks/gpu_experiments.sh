@@ -82,6 +82,13 @@ for job in $JOBS; do
     modification_units) run "$job" python benchmarks/modification_study.py --dan "${DAN:?modification_units needs DAN=DIR}" \
                        --arms "${MOD_STUDY_ARMS:-32}" --grid units --eval-seconds "${MOD_EVAL:-60}" --max-wall $((T - 30)) \
                        --out "$OUT/$job/study.json" ;;
+    # the DAN's p_threshold for approach / hold + slew (modification_study --grid thresholds): chosen on a
+    # validation motion (motion seed 5), reported on the compared one; MOD_STUDY_ARMS (64) arms x 9 settings
+    modification_thresholds) run "$job" bash -c "python benchmarks/modification_study.py --dan '${DAN:?modification_thresholds needs DAN=DIR}' \
+                       --arms ${MOD_STUDY_ARMS:-64} --grid thresholds --eval-seconds ${MOD_EVAL:-60} --motion-seed 5 \
+                       --max-wall $(((T - 30) / 2)) --out '$OUT/$job/validation.json' && \
+                       python benchmarks/modification_study.py --dan '$DAN' --arms ${MOD_STUDY_ARMS:-64} --grid thresholds \
+                       --eval-seconds ${MOD_EVAL:-60} --max-wall $(((T - 30) / 2)) --out '$OUT/$job/test.json'" ;;
     online_learning_tension) run "$job" python examples/online_learning.py --arms 256 --seconds 300 --eval-seconds "${OL_EVAL:-60}" \
                        --dan-input length+tension --chunk 500 --no-progress --out "$OUT/$job" ;;
     # prioritized_ik runs every variant in one process; _posture (with the executed-feedback

@@ -223,6 +223,14 @@ def grid(name: str) -> list[dict]:
         for step in (2.0, 5.0, 20.0):
             out.append(dict(normalized=1.0, max_step=step))
         return out
+    if name == "thresholds":
+        # the DAN's p_threshold for approach / hold with a slew limit: run once on a validation
+        # motion (--motion-seed) to choose, once on the compared motion to report
+        out = [dict()]
+        out += [dict(approach=1.0, slew=2.0, p_threshold=t) for t in (0.02, 0.05, 0.1, 0.2)]
+        out += [dict(hold=1.0, slew=2.0, p_threshold=t) for t in (0.05, 0.1)]
+        out += [dict(approach=1.0, slew=1.0, p_threshold=t) for t in (0.05, 0.1)]
+        return out
     if name not in ("main", "factorial", "structural"):
         raise ValueError(f"unknown grid {name!r}")
     out = []
@@ -550,9 +558,10 @@ def build_parser():
     p.add_argument("--eval-seconds", type=cli.seconds, default=60.0)
     p.add_argument(
         "--grid",
-        type=cli.choice("main", "factorial", "structural", "smoke", "units"),
+        type=cli.choice("main", "factorial", "structural", "smoke", "units", "thresholds"),
         default="main",
-        help="main | factorial | structural | smoke | units (the loss's length unit x step cap x C_loss)",
+        help="main | factorial | structural | smoke | units (the loss's length unit x step cap x C_loss) | "
+        "thresholds (the DAN's p_threshold for approach / hold with slew)",
     )
     p.add_argument("--settings", type=SETTINGS, default=None, help="JSON list of StudyParams dicts (replaces --grid)")
     p.add_argument("--f-thre", type=cli.positive(1e5), default=SafetyParams().f_thre)

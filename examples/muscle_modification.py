@@ -18,7 +18,9 @@ steps on a copy of the arm, and is dangerous if a tension would pass ``f_thre``.
 ``--threshold validation`` [ours] sets each arm's ``p_threshold`` to the threshold of the
 grid at which its DAN's balanced accuracy is best on a third motion run without
 modification (another seed: never the compared motion), and runs the paper's 0.1 on the
-same arms and motion too (``paper_threshold`` in the metrics).
+same arms and motion too (``paper_threshold`` in the metrics). ``--p-threshold X`` sets one
+threshold for every arm instead of the paper's 0.1 (e.g. one chosen on another motion with
+``benchmarks/modification_study.py``).
 
 Writes ``OUT/metrics.json`` and ``OUT/modification.png``.
 """
@@ -87,6 +89,12 @@ def build_parser():
         "the paper's threshold on the same arms",
     )
     p.add_argument(
+        "--p-threshold",
+        type=cli.real(0.0, 1.0, lo_open=True),
+        default=None,
+        help="modification's p_threshold for every arm (default: the paper's 0.1); not with --threshold validation",
+    )
+    p.add_argument(
         "--dan-input",
         choices=["length", "length+tension"],
         default="length",
@@ -104,6 +112,8 @@ def parse_args(argv=None):
             "--judge lookahead is a 0/1 judge of muscle lengths: use it with --method approach or hold "
             "and --modify-space length"
         )
+    if args.p_threshold is not None and (args.threshold == "validation" or args.judge == "lookahead"):
+        p.error("--p-threshold sets the DAN's one threshold: not with --threshold validation or --judge lookahead")
     if args.judge == "lookahead" and args.threshold == "validation":
         p.error("--threshold validation chooses the DAN's threshold; the look-ahead judge has none (--judge dan)")
     args.saved = common.adopt(p, args)
@@ -124,7 +134,8 @@ def main(argv=None):
     dt = arm.plant.dt
     params = LoopParams(safety=SafetyParams(f_thre=args.f_thre, f_fault=max(400.0, 2 * args.f_thre)))
     c_loss = ModifyParams().c_loss if args.c_loss is None else args.c_loss
-    params = params.replace(modify=ModifyParams(c_loss=c_loss, slew=args.slew, method=args.method))
+    p_thr = ModifyParams().p_threshold if args.p_threshold is None else args.p_threshold
+    params = params.replace(modify=ModifyParams(c_loss=c_loss, p_threshold=p_thr, slew=args.slew, method=args.method))
 
     v_one, _ = common.initial_dan(
         arm, args.seed, noise_std=args.pretrain_noise, tension=args.dan_input == "length+tension"
@@ -199,6 +210,7 @@ def main(argv=None):
             "chunk": args.chunk,
             "auto_scale": args.auto_scale,
             "threshold": args.threshold,
+            "p_threshold": None if args.threshold == "validation" else float(params.modify.p_threshold),
         },
         **facts,
     }
