@@ -961,6 +961,12 @@ def merge(p, paths, out):
         result.update(merged, timing=timing)
     if "ceilings" not in result and "online" not in result:
         p.error("--merge: need the ceilings or the online learners")
+    # phases recorded on different machines: each one's device and date stay named (the same
+    # config is recorded again there, so its streams agree only to floating-point order)
+    runs = {r["config"]["phases"]: (r.get("device", "?"), r.get("date", "")[:10]) for r in parts}
+    if len(set(runs.values())) > 1:
+        result["device"] = "; ".join(f"{d} ({ph}, {day})" for ph, (d, day) in runs.items())
+        result["devices_by_phase"] = {ph: {"device": d, "date": day} for ph, (d, day) in runs.items()}
     result["config"]["phases"] = "all" if "ceilings" in result and "online" in result else result["config"]["phases"]
     _write(out, result, result["timing"])
     (out / "learnability.md").write_text(table(result))
