@@ -33,7 +33,10 @@ this study only]:
   every step (``l_ref`` itself moves < 2 mm per step in the random motion), so neither the
   search nor the snap back to ``l_ref`` when the flag clears can jump.
 
-With the defaults (``n_iter = 30``, everything else off) it is the library's modify step
+The gradient search is the library's :func:`dan_jax.modify.descend` (this study adds the
+projection for ``elongate`` / ``cap`` and sweeps ``n_iter`` and ``normalized`` as traced leaves),
+the walk is :func:`dan_jax.modify.approach`. With the defaults (``n_iter = 30``, everything else
+off) it is the library's modify step
 (checked at start-up against :func:`dan_jax.modify.modify`). The closed loop runs it as its
 pluggable modification (``LoopConfig(modifier=study_modify)``, with the stacked
 :class:`StudyParams` as ``LoopParams.modify``).
@@ -97,11 +100,6 @@ class StudyParams:
     max_iter: int = static(30)
 
 
-def _loss(h, l_safe, l_ref, sp):
-    dist = optax.safe_norm((l_ref - l_safe) / sp.length_unit, 1e-12)
-    return jnp.abs(h(l_safe)) + sp.c_loss * dist
-
-
 def _project(l, l_ref, sp):
     """Onto {l >= l_ref} (if elongate), then onto the ball ||l - l_ref|| <= cap: for a
     cone with apex l_ref and a ball centred there this is the projection onto the
@@ -114,28 +112,17 @@ def _project(l, l_ref, sp):
 
 
 def _line_search(h, l_ref, l_start, sp):
-    gammas = sp.gamma_max * jnp.arange(1, sp.n_batch + 1) / sp.n_batch
-    value_and_grad = jax.value_and_grad(lambda x: _loss(h, x, l_ref, sp))
-
-    def body(l, i):
-        L0, g = value_and_grad(l)
-        g = jnp.where(jnp.all(jnp.isfinite(g)), g, 0.0)
-        moves = -gammas[:, None] * g[None, :] * sp.length_unit**2
-        norms = jnp.linalg.norm(moves, axis=-1, keepdims=True)
-        moves = moves * jnp.minimum(1.0, sp.max_step / jnp.maximum(norms, 1e-12))
-        # normalized: the n_batch candidates span the trust region instead of all being clipped to it
-        frac = jnp.arange(1, sp.n_batch + 1)[:, None] / sp.n_batch
-        unit = -g[None, :] / jnp.maximum(jnp.linalg.norm(g), 1e-12)
-        moves = jnp.where(sp.normalized > 0.5, frac * sp.max_step * unit, moves)
-        cands = jax.vmap(lambda c: _project(c, l_ref, sp))(l[None, :] + moves)
-        Ls = jax.vmap(lambda c: _loss(h, c, l_ref, sp))(cands)
-        Ls = jnp.where(jnp.isfinite(Ls), Ls, jnp.inf)
-        best = jnp.argmin(Ls)
-        better = (Ls[best] < jnp.where(jnp.isfinite(L0), L0, jnp.inf)) & (i < sp.n_iter)
-        return jnp.where(better, cands[best], l), None
-
-    l, _ = jax.lax.scan(body, _project(l_start, l_ref, sp), jnp.arange(sp.max_iter))
-    return l
+    """The library's search (:func:`dan_jax.modify.descend`) with this study's projection,
+    traced ``n_iter`` and ``normalized`` candidates."""
+    return modify.descend(
+        lambda x: modify.loss(h, x, l_ref, sp),
+        _project(l_start, l_ref, sp),
+        sp.length_unit**2,
+        sp.max_step,
+        sp,
+        project=lambda c: _project(c, l_ref, sp),
+        normalized=sp.normalized > 0.5,
+    )
 
 
 def _approach(h, l_ref, l_start, sp):

@@ -57,7 +57,7 @@ def loss(h: Callable, l_safe, l_ref, params: ModifyParams) -> jax.Array:
     return jnp.abs(h(l_safe)) + params.c_loss * dist
 
 
-def _descend(
+def descend(
     objective: Callable,
     x_start,
     step_scale,
@@ -65,15 +65,22 @@ def _descend(
     params: ModifyParams,
     active=True,
     project: Callable = lambda x: x,
+    normalized=False,
 ) -> jax.Array:
     """Up to ``n_iter`` best-of-``n_batch`` gradient steps on ``objective`` from ``x_start``.
 
-    Candidates are ``project(x - gamma_k * step_scale * g)``, each move clipped to norm
-    ``max_step``. Stops once an iteration finds no lower objective: the next one would
-    compute the same gradient and the same candidates from the same point, so stopping
-    returns exactly what the remaining iterations would [ours, a latency lever].
-    ``active=False`` runs no iteration. Under ``vmap`` the ``while_loop`` runs while
-    *any* arm is still improving, so a batch with no flagged arm skips the search.
+    The search behind :func:`line_search` and :func:`modify_joint`, public so that studies
+    of its variants run this code rather than a copy. Candidates are
+    ``project(x - gamma_k * step_scale * g)``, ``gamma_k = gamma_max k / n_batch``, each
+    move clipped to norm ``max_step``; ``normalized`` (may be traced) makes candidate ``k``
+    move ``k / n_batch * max_step`` along ``-g / |g|`` instead, so the ``n_batch`` moves
+    span the trust region even where every ``gamma_k`` move would be clipped to it. Stops
+    once an iteration finds no lower objective: the next one would compute the same
+    gradient and the same candidates from the same point, so stopping returns exactly
+    what the remaining iterations would [ours, a latency lever]. ``active=False`` runs no
+    iteration. Under ``vmap`` the ``while_loop`` runs while *any* arm is still improving,
+    so a batch with no flagged arm skips the search. ``params`` needs ``gamma_max``,
+    ``n_batch`` (static) and ``n_iter`` (may be traced).
     """
     gammas = params.gamma_max * jnp.arange(1, params.n_batch + 1) / params.n_batch
     value_and_grad = jax.value_and_grad(objective)
@@ -85,6 +92,10 @@ def _descend(
         moves = -gammas[:, None] * g[None, :] * step_scale
         norms = jnp.linalg.norm(moves, axis=-1, keepdims=True)
         moves = moves * jnp.minimum(1.0, max_step / jnp.maximum(norms, 1e-12))
+        if normalized is not False:  # the library's own searches never trace this branch
+            frac = jnp.arange(1, params.n_batch + 1)[:, None] / params.n_batch
+            unit = -g[None, :] / jnp.maximum(jnp.linalg.norm(g), 1e-12)
+            moves = jnp.where(normalized, frac * max_step * unit, moves)
         cands = jax.vmap(project)(x[None, :] + moves)
         Ls = jax.vmap(objective)(cands)
         Ls = jnp.where(jnp.isfinite(Ls), Ls, jnp.inf)
@@ -102,14 +113,12 @@ def _descend(
 
 
 def line_search(h: Callable, l_ref, l_start, params: ModifyParams, active=True) -> jax.Array:
-    """The paper's search in muscle-length space from ``l_start`` (see :func:`_descend`).
+    """The paper's search in muscle-length space from ``l_start`` (see :func:`descend`).
 
     The gradient is per ``length_unit``; a step of gamma in those units is
     ``gamma * length_unit`` mm, hence the ``length_unit**2`` scale.
     """
-    return _descend(
-        lambda x: loss(h, x, l_ref, params), l_start, params.length_unit**2, params.max_step, params, active
-    )
+    return descend(lambda x: loss(h, x, l_ref, params), l_start, params.length_unit**2, params.max_step, params, active)
 
 
 def approach(h: Callable, l_ref, l_start, params: ModifyParams) -> jax.Array:
@@ -221,7 +230,7 @@ def modify_joint(
     length = lambda th: muscle_length(th, f_target)  # noqa: E731
     objective = lambda th: loss(h, length(th), l_ref, params)  # noqa: E731
     theta0 = jnp.where(ok, theta_ref, jnp.clip(jnp.zeros_like(theta_ref), lower, upper))
-    theta = _descend(
+    theta = descend(
         objective, theta0, 1.0, params.max_step_joint, params, active=run, project=lambda th: jnp.clip(th, lower, upper)
     )
     l_new = length(theta)

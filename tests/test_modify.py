@@ -210,3 +210,14 @@ def test_bad_method_refused():
         ModifyParams(method="teleport")
     with pytest.raises(ValueError, match="slew"):
         ModifyParams(slew=0.0)
+
+
+def test_normalized_candidates_span_the_trust_region():
+    """descend(normalized=True) tries k/n_batch of max_step, where every gamma_k move clips to it."""
+    objective = lambda x: (x[0] + 0.45) ** 2  # noqa: E731  (minimum 0.45 below the start)
+    p = ModifyParams(gamma_max=100.0, max_step=2.0)
+    x0 = jnp.zeros(1)
+    clipped = modify.descend(objective, x0, 1.0, p.max_step, p)
+    spanned = modify.descend(objective, x0, 1.0, p.max_step, p, normalized=True)
+    assert float(clipped[0]) == 0.0  # all ten moves are the same 2-unit step, each worse: stays
+    np.testing.assert_allclose(float(spanned[0]), -0.4, atol=1e-6)  # the best of -0.2, -0.4, ..., -2
