@@ -210,7 +210,12 @@ def main(argv=None):
             "chunk": args.chunk,
             "auto_scale": args.auto_scale,
             "threshold": args.threshold,
-            "p_threshold": None if args.threshold == "validation" else float(params.modify.p_threshold),
+            # the DAN's one threshold (per arm: p_threshold_per_arm; the look-ahead judge has none)
+            "p_threshold": (
+                None
+                if args.threshold == "validation" or args.judge == "lookahead"
+                else float(params.modify.p_threshold)
+            ),
         },
         **facts,
     }

@@ -182,6 +182,16 @@ def test_modification_threshold_from_validation_needs_the_dan_judge(capsys):
     assert mm.parse_args(["--threshold", "validation"]).threshold == "validation"
 
 
+def test_one_modification_threshold_excludes_the_others(capsys):
+    """--p-threshold is the DAN's one threshold: refused with --threshold validation or the look-ahead judge."""
+    mm = _load("examples/muscle_modification.py")
+    err = _refused(mm, ["--p-threshold", "0.05", "--threshold", "validation"], capsys)
+    assert "--p-threshold" in err and "--threshold validation" in err
+    err = _refused(mm, ["--p-threshold", "0.05", "--judge", "lookahead", "--method", "approach"], capsys)
+    assert "--p-threshold" in err and "--judge lookahead" in err
+    assert mm.parse_args(["--p-threshold", "0.05"]).p_threshold == 0.05
+
+
 def test_huge_and_negative_counts_are_refused(capsys):
     ol = _load("examples/online_learning.py")
     for argv in (["--arms", "10000000000"], ["--arms", "-3"], ["--seconds", "1e300"], ["--seconds", "inf"]):
