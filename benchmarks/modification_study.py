@@ -130,12 +130,6 @@ def _approach(h, l_ref, l_start, sp):
     return modify.approach(h, l_ref, l_start, ModifyParams(p_threshold=sp.p_threshold, n_iter=sp.max_iter))
 
 
-def _masked_mean(x, mask):
-    """Per row, the mean of ``x`` where ``mask`` (NaN for a row with no such step)."""
-    n = mask.sum(-1)
-    return np.where(n > 0, (x * mask).sum(-1) / np.maximum(n, 1), np.nan)
-
-
 def study_modify(h, l_ref, l_current, sp: StudyParams):
     """:func:`dan_jax.modify.modify` with this study's knobs (same signature/outputs)."""
     l_ref = jnp.asarray(l_ref, jnp.float32)
@@ -384,7 +378,7 @@ class Collector:
                 "move_mm_unmodified_steps_mean": float(dist[j][~m].mean()) if (~m).any() else None,
                 # as muscle_modification.py's mod_dist_safe_steps_mean: per arm over the steps the off
                 # run is safe at, then the mean over arms
-                "move_mm_safe_steps_mean": float(np.nanmean(_masked_mean(dist[j], ~base))),
+                "move_mm_safe_steps_mean": experiments.spread(experiments.masked_mean(dist[j], ~base))["mean"],
                 "introduced_within_0.5s_of_modification": float(
                     (~base & lab[j] & recent[j]).sum() / max((~base & lab[j]).sum(), 1)
                 ),

@@ -229,6 +229,15 @@ def spread(x) -> dict:
     }
 
 
+def masked_mean(x, mask) -> np.ndarray:
+    """Per row (arm), the mean of ``x`` over the last axis where ``mask``; NaN for a row with
+    no such step. Values outside the mask are ignored, NaN ones too."""
+    x, mask = np.asarray(x), np.asarray(mask, bool)
+    n = mask.sum(-1)
+    total = np.where(mask, x, 0.0).sum(-1)
+    return np.where(n > 0, total / np.maximum(n, 1), np.nan)
+
+
 def summarize(tally: Tally, seconds: float) -> dict[str, Any]:
     """Per-arm scores reduced to mean/spread, plus the never-danger baseline."""
     s = tally.scores()

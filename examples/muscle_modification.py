@@ -270,7 +270,6 @@ def compared(without, with_, eval_s) -> dict:
     safe_steps = np.asarray(rec_wo.label) < 0.5  # steps that were safe without modification
     dist = np.asarray(rec_w.mod_dist)
     mod = np.asarray(rec_w.modified)
-    per_arm = lambda x, m: np.array([x[i][m[i]].mean() if m[i].any() else np.nan for i in range(x.shape[0])])  # noqa: E731
     return {
         "danger_fraction_without": experiments.spread(t_wo.danger / t_wo.steps),
         "danger_fraction_with": experiments.spread(t_w.danger / t_w.steps),
@@ -282,9 +281,9 @@ def compared(without, with_, eval_s) -> dict:
         "episodes_per_300s_without": experiments.spread(t_wo.episodes * 300 / eval_s),
         "episodes_per_300s_with": experiments.spread(t_w.episodes * 300 / eval_s),
         "modified_fraction": experiments.spread(t_w.modified / t_w.steps),
-        "mod_dist_safe_steps_mean": experiments.spread(per_arm(dist, safe_steps)),
+        "mod_dist_safe_steps_mean": experiments.spread(experiments.masked_mean(dist, safe_steps)),
         "mod_dist_safe_steps_max": float(dist[safe_steps].max()) if safe_steps.any() else None,
-        "mod_dist_modified_steps_mean": experiments.spread(per_arm(dist, mod)),
+        "mod_dist_modified_steps_mean": experiments.spread(experiments.masked_mean(dist, mod)),
         "mod_dist_modified_steps_max": float(dist[mod].max()) if mod.any() else None,
         "peak_tension_without": experiments.spread(t_wo.peak_tension),
         "peak_tension_with": experiments.spread(t_w.peak_tension),

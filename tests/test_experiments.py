@@ -87,3 +87,12 @@ def test_stream_rows_take_only_the_chosen_arms_segments_and_labels():
     rows_x, rows_p = experiments.stream_rows(x, p, arms=[0, 2], segments=[1, 3], stride=2)
     assert set(rows_x[:, 0].tolist()) == {0.0, 2.0} and set(rows_x[:, 1].tolist()) == {1.0, 3.0}
     assert len(rows_p) == 2 * 2 * 3 - 1 and np.all(np.isfinite(rows_p))
+
+
+def test_masked_mean_per_arm_ignores_unmasked_values():
+    """masked_mean: per row over the masked steps; NaN outside the mask ignored; an empty row is NaN."""
+    x = np.array([[1.0, 2.0, np.nan, 4.0], [5.0, 6.0, 7.0, 8.0]])
+    mask = np.array([[True, False, False, True], [False, False, False, False]])
+    m = experiments.masked_mean(x, mask)
+    assert m[0] == 2.5
+    assert np.isnan(m[1])
