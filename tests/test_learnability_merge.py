@@ -10,8 +10,8 @@ import pytest
 from dan_jax.testing import load_script
 
 ROOT = Path(__file__).resolve().parents[1]
-CEILINGS = ROOT / "benchmarks" / "results" / "learnability_h100_256arms_7x300s_ceilings.json"
-LEARNERS = ROOT / "benchmarks" / "results" / "learnability_cpu_16arms_7x60s.json"
+#: the learners' keys of a learnability.json (the rest is the recording's and the ceilings')
+LEARNER_KEYS = ("online", "kernel_grid", "online_times_s", "replay_timing")
 
 
 @pytest.fixture(scope="module")
@@ -19,37 +19,46 @@ def script():
     return load_script(ROOT / "benchmarks" / "learnability.py")
 
 
-def _parts(tmp_path, learners_config=None):
-    """The committed ceilings file, and a learners file of the same config from another device."""
-    c = json.loads(CEILINGS.read_text())
-    o = json.loads(LEARNERS.read_text())
-    part = {k: v for k, v in o.items() if k not in ("ceilings", "causes")}
-    part["config"] = dict(learners_config or c["config"], phases="learners")
-    part.update(device="gpu:another", date="2026-12-22T05:00:00+00:00")
+@pytest.fixture(scope="module")
+def whole() -> dict:
+    """Any committed result of a whole run (ceilings and learners in one file)."""
+    for path in sorted((ROOT / "benchmarks" / "results").glob("learnability_*.json")):
+        r = json.loads(path.read_text())
+        if "ceilings" in r and "online" in r:
+            return r
+    pytest.fail("no committed learnability result holds both the ceilings and the online learners")
+
+
+def _parts(whole, tmp_path, learners_config=None):
+    """The run split into its ceilings and learners phases, the learners from another device."""
+    ceil = {k: v for k, v in whole.items() if k not in LEARNER_KEYS}
+    ceil["config"] = dict(whole["config"], phases="ceilings")
+    learn = {k: v for k, v in whole.items() if k not in ("ceilings", "causes")}
+    learn["config"] = dict(learners_config or whole["config"], phases="learners")
+    learn.update(device="gpu:another", date="2026-12-22T05:00:00+00:00")
     a, b = tmp_path / "c.json", tmp_path / "l.json"
-    a.write_text(json.dumps(c))
-    b.write_text(json.dumps(part))
+    a.write_text(json.dumps(ceil))
+    b.write_text(json.dumps(learn))
     return a, b
 
 
-def test_merge_names_each_phase_device(script, tmp_path):
-    """Phases run on two machines: the merged result names both devices and dates."""
-    a, b = _parts(tmp_path)
+def test_merge_names_each_phase_device(script, whole, tmp_path):
+    """Phases run on two machines: the merged result holds both and names both devices and dates."""
+    a, b = _parts(whole, tmp_path)
     script.main(["--merge", str(a), str(b), "--out", str(tmp_path / "m")])
     r = json.loads((tmp_path / "m" / "learnability.json").read_text())
     assert r["config"]["phases"] == "all"
     assert r["devices_by_phase"] == {
-        "ceilings": {"device": "gpu:NVIDIA H100 80GB HBM3", "date": "2026-12-21"},
+        "ceilings": {"device": whole["device"], "date": whole["date"][:10]},
         "learners": {"device": "gpu:another", "date": "2026-12-22"},
     }
-    assert "H100" in r["device"] and "gpu:another" in r["device"]
-    assert "ceilings" in r and "online" in r
+    assert whole["device"] in r["device"] and "gpu:another" in r["device"]
+    assert r["ceilings"] == whole["ceilings"] and r["online"] == whole["online"]
 
 
-def test_merge_refuses_files_of_other_configs(script, tmp_path):
+def test_merge_refuses_files_of_other_configs(script, whole, tmp_path):
     """Files of different configs are not merged (exit 2, nothing written)."""
-    c = json.loads(CEILINGS.read_text())["config"]
-    a, b = _parts(tmp_path, learners_config=dict(c, arms=c["arms"] // 2))
+    a, b = _parts(whole, tmp_path, learners_config=dict(whole["config"], arms=whole["config"]["arms"] + 1))
     with pytest.raises(SystemExit) as e:
         script.main(["--merge", str(a), str(b), "--out", str(tmp_path / "m")])
     assert e.value.code == 2
