@@ -484,6 +484,7 @@ def dan_curves(args, rec, labels, arm, key, x, ps, xva, xte, base, snaps, times,
     print(f"  fleet prior: 2 folds, {len(lp)} rows each ({t_prior:.0f} s)", flush=True)
 
     paper, balanced = OnlineParams(), OnlineParams(balance=1.0)
+    wide_prior = jax.tree.map(lambda a: np.asarray(a), network.with_tension(prior))
     # (input, variants): one replay per group (one buffer size, one input width)
     groups = [
         (
@@ -495,6 +496,12 @@ def dan_curves(args, rec, labels, arm, key, x, ps, xva, xte, base, snaps, times,
                 ("fleet_prior+balanced", balanced, prior, ps["paper"]),
                 ("label=tension", paper, base, ps["tension"]),
                 ("label=within", paper, base, ps["within"]),
+                # keeping the prior: the paper's rule unlearns it within ~100 own rows, so
+                # never update (n_thre >= n_max), or update at a lower rate
+                ("fleet_prior,frozen", OnlineParams(n_thre=paper.n_max), prior, ps["paper"]),
+                ("fleet_prior,lr=0.003", OnlineParams(learning_rate=0.003), prior, ps["paper"]),
+                ("fleet_prior,lr=0.001", OnlineParams(learning_rate=0.001), prior, ps["paper"]),
+                ("fleet_prior,balanced,lr=0.001", OnlineParams(balance=1.0, learning_rate=0.001), prior, ps["paper"]),
             ],
         ),
         ("l", [("n_max=300", OnlineParams(n_max=300), base, ps["paper"])]),
@@ -507,6 +514,13 @@ def dan_curves(args, rec, labels, arm, key, x, ps, xva, xte, base, snaps, times,
                 ("input=l+f", paper, wide, ps["paper"]),
                 ("input=l+f,balanced", balanced, wide, ps["paper"]),
                 ("input=l+f,label=tension", paper, wide, ps["tension"]),
+                ("input=l+f,fleet_prior,balanced", balanced, wide_prior, ps["paper"]),
+                (
+                    "input=l+f,fleet_prior,balanced,lr=0.003",
+                    OnlineParams(balance=1.0, learning_rate=0.003),
+                    wide_prior,
+                    ps["paper"],
+                ),
             ],
         ),
     ]
@@ -641,7 +655,7 @@ def table(result) -> str:
     lines = [
         f"Test motion: {cfg['segment_seconds']:g} s per arm, {cfg['arms']} arms, "
         f"label `dl > 0` (the paper's), input `l` unless named (`l+f`: with the tension measured before the command); "
-        f"device {result['device']}, {result.get('date', '')[:10]}.",
+        f"device {result['device']}" + ("." if "devices_by_phase" in result else f", {result.get('date', '')[:10]}."),
         "",
         "| | agreement @0.1 | balanced acc. @0.1 | recall @0.1 | precision @0.1 | ROC-AUC | PR-AUC |",
         "|---|---:|---:|---:|---:|---:|---:|",
@@ -665,7 +679,8 @@ def table(result) -> str:
     last = len(t) - 1
     if t and "paper" in c:
         names = [n for n in c if c[n]["label"] == "paper" and n != "kernel_peer"]
-        best = max(names, key=lambda n: c[n]["balanced@t"][i300] or 0.0)
+        # chosen on the validation motion, so the test motion's row is not a selection on it
+        best = max(names, key=lambda n: c[n].get("val_balanced@own", c[n]["balanced@t"])[i300] or 0.0)
         rows += [
             (f"ours, paper rule, {t[i300]:g} s", "paper", i300),
             (f"ours, paper rule, {t[last]:g} s", "paper", last),
@@ -967,6 +982,7 @@ def merge(p, paths, out):
     if len(set(runs.values())) > 1:
         result["device"] = "; ".join(f"{d} ({ph}, {day})" for ph, (d, day) in runs.items())
         result["devices_by_phase"] = {ph: {"device": d, "date": day} for ph, (d, day) in runs.items()}
+    result["commands_by_phase"] = {r["config"]["phases"]: r.get("command", "?") for r in parts}
     result["config"]["phases"] = "all" if "ceilings" in result and "online" in result else result["config"]["phases"]
     _write(out, result, result["timing"])
     (out / "learnability.md").write_text(table(result))

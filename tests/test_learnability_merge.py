@@ -53,6 +53,7 @@ def test_merge_names_each_phase_device(script, whole, tmp_path):
         "learners": {"device": "gpu:another", "date": "2026-12-22"},
     }
     assert whole["device"] in r["device"] and "gpu:another" in r["device"]
+    assert set(r["commands_by_phase"]) == {"ceilings", "learners"}
     assert r["ceilings"] == whole["ceilings"] and r["online"] == whole["online"]
 
 
