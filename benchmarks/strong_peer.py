@@ -537,6 +537,34 @@ def main(argv=None):
     m = info.n_muscles
     theta0, wire0 = np.asarray(arm.theta0), np.asarray(arm.wire0)
     rows = []
+    # impure: the result is written after every arm count, so a run stopped by a time limit keeps the finished rows
+    facts = bench.facts()
+    res = {
+        **facts,
+        "jax_device": facts["device"],  # JAX only generated the commands and the initial DAN
+        "device": f"{device.type}:{torch.cuda.get_device_name(device) if device.type == 'cuda' else peer_lib.cpu_name()}",
+        "cpu": peer_lib.cpu_name(),
+        "usable_cpu_cores": n_cores,
+        "physics_threads": n_workers,
+        "torch_threads": torch.get_num_threads(),
+        "versions": peer_lib.versions(),
+        "command": shlex.join(["python", "benchmarks/strong_peer.py", *argv]),
+        "config": {
+            "arms": args.arms,
+            "steps": args.steps,
+            "warmup": args.warmup,
+            "physics_repeats": args.physics_repeats,
+            "pretrain_epochs": args.pretrain_epochs,
+            "flag_share": args.flag_share,
+            "seed": args.seed,
+            "n_muscles": m,
+            "substeps": info.substeps,
+            "control_dt_s": info.control_dt,
+        },
+        "setup_s": {"commands_jax": t_cmd, "pretrain_jax": t_pre},
+        "dan_copy_max_abs_err": copy_err,
+        "rows": rows,
+    }
     with ThreadPoolExecutor(max(1, n_workers - 1), thread_name_prefix="physics") as pool:
         print(
             f"strong peer: torch {torch.__version__} eager on {device}, {torch.get_num_threads()} torch threads, "
@@ -594,34 +622,8 @@ def main(argv=None):
             for k, x in zip(PHASES, phases):
                 print(f"         {k:>12} {x / args.steps * 1e3:9.3f} ms/step")
             print(f"         one update of all {n} arms on full buffers: {np.median(upd) * 1e3:.1f} ms")
+            bench.write(args.out, "strong_peer.json", res)
 
-    facts = bench.facts()
-    res = {
-        **facts,
-        "jax_device": facts["device"],  # JAX only generated the commands and the initial DAN
-        "device": f"{device.type}:{torch.cuda.get_device_name(device) if device.type == 'cuda' else peer_lib.cpu_name()}",
-        "cpu": peer_lib.cpu_name(),
-        "usable_cpu_cores": n_cores,
-        "physics_threads": n_workers,
-        "torch_threads": torch.get_num_threads(),
-        "versions": peer_lib.versions(),
-        "command": shlex.join(["python", "benchmarks/strong_peer.py", *argv]),
-        "config": {
-            "arms": args.arms,
-            "steps": args.steps,
-            "warmup": args.warmup,
-            "physics_repeats": args.physics_repeats,
-            "pretrain_epochs": args.pretrain_epochs,
-            "flag_share": args.flag_share,
-            "seed": args.seed,
-            "n_muscles": m,
-            "substeps": info.substeps,
-            "control_dt_s": info.control_dt,
-        },
-        "setup_s": {"commands_jax": t_cmd, "pretrain_jax": t_pre},
-        "dan_copy_max_abs_err": copy_err,
-        "rows": rows,
-    }
     path = bench.write(args.out, "strong_peer.json", res)
     if path:
         print(f"wrote {path}")
