@@ -97,6 +97,41 @@ def init(key: jax.Array, variables, params: OnlineParams = OnlineParams()) -> On
     )
 
 
+def prefill(state: OnlineState, l, p) -> OnlineState:
+    """The buffer filled with ``k`` given rows before any data of the arm's own [ours].
+
+    Rehearsal for a prior: the paper's rule keeps only the rows the DAN got wrong, so
+    its first updates fit a handful of the prior's mistakes and forget what the prior
+    knew. Rows labelled on *other* arms (e.g. those a :func:`dan_jax.pretrain.fleet_prior`
+    was trained on) keep that evidence in every update until the arm's own rows replace
+    them (oldest first, or with ``balance`` the majority class's oldest).
+
+    Args:
+      state: a fresh learner (:func:`init`); its buffer is overwritten.
+      l: (k, m) [mm] rows (or the DAN's inputs), ``1 <= k <= n_max``.
+      p: (k,) their labels in [0, 1].
+
+    The buffer then holds ``k`` rows, with no last kept command (``c_diff`` starts fresh)
+    and no update pending; :func:`update_pending` will not run before the arm keeps a
+    datum of its own.
+    """
+    n_max, m = state.buffer_l.shape
+    l = jnp.asarray(l, jnp.float32)
+    p = jnp.asarray(p, jnp.float32)
+    if l.ndim != 2 or l.shape[1] != m or not 1 <= l.shape[0] <= n_max or p.shape != l.shape[:1]:
+        raise ValueError(f"l must be (k, {m}) with 1 <= k <= n_max={n_max} and p (k,), got {l.shape}, {p.shape}")
+    k = l.shape[0]
+    return state._replace(
+        buffer_l=state.buffer_l.at[:k].set(l),
+        buffer_p=state.buffer_p.at[:k].set(p),
+        stamp=state.stamp.at[:k].set(jnp.arange(1, k + 1, dtype=jnp.int32)),
+        count=jnp.asarray(k, jnp.int32),
+        head=jnp.asarray(k % n_max, jnp.int32),
+        has_last=jnp.zeros((), bool),
+        pending=jnp.zeros((), bool),
+    )
+
+
 def should_keep(l, p, p_pred, state: OnlineState, params: OnlineParams) -> jax.Array:
     """The paper's accumulation rule (both mismatch conditions and ``c_diff``)."""
     danger = p > 0.5

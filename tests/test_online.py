@@ -66,6 +66,33 @@ def test_fifo_drops_oldest():
     assert kept == [float(far(i)[0]) for i in range(3, 11)]
 
 
+def test_prefill_rows_are_dropped_first():
+    """A prefilled buffer counts its rows; the arm's own rows then replace the oldest prefilled row first."""
+    p = SMALL.replace(n_thre=100)
+    step = jax.jit(online.step, static_argnames=("config",))
+    seeds = jnp.stack([jnp.full((M,), -1.0 - i) for i in range(5)])  # 5 rows, unlike any far(i)
+    s = online.prefill(fresh(p), seeds, jnp.array([1.0, 0.0, 1.0, 0.0, 1.0]))
+    assert int(s.count) == 5 and not bool(s.pending) and not bool(s.has_last)
+    for i in range(5):  # 3 fill the buffer, 2 replace the two oldest prefilled rows
+        s, _ = step(far(i), jnp.float32(0.0), s, p, p_pred=jnp.float32(0.5))
+    kept = sorted(float(x) for x in s.buffer_l[:, 0])
+    assert kept == sorted([-3.0, -4.0, -5.0] + [float(far(i)[0]) for i in range(5)])
+
+
+def test_prefill_then_own_datum_updates(step):
+    """Past n_thre by prefill alone nothing updates; the arm's first kept datum does."""
+    s = online.prefill(fresh(), jnp.stack([far(i) for i in range(4)]), jnp.array([1.0, 0.0, 1.0, 0.0]))
+    s, info = step(far(9), jnp.float32(1.0), s, SMALL, p_pred=jnp.float32(0.5))
+    assert bool(info.added) and bool(info.updated) and int(s.count) == 5
+
+
+@pytest.mark.parametrize("k,width", [(0, M), (9, M), (3, M + 1)])
+def test_prefill_rejects_bad_rows(k, width):
+    """No rows, more rows than n_max, or rows of the wrong width: a ValueError naming the shapes."""
+    with pytest.raises(ValueError, match="n_max=8"):
+        online.prefill(fresh(), jnp.zeros((k, width)), jnp.zeros((k,)))
+
+
 def test_balanced_buffer_keeps_the_minority_class():
     """With balance=1 a full buffer drops the majority class's oldest row, never a rare danger row."""
     p = SMALL.replace(n_thre=100, balance=1.0)
