@@ -404,19 +404,41 @@ def stream(rec, labels, S):
 
 
 def replay_dan(variants, x, window):
-    """variants: [(name, OnlineParams, variables (A, ...), p (A, T_stream))] of one n_max."""
+    """variants: [(name, OnlineParams, variables (A, ...), p (A, T_stream)[, (seed_x (A, k, d), seed_p (A, k))])]
+    of one n_max; the optional rows prefill each arm's buffer (:func:`dan_jax.online.prefill`)."""
     n_max = variants[0][1].n_max
     if any(v[1].n_max != n_max for v in variants):
         raise ValueError("one replay group shares one n_max (a static buffer size)")
     params = jax.tree.map(lambda *a: jnp.stack([jnp.asarray(v, jnp.float32) for v in a]), *[v[1] for v in variants])
     A = x.shape[0]
     keys = jax.random.split(jax.random.key(7), A)  # the same learner keys for every variant: paired runs
-    v = jax.tree.map(lambda *a: jnp.stack(a), *[vv[2] for vv in variants])
-    states = jax.jit(
-        jax.vmap(jax.vmap(lambda k, vv, pr: online.init(k, vv, pr), in_axes=(0, 0, None)), in_axes=(None, 0, 0))
-    )(keys, v, params)
+    init = jax.jit(jax.vmap(lambda k, vv, pr: online.init(k, vv, pr), in_axes=(0, 0, None)))
+    fill = jax.jit(jax.vmap(online.prefill))
+    per_variant = []
+    for vi, variant in enumerate(variants):
+        st = init(keys, variant[2], jax.tree.map(lambda a: a[vi], params))
+        per_variant.append(fill(st, *variant[4]) if len(variant) > 4 else st)
+    states = jax.tree.map(lambda *a: jnp.stack(a), *per_variant)
     p = jnp.asarray(np.stack([vv[3] for vv in variants]))
     return states, params, p
+
+
+def _seed_rows(rng, x_rows, p_rows, n_arms, k):
+    """``k`` rows per arm from another fold's labelled rows, half of them dangerous (drawn
+    with replacement where a class has fewer): rehearsal rows for a fleet prior."""
+    danger, safe = np.flatnonzero(p_rows > 0.5), np.flatnonzero(p_rows <= 0.5)
+    n_d = k // 2 if len(danger) else 0
+    idx = np.concatenate(
+        [
+            rng.choice(danger, (n_arms, n_d), replace=len(danger) < n_d * n_arms)
+            if n_d
+            else np.zeros((n_arms, 0), int),
+            rng.choice(safe, (n_arms, k - n_d), replace=len(safe) < (k - n_d) * n_arms),
+        ],
+        axis=1,
+    )
+    idx = np.take_along_axis(idx, rng.permuted(np.tile(np.arange(k), (n_arms, 1)), axis=1), axis=1)
+    return x_rows[idx].astype(np.float32), p_rows[idx].astype(np.float32)
 
 
 def run_replay(learner, states, x, p, params, snaps, window):
@@ -463,10 +485,22 @@ def dan_curves(args, rec, labels, arm, key, x, ps, xva, xte, base, snaps, times,
     # fleet prior: 2 folds; each arm starts from the prior of the other fold's streams (training part)
     t0 = time.perf_counter()
     prior = jax.tree.map(lambda a: np.array(a), base)
+    # rehearsal rows [ours]: each arm's buffer prefilled with rows of the other fold (its prior's data)
+    rng, k_seed = np.random.default_rng(args.seed + 4), 500
+    seeds = {"l": [np.zeros((A, k_seed, x.shape[-1]), np.float32), np.zeros((A, k_seed), np.float32)]}
+    seeds["l+f"] = [np.zeros((A, k_seed, 2 * x.shape[-1]), np.float32), seeds["l"][1].copy()]
+    train_segs = list(range(S - 2))
+    t_idx = np.arange(0, rec["l"].shape[2], args.prior_stride)
+    l_train = rec["l"][:, : S - 2, t_idx]  # the prior's rows only: (A, S - 2, T / stride, m)
+    f_prev = rec["f"][:, : S - 2, np.maximum(t_idx - 1, 0)]  # the tension before each (as features())
+    p_train = labels["paper"][:, : S - 2, t_idx]
+    prior_lf = None
     for prior_arms, eval_arms in experiments.fleet_folds(A, 2):
-        lx, lp = experiments.stream_rows(
-            rec["l"], labels["paper"], prior_arms, list(range(S - 2)), stride=args.prior_stride
-        )
+        lx, lp = experiments.stream_rows(rec["l"], labels["paper"], prior_arms, train_segs, stride=args.prior_stride)
+        rows = {}
+        for kind, xx in (("l", l_train), ("l+f", np.concatenate([l_train, f_prev], -1))):
+            rows[kind] = experiments.stream_rows(xx, p_train, prior_arms, list(range(len(train_segs))))
+            seeds[kind][0][eval_arms], seeds[kind][1][eval_arms] = _seed_rows(rng, *rows[kind], len(eval_arms), k_seed)
         key, k = jax.random.split(key)
         v, _ = jax.jit(
             lambda kk: pretrain.fleet_prior(
@@ -480,11 +514,31 @@ def dan_curves(args, rec, labels, arm, key, x, ps, xva, xte, base, snaps, times,
         )(k)
         for leaf_p, leaf_v in zip(jax.tree.leaves(prior), jax.tree.leaves(v)):
             leaf_p[eval_arms] = np.asarray(leaf_v)
+        # [ours] a fleet prior on l + tension: the widened l prior fitted on the same arms' [l, f] rows
+        key, k = jax.random.split(key)
+        fx, fp = (jnp.asarray(a) for a in rows["l+f"])
+        v_lf, _ = jax.jit(
+            lambda kk: pretrain.fit(
+                kk,
+                network.with_tension(v),
+                fx,
+                fp,
+                FitParams(batch_size=4 * args.batch, epochs=_epochs_for(len(fp), 4 * args.batch, args.epochs)),
+            )
+        )(k)
+        if prior_lf is None:
+            prior_lf = jax.tree.map(lambda a: np.zeros((A,) + a.shape, a.dtype), v_lf)
+        for leaf_p, leaf_v in zip(jax.tree.leaves(prior_lf), jax.tree.leaves(v_lf)):
+            leaf_p[eval_arms] = np.asarray(leaf_v)
     t_prior = time.perf_counter() - t0
-    print(f"  fleet prior: 2 folds, {len(lp)} rows each ({t_prior:.0f} s)", flush=True)
+    print(f"  fleet priors (l; l + f): 2 folds, {len(lp)} rows each ({t_prior:.0f} s)", flush=True)
 
     paper, balanced = OnlineParams(), OnlineParams(balance=1.0)
     wide_prior = jax.tree.map(lambda a: np.asarray(a), network.with_tension(prior))
+
+    def seeded(kind, k):
+        return seeds[kind][0][:, :k], seeds[kind][1][:, :k]
+
     # (input, variants): one replay per group (one buffer size, one input width)
     groups = [
         (
@@ -502,10 +556,32 @@ def dan_curves(args, rec, labels, arm, key, x, ps, xva, xte, base, snaps, times,
                 ("fleet_prior,lr=0.003", OnlineParams(learning_rate=0.003), prior, ps["paper"]),
                 ("fleet_prior,lr=0.001", OnlineParams(learning_rate=0.001), prior, ps["paper"]),
                 ("fleet_prior,balanced,lr=0.001", OnlineParams(balance=1.0, learning_rate=0.001), prior, ps["paper"]),
+                # or rehearse it: the buffer starts with other arms' rows (online.prefill)
+                ("fleet_prior,rehearsal=50", paper, prior, ps["paper"], seeded("l", 50)),
+                ("fleet_prior,balanced,rehearsal=50", balanced, prior, ps["paper"], seeded("l", 50)),
             ],
         ),
         ("l", [("n_max=300", OnlineParams(n_max=300), base, ps["paper"])]),
-        ("l", [("n_max=1000", OnlineParams(n_max=1000), base, ps["paper"])]),
+        (
+            "l",
+            [
+                ("n_max=1000", OnlineParams(n_max=1000), base, ps["paper"]),
+                (
+                    "fleet_prior,n_max=1000,rehearsal=500",
+                    OnlineParams(n_max=1000),
+                    prior,
+                    ps["paper"],
+                    seeded("l", 500),
+                ),
+                (
+                    "fleet_prior,balanced,n_max=1000,rehearsal=500",
+                    OnlineParams(n_max=1000, balance=1.0),
+                    prior,
+                    ps["paper"],
+                    seeded("l", 500),
+                ),
+            ],
+        ),
         # [ours] the DAN on [l, f before the command] (LoopConfig(dan_input="length+tension")),
         # from the same pretrained DAN with zero tension weights
         (
@@ -521,6 +597,15 @@ def dan_curves(args, rec, labels, arm, key, x, ps, xva, xte, base, snaps, times,
                     wide_prior,
                     ps["paper"],
                 ),
+                ("input=l+f,fleet_prior=l+f,frozen", OnlineParams(n_thre=paper.n_max), prior_lf, ps["paper"]),
+                ("input=l+f,fleet_prior=l+f,balanced", balanced, prior_lf, ps["paper"]),
+                (
+                    "input=l+f,fleet_prior,balanced,rehearsal=50",
+                    balanced,
+                    wide_prior,
+                    ps["paper"],
+                    seeded("l+f", 50),
+                ),
             ],
         ),
     ]
@@ -532,7 +617,7 @@ def dan_curves(args, rec, labels, arm, key, x, ps, xva, xte, base, snaps, times,
         res, wall = run_replay(learner, states, xs, p, params, snaps, args.window)
         timing["+".join(g[0] for g in group)] = {"wall_s": wall, "iterations_max": int(np.max(res.iterations))}
         print(f"  replay {[g[0] for g in group]}: {wall:.0f} s, {int(np.max(res.iterations))} iterations", flush=True)
-        for vi, (name, _, _, _) in enumerate(group):
+        for vi, (name, *_) in enumerate(group):
             lab = dict(kv.split("=") for kv in name.split(",") if "=" in kv).get("label", "paper")
             kept = np.asarray(res.kept[vi]).reshape(A, -1)
             curves[name] = curve(
