@@ -172,6 +172,13 @@ def build_parser():
         action="store_true",
         help="keep JAX's asynchronous CPU dispatch (default: driver.cpu_inline_dispatch())",
     )
+    p.add_argument(
+        "--realtime-priority",
+        type=cli.count(1, 99),
+        default=None,
+        help="driver.run(realtime_priority=...): the driver's thread under SCHED_FIFO at this priority "
+        "(Linux; root or CAP_SYS_NICE; default: the normal policy)",
+    )
     p.add_argument("--out", type=cli.out_dir(), default=None)
     return p
 
@@ -220,6 +227,7 @@ def main(argv=None):
         prewarm_ms=args.prewarm_ms,
         jax_async_dispatch=args.jax_async_dispatch,
         packed=not args.no_pack,
+        realtime_priority=args.realtime_priority,
         schedules={},
         **info,
     )
@@ -242,7 +250,16 @@ def main(argv=None):
         t0 = time.perf_counter()
         prewarm = args.prewarm_ms * 1e-3 if args.prewarm_ms > 0 else None
         state, stats = driver.run(
-            robot, state, iter(l_refs), n, params, config, learner=learner, prewarm_s=prewarm, packed=not args.no_pack
+            robot,
+            state,
+            iter(l_refs),
+            n,
+            params,
+            config,
+            learner=learner,
+            prewarm_s=prewarm,
+            packed=not args.no_pack,
+            realtime_priority=args.realtime_priority,
         )
         wall = time.perf_counter() - t0
         if learner is not None:

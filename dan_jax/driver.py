@@ -12,6 +12,8 @@ the control law itself is the pure :func:`dan_jax.controller.step`.
   (JAX releases the GIL while compiled code runs).
 * :func:`run` — the driver loop: read, step, write, then (after the command is out)
   swap weights, log. It times every step from the measurement's arrival to the write.
+* :func:`realtime` — the driver's thread at a real-time priority (``SCHED_FIFO``), so no
+  other process of the host takes its core in the middle of a period.
 
 Example (impure; a robot that echoes a constant tension)::
 
@@ -34,9 +36,11 @@ Example (impure; a robot that echoes a constant tension)::
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
 import dataclasses
 import functools
 import gc
+import os
 import time
 from typing import Callable, Iterable, Protocol, runtime_checkable
 
@@ -84,6 +88,56 @@ def _update_fn(dan: DANConfig):
     return jax.jit(lambda s, p: online.update_pending(s, p, dan))
 
 
+def _normal_policy() -> None:
+    """The calling thread back to the normal time-sharing policy (impure: OS scheduler; no-op off Linux)."""
+    if hasattr(os, "sched_setscheduler") and os.sched_getscheduler(0) != os.SCHED_OTHER:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+
+@contextlib.contextmanager
+def realtime(priority: int | None):
+    """Run the calling thread under ``SCHED_FIFO`` at ``priority`` inside the block (impure: OS scheduler).
+
+    A real-time thread is never preempted by the host's ordinary processes: on a shared
+    host they are what makes an otherwise fast step miss its period (docs/robot.md). The
+    policy is the thread's own (Linux: pid 0 is the calling thread) and the previous
+    policy comes back on exit. Threads started inside the block inherit it, except the
+    :class:`AsyncLearner`'s worker, which drops back to the normal policy. The loop
+    sleeps most of each period, so it cannot starve the host; a step that never returned
+    would hold its core.
+
+    Args:
+      priority: 1 (lowest) to 99 (highest) real-time priority; ``None`` does nothing.
+        Linux only. Needs root or ``CAP_SYS_NICE`` (or an ``rtprio`` limit in
+        ``/etc/security/limits.conf``): without it, ``PermissionError`` naming what to grant.
+
+    >>> with realtime(None):  # no-op: the default of driver.run
+    ...     pass
+    """
+    if priority is None:
+        yield
+        return
+    if isinstance(priority, bool) or not isinstance(priority, int):
+        raise ValueError(f"realtime priority must be an int in 1..99 or None, got {priority!r}")
+    if not hasattr(os, "sched_setscheduler"):
+        raise RuntimeError("realtime priority needs Linux (os.sched_setscheduler is not available here)")
+    lo, hi = os.sched_get_priority_min(os.SCHED_FIFO), os.sched_get_priority_max(os.SCHED_FIFO)
+    if not lo <= priority <= hi:
+        raise ValueError(f"realtime priority must be in {lo}..{hi} (SCHED_FIFO), got {priority}")
+    old_policy, old_param = os.sched_getscheduler(0), os.sched_getparam(0)
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except PermissionError as e:
+        raise PermissionError(
+            f"SCHED_FIFO priority {priority} refused ({e.strerror}): run as root, grant CAP_SYS_NICE "
+            "(setcap cap_sys_nice+ep on the interpreter) or set an rtprio limit in /etc/security/limits.conf"
+        ) from None
+    try:
+        yield
+    finally:
+        os.sched_setscheduler(0, old_policy, old_param)
+
+
 class AsyncLearner:
     """The online update beside the control loop (impure: one worker thread).
 
@@ -117,7 +171,12 @@ class AsyncLearner:
             raise ValueError(f"lag must be an int >= 0, got {lag!r}")
         self.params, self.lag, self.block = params, lag, block
         self._update = _update_fn(dan)
-        self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="dan-learner")
+        # the worker is created by the first submit, i.e. by the driver's thread: under
+        # driver.run(realtime_priority=...) it would inherit the real-time policy and compete
+        # with the control step at its priority, so it drops back to the normal policy
+        self._pool = concurrent.futures.ThreadPoolExecutor(
+            max_workers=1, thread_name_prefix="dan-learner", initializer=_normal_policy
+        )
         self._future: concurrent.futures.Future | None = None
         self._submitted = 0
         self._calls = 0
@@ -272,6 +331,7 @@ def run(
     freeze_gc: bool = True,
     prewarm_s: float | None = None,
     packed: bool = True,
+    realtime_priority: int | None = None,
 ) -> tuple[ControllerState, RunStats]:
     """The driver loop (impure: robot I/O, clock): ``n_steps`` periods of read, step, write.
 
@@ -306,6 +366,8 @@ def run(
         skipped when there is no time left for it.
       packed: run the packed step (default); ``False`` runs :func:`dan_jax.controller.step`
         on the plain state (same commands, slower dispatch: for comparison).
+      realtime_priority: if set (1..99), the loop runs under :func:`realtime` at this
+        priority, entered after ``robot.start()`` (a robot's own threads keep their policy).
 
     If the loop is stopped by an exception (Ctrl-C, a robot's ``TimeoutError``), the
     exception is re-raised carrying what was reached, so the caller can still save it:
@@ -323,6 +385,14 @@ def run(
         raise ValueError("ControllerConfig(schedule='async') needs an AsyncLearner to run the updates")
     if learner is not None and config.schedule != "async":
         raise ValueError("an AsyncLearner needs ControllerConfig(schedule='async') (the sync step updates itself)")
+    if realtime_priority is not None and (
+        isinstance(realtime_priority, bool)
+        or not isinstance(realtime_priority, int)
+        or not 1 <= realtime_priority <= 99
+    ):
+        raise ValueError(f"realtime_priority must be an int in 1..99 or None, got {realtime_priority!r}")
+    with realtime(realtime_priority):  # refused now (PermissionError, not Linux) rather than after compiling
+        pass
     if prewarm_s is not None and not 0.0 < float(prewarm_s) < robot.dt:
         raise ValueError(f"prewarm_s must be in (0, robot.dt = {robot.dt}) [s], got {prewarm_s!r}")
     m = robot.n_muscles
@@ -349,29 +419,30 @@ def run(
     done = 0  # completed periods
     robot.start()
     try:
-        for i in range(n_steps):
-            if prewarm_s is not None and clock.boundary is not None:
-                at = clock.boundary + robot.dt - prewarm_s
-                if time.perf_counter() < at:
-                    wait_until(at)
-                    # discarded: warms the caches. Every reading marked invalid, so it keeps no datum and
-                    # never runs the (sync) update: it must end well before the measurement comes
-                    jax.block_until_ready(fast(held, l_last, f_last, sensor_fault=all_invalid)[1])
-            f = robot.read()  # impure: blocks until the robot's period ends
-            t0 = time.perf_counter()
-            clock.observe(t0)
-            l_ref = next(refs)
-            held, sent, info_buffers = fast(held, l_ref, f)
-            robot.write(np.asarray(sent))  # waits for the step's result
-            lat[i] = time.perf_counter() - t0
-            info = fast.info(info_buffers)  # host copies, after the write
-            labels[i], updated[i] = info.label, info.updated
-            f_last, l_last = f, l_ref
-            if learner is not None:
-                held = learner.exchange_packed(held, fast, info.pending)
-            if on_step is not None:
-                on_step(i, fast.unpack(held), info)
-            done = i + 1
+        with realtime(realtime_priority):
+            for i in range(n_steps):
+                if prewarm_s is not None and clock.boundary is not None:
+                    at = clock.boundary + robot.dt - prewarm_s
+                    if time.perf_counter() < at:
+                        wait_until(at)
+                        # discarded: warms the caches. Every reading marked invalid, so it keeps no datum and
+                        # never runs the (sync) update: it must end well before the measurement comes
+                        jax.block_until_ready(fast(held, l_last, f_last, sensor_fault=all_invalid)[1])
+                f = robot.read()  # impure: blocks until the robot's period ends
+                t0 = time.perf_counter()
+                clock.observe(t0)
+                l_ref = next(refs)
+                held, sent, info_buffers = fast(held, l_ref, f)
+                robot.write(np.asarray(sent))  # waits for the step's result
+                lat[i] = time.perf_counter() - t0
+                info = fast.info(info_buffers)  # host copies, after the write
+                labels[i], updated[i] = info.label, info.updated
+                f_last, l_last = f, l_ref
+                if learner is not None:
+                    held = learner.exchange_packed(held, fast, info.pending)
+                if on_step is not None:
+                    on_step(i, fast.unpack(held), info)
+                done = i + 1
     except BaseException as e:  # Ctrl-C or a robot error: the caller keeps what was learned
         e.controller_state = fast.unpack(held)
         e.run_stats = RunStats(
@@ -443,4 +514,4 @@ def wait_until(t: float) -> None:
         time.sleep(left)
 
 
-__all__ = ["AsyncLearner", "PeriodClock", "Robot", "RunStats", "cpu_inline_dispatch", "run", "wait_until"]
+__all__ = ["AsyncLearner", "PeriodClock", "Robot", "RunStats", "cpu_inline_dispatch", "realtime", "run", "wait_until"]

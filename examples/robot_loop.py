@@ -108,6 +108,13 @@ def build_parser():
         default=1.0,
         help="[ms] driver.run(prewarm_s=...): a throw-away step this long before each measurement (0: off)",
     )
+    p.add_argument(
+        "--realtime-priority",
+        type=cli.count(1, 99),
+        default=None,
+        help="driver.run(realtime_priority=...): the driver's thread under SCHED_FIFO at this priority "
+        "(Linux; root or CAP_SYS_NICE; default: the normal policy)",
+    )
     p.add_argument("--seed", type=cli.integer(0), default=0)
     p.add_argument("--out", type=cli.out_dir(), default=None, help="folder for robot_loop.json")
     return p
@@ -158,6 +165,7 @@ def main(argv=None, arm=None) -> dict:
             config,
             learner=learner,
             prewarm_s=args.prewarm_ms * 1e-3 if args.prewarm_ms > 0 else None,
+            realtime_priority=args.realtime_priority,
         )
     except BaseException as e:  # Ctrl-C included: driver.run hands back the state it reached
         state = getattr(e, "controller_state", state)
@@ -175,6 +183,7 @@ def main(argv=None, arm=None) -> dict:
         "wall_s": wall,
         "schedule": args.schedule,
         "prewarm_ms": args.prewarm_ms,
+        "realtime_priority": args.realtime_priority,
         "resumed_from": resumed_from,
         "latency": stats.summary(),
         "robot": {

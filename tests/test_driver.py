@@ -1,5 +1,6 @@
 """The impure side: the asynchronous learner and the real-time driver loop (deadline accounting)."""
 
+import os
 import threading
 import time
 
@@ -226,6 +227,65 @@ def test_prewarm_and_packing_change_no_command(dan, stream):
         tp.assert_trees_equal(state, runs[0][1])
     with pytest.raises(ValueError, match="prewarm_s"):
         driver.run(ListRobot(tensions), state, iter(l_refs), 1, PARAMS, ControllerConfig(), prewarm_s=0.01)
+
+
+def _fifo_permitted() -> bool:
+    try:
+        with driver.realtime(1):
+            return True
+    except (PermissionError, RuntimeError):
+        return False
+
+
+needs_fifo = pytest.mark.skipif(not _fifo_permitted(), reason="SCHED_FIFO needs Linux and root or CAP_SYS_NICE")
+
+
+class PolicyRobot(ListRobot):
+    """A ListRobot that notes the scheduling policy of the thread calling ``read``."""
+
+    def read(self, timeout=1.0):
+        self.policies = getattr(self, "policies", []) + [os.sched_getscheduler(0)]
+        return super().read(timeout)
+
+
+@needs_fifo
+def test_realtime_priority_runs_the_loop_under_fifo_and_restores_the_policy(dan, stream):
+    """driver.run(realtime_priority=...) reads under SCHED_FIFO, sends the same commands, and restores the policy."""
+    l_refs, tensions, l0 = stream
+    before = os.sched_getscheduler(0)
+    runs = []
+    for prio in (None, 10):
+        robot = PolicyRobot(tensions)
+        state = controller.init(jax.random.key(2), dan, M, PARAMS, l_current=l0)
+        state, _ = driver.run(robot, state, iter(l_refs), 40, PARAMS, ControllerConfig(), realtime_priority=prio)
+        runs.append((robot, state))
+    assert set(runs[0][0].policies) == {before} and set(runs[1][0].policies) == {os.SCHED_FIFO}
+    assert os.sched_getscheduler(0) == before
+    np.testing.assert_array_equal(np.stack(runs[1][0].sent), np.stack(runs[0][0].sent))
+    tp.assert_trees_equal(runs[1][1], runs[0][1])
+
+
+@needs_fifo
+def test_async_worker_drops_the_real_time_policy(dan, stream):
+    """The learner's worker, started by a real-time driver, trains under the normal policy."""
+    l_refs, tensions, l0 = stream
+    state = controller.init(jax.random.key(2), dan, M, PARAMS, l_current=l0)
+    with driver.AsyncLearner(PARAMS.online) as learner:
+        driver.run(ListRobot(tensions), state, iter(l_refs), 80, PARAMS, ASYNC, learner=learner, realtime_priority=10)
+        assert learner.submitted >= 1
+        workers = [t for t in threading.enumerate() if t.name.startswith("dan-learner")]
+        assert workers and all(os.sched_getscheduler(t.native_id) == os.SCHED_OTHER for t in workers)
+
+
+@pytest.mark.parametrize("prio", [0, 100, -1, 1.5, True, "10"])
+def test_run_refuses_a_bad_realtime_priority(dan, stream, prio):
+    """realtime_priority outside 1..99 or not an int is refused before anything runs."""
+    _, tensions, _ = stream
+    state = controller.init(jax.random.key(2), dan, M, PARAMS)
+    robot = ListRobot(tensions)
+    with pytest.raises(ValueError, match="realtime_priority"):
+        driver.run(robot, state, iter([]), 1, PARAMS, ControllerConfig(), realtime_priority=prio)
+    assert robot.i == 0
 
 
 class InterruptedRobot(ListRobot):
