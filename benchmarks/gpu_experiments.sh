@@ -11,8 +11,8 @@
 # OL_EVAL / MOD_EVAL set the evaluation runs [s] (defaults 60 / 60, sized from measured
 # wall times: online_learning with 60 s took 314 s alone on an H100; the two modification
 # jobs side by side on an H200 took 204-221 s with 40 s, about 4 s of wall per second of
-# evaluation, so 100 s did not finish in 300 s). DAN=DIR (an
-# online_learning OUT/dan folder, e.g. from an earlier run) makes the modification
+# evaluation, so 100 s needs more than 300 s). DAN=DIR (an
+# online_learning OUT/dan folder of another run) makes the modification
 # jobs use those 256 arms' DANs instead of learning their own for 300 s first, and the IK job
 # the first 64 of them (at their f_thre, 200 N); IK_TARGETS sets its targets per arm (64).
 # prioritized_ik_posture + prioritized_ik_gradient are prioritized_ik split in two processes
