@@ -156,12 +156,7 @@ def build_parser():
         "so few that 1e5 steps see only 2-4 updates)",
     )
     p.add_argument("--no-pace", action="store_true", help="back to back instead of one step per 8 ms")
-    p.add_argument(
-        "--prewarm-ms",
-        type=cli.nonnegative(7.0),
-        default=1.0,
-        help="[ms] driver.run(prewarm_s=...): a throw-away step this long before each measurement (0: off)",
-    )
+    cli.driver_flags(p)  # --prewarm-ms, --realtime-priority
     p.add_argument(
         "--no-pack",
         action="store_true",
@@ -171,13 +166,6 @@ def build_parser():
         "--jax-async-dispatch",
         action="store_true",
         help="keep JAX's asynchronous CPU dispatch (default: driver.cpu_inline_dispatch())",
-    )
-    p.add_argument(
-        "--realtime-priority",
-        type=cli.count(1, 99),
-        default=None,
-        help="driver.run(realtime_priority=...): the driver's thread under SCHED_FIFO at this priority "
-        "(Linux; root or CAP_SYS_NICE; default: the normal policy)",
     )
     p.add_argument("--out", type=cli.out_dir(), default=None)
     return p

@@ -456,3 +456,25 @@ def typed(p: argparse.ArgumentParser, argv: Sequence[str] | None) -> set[str]:
         for a, d, r in saved:
             a.default, a.required = d, r
     return set(vars(ns))
+
+
+def driver_flags(p: argparse.ArgumentParser) -> None:
+    """The flags of a script that runs :func:`dan_jax.driver.run` on a (replayed) robot.
+
+    ``--prewarm-ms`` [ms] (``driver.run(prewarm_s=...)``, 0: off) and ``--realtime-priority``
+    (``driver.run(realtime_priority=...)``, default: the normal scheduling policy), defined
+    once so that every such script reads them alike.
+    """
+    p.add_argument(
+        "--prewarm-ms",
+        type=nonnegative(7.0),
+        default=1.0,
+        help="[ms] driver.run(prewarm_s=...): a throw-away step this long before each measurement (0: off)",
+    )
+    p.add_argument(
+        "--realtime-priority",
+        type=count(1, 99),
+        default=None,
+        help="driver.run(realtime_priority=...): the driver's thread under SCHED_FIFO at this priority "
+        "(Linux; root or CAP_SYS_NICE; default: the normal policy)",
+    )

@@ -102,19 +102,7 @@ def build_parser():
     p.add_argument("--dan-arm", type=cli.integer(0), default=0, help="which arm's DAN of a saved population")
     p.add_argument("--pretrain-epochs", type=cli.count(1, 10**5), default=100, help="initial training without --dan")
     p.add_argument("--c-diff", type=cli.nonnegative(1e4), default=20.0, help="[mm] OnlineParams.c_diff")
-    p.add_argument(
-        "--prewarm-ms",
-        type=cli.nonnegative(7.0),
-        default=1.0,
-        help="[ms] driver.run(prewarm_s=...): a throw-away step this long before each measurement (0: off)",
-    )
-    p.add_argument(
-        "--realtime-priority",
-        type=cli.count(1, 99),
-        default=None,
-        help="driver.run(realtime_priority=...): the driver's thread under SCHED_FIFO at this priority "
-        "(Linux; root or CAP_SYS_NICE; default: the normal policy)",
-    )
+    cli.driver_flags(p)  # --prewarm-ms, --realtime-priority
     p.add_argument("--seed", type=cli.integer(0), default=0)
     p.add_argument("--out", type=cli.out_dir(), default=None, help="folder for robot_loop.json")
     return p
