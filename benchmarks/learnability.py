@@ -489,18 +489,17 @@ def dan_curves(args, rec, labels, arm, key, x, ps, xva, xte, base, snaps, times,
     rng, k_seed = np.random.default_rng(args.seed + 4), 500
     seeds = {"l": [np.zeros((A, k_seed, x.shape[-1]), np.float32), np.zeros((A, k_seed), np.float32)]}
     seeds["l+f"] = [np.zeros((A, k_seed, 2 * x.shape[-1]), np.float32), seeds["l"][1].copy()]
-    train_segs = list(range(S - 2))
     t_idx = np.arange(0, rec["l"].shape[2], args.prior_stride)
     l_train = rec["l"][:, : S - 2, t_idx]  # the prior's rows only: (A, S - 2, T / stride, m)
     f_prev = rec["f"][:, : S - 2, np.maximum(t_idx - 1, 0)]  # the tension before each (as features())
     p_train = labels["paper"][:, : S - 2, t_idx]
+    x_train = {"l": l_train, "l+f": np.concatenate([l_train, f_prev], -1)}
     prior_lf = None
     for prior_arms, eval_arms in experiments.fleet_folds(A, 2):
-        lx, lp = experiments.stream_rows(rec["l"], labels["paper"], prior_arms, train_segs, stride=args.prior_stride)
-        rows = {}
-        for kind, xx in (("l", l_train), ("l+f", np.concatenate([l_train, f_prev], -1))):
-            rows[kind] = experiments.stream_rows(xx, p_train, prior_arms, list(range(len(train_segs))))
-            seeds[kind][0][eval_arms], seeds[kind][1][eval_arms] = _seed_rows(rng, *rows[kind], len(eval_arms), k_seed)
+        rows = {kind: experiments.stream_rows(xx, p_train, prior_arms, range(S - 2)) for kind, xx in x_train.items()}
+        for kind, (rx, rp) in rows.items():
+            seeds[kind][0][eval_arms], seeds[kind][1][eval_arms] = _seed_rows(rng, rx, rp, len(eval_arms), k_seed)
+        lx, lp = rows["l"]  # the l prior's rows: the training part of the other fold, every prior_stride-th step
         key, k = jax.random.split(key)
         v, _ = jax.jit(
             lambda kk: pretrain.fleet_prior(

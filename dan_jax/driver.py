@@ -117,13 +117,10 @@ def realtime(priority: int | None):
     if priority is None:
         yield
         return
-    if isinstance(priority, bool) or not isinstance(priority, int):
-        raise ValueError(f"realtime priority must be an int in 1..99 or None, got {priority!r}")
+    if isinstance(priority, bool) or not isinstance(priority, int) or not 1 <= priority <= 99:
+        raise ValueError(f"realtime_priority must be an int in 1..99 (SCHED_FIFO) or None, got {priority!r}")
     if not hasattr(os, "sched_setscheduler"):
         raise RuntimeError("realtime priority needs Linux (os.sched_setscheduler is not available here)")
-    lo, hi = os.sched_get_priority_min(os.SCHED_FIFO), os.sched_get_priority_max(os.SCHED_FIFO)
-    if not lo <= priority <= hi:
-        raise ValueError(f"realtime priority must be in {lo}..{hi} (SCHED_FIFO), got {priority}")
     old_policy, old_param = os.sched_getscheduler(0), os.sched_getparam(0)
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
@@ -385,13 +382,7 @@ def run(
         raise ValueError("ControllerConfig(schedule='async') needs an AsyncLearner to run the updates")
     if learner is not None and config.schedule != "async":
         raise ValueError("an AsyncLearner needs ControllerConfig(schedule='async') (the sync step updates itself)")
-    if realtime_priority is not None and (
-        isinstance(realtime_priority, bool)
-        or not isinstance(realtime_priority, int)
-        or not 1 <= realtime_priority <= 99
-    ):
-        raise ValueError(f"realtime_priority must be an int in 1..99 or None, got {realtime_priority!r}")
-    with realtime(realtime_priority):  # refused now (PermissionError, not Linux) rather than after compiling
+    with realtime(realtime_priority):  # a bad or unpermitted priority is refused now, not after compiling
         pass
     if prewarm_s is not None and not 0.0 < float(prewarm_s) < robot.dt:
         raise ValueError(f"prewarm_s must be in (0, robot.dt = {robot.dt}) [s], got {prewarm_s!r}")
