@@ -31,8 +31,13 @@
 # physics backend with --impl (default auto: MuJoCo Warp when warp-lang is installed on a GPU).
 # determinism runs benchmarks/determinism.py (DET_ARMS 256 x DET_STEPS 5000) in four processes:
 # two as they are, two with XLA_FLAGS=--xla_gpu_deterministic_ops=true; compare their digests.
+# Run the learnability jobs alone: on an H100 (2026-12-22) learnability_online beside online_learning_prior_frozen
+# left both short of their first output after 550 s, where learnability_online alone recorded in 231 s.
 # learnability_{ceilings,online,peer,learners}: benchmarks/learnability.py --phases ... (LEARN_ARMS, 256); with
-# LEARN_REC=FILE.npz they share one recording: run the first alone (it records and writes FILE), then the other.
+# LEARN_REC=FILE.npz they share one recording: run the first alone (it records and writes FILE), then the other;
+# LEARN_ONLY="NAME ..." runs only those online learners (--only), to be merged into a run of record with --merge.
+# online_learning_prior_frozen: the fleet prior, never updated (--fleet-prior --no-online), whose OUT/dan serves as DAN=DIR;
+# muscle_modification_own: the paper's method with DANs learned here (the paper's setting, whatever DAN says).
 # modification_tension / online_learning_tension: --dan-input length+tension [ours];
 # modification_validated: --threshold validation (per-arm p_threshold from another motion) beside the paper's 0.1;
 # modification_lookahead: --judge lookahead (LOOKAHEAD steps, 10), the simulation-only ceiling, with the
@@ -89,6 +94,13 @@ for job in $JOBS; do
                        --max-wall $(((T - 30) / 2)) --out '$OUT/$job/validation.json' && \
                        python benchmarks/modification_study.py --dan '$DAN' --arms ${MOD_STUDY_ARMS:-64} --grid thresholds \
                        --eval-seconds ${MOD_EVAL:-60} --max-wall $(((T - 30) / 2)) --out '$OUT/$job/test.json'" ;;
+    # [ours] the fleet prior kept frozen (the best l-only DAN at 300 s in benchmarks/learnability.py):
+    # its OUT/dan is a DAN=DIR for the modification and IK jobs
+    online_learning_prior_frozen) run "$job" python examples/online_learning.py --arms 256 --seconds 300 \
+                       --eval-seconds "${OL_EVAL:-60}" --fleet-prior --no-online --chunk 500 --no-progress --out "$OUT/$job" ;;
+    # the paper's setting whatever DAN=DIR says: the paper's method with the DANs it learns here for 300 s
+    muscle_modification_own) run "$job" python examples/muscle_modification.py --arms 256 --seconds 300 \
+                       --eval-seconds "${MOD_EVAL:-60}" --chunk 250 --no-progress --out "$OUT/$job" ;;
     online_learning_tension) run "$job" python examples/online_learning.py --arms 256 --seconds 300 --eval-seconds "${OL_EVAL:-60}" \
                        --dan-input length+tension --chunk 500 --no-progress --out "$OUT/$job" ;;
     # prioritized_ik runs every variant in one process; _posture (with the executed-feedback
@@ -120,7 +132,8 @@ for job in $JOBS; do
     # learners and the kernel peer (with LEARN_REC: one job per call, the first records); merge with --merge
     learnability_ceilings|learnability_online|learnability_peer|learnability_learners)
                     run "$job" python benchmarks/learnability.py --arms "${LEARN_ARMS:-256}" --phases "${job#learnability_}" \
-                       --chunk 500 --no-progress ${LEARN_REC:+--recording "$LEARN_REC"} --out "$OUT/$job" ;;
+                       --chunk 500 --no-progress ${LEARN_REC:+--recording "$LEARN_REC"} ${LEARN_ONLY:+--only $LEARN_ONLY} \
+                       --out "$OUT/$job" ;;
     *) echo "unknown job $job" >&2 ;;
   esac
 done

@@ -77,6 +77,33 @@ from sims.scripts import CONTROL_DT, write_json
 LABELS = ("paper", "tension", "within")
 INPUTS = ("l", "l+f", "l+dl")
 CAUSES = ("pulley_jam", "foam", "torso", "joint_limit", "antagonist")
+#: The online DAN learners of ``--phases online``, in replay order (``--only`` picks among them).
+DAN_LEARNERS = (
+    "paper",
+    "balanced",
+    "fleet_prior",
+    "fleet_prior+balanced",
+    "label=tension",
+    "label=within",
+    "fleet_prior,frozen",
+    "fleet_prior,lr=0.003",
+    "fleet_prior,lr=0.001",
+    "fleet_prior,balanced,lr=0.001",
+    "fleet_prior,rehearsal=50",
+    "fleet_prior,balanced,rehearsal=50",
+    "input=l+f",
+    "input=l+f,balanced",
+    "input=l+f,label=tension",
+    "input=l+f,fleet_prior,balanced",
+    "input=l+f,fleet_prior,balanced,lr=0.003",
+    "input=l+f,fleet_prior=l+f,frozen",
+    "input=l+f,fleet_prior=l+f,balanced",
+    "input=l+f,fleet_prior,balanced,rehearsal=50",
+    "n_max=300",
+    "n_max=1000",
+    "fleet_prior,n_max=1000,rehearsal=500",
+    "fleet_prior,balanced,n_max=1000,rehearsal=500",
+)
 THRESHOLDS = np.concatenate([[0.005, 0.01, 0.02, 0.03], np.arange(0.05, 0.96, 0.05), [0.97, 0.98, 0.99, 0.995]])
 
 
@@ -560,27 +587,6 @@ def dan_curves(args, rec, labels, arm, key, x, ps, xva, xte, base, snaps, times,
                 ("fleet_prior,balanced,rehearsal=50", balanced, prior, ps["paper"], seeded("l", 50)),
             ],
         ),
-        ("l", [("n_max=300", OnlineParams(n_max=300), base, ps["paper"])]),
-        (
-            "l",
-            [
-                ("n_max=1000", OnlineParams(n_max=1000), base, ps["paper"]),
-                (
-                    "fleet_prior,n_max=1000,rehearsal=500",
-                    OnlineParams(n_max=1000),
-                    prior,
-                    ps["paper"],
-                    seeded("l", 500),
-                ),
-                (
-                    "fleet_prior,balanced,n_max=1000,rehearsal=500",
-                    OnlineParams(n_max=1000, balance=1.0),
-                    prior,
-                    ps["paper"],
-                    seeded("l", 500),
-                ),
-            ],
-        ),
         # [ours] the DAN on [l, f before the command] (LoopConfig(dan_input="length+tension")),
         # from the same pretrained DAN with zero tension weights
         (
@@ -607,7 +613,33 @@ def dan_curves(args, rec, labels, arm, key, x, ps, xva, xte, base, snaps, times,
                 ),
             ],
         ),
+        ("l", [("n_max=300", OnlineParams(n_max=300), base, ps["paper"])]),
+        (
+            "l",
+            [
+                ("n_max=1000", OnlineParams(n_max=1000), base, ps["paper"]),
+                (
+                    "fleet_prior,n_max=1000,rehearsal=500",
+                    OnlineParams(n_max=1000),
+                    prior,
+                    ps["paper"],
+                    seeded("l", 500),
+                ),
+                (
+                    "fleet_prior,balanced,n_max=1000,rehearsal=500",
+                    OnlineParams(n_max=1000, balance=1.0),
+                    prior,
+                    ps["paper"],
+                    seeded("l", 500),
+                ),
+            ],
+        ),
     ]
+    if [name for _, g in groups for name, *_ in g] != list(DAN_LEARNERS):
+        raise AssertionError("DAN_LEARNERS lists the replay groups' learners in order")
+    if args.only:  # a subset (e.g. new options beside a run of record); a group left empty is skipped
+        groups = [(kind, [v for v in g if v[0] in args.only]) for kind, g in groups]
+        groups = [(kind, g) for kind, g in groups if g]
     timing["fleet_prior_s"] = t_prior
     learner = replay.dan()
     for kind, group in groups:
@@ -885,6 +917,14 @@ def build_parser() -> argparse.ArgumentParser:
         "(online and peer), or all",
     )
     p.add_argument(
+        "--only",
+        nargs="+",
+        default=None,
+        metavar="LEARNER",
+        help="online phase: run only these DAN learners (names as in the results; default: all of "
+        "DAN_LEARNERS), e.g. new options beside a run of record, merged into it with --merge",
+    )
+    p.add_argument(
         "--merge",
         type=cli.json_file(),
         nargs="+",
@@ -947,6 +987,12 @@ def parse_args(argv=None):
             f"--segment-seconds {args.segment_seconds:g} is not whole chunks of --chunk {args.chunk} steps "
             f"of {CONTROL_DT * 1e3:g} ms"
         )
+    if args.only is not None:
+        unknown = [name for name in args.only if name not in DAN_LEARNERS]
+        if unknown:
+            p.error(f"--only: no learner {unknown}; the learners are {', '.join(DAN_LEARNERS)}")
+        if args.phases not in ("all", "online", "learners"):
+            p.error(f"--only picks online DAN learners: not with --phases {args.phases}")
     if args.merge is None and args.horizon > n:
         p.error(f"--horizon {args.horizon} is longer than one motion ({round(n)} steps)")
     return args
@@ -1042,19 +1088,31 @@ def merge(p, paths, out):
             parts.append(json.loads(Path(path).read_text()))
         except (OSError, ValueError) as e:
             p.error(f"--merge: cannot read {path}: {e}")
-    ignored = ("phases", "out", "merge", "no_progress", "recording")
+    ignored = ("phases", "out", "merge", "no_progress", "recording", "only")
+
+    def phase(r):  # a phase run for some learners only says how many (learners_by_phase names them)
+        only = r["config"].get("only")
+        return r["config"]["phases"] + (f"[{len(only)} learners]" if only else "")
 
     def same(r):
         return {k: v for k, v in r["config"].items() if k not in ignored}
 
     if any(same(r) != same(parts[0]) for r in parts[1:]):
         p.error("--merge: the files come from runs of different configs")
-    result = {}
+    result, runs, commands, learners = {}, {}, {}, {}
     for r in parts:
-        timing = {
-            **result.get("timing", {}),
-            **{f"{r['config']['phases']}/{k}": v for k, v in r.get("timing", {}).items()},
-        }
+        if r["config"].get("only"):
+            learners[phase(r)] = list(r["config"]["only"])
+        # a part that is itself a merge keeps its phases' names, devices, dates and commands
+        inner = r.get("commands_by_phase")
+        prefix = "" if inner else f"{phase(r)}/"
+        timing = {**result.get("timing", {}), **{prefix + k: v for k, v in r.get("timing", {}).items()}}
+        own = (r.get("device", "?"), r.get("date", "")[:10])
+        if "devices_by_phase" in r:
+            runs.update({ph: (d["device"], d["date"]) for ph, d in r["devices_by_phase"].items()})
+        else:
+            runs.update({ph: own for ph in inner or [phase(r)]})
+        commands.update(inner or {phase(r): r.get("command", "?")})
         merged = {k: {**result.get(k, {}), **r[k]} for k in ("online", "replay_timing") if k in r}
         result.update(r)
         result.update(merged, timing=timing)
@@ -1062,12 +1120,16 @@ def merge(p, paths, out):
         p.error("--merge: need the ceilings or the online learners")
     # phases recorded on different machines: each one's device and date stay named (the same
     # config is recorded again there, so its streams agree only to floating-point order)
-    runs = {r["config"]["phases"]: (r.get("device", "?"), r.get("date", "")[:10]) for r in parts}
+    result.pop("devices_by_phase", None)
     if len(set(runs.values())) > 1:
         result["device"] = "; ".join(f"{d} ({ph}, {day})" for ph, (d, day) in runs.items())
         result["devices_by_phase"] = {ph: {"device": d, "date": day} for ph, (d, day) in runs.items()}
-    result["commands_by_phase"] = {r["config"]["phases"]: r.get("command", "?") for r in parts}
+    result["commands_by_phase"] = commands
+    learners = {**result.get("learners_by_phase", {}), **learners}
+    if learners:
+        result["learners_by_phase"] = learners
     result["config"]["phases"] = "all" if "ceilings" in result and "online" in result else result["config"]["phases"]
+    result["config"]["only"] = None  # the parts' learners are named in commands_by_phase
     _write(out, result, result["timing"])
     (out / "learnability.md").write_text(table(result))
     print(table(result))
