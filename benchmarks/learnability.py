@@ -543,11 +543,13 @@ def dan_curves(args, rec, labels, arm, key, x, ps, xva, xte, base, snaps, times,
         # [ours] a fleet prior on l + tension: the widened l prior fitted on the same arms' [l, f] rows
         key, k = jax.random.split(key)
         fx, fp = (jnp.asarray(a) for a in rows["l+f"])
+        m = x.shape[-1]
         v_lf, _ = jax.jit(
-            lambda kk: pretrain.fit(
+            lambda kk: pretrain.fleet_prior_tension(
                 kk,
-                network.with_tension(v),
-                fx,
+                v,
+                fx[:, :m],
+                fx[:, m:],
                 fp,
                 FitParams(batch_size=4 * args.batch, epochs=_epochs_for(len(fp), 4 * args.batch, args.epochs)),
             )

@@ -11,6 +11,7 @@ the never-danger baseline.
     python examples/online_learning.py                       # CPU default, a few minutes
     python examples/online_learning.py --arms 256 --seconds 300   # the paper's protocol, GPU
     python examples/online_learning.py --fleet-prior              # [ours] start from other arms' experience
+    python examples/online_learning.py --fleet-prior --dan-input length+tension --no-online  # [ours] the best DAN at 300 s
 
 Writes ``OUT/metrics.json``, ``OUT/timeline.png``, ``OUT/accuracy.png`` and the
 learned networks (``OUT/dan/step_*``, orbax).
@@ -22,7 +23,7 @@ import time
 
 import numpy as np
 
-from dan_jax import CommandParams, OnlineParams, SafetyParams, checkpoint, cli, experiments, loop, network
+from dan_jax import CommandParams, OnlineParams, SafetyParams, checkpoint, cli, experiments, loop
 from dan_jax.loop import LoopConfig, LoopParams
 from sims import scripts as common
 
@@ -91,10 +92,10 @@ def main(argv=None):
     )
     prior_facts = {}
     if args.fleet_prior:
-        variables, prior_facts = common.fleet_prior(args, arm, params, args.chunk)
+        # with the tension input, the prior is fitted on the other arms' [l, f] rows too
+        tension = args.dan_input == "length+tension"
+        variables, prior_facts = common.fleet_prior(args, arm, params, args.chunk, tension=tension)
         t_pre = prior_facts["prior_wall_s"]
-        if args.dan_input == "length+tension":  # the prior is a length DAN; the tension weights start at zero
-            variables = network.with_tension(variables)
     else:
         variables, t_pre = common.initial_dan(
             arm,

@@ -321,10 +321,12 @@ def add_prior_args(p: argparse.ArgumentParser) -> None:
     )
 
 
-def fleet_prior(args, arm, params, chunk: int):
+def fleet_prior(args, arm, params, chunk: int, tension: bool = False):
     """The fleet prior [ours]: record another population's labelled motion, then
-    :func:`dan_jax.pretrain.fleet_prior` (impure: runs the loop, prints). Returns
-    ``(variables, facts)``."""
+    :func:`dan_jax.pretrain.fleet_prior`, and with ``tension`` also
+    :func:`dan_jax.pretrain.fleet_prior_tension` on the tension read before each command,
+    a 2m-input DAN for ``--dan-input length+tension`` (impure: runs the loop, prints).
+    Returns ``(variables, facts)``."""
     from dan_jax import experiments, pretrain
     from dan_jax.loop import LoopConfig
 
@@ -347,16 +349,18 @@ def fleet_prior(args, arm, params, chunk: int):
         seconds,
         arm.plant.dt,
         chunk,
-        lambda r: dict(
-            l=r.vectors["l_target"][:, ::stride], p=r.label[:, ::stride], ok=((r.fault == 0) & r.finite)[:, ::stride]
-        ),
+        lambda r: _prior_rows(r, stride, tension),
         progress=not args.no_progress,
     )
     ok = rec["ok"]
     l, p = rec["l"][ok], rec["p"][ok]
     v, loss = jax.jit(lambda k: pretrain.fleet_prior(k, arm.geometric, l, p))(jax.random.key(other.seed + 1000))
+    if tension:
+        f = rec["f"][ok]
+        v, loss = jax.jit(lambda k: pretrain.fleet_prior_tension(k, v, l, f, p))(jax.random.key(other.seed + 1001))
     jax.block_until_ready(v)
     facts = {
+        "prior_input": "length+tension" if tension else "length",
         "prior_arms": n,
         "prior_seconds": seconds,
         "prior_seed": other.seed,
@@ -367,6 +371,19 @@ def fleet_prior(args, arm, params, chunk: int):
     }
     print(f"fleet prior: {n} other arms x {seconds:g} s, {facts['prior_rows']} rows, {facts['prior_wall_s']:.0f} s")
     return v, facts
+
+
+def _prior_rows(r, stride: int, tension: bool) -> dict:
+    """Every ``stride``-th step of one recorded chunk: command, label, usable; with ``tension``
+    also the reading of the step before (the DAN's tension input), so the rows start at the
+    chunk's second step and each pairs with a reading inside the chunk."""
+    ok = (r.fault == 0) & r.finite
+    if not tension:
+        return dict(l=r.vectors["l_target"][:, ::stride], p=r.label[:, ::stride], ok=ok[:, ::stride])
+    l, p, ok_l = (a[:, 1::stride] for a in (r.vectors["l_target"], r.label, ok))
+    n = l.shape[1]
+    f, ok_f = r.vectors["tension"][:, ::stride][:, :n], r.finite[:, ::stride][:, :n]
+    return dict(l=l, p=p, f=f, ok=ok_l & ok_f)
 
 
 def broadcast(tree, n: int):

@@ -61,3 +61,25 @@ def test_duration_error_message_names_the_flag(capsys):
         common.fit_durations(p, argparse.Namespace(seconds=300.0, eval_seconds=30.0, chunk=500), eval_fraction=0.5)
     err = capsys.readouterr().err
     assert "--eval-seconds 30 s is 3750 control steps" in err and "--chunk 500" in err
+
+
+def test_prior_rows_pair_each_command_with_the_reading_before_it():
+    """--fleet-prior with the tension input: row k is (l at step k*stride + 1, f at step k*stride)."""
+    from types import SimpleNamespace
+
+    A, T, m, stride = 2, 50, 3, 25
+    t = np.arange(T, dtype=np.float32)[None, :, None] * np.ones((A, 1, m), np.float32)
+    r = SimpleNamespace(
+        vectors={"l_target": 1000.0 + t, "tension": t},
+        label=np.zeros((A, T), np.float32),
+        fault=np.zeros((A, T), np.int32),
+        finite=np.ones((A, T), bool),
+    )
+    rows = common._prior_rows(r, stride, tension=True)
+    np.testing.assert_array_equal(rows["l"][0, :, 0], [1001.0, 1026.0])
+    np.testing.assert_array_equal(rows["f"][0, :, 0], [0.0, 25.0])
+    assert rows["ok"].shape == (A, 2) and rows["ok"].all()
+    r.finite[1, 25] = False  # a bad reading makes the row after it unusable
+    assert common._prior_rows(r, stride, tension=True)["ok"].tolist() == [[True, True], [True, False]]
+    plain = common._prior_rows(r, stride, tension=False)
+    assert set(plain) == {"l", "p", "ok"} and plain["l"][0, :, 0].tolist() == [1000.0, 1025.0]

@@ -47,3 +47,35 @@ def test_fleet_prior_refuses_unlabelled_rows():
         pretrain.fleet_prior(jax.random.key(1), GEO, l, p.at[3].set(jnp.nan))
     with pytest.raises(ValueError, match=r"\(N, 4\)"):
         pretrain.fleet_prior(jax.random.key(1), GEO, l[:, :3], p)
+
+
+def _tension_stream(key, n=2000):
+    k_l, k_f = jax.random.split(key)
+    l = 300.0 + 20.0 * jax.random.uniform(k_l, (n, 4), minval=-1.0, maxval=1.0)
+    f = 150.0 * jax.random.uniform(k_f, (n, 4))  # [N]
+    return l, f, (f[:, 2] > 120.0).astype(jnp.float32)  # a danger only the reading shows
+
+
+def test_fleet_prior_tension_learns_what_only_the_tension_shows():
+    """The widened prior ranks a tension-borne danger that the length prior cannot see."""
+    l, f, p = _tension_stream(jax.random.key(0))
+    v0 = network.init(jax.random.key(1), 4, l_mean=jnp.mean(l, 0), l_scale=jnp.std(l, 0))
+    w, _ = jax.jit(lambda k: pretrain.fleet_prior_tension(k, v0, l, f, p, FitParams(batch_size=100, epochs=20)))(
+        jax.random.key(2)
+    )
+    lt, ft, pt = _tension_stream(jax.random.key(3), 1000)
+    assert network.n_inputs(w) == 8
+    assert float(metrics.roc_auc(network.predict(w, jnp.concatenate([lt, ft], -1)), pt)) > 0.95
+    assert float(metrics.roc_auc(network.predict(v0, lt), pt)) < 0.65
+
+
+def test_fleet_prior_tension_refuses_bad_rows():
+    """Mismatched shapes, a prior that is not a length DAN's size, or a NaN reading are refused."""
+    l, f, p = _tension_stream(jax.random.key(0), 10)
+    v0 = network.init(jax.random.key(1), 4, l_mean=jnp.mean(l, 0), l_scale=jnp.std(l, 0))
+    with pytest.raises(ValueError, match=r"\(N, 4\)"):
+        pretrain.fleet_prior_tension(jax.random.key(1), v0, l, f[:, :3], p)
+    with pytest.raises(ValueError, match=r"\(N, 4\)"):
+        pretrain.fleet_prior_tension(jax.random.key(1), v0, l[:, :3], f[:, :3], p)
+    with pytest.raises(ValueError, match="finite"):
+        pretrain.fleet_prior_tension(jax.random.key(1), v0, l, f.at[2, 1].set(jnp.nan), p)
