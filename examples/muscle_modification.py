@@ -9,6 +9,8 @@ on the steps it changed.
 
     python examples/muscle_modification.py --dan out/online_learning/dan
     python examples/muscle_modification.py --judge lookahead --method approach   # [ours] the ceiling
+    python examples/muscle_modification.py --fleet-prior --dan-input length+tension --no-online \
+        --method approach --slew 2                   # [ours] the frozen l + tension fleet prior judges
 
 ``--judge lookahead`` [ours, simulation only] replaces the DAN as modification's judge
 by :func:`dan_jax.judge.lookahead`: each candidate command is held for ``--horizon``
@@ -100,6 +102,13 @@ def build_parser():
         default="length",
         help="what the DAN sees: the command (paper) or [ours] the command and the tension measured before it",
     )
+    common.add_prior_args(p)
+    p.add_argument(
+        "--no-online",
+        action="store_true",
+        help="no learning run: modify with the initial DAN as it is (with --fleet-prior: the frozen prior, "
+        "the best DAN at 300 s in benchmarks/learnability.py)",
+    )
     return p
 
 
@@ -116,6 +125,8 @@ def parse_args(argv=None):
         p.error("--p-threshold sets the DAN's one threshold: not with --threshold validation or --judge lookahead")
     if args.judge == "lookahead" and args.threshold == "validation":
         p.error("--threshold validation chooses the DAN's threshold; the look-ahead judge has none (--judge dan)")
+    if args.dan is not None and (args.fleet_prior or args.no_online):
+        p.error("--dan brings learned DANs: not with --fleet-prior or --no-online")
     args.saved = common.adopt(p, args)
     # with --dan nothing is learned here: --seconds only sets the default --eval-seconds
     common.fit_durations(p, args, eval_fraction=0.5, snapshot_fractions=(1.0,), learn=args.saved is None)
@@ -137,13 +148,19 @@ def main(argv=None):
     p_thr = ModifyParams().p_threshold if args.p_threshold is None else args.p_threshold
     params = params.replace(modify=ModifyParams(c_loss=c_loss, p_threshold=p_thr, slew=args.slew, method=args.method))
 
-    v_one, _ = common.initial_dan(
-        arm, args.seed, noise_std=args.pretrain_noise, tension=args.dan_input == "length+tension"
-    )
+    tension = args.dan_input == "length+tension"
+    prior_facts = {}
+    if args.fleet_prior:  # [ours] the initial DAN from another population's streams (sims.scripts.fleet_prior)
+        v_one, prior_facts = common.fleet_prior(args, arm, params, args.chunk, tension=tension)
+    else:
+        v_one, _ = common.initial_dan(arm, args.seed, noise_std=args.pretrain_noise, tension=tension)
     v0 = common.broadcast(v_one, args.arms)
     if saved is not None:
         step, variables = common.restore_dans(args, v_one, saved)
         source = f"{args.dan} step {step}" + (f", first {args.arms} of {saved} arms" if args.arms < saved else "")
+    elif args.no_online:
+        variables = v0
+        source = "the fleet prior, frozen" if args.fleet_prior else "the initial DAN, no learning"
     else:
         learn_fn = common.learn_rollout(arm, LoopConfig(dan_input=args.dan_input), axes, args)
         state = common.init_states(arm, v0, models, axes, params, args.seed + 1, args.arms)
@@ -203,6 +220,9 @@ def main(argv=None):
             "method": args.method,
             "judge": args.judge,
             "dan_input": args.dan_input,
+            "fleet_prior": args.fleet_prior,
+            "online": not args.no_online and saved is None,
+            **prior_facts,
             "horizon": args.horizon if args.judge == "lookahead" else None,
             "modify_slots": min(args.modify_slots, args.arms),
             "slew_mm_per_step": args.slew if np.isfinite(args.slew) else None,

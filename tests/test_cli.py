@@ -192,6 +192,17 @@ def test_one_modification_threshold_excludes_the_others(capsys):
     assert mm.parse_args(["--p-threshold", "0.05"]).p_threshold == 0.05
 
 
+def test_modification_with_learned_dans_takes_no_prior(capsys, tmp_path):
+    """--dan brings learned DANs: --fleet-prior or --no-online beside it is refused, naming the flags."""
+    mm = _load("examples/muscle_modification.py")
+    (tmp_path / "step_100").mkdir()  # what --dan checks before parse_args does
+    for extra in (["--fleet-prior"], ["--no-online"]):
+        err = _refused(mm, ["--dan", str(tmp_path), *extra], capsys)
+        assert "--dan" in err and extra[0] in err
+    args = mm.parse_args(["--fleet-prior", "--no-online", "--dan-input", "length+tension"])
+    assert args.fleet_prior and args.no_online
+
+
 def test_huge_and_negative_counts_are_refused(capsys):
     ol = _load("examples/online_learning.py")
     for argv in (["--arms", "10000000000"], ["--arms", "-3"], ["--seconds", "1e300"], ["--seconds", "inf"]):
