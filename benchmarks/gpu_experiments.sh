@@ -37,7 +37,8 @@
 # LEARN_REC=FILE.npz they share one recording: run the first alone (it records and writes FILE), then the other;
 # LEARN_ONLY="NAME ..." runs only those online learners (--only), to be merged into a run of record with --merge.
 # online_learning_prior_frozen: the fleet prior, never updated (--fleet-prior --no-online), whose OUT/dan serves as DAN=DIR;
-# muscle_modification_own: the paper's method with DANs learned here (the paper's setting, whatever DAN says).
+# muscle_modification_own: the paper's method with DANs learned here (the paper's setting, whatever DAN says);
+# modification_prior: approach + slew 2 judged by the frozen l + tension fleet prior (no DAN=DIR needed).
 # modification_tension / online_learning_tension: --dan-input length+tension [ours];
 # modification_validated: --threshold validation (per-arm p_threshold from another motion) beside the paper's 0.1;
 # modification_lookahead: --judge lookahead (LOOKAHEAD steps, 10), the simulation-only ceiling, with the
@@ -101,6 +102,10 @@ for job in $JOBS; do
     # the paper's setting whatever DAN=DIR says: the paper's method with the DANs it learns here for 300 s
     muscle_modification_own) run "$job" python examples/muscle_modification.py --arms 256 --seconds 300 \
                        --eval-seconds "${MOD_EVAL:-60}" --chunk 250 --no-progress --out "$OUT/$job" ;;
+    # [ours] modification judged by the frozen l + tension fleet prior (from 256 other arms x 300 s)
+    modification_prior) run "$job" python examples/muscle_modification.py --arms 256 --seconds 300 --fleet-prior \
+                       --dan-input length+tension --no-online --eval-seconds "${MOD_EVAL:-60}" --chunk 250 \
+                       --method approach --slew 2 --no-progress --out "$OUT/$job" ;;
     online_learning_tension) run "$job" python examples/online_learning.py --arms 256 --seconds 300 --eval-seconds "${OL_EVAL:-60}" \
                        --dan-input length+tension --chunk 500 --no-progress --out "$OUT/$job" ;;
     # prioritized_ik runs every variant in one process; _posture (with the executed-feedback
