@@ -24,8 +24,9 @@ command depends on any DAN and every learner can be scored on the same recorded 
    0/60/120/300/600/900/1200/1500/1800 s (scaled with ``--segment-seconds``) scored on
    the test motion: the paper's rule (FIFO, ``N_max`` 100), the class-balanced buffer,
    ``N_max`` 300 and 1000, the fleet prior [ours] (initial DAN trained on the geometric
-   model plus the streams of the *other* half of the arms, 2 folds), and the paper's
-   rule on the other two labels.
+   model plus the streams of the *other* half of the arms, 2 folds; on ``l + f`` also one
+   fitted on their ``[l, f]`` rows), kept frozen, at lower rates or with rehearsal rows,
+   and the paper's rule on the other two labels (the names: ``DAN_LEARNERS``).
 4. **Peer.** A Fastron-style online kernel perceptron (:mod:`dan_jax.kernel`) with the
    same memory (100 support points), on the same stream; its ``gamma`` / ``c_diff`` are
    chosen on the validation motion.
@@ -37,6 +38,8 @@ never-danger predictor.
 
     python benchmarks/learnability.py --quick             # CPU, a few minutes
     python benchmarks/learnability.py --arms 256          # the run of record (GPU)
+    python benchmarks/learnability.py --arms 256 --phases online --only "fleet_prior,frozen" --out O
+    python benchmarks/learnability.py --merge O/learnability.json RECORD.json --out M   # added to a record
 
 Writes ``OUT/learnability.json`` and ``OUT/learnability.md`` (impure: files, timing).
 """
