@@ -298,6 +298,12 @@ def compared(without, with_, eval_s) -> dict:
             "with": float(t_w.danger.sum() / t_w.steps.sum()),
         },
         "reduction_pooled": float(t_wo.danger.sum() / max(t_w.danger.sum(), 1.0)),
+        # per arm too: a pooled gain can hide arms that modification makes worse
+        "danger_fraction_per_arm": {
+            "without": [float(x) for x in t_wo.danger / t_wo.steps],
+            "with": [float(x) for x in t_w.danger / t_w.steps],
+        },
+        "arms_worse": int(np.sum(t_w.danger / t_w.steps > t_wo.danger / t_wo.steps)),
         "episodes_per_300s_without": experiments.spread(t_wo.episodes * 300 / eval_s),
         "episodes_per_300s_with": experiments.spread(t_w.episodes * 300 / eval_s),
         "modified_fraction": experiments.spread(t_w.modified / t_w.steps),
