@@ -221,9 +221,8 @@ def fleet_prior_tension(
             f"l and f must be (N, {m}) [mm] / [N] and p (N,) for a prior on {m} lengths, got "
             f"{jnp.shape(l)}, {jnp.shape(f)}, {jnp.shape(p)}"
         )
-    if not isinstance(p, jax.core.Tracer) and not (
-        np.all(np.isfinite(np.asarray(p))) and np.all(np.isfinite(np.asarray(f)))
-    ):
+    # checked where the values are known (under jit a traced argument is the caller's to clean)
+    if not all(np.all(np.isfinite(np.asarray(a))) for a in (p, f) if not isinstance(a, jax.core.Tracer)):
         raise ValueError("p and f must be finite: drop steps without a label or a reading before fleet_prior_tension")
     x = jnp.concatenate([jnp.asarray(l, jnp.float32), jnp.asarray(f, jnp.float32)], -1)
     return fit(key, network.with_tension(prior), x, jnp.asarray(p, jnp.float32), fit_params, config)

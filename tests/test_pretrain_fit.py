@@ -79,3 +79,17 @@ def test_fleet_prior_tension_refuses_bad_rows():
         pretrain.fleet_prior_tension(jax.random.key(1), v0, l[:, :3], f[:, :3], p)
     with pytest.raises(ValueError, match="finite"):
         pretrain.fleet_prior_tension(jax.random.key(1), v0, l, f.at[2, 1].set(jnp.nan), p)
+
+
+def test_fleet_prior_tension_traces_under_jit():
+    """Rows passed as traced arguments (sliced inside jit) fit as the concrete ones do."""
+    l, f, p = _tension_stream(jax.random.key(0), 200)
+    v0 = network.init(jax.random.key(1), 4, l_mean=jnp.mean(l, 0), l_scale=jnp.std(l, 0))
+    x = jnp.concatenate([l, f], -1)
+    fit = FitParams(batch_size=50, epochs=2)
+    traced, _ = jax.jit(
+        lambda xx, pp: pretrain.fleet_prior_tension(jax.random.key(2), v0, xx[:, :4], xx[:, 4:], pp, fit)
+    )(x, p)
+    concrete, _ = pretrain.fleet_prior_tension(jax.random.key(2), v0, l, f, p, fit)
+    probe = jnp.concatenate([l[:20], f[:20]], -1)
+    assert jnp.allclose(network.predict(traced, probe), network.predict(concrete, probe), atol=1e-5)
