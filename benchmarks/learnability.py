@@ -923,6 +923,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--only",
+        type=cli.choice(*DAN_LEARNERS),
         nargs="+",
         default=None,
         metavar="LEARNER",
@@ -992,12 +993,8 @@ def parse_args(argv=None):
             f"--segment-seconds {args.segment_seconds:g} is not whole chunks of --chunk {args.chunk} steps "
             f"of {CONTROL_DT * 1e3:g} ms"
         )
-    if args.only is not None:
-        unknown = [name for name in args.only if name not in DAN_LEARNERS]
-        if unknown:
-            p.error(f"--only: no learner {unknown}; the learners are {', '.join(DAN_LEARNERS)}")
-        if args.phases not in ("all", "online", "learners"):
-            p.error(f"--only picks online DAN learners: not with --phases {args.phases}")
+    if args.only is not None and args.phases not in ("all", "online", "learners"):
+        p.error(f"--only picks online DAN learners: not with --phases {args.phases}")
     if args.merge is None and args.horizon > n:
         p.error(f"--horizon {args.horizon} is longer than one motion ({round(n)} steps)")
     return args
