@@ -1103,10 +1103,11 @@ def merge(p, paths, out):
         p.error("--merge: the files come from runs of different configs")
     result, runs, commands, learners = {}, {}, {}, {}
     for r in parts:
+        # a part that is itself a merge keeps its phases' names, devices, dates, commands and learners
+        inner = r.get("commands_by_phase")
+        learners.update(r.get("learners_by_phase", {}))
         if r["config"].get("only"):
             learners[phase(r)] = list(r["config"]["only"])
-        # a part that is itself a merge keeps its phases' names, devices, dates and commands
-        inner = r.get("commands_by_phase")
         prefix = "" if inner else f"{phase(r)}/"
         timing = {**result.get("timing", {}), **{prefix + k: v for k, v in r.get("timing", {}).items()}}
         own = (r.get("device", "?"), r.get("date", "")[:10])
@@ -1127,11 +1128,11 @@ def merge(p, paths, out):
         result["device"] = "; ".join(f"{d} ({ph}, {day})" for ph, (d, day) in runs.items())
         result["devices_by_phase"] = {ph: {"device": d, "date": day} for ph, (d, day) in runs.items()}
     result["commands_by_phase"] = commands
-    learners = {**result.get("learners_by_phase", {}), **learners}
+    result.pop("learners_by_phase", None)
     if learners:
         result["learners_by_phase"] = learners
     result["config"]["phases"] = "all" if "ceilings" in result and "online" in result else result["config"]["phases"]
-    result["config"]["only"] = None  # the parts' learners are named in commands_by_phase
+    result["config"]["only"] = None  # the parts' learners are named in learners_by_phase
     _write(out, result, result["timing"])
     (out / "learnability.md").write_text(table(result))
     print(table(result))
