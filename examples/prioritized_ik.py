@@ -31,6 +31,10 @@ posture of lowest predicted danger: no re-solve, the DAN only chooses. Its rando
 are the safe-posture search's (below), so with ``--search-starts K`` too the search's IK
 candidates are the same postures judged by execution instead of by the DAN.
 
+With ``--exec-resolves R`` too, ``multistart_executed`` [ours] executes those candidates
+in order of predicted danger (:attr:`dan_jax.ik.MultiStartInfo.order`) until one is safe,
+at most ``R`` of them: the DAN ranks, execution decides, as ``executed_restarts`` does.
+
 ``--search-starts K`` [ours] puts them in perspective: for every target it
 executes the joint angles the target was made from and plain IK from ``K`` random
 starts, and reports how many dangerous first solutions have *some* safe posture
@@ -151,6 +155,42 @@ def search_starts(key, k: int, lo, hi, shape) -> jax.Array:
     """(A, T, k, n) random start postures within the limits; start ``s`` from ``fold_in(key, s)``."""
     u = jax.vmap(lambda s: jax.random.uniform(jax.random.fold_in(key, s), shape))(jnp.arange(k))
     return jnp.moveaxis(lo + u * (hi - lo), 0, 2)
+
+
+def ranked_tries(executor, models, variables, info, keys, dangerous, rounds: int) -> dict:
+    """[ours] Try the multistart candidates in the judge's order, checking each by executing it.
+
+    For every pair whose first solution was dangerous when executed (``dangerous``),
+    the reaching candidates other than row 0 (plain IK from ``theta0``: the first
+    solution itself) are executed in ``info.order`` (least predicted danger first)
+    until one is safe, at most ``rounds`` of them: the DAN ranks, execution decides,
+    as a robot can do by trying a posture. Each execution uses the pair's key of the
+    first one (``keys``), so a posture gets the label the safe-posture search gives it.
+    Impure driver (a host loop over compiled calls).
+    """
+    order, reached = np.asarray(info.order), np.asarray(info.ik_status) != ik.Status.LEVEL1_INFEASIBLE
+    usable = (order != 0) & np.take_along_axis(reached, order, -1)
+    pos = np.argsort(~usable, axis=-1, kind="stable")  # usable rows first, in the judge's order
+    rows, valid = np.take_along_axis(order, pos, -1), np.take_along_axis(usable, pos, -1)
+    thetas = np.asarray(info.thetas)
+    pending = dangerous.copy()
+    theta = thetas[:, :, 0].copy()  # row 0: the first solution
+    ee = np.asarray(info.ee_all)[..., 0].copy()
+    safe, tries = np.zeros(dangerous.shape, bool), np.zeros(dangerous.shape, np.int32)
+    for r in range(min(rounds, rows.shape[-1])):
+        go = pending & valid[..., r]
+        if not go.any():
+            break
+        th = np.take_along_axis(thetas, rows[..., r, None, None], 2)[:, :, 0]
+        ex = jax.tree.map(np.asarray, executor(models, variables, jnp.asarray(th), keys))
+        ok = go & ~ex["danger_hold"]
+        theta = np.where(go[..., None], th, theta)
+        ee = np.where(go, np.take_along_axis(np.asarray(info.ee_all), rows[..., r, None], -1)[..., 0], ee)
+        tries += go
+        safe |= ok
+        pending &= ~ok
+        print(f"multistart_executed, try {r + 1}: {int(go.sum())} executed, {int(pending.sum())} still dangerous")
+    return {"theta": theta, "ee_error": ee, "safe": safe, "tries": tries, "candidates": valid.sum(-1)}
 
 
 def execution_feedback(
@@ -675,6 +715,35 @@ def main(argv=None):
             f"{m['made_safe_fraction']}, ee max {m['ee_error_max_m']}, solve {timing['solve_multistart_s']:.1f} s"
         )
         common.write_json(out / "metrics.json", metrics)
+        if args.exec_resolves > 0:
+            t0 = time.perf_counter()
+            rt = ranked_tries(executor, models, variables, info_ms, keys["first"], D, args.exec_resolves)
+            timing["multistart_executed_s"] = time.perf_counter() - t0
+            ee = rt["ee_error"]
+            metrics["multistart_executed"] = {
+                "what": "[ours] the multistart candidates (row 0, the first solution, left out) executed in order "
+                "of predicted danger until one is safe, <= exec_resolves of them: the DAN ranks, execution decides",
+                "starts": 1 + args.multistart,
+                "pairs": int(D.size),
+                "dangerous_first": int(D.sum()),
+                "made_safe_fraction": sel(rt["safe"]),
+                "made_safe_within_3": sel(rt["safe"] & (rt["tries"] <= 3)),
+                "resolves_mean": sel(rt["tries"]),
+                "resolves_max": int(rt["tries"][D].max()) if D.any() else None,
+                "candidates_mean": sel(rt["candidates"]),
+                "ee_error_mean_m": sel(ee),
+                "ee_error_max_m": float(ee[D].max()) if D.any() else None,
+                "ee_error_within_1cm_fraction": sel(ee <= 0.01),
+                "exec_resolves": args.exec_resolves,
+                "still_dangerous_per_arm": (D & ~rt["safe"]).sum(axis=1).tolist(),
+            }
+            made_safe_extra["multistart_executed"] = rt["safe"]
+            m = metrics["multistart_executed"]
+            print(
+                f"multistart_executed: dangerous first {m['dangerous_first']}/{m['pairs']}, made safe "
+                f"{m['made_safe_fraction']}, tries {m['resolves_mean']}, ee max {m['ee_error_max_m']}"
+            )
+            common.write_json(out / "metrics.json", metrics)
     else:
         made_safe_extra = {}
     if args.search_starts > 0:

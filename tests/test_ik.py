@@ -453,6 +453,16 @@ def test_multistart_picks_the_reaching_posture_of_lowest_danger(multistart_case)
     assert float(info.p_all[0]) > 0.5 > float(info.p_all[1])
 
 
+def test_multistart_order_ranks_rows_by_predicted_danger(multistart_case):
+    """info.order starts with the chosen row and lists every row once, least dangerous first."""
+    _, (_, info), _ = multistart_case
+    order = np.asarray(info.order)
+    assert order[0] == int(info.chosen) and sorted(order.tolist()) == [0, 1, 2]
+    p = np.asarray(info.p_all)[order]
+    assert np.all(np.diff(p) >= 0)
+    assert order.tolist() == [1, 0, 2]  # rows 0 and 2 tie (the same posture): the lower row first
+
+
 def test_multistart_with_one_start_is_plain_ik(multistart_case):
     """With one start it returns that start's solution, flagged UNSAFE when the judge says so."""
     _, (_, many), (theta, info) = multistart_case

@@ -35,6 +35,7 @@ class MultiStartInfo(NamedTuple):
     ee_all: Array  # (K,) [m] end-effector error of each start's solution
     thetas: Array  # (K, n) [rad] each start's solution
     ik_status: Array  # (K,) int32 Status of each solve
+    order: Array  # (K,) int32 rows from least to most dangerous, reaching ones first (``order[0] == chosen``)
 
 
 def solve_multistart(
@@ -53,6 +54,8 @@ def solve_multistart(
     ``LEVEL1_INFEASIBLE``), the one of lowest ``danger_fn(g(theta, f_target))``; if
     none reaches, the one of lowest end-effector error. A non-finite prediction counts
     as danger (1). Ties go to the lower row, so put the start you would use alone first.
+    ``info.order`` ranks every row the same way: where executing a posture shows whether
+    it is dangerous, try the rows in that order.
 
     Args:
       starts: (K, n) [rad] start postures (clipped to the limits; a non-finite row is
@@ -91,7 +94,10 @@ def solve_multistart(
     thetas, ps, ees, status = jax.vmap(one)(starts)
     reached = status != Status.LEVEL1_INFEASIBLE
     score = jnp.where(reached, ps, 2.0 + jnp.where(jnp.isfinite(ees), ees, jnp.inf))
-    chosen = jnp.argmin(score).astype(jnp.int32)
+    # A robot that can try a posture and check it (the safety mechanism relaxes on danger) tries
+    # the rows in this order; stable, so ties keep the lower row as ``chosen`` does.
+    order = jnp.argsort(score, stable=True).astype(jnp.int32)
+    chosen = order[0]
     p_c = ps[chosen]
     out_status = jnp.where(
         ~reached[chosen],
@@ -108,4 +114,5 @@ def solve_multistart(
         ee_all=ees,
         thetas=thetas,
         ik_status=status,
+        order=order,
     )

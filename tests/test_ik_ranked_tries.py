@@ -1,0 +1,61 @@
+"""examples/prioritized_ik.py's multistart_executed driver: candidates tried in the judge's order."""
+
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from dan_jax import ik
+from dan_jax.testing import load_script
+
+ROOT = Path(__file__).resolve().parents[1]
+REACHED, MISSED = int(ik.Status.CONVERGED), int(ik.Status.LEVEL1_INFEASIBLE)
+
+
+@pytest.fixture(scope="module")
+def ranked_tries():
+    return load_script(ROOT / "examples" / "prioritized_ik.py").ranked_tries
+
+
+def _case():
+    """One arm, three targets, four candidates; a posture is dangerous when its first angle is < 0.5."""
+    thetas = np.zeros((1, 3, 4, 2), np.float32)
+    thetas[0, 0, :, 0] = [0.0, 1.0, 0.1, 1.0]  # rows 1 and 3 safe; the judge ranks row 2 first
+    thetas[0, 1, :, 0] = [0.0, 1.0, 0.2, 1.0]  # row 1 safe but misses the target
+    thetas[0, 2, :, 0] = [0.0, 0.0, 0.0, 1.0]  # first solution was safe: nothing to try
+    thetas[..., 1] = np.arange(4)  # which row a returned posture came from
+    status = np.full((1, 3, 4), REACHED, np.int32)
+    status[0, 1, 1] = MISSED
+    info = SimpleNamespace(
+        order=np.array([[[0, 2, 1, 3], [1, 0, 2, 3], [3, 2, 1, 0]]], np.int32),
+        ik_status=status,
+        thetas=thetas,
+        ee_all=np.arange(12, dtype=np.float32).reshape(1, 3, 4) * 1e-3,
+    )
+    calls = []
+
+    def executor(models, variables, theta, keys):
+        calls.append(np.asarray(theta))
+        return {"danger_hold": np.asarray(theta)[..., 0] < 0.5}
+
+    return info, executor, calls, np.array([[True, True, False]])
+
+
+def test_tries_follow_the_judge_and_stop_at_the_first_safe(ranked_tries):
+    """Row 0 and rows that miss the target are skipped; a pair stops once a try is safe."""
+    info, executor, calls, dangerous = _case()
+    rt = ranked_tries(executor, None, None, info, None, dangerous, 3)
+    assert rt["safe"].tolist() == [[True, True, False]]
+    assert rt["tries"].tolist() == [[2, 2, 0]]
+    assert rt["theta"][0, :, 1].tolist() == [1.0, 3.0, 0.0]  # rows tried last; pair 2 keeps row 0
+    np.testing.assert_allclose(rt["ee_error"][0], [1e-3, 7e-3, 8e-3])  # those rows' errors
+    assert rt["candidates"].tolist() == [[3, 2, 3]]
+    assert len(calls) == 2  # everything safe after the second try
+
+
+def test_rounds_cap_the_tries(ranked_tries):
+    """With one try allowed, a pair whose best-ranked candidate is dangerous stays dangerous."""
+    info, executor, _, dangerous = _case()
+    rt = ranked_tries(executor, None, None, info, None, dangerous, 1)
+    assert rt["safe"].tolist() == [[False, False, False]] and rt["tries"].tolist() == [[1, 1, 0]]
