@@ -38,7 +38,8 @@
 # LEARN_ONLY="NAME ..." runs only those online learners (--only), to be merged into a run of record with --merge.
 # online_learning_prior_frozen: the fleet prior, never updated (--fleet-prior --no-online), whose OUT/dan serves as DAN=DIR;
 # muscle_modification_own: the paper's method with DANs learned here (the paper's setting, whatever DAN says);
-# modification_prior: approach + slew 2 judged by the frozen l + tension fleet prior (no DAN=DIR needed).
+# modification_prior: approach + slew 2 judged by the frozen l + tension fleet prior (no DAN=DIR needed), recorded
+# from PRIOR_ARMS (256) other arms x PRIOR_SECONDS (300): the recording's wall time follows its steps, not its arms.
 # modification_tension / online_learning_tension: --dan-input length+tension [ours];
 # modification_validated: --threshold validation (per-arm p_threshold from another motion) beside the paper's 0.1;
 # modification_lookahead: --judge lookahead (LOOKAHEAD steps, 10), the simulation-only ceiling, with the
@@ -76,7 +77,9 @@ for job in $JOBS; do
     # networks have 2m inputs), and the look-ahead judge: the ceiling of the same method on the same arms
     modification_tension) run "$job" python examples/muscle_modification.py --arms 256 --seconds 300 --dan-input length+tension \
                        --eval-seconds "${MOD_EVAL:-60}" --chunk 250 --method approach --slew 2 --no-progress --out "$OUT/$job" ;;
-    modification_lookahead) run "$job" python examples/muscle_modification.py --arms 256 --seconds 300 ${DAN_ARGS[@]+"${DAN_ARGS[@]}"} \
+    # the look-ahead judge needs no DAN: without DAN=DIR nothing is learned first (--no-online)
+    modification_lookahead) NO_ONLINE=(--no-online); [ -n "${DAN:-}" ] && NO_ONLINE=()
+                    run "$job" python examples/muscle_modification.py --arms 256 --seconds 300 ${DAN_ARGS[@]+"${DAN_ARGS[@]}"} ${NO_ONLINE[@]+"${NO_ONLINE[@]}"} \
                        --eval-seconds "${MOD_EVAL:-60}" --chunk 250 --method approach --slew 2 --judge lookahead \
                        --horizon "${LOOKAHEAD:-10}" --modify-slots "${MOD_SLOTS:-64}" --no-progress --out "$OUT/$job" ;;
     # [ours] each arm's p_threshold chosen on a third motion without modification; the paper's 0.1 beside it
@@ -104,7 +107,7 @@ for job in $JOBS; do
                        --eval-seconds "${MOD_EVAL:-60}" --chunk 250 --no-progress --out "$OUT/$job" ;;
     # [ours] modification judged by the frozen l + tension fleet prior (from 256 other arms x 300 s)
     modification_prior) run "$job" python examples/muscle_modification.py --arms 256 --seconds 300 --fleet-prior \
-                       --dan-input length+tension --no-online --eval-seconds "${MOD_EVAL:-60}" --chunk 250 \
+                       --prior-arms "${PRIOR_ARMS:-256}" --prior-seconds "${PRIOR_SECONDS:-300}" --dan-input length+tension --no-online --eval-seconds "${MOD_EVAL:-60}" --chunk 250 \
                        --method approach --slew 2 --no-progress --out "$OUT/$job" ;;
     online_learning_tension) run "$job" python examples/online_learning.py --arms 256 --seconds 300 --eval-seconds "${OL_EVAL:-60}" \
                        --dan-input length+tension --chunk 500 --no-progress --out "$OUT/$job" ;;
