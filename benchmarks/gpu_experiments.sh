@@ -43,7 +43,9 @@
 # modification_tension / online_learning_tension: --dan-input length+tension [ours];
 # modification_validated: --threshold validation (per-arm p_threshold from another motion) beside the paper's 0.1;
 # modification_lookahead: --judge lookahead (LOOKAHEAD steps, 10), the simulation-only ceiling, with the
-# search run for at most MOD_SLOTS (64) flagged arms per step (its metrics say how often more were flagged).
+# search run for at most MOD_SLOTS (64) flagged arms per step (its metrics say how often more were flagged). It steps
+# the plant about 2 x LOOKAHEAD times per control step: on an H100 (2026-12-22) MOD_EVAL=20 did not finish in 570 s
+# alone, where the DAN-judged run of the same 20 s took 41 s; give it MOD_EVAL=10 or a call of its own per 10 s.
 set -u
 OUT=${1:?usage: gpu_experiments.sh OUT [JOB ...]}
 shift
