@@ -304,6 +304,7 @@ def compared(without, with_, eval_s) -> dict:
             "with": [float(x) for x in t_w.danger / t_w.steps],
         },
         "arms_worse": int(np.sum(t_w.danger / t_w.steps > t_wo.danger / t_wo.steps)),
+        **after_start(rec_wo, rec_w, eval_s),
         "episodes_per_300s_without": experiments.spread(t_wo.episodes * 300 / eval_s),
         "episodes_per_300s_with": experiments.spread(t_w.episodes * 300 / eval_s),
         "modified_fraction": experiments.spread(t_w.modified / t_w.steps),
@@ -313,6 +314,24 @@ def compared(without, with_, eval_s) -> dict:
         "mod_dist_modified_steps_max": float(dist[mod].max()) if mod.any() else None,
         "peak_tension_without": experiments.spread(t_wo.peak_tension),
         "peak_tension_with": experiments.spread(t_w.peak_tension),
+    }
+
+
+#: [s] Every arm starts the compared motion from rest and passes f_thre within its first steps
+#: (about 0.2 s in danger), with modification or without: the figures are also given after it.
+START_S = 1.0
+
+
+def after_start(rec_wo, rec_w, eval_s) -> dict:
+    """Pooled danger with and without modification on the steps after the first ``START_S``."""
+    n = np.asarray(rec_wo.label).shape[1]
+    k = min(int(round(START_S * n / eval_s)), n - 1)
+    wo, w = (float(np.mean(np.asarray(r.label)[:, k:] > 0.5)) for r in (rec_wo, rec_w))
+    return {
+        "start_s": START_S,
+        "danger_fraction_pooled_after_start": {"without": wo, "with": w},
+        "reduction_pooled_after_start": wo / w if w > 0 else None,
+        "arms_in_danger_at_start": int(np.sum(np.any(np.asarray(rec_wo.label)[:, :k] > 0.5, axis=1))),
     }
 
 
