@@ -42,10 +42,12 @@
 # from PRIOR_ARMS (256) other arms x PRIOR_SECONDS (300): the recording's wall time follows its steps, not its arms.
 # modification_tension / online_learning_tension: --dan-input length+tension [ours];
 # modification_validated: --threshold validation (per-arm p_threshold from another motion) beside the paper's 0.1;
-# modification_lookahead: --judge lookahead (LOOKAHEAD steps, 10), the simulation-only ceiling, with the
-# search run for at most MOD_SLOTS (64) flagged arms per step (its metrics say how often more were flagged). It steps
-# the plant about 2 x LOOKAHEAD times per control step: on an H100 (2026-12-22) MOD_EVAL=20 did not finish in 570 s
-# alone, where the DAN-judged run of the same 20 s took 41 s; give it MOD_EVAL=10 or a call of its own per 10 s.
+# modification_lookahead: --judge lookahead (LOOKAHEAD steps, 10), the simulation-only ceiling; MOD_SLOTS (0: every
+# arm) caps the flagged arms searched per step (its metrics say how often more were flagged). With 64 slots it ran
+# three look-aheads in sequence per control step (all arms' l_ref, then each slot's l_ref and walk): on an H100
+# (2026-12-22) MOD_EVAL=20 did not finish in 570 s alone, where the DAN-judged run of the same 20 s took 41 s. The
+# judge now evaluates l_ref and the walk in one batched look-ahead (modify(fused=True)); with MOD_SLOTS=0 that is
+# one per step. Its GPU time is not measured yet: give it MOD_EVAL=10 first.
 set -u
 OUT=${1:?usage: gpu_experiments.sh OUT [JOB ...]}
 shift
@@ -83,7 +85,7 @@ for job in $JOBS; do
     modification_lookahead) NO_ONLINE=(--no-online); [ -n "${DAN:-}" ] && NO_ONLINE=()
                     run "$job" python examples/muscle_modification.py --arms 256 --seconds 300 ${DAN_ARGS[@]+"${DAN_ARGS[@]}"} ${NO_ONLINE[@]+"${NO_ONLINE[@]}"} \
                        --eval-seconds "${MOD_EVAL:-60}" --chunk 250 --method approach --slew 2 --judge lookahead \
-                       --horizon "${LOOKAHEAD:-10}" --modify-slots "${MOD_SLOTS:-64}" --no-progress --out "$OUT/$job" ;;
+                       --horizon "${LOOKAHEAD:-10}" --modify-slots "${MOD_SLOTS:-0}" --no-progress --out "$OUT/$job" ;;
     # [ours] each arm's p_threshold chosen on a third motion without modification; the paper's 0.1 beside it
     modification_validated) run "$job" python examples/muscle_modification.py --arms 256 --seconds 300 ${DAN_ARGS[@]+"${DAN_ARGS[@]}"} \
                        --eval-seconds "${MOD_EVAL:-60}" --chunk 250 --method approach --slew 2 --threshold validation \

@@ -269,7 +269,11 @@ def propose(
     dan = lambda l: network.predict(variables, dan_inputs(config, l, theta, tension), config.dan)  # noqa: E731
     search = modify.modify if config.modifier is None else config.modifier
     if config.modify and judge is not None:
-        l_target, minfo = search(judge, l_ref, l_prev, params.modify)
+        # a judge may be a simulation (the look-ahead): l_ref and the walk in one batched call
+        if config.modifier is None:
+            l_target, minfo = modify.modify(judge, l_ref, l_prev, params.modify, fused=True)
+        else:
+            l_target, minfo = search(judge, l_ref, l_prev, params.modify)
         return l_target, minfo.p_ref, dan(l_target), minfo.modified
     if config.modify and config.modify_space == "joint":
         l_target, minfo = modify.modify_joint(

@@ -121,24 +121,30 @@ def line_search(h: Callable, l_ref, l_start, params: ModifyParams, active=True) 
     return descend(lambda x: loss(h, x, l_ref, params), l_start, params.length_unit**2, params.max_step, params, active)
 
 
-def approach(h: Callable, l_ref, l_start, params: ModifyParams) -> jax.Array:
+def approach_points(l_ref, l_start, params: ModifyParams) -> jax.Array:
+    """(n_iter + 1, m) [mm]: the segment ``l_start -> l_ref`` in ``n_iter`` equal steps."""
+    s = jnp.arange(params.n_iter + 1) / max(params.n_iter, 1)
+    return l_start[None, :] + s[:, None] * (l_ref - l_start)[None, :]
+
+
+def approach(h: Callable, l_ref, l_start, params: ModifyParams, hs=None) -> jax.Array:
     """The paper's prose [ours as an option]: ``l_safe`` approaches ``l_ref`` from ``l_start``
     and stops when ``p_pred`` would pass ``p_threshold``.
 
     Walks the segment ``l_start -> l_ref`` in ``n_iter`` equal steps and returns the last
     point of the safe prefix; if ``l_start`` itself is flagged, the point of the segment
-    with the smallest predicted danger.
+    with the smallest predicted danger. ``hs``: ``h`` of :func:`approach_points`, if
+    already evaluated.
     """
-    s = jnp.arange(params.n_iter + 1) / max(params.n_iter, 1)
-    pts = l_start[None, :] + s[:, None] * (l_ref - l_start)[None, :]
-    hs = jax.vmap(h)(pts)
+    pts = approach_points(l_ref, l_start, params)
+    hs = jax.vmap(h)(pts) if hs is None else hs
     hs = jnp.where(jnp.isfinite(hs), hs, jnp.inf)
     safe_prefix = jnp.cumprod(hs <= params.p_threshold)
     k_last = jnp.maximum(jnp.sum(safe_prefix) - 1, 0)
     return pts[jnp.where(safe_prefix[0] > 0, k_last, jnp.argmin(hs))]
 
 
-def modify(h: Callable, l_ref, l_current, params: ModifyParams = ModifyParams()):
+def modify(h: Callable, l_ref, l_current, params: ModifyParams = ModifyParams(), fused: bool = False):
     """The command to send instead of ``l_ref`` [mm], and a :class:`ModifyInfo`.
 
     Args:
@@ -146,6 +152,11 @@ def modify(h: Callable, l_ref, l_current, params: ModifyParams = ModifyParams())
       l_ref: (m,) [mm] desired command.
       l_current: (m,) [mm] command currently sent (start of the search).
       params: modification parameters.
+      fused: with ``method="approach"``, evaluate ``h`` on ``l_ref`` and on the whole walk
+        in one ``vmap``-ed call, and always (static) [ours]. The same result (to float
+        rounding); for a judge whose cost is its latency (:func:`dan_jax.judge.lookahead`
+        steps the plant), one call instead of two in sequence. Without it a single arm
+        skips the walk when ``l_ref`` is not flagged.
     """
     l_ref = jnp.asarray(l_ref, jnp.float32)
     l_current = jnp.asarray(l_current, jnp.float32)
@@ -156,9 +167,15 @@ def modify(h: Callable, l_ref, l_current, params: ModifyParams = ModifyParams())
     # Search from the current command; fall back to the other if one is poisoned.
     start = jnp.where(cur_ok, l_current, l_ref)
     target = jnp.where(ref_ok, l_ref, start)
-    p_ref = h(target)
+    if fused and params.method == "approach":
+        hs = jax.vmap(h)(jnp.concatenate([target[None], approach_points(target, start, params)]))
+        p_ref, hs = hs[0], hs[1:]
+    else:
+        p_ref, hs = h(target), None
     run = (~(p_ref <= params.p_threshold)) & (ref_ok | cur_ok)
-    if params.method == "approach":
+    if hs is not None:
+        searched = approach(h, target, start, params, hs=hs)
+    elif params.method == "approach":
         # cond skips the walk on a single arm; under vmap it becomes a select.
         searched = jax.lax.cond(run, lambda: approach(h, target, start, params), lambda: target)
     elif params.method == "hold":

@@ -184,6 +184,18 @@ def test_approach_stops_before_predicted_danger():
     np.testing.assert_allclose(l_safe, L_CUR + 18 / 30 * (L_REF - L_CUR), atol=1e-4)
 
 
+@pytest.mark.parametrize("slew", [jnp.inf, 2.0])
+def test_fused_approach_equals_the_sequential_one(slew):
+    """fused=True (l_ref and the walk in one batched call) returns the same command and info
+    (to float32 rounding: the walk's points are computed outside a cond instead of inside)."""
+    p = ModifyParams(method="approach", slew=slew)
+    cases = [(L_REF, L_CUR), (jnp.array([3.0, 2.0, 1.0]), L_CUR), (L_REF, L_REF), (L_REF, jnp.full(3, jnp.nan))]
+    for r, c in cases:
+        a, b = modify.modify(h, r, c, p), modify.modify(h, r, c, p, fused=True)
+        chex.assert_trees_all_close(a, b, atol=1e-5, rtol=1e-6)
+        assert bool(a[1].modified) == bool(b[1].modified)
+
+
 def test_hold_resends_current_command():
     """method='hold' sends l_current again while l_ref is flagged, and l_ref when it is not."""
     p = ModifyParams(method="hold")
