@@ -46,8 +46,8 @@
 # arm) caps the flagged arms searched per step (its metrics say how often more were flagged). With 64 slots it ran
 # three look-aheads in sequence per control step (all arms' l_ref, then each slot's l_ref and walk): on an H100
 # (2026-12-22) MOD_EVAL=20 did not finish in 570 s alone, where the DAN-judged run of the same 20 s took 41 s. The
-# judge now evaluates l_ref and the walk in one batched look-ahead (modify(fused=True)); with MOD_SLOTS=0 that is
-# one per step. Its GPU time is not measured yet: give it MOD_EVAL=10 first.
+# judge now evaluates l_ref and the walk in one batched look-ahead (modify(fused=True)); with MOD_SLOTS=0 the search
+# is one per step. Its GPU time is not measured yet: give it MOD_EVAL=10 first.
 set -u
 OUT=${1:?usage: gpu_experiments.sh OUT [JOB ...]}
 shift
