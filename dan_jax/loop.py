@@ -40,6 +40,7 @@ function in chunks.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any, Callable, NamedTuple
 
 import jax
@@ -267,13 +268,10 @@ def propose(
     """
     # h(l): the DAN on what it sees for command l (l, [l, f], or the joint target, which ignores l)
     dan = lambda l: network.predict(variables, dan_inputs(config, l, theta, tension), config.dan)  # noqa: E731
-    search = modify.modify if config.modifier is None else config.modifier
+    # a judge may be a simulation (the look-ahead): it sees l_ref and the walk in one batched call
+    search = functools.partial(modify.modify, fused=judge is not None) if config.modifier is None else config.modifier
     if config.modify and judge is not None:
-        # a judge may be a simulation (the look-ahead): l_ref and the walk in one batched call
-        if config.modifier is None:
-            l_target, minfo = modify.modify(judge, l_ref, l_prev, params.modify, fused=True)
-        else:
-            l_target, minfo = search(judge, l_ref, l_prev, params.modify)
+        l_target, minfo = search(judge, l_ref, l_prev, params.modify)
         return l_target, minfo.p_ref, dan(l_target), minfo.modified
     if config.modify and config.modify_space == "joint":
         l_target, minfo = modify.modify_joint(

@@ -324,14 +324,14 @@ START_S = 1.0
 
 def after_start(rec_wo, rec_w, eval_s) -> dict:
     """Pooled danger with and without modification on the steps after the first ``START_S``."""
-    n = np.asarray(rec_wo.label).shape[1]
-    k = min(int(round(START_S * n / eval_s)), n - 1)
-    wo, w = (float(np.mean(np.asarray(r.label)[:, k:] > 0.5)) for r in (rec_wo, rec_w))
+    y_wo, y_w = (np.asarray(r.label) > 0.5 for r in (rec_wo, rec_w))
+    k = min(int(round(START_S * y_wo.shape[1] / eval_s)), y_wo.shape[1] - 1)
+    wo, w = float(y_wo[:, k:].mean()), float(y_w[:, k:].mean())
     return {
         "start_s": START_S,
         "danger_fraction_pooled_after_start": {"without": wo, "with": w},
         "reduction_pooled_after_start": wo / w if w > 0 else None,
-        "arms_in_danger_at_start": int(np.sum(np.any(np.asarray(rec_wo.label)[:, :k] > 0.5, axis=1))),
+        "arms_in_danger_at_start": int(y_wo[:, :k].any(axis=1).sum()),
     }
 
 
