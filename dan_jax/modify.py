@@ -14,8 +14,9 @@ the danger term would grow. Otherwise ``l_ref`` is returned unchanged.
 
 Options [ours] (``ModifyParams``): ``method="approach"`` walks the segment toward
 ``l_ref`` and stops before predicted danger (the paper's prose), ``method="hold"``
-resends the current command while ``l_ref`` is flagged, and ``slew`` bounds how far the
-command sent moves per step. A CPU study (benchmarks/results/modification_study_cpu.md)
+resends the current command while ``l_ref`` is flagged, ``slew`` bounds how far the
+command sent moves per step, and ``n_relax`` adds lengthened copies of a flagged current
+command to the approach's candidates (the way out when no point toward ``l_ref`` is safe). A CPU study (benchmarks/results/modification_study_cpu.md)
 found the default gradient search never lowered danger on our arms, while ``approach``
 or ``hold`` with ``slew = 2`` mm did.
 
@@ -122,9 +123,15 @@ def line_search(h: Callable, l_ref, l_start, params: ModifyParams, active=True) 
 
 
 def approach_points(l_ref, l_start, params: ModifyParams) -> jax.Array:
-    """(n_iter + 1, m) [mm]: the segment ``l_start -> l_ref`` in ``n_iter`` equal steps."""
+    """(n_iter + 1 + n_relax, m) [mm]: the segment ``l_start -> l_ref`` in ``n_iter`` equal
+    steps, then ``l_start`` with every muscle lengthened by ``relax * k / n_relax``,
+    ``k = 1..n_relax`` (none when ``n_relax = 0``)."""
     s = jnp.arange(params.n_iter + 1) / max(params.n_iter, 1)
-    return l_start[None, :] + s[:, None] * (l_ref - l_start)[None, :]
+    walk = l_start[None, :] + s[:, None] * (l_ref - l_start)[None, :]
+    if not params.n_relax:
+        return walk
+    k = jnp.arange(1, params.n_relax + 1) / params.n_relax
+    return jnp.concatenate([walk, l_start[None, :] + (params.relax * k)[:, None]])
 
 
 def approach(h: Callable, l_ref, l_start, params: ModifyParams, hs=None) -> jax.Array:
@@ -132,16 +139,22 @@ def approach(h: Callable, l_ref, l_start, params: ModifyParams, hs=None) -> jax.
     and stops when ``p_pred`` would pass ``p_threshold``.
 
     Walks the segment ``l_start -> l_ref`` in ``n_iter`` equal steps and returns the last
-    point of the safe prefix; if ``l_start`` itself is flagged, the point of the segment
-    with the smallest predicted danger. ``hs``: ``h`` of :func:`approach_points`, if
-    already evaluated.
+    point of the safe prefix. If ``l_start`` itself is flagged: the least-lengthened
+    relaxed candidate judged safe (``n_relax > 0`` [ours]), else the candidate with the
+    smallest predicted danger. ``hs``: ``h`` of :func:`approach_points`, if already
+    evaluated.
     """
     pts = approach_points(l_ref, l_start, params)
     hs = jax.vmap(h)(pts) if hs is None else hs
     hs = jnp.where(jnp.isfinite(hs), hs, jnp.inf)
-    safe_prefix = jnp.cumprod(hs <= params.p_threshold)
+    n_walk = params.n_iter + 1
+    safe_prefix = jnp.cumprod(hs[:n_walk] <= params.p_threshold)
     k_last = jnp.maximum(jnp.sum(safe_prefix) - 1, 0)
-    return pts[jnp.where(safe_prefix[0] > 0, k_last, jnp.argmin(hs))]
+    flagged_start = jnp.argmin(hs[:n_walk])
+    if params.n_relax:
+        relaxed_safe = hs[n_walk:] <= params.p_threshold
+        flagged_start = jnp.where(jnp.any(relaxed_safe), n_walk + jnp.argmax(relaxed_safe), jnp.argmin(hs))
+    return pts[jnp.where(safe_prefix[0] > 0, k_last, flagged_start)]
 
 
 def modify(h: Callable, l_ref, l_current, params: ModifyParams = ModifyParams(), fused: bool = False):

@@ -276,6 +276,15 @@ class ModifyParams:
         ``l_ref`` in ``n_iter`` equal steps and stop before predicted danger) or
         ``"hold"`` (send the current command again while ``l_ref`` is flagged) (static).
       n_batch, n_iter: 10 and 30 (static).
+      relax: [mm] with ``method="approach"`` and ``n_relax > 0`` [ours]: when the current
+        command is itself flagged (no point of the walk toward ``l_ref`` starts safe),
+        also try the current command with every muscle lengthened by
+        ``relax * k / n_relax``, ``k = 1..n_relax``, and send the least-lengthened one
+        judged safe. Lengthening a muscle lowers its tension (what the safety mechanism
+        does, one muscle at a time, once the tension has passed ``f_thre``); 1 mm on
+        every muscle moves the command ``sqrt(m)`` mm, so ``slew`` still bounds the move
+        sent per step.
+      n_relax: number of lengthened candidates (0: none, the paper's walk only) (static).
     """
 
     c_loss: Any = 0.01
@@ -288,9 +297,11 @@ class ModifyParams:
     method: str = static("gradient")
     n_batch: int = static(10)
     n_iter: int = static(30)
+    relax: Any = 2.0
+    n_relax: int = static(0)
 
     def __post_init__(self):
-        _nonnegative(self, "c_loss")
+        _nonnegative(self, "c_loss", "relax")
         _positive(self, "gamma_max", "length_unit", "max_step", "max_step_joint")
         slew = _concrete(self.slew)  # +inf allowed: no limit (the paper)
         if isinstance(self.slew, (str, bytes)) or slew is not None and (np.any(np.isnan(slew)) or np.any(slew <= 0)):
@@ -300,6 +311,9 @@ class ModifyParams:
         _probability(self, "p_threshold")
         _static_int(self, "n_batch")
         _static_int(self, "n_iter", minimum=0)
+        _static_int(self, "n_relax", minimum=0)
+        if self.n_relax and self.method != "approach":
+            raise ValueError(f"ModifyParams.n_relax > 0 needs method='approach', got method={self.method!r}")
 
 
 @struct.dataclass

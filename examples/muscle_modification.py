@@ -63,6 +63,19 @@ def build_parser():
         help="ModifyParams.slew [mm per step]: bound on the sent command's move (inf: the paper)",
     )
     p.add_argument(
+        "--n-relax",
+        type=cli.count(0, 1000),
+        default=0,
+        help="ModifyParams.n_relax [ours]: with --method approach, lengthened copies of a flagged current command "
+        "among the candidates (0: the walk toward l_ref only)",
+    )
+    p.add_argument(
+        "--relax",
+        type=cli.positive(),
+        default=ModifyParams().relax,
+        help="ModifyParams.relax [mm]: the longest of those copies, added to every muscle",
+    )
+    p.add_argument(
         "--modify-space",
         choices=["length", "joint"],
         default="length",
@@ -121,6 +134,8 @@ def parse_args(argv=None):
             "--judge lookahead is a 0/1 judge of muscle lengths: use it with --method approach or hold "
             "and --modify-space length"
         )
+    if args.n_relax and args.method != "approach":
+        p.error("--n-relax adds candidates to --method approach")
     if args.p_threshold is not None and (args.threshold == "validation" or args.judge == "lookahead"):
         p.error("--p-threshold sets the DAN's one threshold: not with --threshold validation or --judge lookahead")
     if args.judge == "lookahead" and args.threshold == "validation":
@@ -146,7 +161,16 @@ def main(argv=None):
     params = LoopParams(safety=SafetyParams(f_thre=args.f_thre, f_fault=max(400.0, 2 * args.f_thre)))
     c_loss = ModifyParams().c_loss if args.c_loss is None else args.c_loss
     p_thr = ModifyParams().p_threshold if args.p_threshold is None else args.p_threshold
-    params = params.replace(modify=ModifyParams(c_loss=c_loss, p_threshold=p_thr, slew=args.slew, method=args.method))
+    params = params.replace(
+        modify=ModifyParams(
+            c_loss=c_loss,
+            p_threshold=p_thr,
+            slew=args.slew,
+            method=args.method,
+            relax=args.relax,
+            n_relax=args.n_relax,
+        )
+    )
 
     tension = args.dan_input == "length+tension"
     prior_facts = {}
@@ -226,6 +250,8 @@ def main(argv=None):
             "horizon": args.horizon if args.judge == "lookahead" else None,
             "modify_slots": min(args.modify_slots, args.arms),
             "slew_mm_per_step": args.slew if np.isfinite(args.slew) else None,
+            "n_relax": args.n_relax,
+            "relax_mm": args.relax if args.n_relax else None,
             "model": args.model or "built-in",
             "chunk": args.chunk,
             "auto_scale": args.auto_scale,

@@ -203,6 +203,25 @@ def test_modification_with_learned_dans_takes_no_prior(capsys, tmp_path):
     assert args.fleet_prior and args.no_online
 
 
+def test_relaxed_candidates_need_the_approach(capsys):
+    """--n-relax adds candidates to the approach's walk: with another method it is refused, naming both flags."""
+    mm = _load("examples/muscle_modification.py")
+    err = _refused(mm, ["--n-relax", "4", "--method", "hold"], capsys)
+    assert "--n-relax" in err and "--method approach" in err
+    args = mm.parse_args(["--n-relax", "4", "--relax", "1.5", "--method", "approach"])
+    assert (args.n_relax, args.relax) == (4, 1.5)
+
+
+def test_ik_with_learned_dans_takes_no_prior(capsys, tmp_path):
+    """prioritized_ik: --dan beside --fleet-prior is refused, naming both flags."""
+    ik = _load("examples/prioritized_ik.py")
+    (tmp_path / "step_100").mkdir()
+    err = _refused(ik, ["--dan", str(tmp_path), "--fleet-prior"], capsys)
+    assert "--dan" in err and "--fleet-prior" in err
+    args = ik.parse_args(["--fleet-prior", "--prior-arms", "16", "--prior-seconds", "10"])
+    assert args.fleet_prior and (args.prior_arms, args.prior_seconds) == (16, 10.0)
+
+
 def test_huge_and_negative_counts_are_refused(capsys):
     ol = _load("examples/online_learning.py")
     for argv in (["--arms", "10000000000"], ["--arms", "-3"], ["--seconds", "1e300"], ["--seconds", "inf"]):

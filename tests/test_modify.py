@@ -233,3 +233,49 @@ def test_normalized_candidates_span_the_trust_region():
     spanned = modify.descend(objective, x0, 1.0, p.max_step, p, normalized=True)
     assert float(clipped[0]) == 0.0  # all ten moves are the same 2-unit step, each worse: stays
     np.testing.assert_allclose(float(spanned[0]), -0.4, atol=1e-6)  # the best of -0.2, -0.4, ..., -2
+
+
+def _tension_judge(limit):
+    """Flags a command whose shortest muscle is below ``limit`` [mm] (short = taut)."""
+    return lambda l: (jnp.min(l) < limit).astype(jnp.float32)
+
+
+def test_relax_lengthens_a_flagged_current_command():
+    """n_relax > 0: a flagged start with no safe walk sends the least-lengthened safe copy of it."""
+    judge_ = _tension_judge(10.7)
+    start, ref = jnp.full(3, 10.0), jnp.full(3, 9.0)  # both flagged, so is the whole walk
+    p = ModifyParams(method="approach", relax=2.0, n_relax=4)
+    out, info = modify.modify(judge_, ref, start, p)
+    np.testing.assert_allclose(out, start + 1.0)  # 0.5 mm is still flagged, 1.0 mm is the first safe
+    assert bool(info.modified) and float(info.p_safe) == 0.0
+    plain, _ = modify.modify(judge_, ref, start, p.replace(n_relax=0))
+    np.testing.assert_array_equal(plain, start)  # without it: the least-danger walk point, the start
+
+
+def test_relax_leaves_the_walk_alone_when_the_start_is_safe():
+    """With a safe start the relaxed candidates change nothing (the walk's safe prefix is sent)."""
+    p = ModifyParams(method="approach")
+    for r, c in [(L_REF, L_CUR), (jnp.array([3.0, 2.0, 1.0]), L_CUR)]:
+        a = modify.modify(h, r, c, p)[0]
+        b = modify.modify(h, r, c, p.replace(n_relax=5, relax=3.0))[0]
+        np.testing.assert_allclose(a, b, atol=1e-6)
+
+
+@pytest.mark.parametrize("fused", [False, True])
+def test_relax_none_safe_sends_least_predicted_danger(fused):
+    """If no candidate is safe, the one of least predicted danger is sent, a relaxed one included."""
+    judge_ = lambda l: jax.nn.sigmoid(20.0 - jnp.min(l))  # noqa: E731 (danger falls as muscles lengthen)
+    start = jnp.full(3, 10.0)
+    p = ModifyParams(method="approach", relax=3.0, n_relax=3, p_threshold=1e-9)
+    out, _ = modify.modify(judge_, jnp.full(3, 9.0), start, p, fused=fused)
+    np.testing.assert_allclose(out, start + 3.0, rtol=1e-6)
+
+
+def test_relax_needs_approach_and_a_count():
+    """n_relax is refused outside method='approach', and negative counts or lengths eagerly."""
+    with pytest.raises(ValueError, match="n_relax"):
+        ModifyParams(method="hold", n_relax=2)
+    with pytest.raises(ValueError, match="n_relax"):
+        ModifyParams(method="approach", n_relax=-1)
+    with pytest.raises(ValueError, match="relax"):
+        ModifyParams(method="approach", n_relax=2, relax=-1.0)
