@@ -2,7 +2,8 @@
 
 Every arm gets a DAN that has learned danger online (``--dan DIR``: the networks
 saved by ``online_learning.py``; else a short online-learning run here, with the
-IK experiment's ``f_thre = 150 N``). Then, for ``--targets`` random reachable
+IK experiment's ``f_thre = 150 N``; ``--fleet-prior`` [ours]: one DAN trained on the geometric
+model and another population's labelled motion, recorded first, never updated). Then, for ``--targets`` random reachable
 targets per arm (``x_ref = FK(theta)`` of random joint angles within the
 geometric model's limits, random start postures), :func:`dan_jax.ik.solve_avoiding`
 runs with two level-2 variants:
@@ -58,6 +59,8 @@ end-effector error of the final posture and the predicted danger.
 
     python examples/prioritized_ik.py --dan out/online_learning/dan      # CPU: a few minutes
     python examples/prioritized_ik.py --arms 64 --targets 64 --seconds 300   # GPU
+    python examples/prioritized_ik.py --fleet-prior --prior-arms 64 --prior-seconds 60 \
+        --no-gradient --search-starts 8 --multistart 8    # [ours] the frozen prior ranks, execution decides
 
 Writes ``OUT/metrics.json`` and ``OUT/ik.png`` (the paper's case: p / p_pred
 timeline of the first and the re-solved posture, executed, and the two postures).
@@ -84,10 +87,13 @@ def get_dan(args, arm, models, axes, safety_params, saved):
     if saved is not None:
         step, v = common.restore_dans(args, network.init(jax.random.key(0), m), saved)
         return v, {"source": str(args.dan), "step": step, "used_arms": args.arms, **checkpoint.metadata(args.dan, step)}
+    params = LoopParams(safety=safety_params, online=OnlineParams(), commands=CommandParams())
+    if args.fleet_prior:  # [ours] one frozen DAN from another population's labelled motion, never updated
+        v, facts = common.fleet_prior(args, arm, params, args.chunk)
+        return common.broadcast(v, args.arms), {"source": "the fleet prior, frozen", **facts}
     variables, t_pre = common.initial_dan(arm, args.seed, noise_std=args.pretrain_noise)
     print(f"initial training: {t_pre:.1f} s")
     variables = common.broadcast(variables, args.arms)
-    params = LoopParams(safety=safety_params, online=OnlineParams(), commands=CommandParams())
     learn_fn = common.learn_rollout(arm, LoopConfig(learn=True), axes, args)
     state = common.init_states(arm, variables, models, axes, params, args.seed + 1, args.arms)
     dt = arm.plant.dt
@@ -431,6 +437,7 @@ def pick_paper_case(info, dang_first, dang_final, p_thre):
 def build_parser():
     p = common.parser(__doc__.splitlines()[0], arms=4, seconds=60.0)
     common.add_dan_args(p)
+    common.add_prior_args(p)
     p.add_argument("--targets", type=cli.count(1, 10**5), default=16, help="random reachable targets per arm")
     p.add_argument(
         "--f-thre", type=cli.positive(1e5), default=150.0, help="safety threshold [N] (the paper's IK experiment: 150)"
@@ -488,6 +495,8 @@ def parse_args(argv=None):
     args = p.parse_args(argv)
     if args.ramp > args.hold:
         p.error(f"--ramp {args.ramp:g} s must be <= --hold {args.hold:g} s (the hold includes the ramp)")
+    if args.dan is not None and args.fleet_prior:
+        p.error("--dan brings learned DANs: not with --fleet-prior (the frozen prior judges)")
     args.saved = common.adopt(p, args)  # the DANs belong to the arms they learned on
     if args.saved is None:
         common.fit_durations(p, args, snapshot_fractions=(1.0,))
