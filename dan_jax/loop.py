@@ -521,7 +521,7 @@ def _compacted_step(plant: Plant, geometric: GeometricModel, config: LoopConfig,
 
     def cheap(state, model, params, c):
         # "hold" searches nothing; its result for an unflagged arm is every method's
-        held = params.replace(modify=params.modify.replace(method="hold"))
+        held = params.replace(modify=params.modify.replace(method="hold", n_relax=0))
         return proposal(state, model, held, c)
 
     vcheap = jax.vmap(cheap, in_axes=(0, model_axes, params_axes, 0))

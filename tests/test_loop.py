@@ -266,10 +266,12 @@ def test_pluggable_modifier_runs_in_place_of_the_papers(dan, models):
         LoopConfig(modifier=hold)  # modification is off
 
 
-@pytest.mark.parametrize("method", ["gradient", "approach"])
-def test_modify_slots_covering_all_arms_equals_the_full_batch(dan, models, method):
+@pytest.mark.parametrize(
+    "kw", [dict(method="gradient"), dict(method="approach"), dict(method="approach", n_relax=3, relax=1.0)]
+)
+def test_modify_slots_covering_all_arms_equals_the_full_batch(dan, models, kw):
     """modify_slots >= arms: the compacted batch gives exactly vmap(make_rollout)'s commands and states."""
-    params = PARAMS.replace(modify=ModifyParams(method=method))
+    params = PARAMS.replace(modify=ModifyParams(**kw))
     s0 = init_states(dan, models, 8)
     full = loop.batched_rollout(tp.PLANT, GEO, LoopConfig(modify=True, learn=False, record_vectors=True))
     comp = loop.batched_rollout(
