@@ -37,17 +37,18 @@
 # LEARN_REC=FILE.npz they share one recording: run the first alone (it records and writes FILE), then the other;
 # LEARN_ONLY="NAME ..." runs only those online learners (--only), to be merged into a run of record with --merge.
 # online_learning_prior_frozen: the fleet prior, never updated (--fleet-prior --no-online), whose OUT/dan serves as DAN=DIR;
+# prioritized_ik_prior: prioritized_ik_posture judged by the frozen l fleet prior, recorded in the same process;
 # muscle_modification_own: the paper's method with DANs learned here (the paper's setting, whatever DAN says);
 # modification_prior: approach + slew 2 judged by the frozen l + tension fleet prior (no DAN=DIR needed), recorded
 # from PRIOR_ARMS (256) other arms x PRIOR_SECONDS (300): the recording's wall time follows its steps, not its arms.
 # modification_tension / online_learning_tension: --dan-input length+tension [ours];
 # modification_validated: --threshold validation (per-arm p_threshold from another motion) beside the paper's 0.1;
 # modification_lookahead: --judge lookahead (LOOKAHEAD steps, 10), the simulation-only ceiling; MOD_SLOTS (0: every
-# arm) caps the flagged arms searched per step (its metrics say how often more were flagged). With 64 slots it ran
-# three look-aheads in sequence per control step (all arms' l_ref, then each slot's l_ref and walk): on an H100
-# (2026-12-22) MOD_EVAL=20 did not finish in 570 s alone, where the DAN-judged run of the same 20 s took 41 s. The
-# judge now evaluates l_ref and the walk in one batched look-ahead (modify(fused=True)); with MOD_SLOTS=0 the search
-# is one per step. Its GPU time is not measured yet: give it MOD_EVAL=10 first.
+# arm) caps the flagged arms searched per step (its metrics say how often more were flagged). The judge evaluates
+# l_ref and the walk in one batched look-ahead (modify(fused=True)): on an H100 alone (2026-12-23) MOD_EVAL=10 took
+# 213 s at 256 arms (1250 steps at 7.8-9.0 steps/s, 256 x 32 forks of 10 plant steps each), where the DAN-judged
+# run of the same motion takes 116-134 s including the fleet prior's 71-86 s. N_RELAX=K (RELAX [mm], 2) adds K
+# lengthened copies of a flagged current command to the candidates of every approach job (--n-relax K --relax MM).
 set -u
 OUT=${1:?usage: gpu_experiments.sh OUT [JOB ...]}
 shift
@@ -55,6 +56,8 @@ JOBS=${*:-online_learning online_learning_balanced muscle_modification modificat
 T=${JOB_TIMEOUT:-560}
 DAN_ARGS=()
 [ -n "${DAN:-}" ] && DAN_ARGS=(--dan "$DAN")
+RELAX_ARGS=()
+[ -n "${N_RELAX:-}" ] && RELAX_ARGS=(--n-relax "$N_RELAX" --relax "${RELAX:-2}")
 HERE=$(cd "$(dirname "$0")/.." && pwd)
 export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1 JAX_COMPILATION_CACHE_DIR=${JAX_CACHE:-/tmp/jax_cache}
 mkdir -p "$OUT"
@@ -76,19 +79,19 @@ for job in $JOBS; do
     muscle_modification) run "$job" python examples/muscle_modification.py --arms 256 --seconds 300 ${DAN_ARGS[@]+"${DAN_ARGS[@]}"} \
                        --eval-seconds "${MOD_EVAL:-60}" --chunk 250 --no-progress --out "$OUT/$job" ;;
     modification_approach) run "$job" python examples/muscle_modification.py --arms 256 --seconds 300 ${DAN_ARGS[@]+"${DAN_ARGS[@]}"} \
-                       --eval-seconds "${MOD_EVAL:-60}" --chunk 250 --method approach --slew 2 --no-progress --out "$OUT/$job" ;;
+                       --eval-seconds "${MOD_EVAL:-60}" --chunk 250 --method approach --slew 2 ${RELAX_ARGS[@]+"${RELAX_ARGS[@]}"} --no-progress --out "$OUT/$job" ;;
     # [ours] the DAN on lengths and the tension before the command, learned here for 300 s (no --dan: its
     # networks have 2m inputs), and the look-ahead judge: the ceiling of the same method on the same arms
     modification_tension) run "$job" python examples/muscle_modification.py --arms 256 --seconds 300 --dan-input length+tension \
-                       --eval-seconds "${MOD_EVAL:-60}" --chunk 250 --method approach --slew 2 --no-progress --out "$OUT/$job" ;;
+                       --eval-seconds "${MOD_EVAL:-60}" --chunk 250 --method approach --slew 2 ${RELAX_ARGS[@]+"${RELAX_ARGS[@]}"} --no-progress --out "$OUT/$job" ;;
     # the look-ahead judge needs no DAN: without DAN=DIR nothing is learned first (--no-online)
     modification_lookahead) NO_ONLINE=(--no-online); [ -n "${DAN:-}" ] && NO_ONLINE=()
                     run "$job" python examples/muscle_modification.py --arms 256 --seconds 300 ${DAN_ARGS[@]+"${DAN_ARGS[@]}"} ${NO_ONLINE[@]+"${NO_ONLINE[@]}"} \
-                       --eval-seconds "${MOD_EVAL:-60}" --chunk 250 --method approach --slew 2 --judge lookahead \
+                       --eval-seconds "${MOD_EVAL:-60}" --chunk 250 --method approach --slew 2 ${RELAX_ARGS[@]+"${RELAX_ARGS[@]}"} --judge lookahead \
                        --horizon "${LOOKAHEAD:-10}" --modify-slots "${MOD_SLOTS:-0}" --no-progress --out "$OUT/$job" ;;
     # [ours] each arm's p_threshold chosen on a third motion without modification; the paper's 0.1 beside it
     modification_validated) run "$job" python examples/muscle_modification.py --arms 256 --seconds 300 ${DAN_ARGS[@]+"${DAN_ARGS[@]}"} \
-                       --eval-seconds "${MOD_EVAL:-60}" --chunk 250 --method approach --slew 2 --threshold validation \
+                       --eval-seconds "${MOD_EVAL:-60}" --chunk 250 --method approach --slew 2 ${RELAX_ARGS[@]+"${RELAX_ARGS[@]}"} --threshold validation \
                        --no-progress --out "$OUT/$job" ;;
     # the paper's search with the loss's length unit x step cap x C_loss (modification_study --grid units):
     # 22 settings x MOD_STUDY_ARMS (32) arms in one program; needs DAN=DIR (learned DANs)
@@ -112,7 +115,7 @@ for job in $JOBS; do
     # [ours] modification judged by the frozen l + tension fleet prior (from 256 other arms x 300 s)
     modification_prior) run "$job" python examples/muscle_modification.py --arms 256 --seconds 300 --fleet-prior \
                        --prior-arms "${PRIOR_ARMS:-256}" --prior-seconds "${PRIOR_SECONDS:-300}" --dan-input length+tension --no-online --eval-seconds "${MOD_EVAL:-60}" --chunk 250 \
-                       --method approach --slew 2 --no-progress --out "$OUT/$job" ;;
+                       --method approach --slew 2 ${RELAX_ARGS[@]+"${RELAX_ARGS[@]}"} --no-progress --out "$OUT/$job" ;;
     online_learning_tension) run "$job" python examples/online_learning.py --arms 256 --seconds 300 --eval-seconds "${OL_EVAL:-60}" \
                        --dan-input length+tension --chunk 500 --no-progress --out "$OUT/$job" ;;
     # prioritized_ik runs every variant in one process; _posture (with the executed-feedback
@@ -123,6 +126,10 @@ for job in $JOBS; do
                     run "$job" python examples/prioritized_ik.py --arms 64 --targets "${IK_TARGETS:-64}" --seconds 300 \
                        ${DAN_ARGS[@]+"${DAN_ARGS[@]}" --dan-arms 64 --f-thre 200} ${IKV[@]+"${IKV[@]}"} \
                        --chunk 500 --no-progress --out "$OUT/$job" ;;
+    # [ours] the posture variants judged by the frozen l fleet prior (PRIOR_ARMS 1024 x PRIOR_SECONDS 75 other arms)
+    prioritized_ik_prior) run "$job" python examples/prioritized_ik.py --arms 64 --targets "${IK_TARGETS:-64}" --f-thre 200 \
+                       --fleet-prior --prior-arms "${PRIOR_ARMS:-1024}" --prior-seconds "${PRIOR_SECONDS:-75}" --no-gradient \
+                       --search-starts "${IK_SEARCH:-8}" --multistart "${IK_SEARCH:-8}" --chunk 500 --no-progress --out "$OUT/$job" ;;
     sweep) run "$job" python examples/sweep.py --arms 8 --seconds 300 --eval-seconds "${SWEEP_EVAL:-60}" --chunk 500 \
                        --c-diff 5 20 40 --lr 0.003 0.01 0.03 --n-thre 10 30 --f-thre 150 200 --balance 0 1 --no-progress --out "$OUT/$job" ;;
     calibration) run "$job" python benchmarks/sim_calibration.py --arms 256 --seconds 300 --seed 0 --max-wall $((T - 30)) --out "$OUT/$job" ;;
