@@ -9,10 +9,12 @@ The closed loop builds one per control step from what it knows at that step
 * :func:`lookahead` [ours, simulation only] — forks the arm's plant and safety state,
   holds the candidate command for ``horizon`` control steps through the safety
   mechanism, and calls it dangerous (``p = 1``) if any measured tension would pass
-  ``f_thre`` (what makes the mechanism relax). No learned judge can tell modification
-  more about this arm and this motion, so modification with it is the ceiling of what
-  modification can do. It is a pure function of the loop state: the arm's own state
-  is never advanced by it (tested);
+  ``f_thre`` (what makes the mechanism relax). No judge can tell modification more
+  about this arm and this motion within ``horizon`` steps, so modification with it is
+  the ceiling of what modification can do with that foresight (a danger already
+  unavoidable ``horizon`` steps ahead it cannot help, where a learned DAN may flag
+  earlier). It is a pure function of the loop state: the arm's own state is never
+  advanced by it (tested);
 * :func:`constant` — a fixed ``l -> p`` (a user's own model, a rule, a stand-in).
 
 A look-ahead judge is a step function (p in {0, 1}) with no useful gradient: use it
