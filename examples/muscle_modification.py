@@ -10,7 +10,11 @@ on the steps it changed.
     python examples/muscle_modification.py --dan out/online_learning/dan
     python examples/muscle_modification.py --judge lookahead --method approach   # [ours] the ceiling
     python examples/muscle_modification.py --fleet-prior --dan-input length+tension --no-online \
-        --method approach --slew 2                   # [ours] the frozen l + tension fleet prior judges
+        --method approach --slew 2 --n-relax 4       # [ours] the frozen l + tension fleet prior judges
+
+``--n-relax K --relax MM`` [ours] (``ModifyParams.n_relax``, ``relax``): when the command
+already sent is itself flagged, the approach also tries it with every muscle lengthened
+by up to ``MM`` mm in ``K`` steps, and sends the least-lengthened one judged safe.
 
 ``--judge lookahead`` [ours, simulation only] replaces the DAN as modification's judge
 by :func:`dan_jax.judge.lookahead`: each candidate command is held for ``--horizon``
