@@ -34,7 +34,10 @@ candidates are the same postures judged by execution instead of by the DAN.
 
 With ``--exec-resolves R`` too, ``multistart_executed`` [ours] executes those candidates
 in order of predicted danger (:attr:`dan_jax.ik.MultiStartInfo.order`) until one is safe,
-at most ``R`` of them: the DAN ranks, execution decides, as ``executed_restarts`` does.
+at most ``R`` of them: the DAN ranks, execution decides, as ``executed_restarts`` does;
+``multistart_avoiding`` [ours] tries next the best-ranked candidate farther than ``--d``
+from every posture found dangerous so far (the paper's avoidance postures, applied to the
+choice among the candidates).
 
 ``--search-starts K`` [ours] puts them in perspective: for every target it
 executes the joint angles the target was made from and plain IK from ``K`` random
@@ -163,7 +166,7 @@ def search_starts(key, k: int, lo, hi, shape) -> jax.Array:
     return jnp.moveaxis(lo + u * (hi - lo), 0, 2)
 
 
-def ranked_tries(executor, models, variables, info, keys, dangerous, rounds: int) -> dict:
+def ranked_tries(executor, models, variables, info, keys, dangerous, rounds: int, avoid: float | None = None) -> dict:
     """[ours] Try the multistart candidates in the judge's order, checking each by executing it.
 
     For every pair whose first solution was dangerous when executed (``dangerous``),
@@ -172,6 +175,10 @@ def ranked_tries(executor, models, variables, info, keys, dangerous, rounds: int
     until one is safe, at most ``rounds`` of them: the DAN ranks, execution decides,
     as a robot can do by trying a posture. Each execution uses the pair's key of the
     first one (``keys``), so a posture gets the label the safe-posture search gives it.
+    ``avoid`` [rad]: the next try is the best-ranked untried candidate farther than
+    ``avoid`` (Euclidean, joint space) from every posture that was dangerous when
+    executed, the first solution included (the paper's avoidance postures, ``d``,
+    applied to the choice among candidates); the best-ranked untried one if none is.
     Impure driver (a host loop over compiled calls).
     """
     order, reached = np.asarray(info.order), np.asarray(info.ik_status) != ik.Status.LEVEL1_INFEASIBLE
@@ -179,23 +186,38 @@ def ranked_tries(executor, models, variables, info, keys, dangerous, rounds: int
     pos = np.argsort(~usable, axis=-1, kind="stable")  # usable rows first, in the judge's order
     rows, valid = np.take_along_axis(order, pos, -1), np.take_along_axis(usable, pos, -1)
     thetas = np.asarray(info.thetas)
+    ranked = np.take_along_axis(thetas, rows[..., None], 2)  # (A, T, K, n) in the order tried
     pending = dangerous.copy()
     theta = thetas[:, :, 0].copy()  # row 0: the first solution
     ee = np.asarray(info.ee_all)[..., 0].copy()
+    ee_ranked = np.take_along_axis(np.asarray(info.ee_all), rows, -1)
     safe, tries = np.zeros(dangerous.shape, bool), np.zeros(dangerous.shape, np.int32)
+    untried = valid.copy()
+    # the nearest executed-dangerous posture of each candidate [rad]; the first solution was
+    near = np.linalg.norm(ranked - theta[:, :, None], axis=-1)
     for r in range(min(rounds, rows.shape[-1])):
-        go = pending & valid[..., r]
+        go = pending & untried.any(-1)
         if not go.any():
             break
-        th = np.take_along_axis(thetas, rows[..., r, None, None], 2)[:, :, 0]
+        pick = np.argmax(untried, -1)  # the best-ranked untried candidate
+        if avoid is not None:
+            far = untried & (near > avoid)
+            pick = np.where(far.any(-1), np.argmax(far, -1), pick)
+        th = np.take_along_axis(ranked, pick[..., None, None], 2)[:, :, 0]
         ex = jax.tree.map(np.asarray, executor(models, variables, jnp.asarray(th), keys))
         ok = go & ~ex["danger_hold"]
         theta = np.where(go[..., None], th, theta)
-        ee = np.where(go, np.take_along_axis(np.asarray(info.ee_all), rows[..., r, None], -1)[..., 0], ee)
+        ee = np.where(go, np.take_along_axis(ee_ranked, pick[..., None], -1)[..., 0], ee)
+        np.put_along_axis(
+            untried, pick[..., None], np.take_along_axis(untried, pick[..., None], -1) & ~go[..., None], -1
+        )
+        failed = go & ~ok
+        near = np.where(failed[..., None], np.minimum(near, np.linalg.norm(ranked - th[:, :, None], axis=-1)), near)
         tries += go
         safe |= ok
         pending &= ~ok
-        print(f"multistart_executed, try {r + 1}: {int(go.sum())} executed, {int(pending.sum())} still dangerous")
+        name = "multistart_executed" if avoid is None else "multistart_avoiding"
+        print(f"{name}, try {r + 1}: {int(go.sum())} executed, {int(pending.sum())} still dangerous")
     return {"theta": theta, "ee_error": ee, "safe": safe, "tries": tries, "candidates": valid.sum(-1)}
 
 
@@ -724,15 +746,24 @@ def main(argv=None):
             f"{m['made_safe_fraction']}, ee max {m['ee_error_max_m']}, solve {timing['solve_multistart_s']:.1f} s"
         )
         common.write_json(out / "metrics.json", metrics)
-        if args.exec_resolves > 0:
+        what = {
+            "multistart_executed": "[ours] the multistart candidates (row 0, the first solution, left out) executed "
+            "in order of predicted danger until one is safe, <= exec_resolves of them: the DAN ranks, execution decides",
+            "multistart_avoiding": "[ours] multistart_executed, but each try is the best-ranked untried candidate "
+            "farther than d from every posture that was dangerous when executed (the paper's avoidance postures "
+            "applied to the choice among candidates)",
+        }
+        for name, avoid in (("multistart_executed", None), ("multistart_avoiding", args.d)):
+            if args.exec_resolves == 0:
+                break
             t0 = time.perf_counter()
-            rt = ranked_tries(executor, models, variables, info_ms, keys["first"], D, args.exec_resolves)
-            timing["multistart_executed_s"] = time.perf_counter() - t0
+            rt = ranked_tries(executor, models, variables, info_ms, keys["first"], D, args.exec_resolves, avoid=avoid)
+            timing[f"{name}_s"] = time.perf_counter() - t0
             ee = rt["ee_error"]
-            metrics["multistart_executed"] = {
-                "what": "[ours] the multistart candidates (row 0, the first solution, left out) executed in order "
-                "of predicted danger until one is safe, <= exec_resolves of them: the DAN ranks, execution decides",
+            metrics[name] = {
+                "what": what[name],
                 "starts": 1 + args.multistart,
+                "avoid_rad": avoid,
                 "pairs": int(D.size),
                 "dangerous_first": int(D.sum()),
                 "made_safe_fraction": sel(rt["safe"]),
@@ -746,10 +777,10 @@ def main(argv=None):
                 "exec_resolves": args.exec_resolves,
                 "still_dangerous_per_arm": (D & ~rt["safe"]).sum(axis=1).tolist(),
             }
-            made_safe_extra["multistart_executed"] = rt["safe"]
-            m = metrics["multistart_executed"]
+            made_safe_extra[name] = rt["safe"]
+            m = metrics[name]
             print(
-                f"multistart_executed: dangerous first {m['dangerous_first']}/{m['pairs']}, made safe "
+                f"{name}: dangerous first {m['dangerous_first']}/{m['pairs']}, made safe "
                 f"{m['made_safe_fraction']}, tries {m['resolves_mean']}, ee max {m['ee_error_max_m']}"
             )
             common.write_json(out / "metrics.json", metrics)

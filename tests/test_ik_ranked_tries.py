@@ -59,3 +59,16 @@ def test_rounds_cap_the_tries(ranked_tries):
     info, executor, _, dangerous = _case()
     rt = ranked_tries(executor, None, None, info, None, dangerous, 1)
     assert rt["safe"].tolist() == [[False, False, False]] and rt["tries"].tolist() == [[1, 1, 0]]
+
+
+def test_avoid_skips_candidates_near_a_dangerous_posture(ranked_tries):
+    """avoid=d: the best-ranked candidate within d of the dangerous first solution waits; a farther one goes first."""
+    info, executor, _, dangerous = _case()
+    info.thetas[..., 1] *= 1e-3  # the row tag, now [mrad]: the first angle sets the distances
+    # pair 0: row 2 (0.1 rad from the dangerous first solution) is ranked first, row 1 (1 rad) next
+    rt = ranked_tries(executor, None, None, info, None, dangerous, 3, avoid=0.5)
+    assert rt["safe"].tolist() == [[True, True, False]]
+    assert rt["tries"].tolist() == [[1, 1, 0]]  # both pairs go to a far, safe row at once
+    np.testing.assert_allclose(rt["theta"][0, :, 1] * 1e3, [1.0, 3.0, 0.0])
+    plain = ranked_tries(executor, None, None, info, None, dangerous, 3)
+    assert plain["tries"].tolist() == [[2, 2, 0]]
