@@ -16,9 +16,11 @@ Options [ours] (``ModifyParams``): ``method="approach"`` walks the segment towar
 ``l_ref`` and stops before predicted danger (the paper's prose), ``method="hold"``
 resends the current command while ``l_ref`` is flagged, ``slew`` bounds how far the
 command sent moves per step, and ``n_relax`` adds lengthened copies of a flagged current
-command to the approach's candidates (the way out when no point toward ``l_ref`` is safe). A CPU study (benchmarks/results/modification_study_cpu.md)
-found the default gradient search never lowered danger on our arms, while ``approach``
-or ``hold`` with ``slew = 2`` mm did.
+command to the approach's candidates (the way out when no point toward ``l_ref`` is
+safe). A CPU study (benchmarks/results/modification_study_cpu.md) found the default
+gradient search never lowered danger on our arms, while ``approach`` or ``hold`` with
+``slew = 2`` mm did; lengthened candidates lifted the look-ahead ceiling of ``approach``
+on 256 arms from 1.13x to 1.85x (docs/experiments/modification.md).
 
 NaN-safe: non-finite candidates are never chosen, a non-finite gradient means
 "stay", and non-finite inputs return the last finite command available.
