@@ -152,10 +152,10 @@ def approach(h: Callable, l_ref, l_start, params: ModifyParams, hs=None) -> jax.
     n_walk = params.n_iter + 1
     safe_prefix = jnp.cumprod(hs[:n_walk] <= params.p_threshold)
     k_last = jnp.maximum(jnp.sum(safe_prefix) - 1, 0)
-    flagged_start = jnp.argmin(hs[:n_walk])
+    flagged_start = jnp.argmin(hs)  # the least predicted danger among all candidates
     if params.n_relax:
         relaxed_safe = hs[n_walk:] <= params.p_threshold
-        flagged_start = jnp.where(jnp.any(relaxed_safe), n_walk + jnp.argmax(relaxed_safe), jnp.argmin(hs))
+        flagged_start = jnp.where(jnp.any(relaxed_safe), n_walk + jnp.argmax(relaxed_safe), flagged_start)
     return pts[jnp.where(safe_prefix[0] > 0, k_last, flagged_start)]
 
 

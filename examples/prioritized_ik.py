@@ -193,8 +193,9 @@ def ranked_tries(executor, models, variables, info, keys, dangerous, rounds: int
     ee_ranked = np.take_along_axis(np.asarray(info.ee_all), rows, -1)
     safe, tries = np.zeros(dangerous.shape, bool), np.zeros(dangerous.shape, np.int32)
     untried = valid.copy()
-    # the nearest executed-dangerous posture of each candidate [rad]; the first solution was
+    # each candidate's distance to the nearest posture executed dangerous so far [rad]
     near = np.linalg.norm(ranked - theta[:, :, None], axis=-1)
+    name = "multistart_executed" if avoid is None else "multistart_avoiding"
     for r in range(min(rounds, rows.shape[-1])):
         go = pending & untried.any(-1)
         if not go.any():
@@ -216,7 +217,6 @@ def ranked_tries(executor, models, variables, info, keys, dangerous, rounds: int
         tries += go
         safe |= ok
         pending &= ~ok
-        name = "multistart_executed" if avoid is None else "multistart_avoiding"
         print(f"{name}, try {r + 1}: {int(go.sum())} executed, {int(pending.sum())} still dangerous")
     return {"theta": theta, "ee_error": ee, "safe": safe, "tries": tries, "candidates": valid.sum(-1)}
 
@@ -753,9 +753,8 @@ def main(argv=None):
             "farther than d from every posture that was dangerous when executed (the paper's avoidance postures "
             "applied to the choice among candidates)",
         }
-        for name, avoid in (("multistart_executed", None), ("multistart_avoiding", args.d)):
-            if args.exec_resolves == 0:
-                break
+        ranked_variants = (("multistart_executed", None), ("multistart_avoiding", args.d))
+        for name, avoid in ranked_variants if args.exec_resolves > 0 else ():
             t0 = time.perf_counter()
             rt = ranked_tries(executor, models, variables, info_ms, keys["first"], D, args.exec_resolves, avoid=avoid)
             timing[f"{name}_s"] = time.perf_counter() - t0
