@@ -49,6 +49,8 @@
 # 213 s at 256 arms (1250 steps at 7.8-9.0 steps/s, 256 x 32 forks of 10 plant steps each), where the DAN-judged
 # run of the same motion takes 116-134 s including the fleet prior's 71-86 s. N_RELAX=K (RELAX [mm], 2) adds K
 # lengthened copies of a flagged current command to the candidates of every approach job (--n-relax K --relax MM).
+# THRESHOLD=paper|validation|tuned sets modification_prior's --threshold (tuned: the p_threshold of --tune-grid that
+# leaves the least danger on a third motion within 5 mm of lag, then the compared motion with it and with 0.1).
 set -u
 OUT=${1:?usage: gpu_experiments.sh OUT [JOB ...]}
 shift
@@ -58,6 +60,8 @@ DAN_ARGS=()
 [ -n "${DAN:-}" ] && DAN_ARGS=(--dan "$DAN")
 RELAX_ARGS=()
 [ -n "${N_RELAX:-}" ] && RELAX_ARGS=(--n-relax "$N_RELAX" --relax "${RELAX:-2}")
+THR_ARGS=()
+[ -n "${THRESHOLD:-}" ] && THR_ARGS=(--threshold "$THRESHOLD")
 HERE=$(cd "$(dirname "$0")/.." && pwd)
 export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1 JAX_COMPILATION_CACHE_DIR=${JAX_CACHE:-/tmp/jax_cache}
 mkdir -p "$OUT"
@@ -115,7 +119,7 @@ for job in $JOBS; do
     # [ours] modification judged by the frozen l + tension fleet prior (from 256 other arms x 300 s)
     modification_prior) run "$job" python examples/muscle_modification.py --arms 256 --seconds 300 --fleet-prior \
                        --prior-arms "${PRIOR_ARMS:-256}" --prior-seconds "${PRIOR_SECONDS:-300}" --dan-input length+tension --no-online --eval-seconds "${MOD_EVAL:-60}" --chunk 250 \
-                       --method approach --slew 2 ${RELAX_ARGS[@]+"${RELAX_ARGS[@]}"} --no-progress --out "$OUT/$job" ;;
+                       --method approach --slew 2 ${RELAX_ARGS[@]+"${RELAX_ARGS[@]}"} ${THR_ARGS[@]+"${THR_ARGS[@]}"} --no-progress --out "$OUT/$job" ;;
     online_learning_tension) run "$job" python examples/online_learning.py --arms 256 --seconds 300 --eval-seconds "${OL_EVAL:-60}" \
                        --dan-input length+tension --chunk 500 --no-progress --out "$OUT/$job" ;;
     # prioritized_ik runs every variant in one process; _posture (with the executed-feedback

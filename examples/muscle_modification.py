@@ -24,7 +24,11 @@ steps on a copy of the arm, and is dangerous if a tension would pass ``f_thre``.
 ``--threshold validation`` [ours] sets each arm's ``p_threshold`` to the threshold of the
 grid at which its DAN's balanced accuracy is best on a third motion run without
 modification (another seed: never the compared motion), and runs the paper's 0.1 on the
-same arms and motion too (``paper_threshold`` in the metrics). ``--p-threshold X`` sets one
+same arms and motion too (``paper_threshold`` in the metrics). ``--threshold tuned`` [ours] runs
+modification on that third motion once per ``--tune-grid`` value and keeps the one that
+leaves the least danger while moving the commands that were safe anyway by at most
+``--lag-budget`` mm on average (5 mm by default, the goal in docs/experiments/modification.md); the compared
+motion then runs with it and with the paper's 0.1. ``--p-threshold X`` sets one
 threshold for every arm instead of the paper's 0.1 (e.g. one chosen on another motion with
 ``benchmarks/modification_study.py``).
 
@@ -101,11 +105,25 @@ def build_parser():
     )
     p.add_argument(
         "--threshold",
-        choices=["paper", "validation"],
+        choices=["paper", "validation", "tuned"],
         default="paper",
-        help="modification's p_threshold: the paper's 0.1, or [ours] per arm the threshold of best balanced accuracy "
-        "of its DAN on another motion run without modification (never the compared one); the run then also reports "
-        "the paper's threshold on the same arms",
+        help="modification's p_threshold: the paper's 0.1; [ours] validation: per arm the threshold of best balanced "
+        "accuracy of its DAN on another motion run without modification; [ours] tuned: the one value of --tune-grid "
+        "whose modification leaves the least danger on another motion within --lag-budget (never the compared "
+        "motion, either way); the run then also reports the paper's threshold on the same arms",
+    )
+    p.add_argument(
+        "--tune-grid",
+        type=cli.real(0.0, 1.0, lo_open=True),
+        nargs="+",
+        default=[0.01, 0.02, 0.05, 0.1, 0.2],
+        help="--threshold tuned: the p_threshold values tried on the validation motion",
+    )
+    p.add_argument(
+        "--lag-budget",
+        type=cli.real(0.0, float("inf")),
+        default=5.0,
+        help="--threshold tuned: the most mean |l_safe - l_ref| [mm] allowed on the validation motion's safe steps",
     )
     p.add_argument(
         "--p-threshold",
@@ -140,10 +158,14 @@ def parse_args(argv=None):
         )
     if args.n_relax and args.method != "approach":
         p.error("--n-relax adds candidates to --method approach")
-    if args.p_threshold is not None and (args.threshold == "validation" or args.judge == "lookahead"):
-        p.error("--p-threshold sets the DAN's one threshold: not with --threshold validation or --judge lookahead")
-    if args.judge == "lookahead" and args.threshold == "validation":
-        p.error("--threshold validation chooses the DAN's threshold; the look-ahead judge has none (--judge dan)")
+    if args.p_threshold is not None and (args.threshold != "paper" or args.judge == "lookahead"):
+        p.error(
+            "--p-threshold sets the DAN's one threshold: not with --threshold validation/tuned or --judge lookahead"
+        )
+    if args.judge == "lookahead" and args.threshold != "paper":
+        p.error(
+            f"--threshold {args.threshold} chooses the DAN's threshold; the look-ahead judge has none (--judge dan)"
+        )
     if args.dan is not None and (args.fleet_prior or args.no_online):
         p.error("--dan brings learned DANs: not with --fleet-prior or --no-online")
     args.saved = common.adopt(p, args)
@@ -207,6 +229,11 @@ def main(argv=None):
         params_with = params_with.replace(modify=params_with.modify.replace(p_threshold=chosen.astype(np.float32)))
         params_axes = 0
         print(f"p_threshold per arm (validation motion): {np.round(chosen, 3).tolist()}")
+    elif args.threshold == "tuned":
+        thr, val_scores = tuned_threshold(args, arm, models, axes, params, v0, variables, eval_s)
+        chosen = np.full(args.arms, thr)
+        params_with = params.replace(modify=params.modify.replace(p_threshold=thr))
+        print(f"p_threshold (tuned on the validation motion, lag budget {args.lag_budget:g} mm): {thr:g}")
     runs = {}
     plan = [("without", False, params, None), ("with", True, params_with, params_axes)]
     if chosen is not None:
@@ -264,13 +291,14 @@ def main(argv=None):
             "p_threshold": (
                 None
                 if args.threshold == "validation" or args.judge == "lookahead"
-                else float(params.modify.p_threshold)
+                else float(params_with.modify.p_threshold)
             ),
         },
         **facts,
     }
     if chosen is not None:
-        report["p_threshold_per_arm"] = [float(x) for x in chosen]
+        if args.threshold == "validation":
+            report["p_threshold_per_arm"] = [float(x) for x in chosen]
         report["validation"] = val_scores
         report["paper_threshold"] = compared(runs["without"], runs["with_paper_threshold"], eval_s)
     common.write_json(out / "metrics.json", report)
@@ -312,6 +340,42 @@ def validation_thresholds(args, arm, models, axes, params, v0, variables, second
         "balanced_accuracy_at_paper_threshold": experiments.spread(ba(params.modify.p_threshold)),
         "balanced_accuracy_at_chosen": experiments.spread(ba(chosen[:, None])),  # each arm at its own
     }
+
+
+def tuned_threshold(args, arm, models, axes, params, v0, variables, seconds):
+    """The ``--tune-grid`` value whose modification leaves the least pooled danger on a motion
+    of its own (seed + 5: not the compared motion's), among those that move the steps safe
+    without modification by at most ``--lag-budget`` mm on average (``mod_dist_safe_steps_mean``,
+    mean over arms); the smallest lag if none fits. Returns ``(threshold, scores)``."""
+    s = common.init_states(arm, v0, models, axes, params, args.seed + 5, args.arms)
+    base = dict(learn=False, record_vectors=True, modify_space=args.modify_space, dan_input=args.dan_input)
+    without = run_motion(args, arm, LoopConfig(**base), axes, s, models, params, variables, seconds, "validation, off")
+    cfg = LoopConfig(**base, modify=True, modify_slots=min(args.modify_slots, args.arms))
+    rows = []
+    for thr in args.tune_grid:  # p_threshold is traced: one compiled program for the whole grid
+        run_params = params.replace(modify=params.modify.replace(p_threshold=thr))
+        with_ = run_motion(args, arm, cfg, axes, s, models, run_params, variables, seconds, f"validation, {thr:g}")
+        c = compared(without, with_, seconds)
+        rows.append(
+            {
+                "p_threshold": float(thr),
+                "danger_fraction_pooled": c["danger_fraction_pooled"],
+                "danger_fraction_pooled_after_start": c["danger_fraction_pooled_after_start"],
+                "mod_dist_safe_steps_mean": c["mod_dist_safe_steps_mean"]["mean"],
+                "modified_fraction": c["modified_fraction"]["mean"],
+            }
+        )
+    return choose_tuned(rows, args.lag_budget), {"seconds": seconds, "lag_budget_mm": args.lag_budget, "grid": rows}
+
+
+def choose_tuned(rows: list[dict], lag_budget: float) -> float:
+    """The threshold of least pooled danger among ``rows`` whose lag on safe steps is within
+    ``lag_budget`` [mm] (a tie goes to the higher threshold: fewer false alarms); the row
+    of least lag if none is."""
+    fits = [r for r in rows if r["mod_dist_safe_steps_mean"] <= lag_budget]
+    if not fits:
+        return min(rows, key=lambda r: r["mod_dist_safe_steps_mean"])["p_threshold"]
+    return min(fits, key=lambda r: (r["danger_fraction_pooled"]["with"], -r["p_threshold"]))["p_threshold"]
 
 
 def compared(without, with_, eval_s) -> dict:

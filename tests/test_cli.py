@@ -192,6 +192,33 @@ def test_one_modification_threshold_excludes_the_others(capsys):
     assert mm.parse_args(["--p-threshold", "0.05"]).p_threshold == 0.05
 
 
+def test_tuned_modification_threshold_is_checked(capsys):
+    """--threshold tuned needs the DAN judge and no --p-threshold; its grid must lie in (0, 1]."""
+    mm = _load("examples/muscle_modification.py")
+    err = _refused(mm, ["--judge", "lookahead", "--method", "approach", "--threshold", "tuned"], capsys)
+    assert "--threshold tuned" in err and "--judge" in err
+    err = _refused(mm, ["--p-threshold", "0.05", "--threshold", "tuned"], capsys)
+    assert "--p-threshold" in err
+    for bad in ("0", "1.5", "nan"):
+        assert "--tune-grid" in _refused(mm, ["--threshold", "tuned", "--tune-grid", "0.05", bad], capsys)
+    args = mm.parse_args(["--threshold", "tuned", "--tune-grid", "0.02", "0.1", "--lag-budget", "3"])
+    assert args.tune_grid == [0.02, 0.1] and args.lag_budget == 3.0
+
+
+def test_tuned_threshold_is_the_least_danger_within_the_lag_budget():
+    """--threshold tuned keeps the grid value of least validation danger whose lag fits; else the least lag."""
+    mm = _load("examples/muscle_modification.py")
+    row = lambda thr, danger, lag: {  # noqa: E731
+        "p_threshold": thr,
+        "danger_fraction_pooled": {"with": danger},
+        "mod_dist_safe_steps_mean": lag,
+    }
+    rows = [row(0.01, 0.010, 6.0), row(0.02, 0.012, 4.0), row(0.05, 0.012, 2.0), row(0.1, 0.02, 1.0)]
+    assert mm.choose_tuned(rows, 5.0) == 0.05  # 0.01 lags too much; 0.02 and 0.05 tie, the higher wins
+    assert mm.choose_tuned(rows, 10.0) == 0.01
+    assert mm.choose_tuned(rows, 0.5) == 0.1  # nothing fits: the least lag
+
+
 def test_modification_with_learned_dans_takes_no_prior(capsys, tmp_path):
     """--dan brings learned DANs: --fleet-prior or --no-online beside it is refused, naming the flags."""
     mm = _load("examples/muscle_modification.py")
