@@ -231,26 +231,25 @@ def main(argv=None):
         print(f"p_threshold per arm (validation motion): {np.round(chosen, 3).tolist()}")
     elif args.threshold == "tuned":
         thr, val_scores = tuned_threshold(args, arm, models, axes, params, v0, variables, eval_s)
-        chosen = np.full(args.arms, thr)
         params_with = params.replace(modify=params.modify.replace(p_threshold=thr))
         print(f"p_threshold (tuned on the validation motion, lag budget {args.lag_budget:g} mm): {thr:g}")
     runs = {}
     plan = [("without", False, params, None), ("with", True, params_with, params_axes)]
-    if chosen is not None:
+    if args.threshold != "paper":
         plan.append(("with_paper_threshold", True, params, None))
     for name, modify, run_params, run_axes in plan:
-        judged = judge.lookahead(arm.plant, args.horizon) if modify and args.judge == "lookahead" else None
-        cfg = LoopConfig(
-            learn=False,
-            modify=modify,
-            record_vectors=True,
-            modify_space=args.modify_space,
-            judge=judged,
-            dan_input=args.dan_input,
-            modify_slots=min(args.modify_slots, args.arms) if modify else 0,
-        )
         runs[name] = run_motion(
-            args, arm, cfg, axes, state0, models, run_params, variables, eval_s, f"{name} modification", run_axes
+            args,
+            arm,
+            motion_config(args, arm, modify),
+            axes,
+            state0,
+            models,
+            run_params,
+            variables,
+            eval_s,
+            f"{name} modification",
+            run_axes,
         )
 
     rec_wo, rec_w = runs["without"][1], runs["with"][1]
@@ -296,8 +295,8 @@ def main(argv=None):
         },
         **facts,
     }
-    if chosen is not None:
-        if args.threshold == "validation":
+    if args.threshold != "paper":
+        if chosen is not None:
             report["p_threshold_per_arm"] = [float(x) for x in chosen]
         report["validation"] = val_scores
         report["paper_threshold"] = compared(runs["without"], runs["with_paper_threshold"], eval_s)
@@ -309,6 +308,19 @@ def main(argv=None):
     )
     figure(out, rec_wo, rec_w, dt, arm.muscle_names)
     print(f"wrote {out / 'metrics.json'}")
+
+
+def motion_config(args, arm, modify: bool) -> LoopConfig:
+    """The compared motion's loop, with or without modification (judged by ``--judge``)."""
+    return LoopConfig(
+        learn=False,
+        modify=modify,
+        record_vectors=True,
+        modify_space=args.modify_space,
+        judge=judge.lookahead(arm.plant, args.horizon) if modify and args.judge == "lookahead" else None,
+        dan_input=args.dan_input,
+        modify_slots=min(args.modify_slots, args.arms) if modify else 0,
+    )
 
 
 def run_motion(args, arm, cfg, axes, state, models, params, variables, seconds, desc, params_axes=None):
@@ -348,9 +360,10 @@ def tuned_threshold(args, arm, models, axes, params, v0, variables, seconds):
     without modification by at most ``--lag-budget`` mm on average (``mod_dist_safe_steps_mean``,
     mean over arms); the smallest lag if none fits. Returns ``(threshold, scores)``."""
     s = common.init_states(arm, v0, models, axes, params, args.seed + 5, args.arms)
-    base = dict(learn=False, record_vectors=True, modify_space=args.modify_space, dan_input=args.dan_input)
-    without = run_motion(args, arm, LoopConfig(**base), axes, s, models, params, variables, seconds, "validation, off")
-    cfg = LoopConfig(**base, modify=True, modify_slots=min(args.modify_slots, args.arms))
+    without = run_motion(
+        args, arm, motion_config(args, arm, False), axes, s, models, params, variables, seconds, "validation, off"
+    )
+    cfg = motion_config(args, arm, True)
     rows = []
     for thr in args.tune_grid:  # p_threshold is traced: one compiled program for the whole grid
         run_params = params.replace(modify=params.modify.replace(p_threshold=thr))
