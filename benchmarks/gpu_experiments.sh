@@ -51,6 +51,7 @@
 # lengthened copies of a flagged current command to the candidates of every approach job (--n-relax K --relax MM).
 # THRESHOLD=paper|validation|tuned sets modification_prior's --threshold (tuned: the p_threshold of --tune-grid that
 # leaves the least danger on a third motion within 5 mm of lag, then the compared motion with it and with 0.1).
+# TUNE_GRID="P ..." sets its --tune-grid (default 0.01 0.02 0.05 0.1 0.2).
 set -u
 OUT=${1:?usage: gpu_experiments.sh OUT [JOB ...]}
 shift
@@ -62,6 +63,7 @@ RELAX_ARGS=()
 [ -n "${N_RELAX:-}" ] && RELAX_ARGS=(--n-relax "$N_RELAX" --relax "${RELAX:-2}")
 THR_ARGS=()
 [ -n "${THRESHOLD:-}" ] && THR_ARGS=(--threshold "$THRESHOLD")
+[ -n "${TUNE_GRID:-}" ] && THR_ARGS+=(--tune-grid $TUNE_GRID)
 HERE=$(cd "$(dirname "$0")/.." && pwd)
 export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1 JAX_COMPILATION_CACHE_DIR=${JAX_CACHE:-/tmp/jax_cache}
 mkdir -p "$OUT"
