@@ -46,6 +46,9 @@ from dan_jax import ModifyParams, SafetyParams, cli, experiments, judge, loop, m
 from dan_jax.loop import LoopConfig, LoopParams
 from sims import scripts as common
 
+TUNE_GRID = (0.01, 0.02, 0.05, 0.1, 0.2)  # --threshold tuned's default p_threshold grid
+LAG_BUDGET = 5.0  # [mm] its default lag budget: the goal in docs/experiments/modification.md
+
 
 def build_parser():
     p = common.parser(__doc__.splitlines()[0], arms=8, seconds=120.0)
@@ -116,14 +119,17 @@ def build_parser():
         "--tune-grid",
         type=cli.real(0.0, 1.0, lo_open=True),
         nargs="+",
-        default=[0.01, 0.02, 0.05, 0.1, 0.2],
-        help="--threshold tuned: the p_threshold values tried on the validation motion",
+        default=None,
+        help="--threshold tuned: the p_threshold values tried on the validation motion (default: "
+        + " ".join(f"{t:g}" for t in TUNE_GRID)
+        + ")",
     )
     p.add_argument(
         "--lag-budget",
         type=cli.real(0.0, float("inf")),
-        default=5.0,
-        help="--threshold tuned: the most mean |l_safe - l_ref| [mm] allowed on the validation motion's safe steps",
+        default=None,
+        help="--threshold tuned: the most mean |l_safe - l_ref| [mm] allowed on the validation motion's safe steps "
+        f"(default {LAG_BUDGET:g})",
     )
     p.add_argument(
         "--p-threshold",
@@ -168,6 +174,10 @@ def parse_args(argv=None):
         )
     if args.dan is not None and (args.fleet_prior or args.no_online):
         p.error("--dan brings learned DANs: not with --fleet-prior or --no-online")
+    if args.threshold != "tuned" and (args.tune_grid is not None or args.lag_budget is not None):
+        p.error("--tune-grid and --lag-budget set --threshold tuned's search: not with --threshold " + args.threshold)
+    args.tune_grid = list(TUNE_GRID) if args.tune_grid is None else args.tune_grid
+    args.lag_budget = LAG_BUDGET if args.lag_budget is None else args.lag_budget
     args.saved = common.adopt(p, args)
     # with --dan nothing is learned here: --seconds only sets the default --eval-seconds
     common.fit_durations(p, args, eval_fraction=0.5, snapshot_fractions=(1.0,), learn=args.saved is None)

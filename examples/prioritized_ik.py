@@ -37,7 +37,8 @@ in order of predicted danger (:attr:`dan_jax.ik.MultiStartInfo.order`) until one
 at most ``R`` of them: the DAN ranks, execution decides, as ``executed_restarts`` does;
 ``multistart_avoiding`` [ours] tries next the best-ranked candidate farther than ``--d``
 from every posture found dangerous so far (the paper's avoidance postures, applied to the
-choice among the candidates).
+choice among the candidates); ``--avoid-grid RAD ...`` [ours] repeats it at other
+distances (``multistart_avoiding_d<RAD>`` in the metrics), a sensitivity study of ``d``.
 
 ``--search-starts K`` [ours] puts them in perspective: for every target it
 executes the joint angles the target was made from and plain IK from ``K`` random
@@ -507,6 +508,15 @@ def build_parser():
         help="[ours] also solve plain IK from theta0 and this many random starts at once and keep the reaching "
         "posture of lowest predicted danger (0: skip)",
     )
+    p.add_argument(
+        "--avoid-grid",
+        type=cli.nonnegative(10.0),
+        nargs="+",
+        default=None,
+        metavar="RAD",
+        help="[ours] with --multistart and --exec-resolves: also run multistart_avoiding at each of these distances "
+        "[rad] (a sensitivity study of its d; each as metrics' multistart_avoiding_d<RAD>)",
+    )
     p.add_argument("--render", action="store_true", help="also render the two postures offscreen (MuJoCo)")
     return p
 
@@ -519,6 +529,8 @@ def parse_args(argv=None):
         p.error(f"--ramp {args.ramp:g} s must be <= --hold {args.hold:g} s (the hold includes the ramp)")
     if args.dan is not None and args.fleet_prior:
         p.error("--dan brings learned DANs: not with --fleet-prior (the frozen prior judges)")
+    if args.avoid_grid is not None and (args.multistart == 0 or args.exec_resolves == 0):
+        p.error("--avoid-grid varies multistart_avoiding: it needs --multistart K > 0 and --exec-resolves R > 0")
     args.saved = common.adopt(p, args)  # the DANs belong to the arms they learned on
     if args.saved is None:
         common.fit_durations(p, args, snapshot_fractions=(1.0,))
@@ -753,14 +765,16 @@ def main(argv=None):
             "farther than d from every posture that was dangerous when executed (the paper's avoidance postures "
             "applied to the choice among candidates)",
         }
-        ranked_variants = (("multistart_executed", None), ("multistart_avoiding", args.d))
+        ranked_variants = [("multistart_executed", None), ("multistart_avoiding", args.d)]
+        # [ours] the sensitivity study: the same tries at other distances, each kept under its own name
+        ranked_variants += [(f"multistart_avoiding_d{a:g}", a) for a in args.avoid_grid or () if a != args.d]
         for name, avoid in ranked_variants if args.exec_resolves > 0 else ():
             t0 = time.perf_counter()
             rt = ranked_tries(executor, models, variables, info_ms, keys["first"], D, args.exec_resolves, avoid=avoid)
             timing[f"{name}_s"] = time.perf_counter() - t0
             ee = rt["ee_error"]
             metrics[name] = {
-                "what": what[name],
+                "what": what.get(name, what["multistart_avoiding"]),
                 "starts": 1 + args.multistart,
                 "avoid_rad": avoid,
                 "pairs": int(D.size),

@@ -203,6 +203,16 @@ def test_tuned_modification_threshold_is_checked(capsys):
         assert "--tune-grid" in _refused(mm, ["--threshold", "tuned", "--tune-grid", "0.05", bad], capsys)
     args = mm.parse_args(["--threshold", "tuned", "--tune-grid", "0.02", "0.1", "--lag-budget", "3"])
     assert args.tune_grid == [0.02, 0.1] and args.lag_budget == 3.0
+    assert mm.parse_args(["--threshold", "tuned"]).tune_grid == list(mm.TUNE_GRID)
+
+
+@pytest.mark.parametrize("flag", [["--tune-grid", "0.05"], ["--lag-budget", "3"]])
+def test_tuning_flags_without_a_tuned_threshold_are_refused(flag, capsys):
+    """--tune-grid / --lag-budget without --threshold tuned are refused, not silently unused."""
+    mm = _load("examples/muscle_modification.py")
+    for threshold in ("paper", "validation"):
+        err = _refused(mm, ["--threshold", threshold, *flag], capsys)
+        assert flag[0] in err and "--threshold tuned" in err
 
 
 def test_tuned_threshold_is_the_least_danger_within_the_lag_budget():
@@ -247,6 +257,15 @@ def test_ik_with_learned_dans_takes_no_prior(capsys, tmp_path):
     assert "--dan" in err and "--fleet-prior" in err
     args = ik.parse_args(["--fleet-prior", "--prior-arms", "16", "--prior-seconds", "10"])
     assert args.fleet_prior and (args.prior_arms, args.prior_seconds) == (16, 10.0)
+
+
+def test_ik_avoid_grid_needs_the_ranked_tries(capsys):
+    """prioritized_ik: --avoid-grid without --multistart or with --exec-resolves 0 is refused."""
+    ik = _load("examples/prioritized_ik.py")
+    for argv in (["--avoid-grid", "0.5"], ["--multistart", "4", "--exec-resolves", "0", "--avoid-grid", "0.5"]):
+        assert "--avoid-grid" in _refused(ik, argv, capsys)
+    assert _refused(ik, ["--multistart", "4", "--avoid-grid", "-1"], capsys)
+    assert ik.parse_args(["--multistart", "4", "--avoid-grid", "0.1", "0.5"]).avoid_grid == [0.1, 0.5]
 
 
 def test_huge_and_negative_counts_are_refused(capsys):
