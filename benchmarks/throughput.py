@@ -14,6 +14,10 @@ For each arm count, in one process and with the same arms and steps:
   most ``ceil(arms / 4)`` flagged arms per step (`LoopConfig.modify_slots`; the rows of the
   modification variants record the flagged share and the most arms flagged in one step,
   so a row shows whether the slots sufficed, where the commands are the full loop's).
+* ``loop_full_compact_approach``: ``loop_full_compact`` with the recommended modification
+  [ours]: ``ModifyParams(method="approach", slew=2, n_relax=4, relax=2)``, the walk toward
+  ``l_ref`` and the lengthened candidates judged in one batched DAN call (35 points) instead
+  of the paper's line search (up to 30 sequential iterations of 10 candidates).
 
 Throughput is arm-control-steps per second (each step = 8 ms of robot time);
 ``overhead = physics time / loop time`` ratio is reported as loop/physics cost
@@ -54,7 +58,13 @@ VARIANTS = {
     "loop_learn_compact": LoopConfig(learn=True, update_slots=1),
     # [ours] + at most ceil(arms / 4) modification searches per step (set per arm count in `variant`)
     "loop_full_compact_mod": LoopConfig(learn=True, modify=True, update_slots=1, modify_slots=1),
+    # [ours] loop_full_compact with the recommended modification (docs/experiments/modification.md):
+    # `approach` + slew 2 mm + 4 lengthened candidates, one batched DAN call over the walk instead
+    # of the paper's 30 sequential line-search iterations
+    "loop_full_compact_approach": LoopConfig(learn=True, modify=True, update_slots=1),
 }
+# modification options of a variant, on top of LoopParams().modify
+VARIANT_MODIFY = {"loop_full_compact_approach": dict(method="approach", slew=2.0, n_relax=4, relax=2.0)}
 
 
 def variant(name: str, n_arms: int) -> LoopConfig:
@@ -189,9 +199,12 @@ def main(argv=None):
                 print(f"  flag threshold {thr:.3g} (DAN flags {args.flag_share:.0%} of these steps)", flush=True)
             for name in loop_variants:
                 cfg = variant(name, n)
+                vparams = run_params
+                if name in VARIANT_MODIFY:
+                    vparams = run_params.replace(modify=run_params.modify.replace(**VARIANT_MODIFY[name]))
                 fn = loop.batched_rollout(arm.plant, arm.geometric, cfg, model_axes=axes)
                 t = time.perf_counter()
-                _, rec = jax.block_until_ready(fn(state, models, run_params, args.steps))
+                _, rec = jax.block_until_ready(fn(state, models, vparams, args.steps))
                 t_comp = time.perf_counter() - t
                 flags = {}
                 if cfg.modify:
@@ -200,9 +213,9 @@ def main(argv=None):
                         flagged_fraction=float(flagged.mean()),
                         flagged_per_step_max=int(flagged.sum(0).max()),
                         modify_slots=cfg.modify_slots or None,
-                        p_threshold=float(run_params.modify.p_threshold),
+                        p_threshold=float(vparams.modify.p_threshold),
                     )
-                t_loop, _ = bench.timed(lambda: fn(state, models, run_params, args.steps), repeats=args.repeats)
+                t_loop, _ = bench.timed(lambda: fn(state, models, vparams, args.steps), repeats=args.repeats)
                 rows.append(
                     dict(
                         arms=n,
