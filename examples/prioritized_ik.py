@@ -767,7 +767,9 @@ def main(argv=None):
         }
         ranked_variants = [("multistart_executed", None), ("multistart_avoiding", args.d)]
         # [ours] the sensitivity study: the same tries at other distances, each kept under its own name
-        ranked_variants += [(f"multistart_avoiding_d{a:g}", a) for a in dict.fromkeys(args.avoid_grid or ()) if a != args.d]
+        ranked_variants += [
+            (f"multistart_avoiding_d{a:g}", a) for a in dict.fromkeys(args.avoid_grid or ()) if a != args.d
+        ]
         for name, avoid in ranked_variants if args.exec_resolves > 0 else ():
             t0 = time.perf_counter()
             rt = ranked_tries(executor, models, variables, info_ms, keys["first"], D, args.exec_resolves, avoid=avoid)
