@@ -38,7 +38,9 @@ at most ``R`` of them: the DAN ranks, execution decides, as ``executed_restarts`
 ``multistart_avoiding`` [ours] tries next the best-ranked candidate farther than ``--d``
 from every posture found dangerous so far (the paper's avoidance postures, applied to the
 choice among the candidates); ``--avoid-grid RAD ...`` [ours] repeats it at other
-distances (``multistart_avoiding_d<RAD>`` in the metrics), a sensitivity study of ``d``.
+distances (``multistart_avoiding_d<RAD>`` in the metrics), a sensitivity study of ``d``;
+``--avoid-grid-mm MM ...`` [ours] measures that distance between the postures' muscle
+lengths instead (``multistart_avoiding_l<MM>mm``).
 
 ``--search-starts K`` [ours] puts them in perspective: for every target it
 executes the joint angles the target was made from and plain IK from ``K`` random
@@ -167,7 +169,9 @@ def search_starts(key, k: int, lo, hi, shape) -> jax.Array:
     return jnp.moveaxis(lo + u * (hi - lo), 0, 2)
 
 
-def ranked_tries(executor, models, variables, info, keys, dangerous, rounds: int, avoid: float | None = None) -> dict:
+def ranked_tries(
+    executor, models, variables, info, keys, dangerous, rounds: int, avoid: float | None = None, embed=None
+) -> dict:
     """[ours] Try the multistart candidates in the judge's order, checking each by executing it.
 
     For every pair whose first solution was dangerous when executed (``dangerous``),
@@ -180,6 +184,8 @@ def ranked_tries(executor, models, variables, info, keys, dangerous, rounds: int
     ``avoid`` (Euclidean, joint space) from every posture that was dangerous when
     executed, the first solution included (the paper's avoidance postures, ``d``,
     applied to the choice among candidates); the best-ranked untried one if none is.
+    ``embed`` [ours]: ``(..., n) joint angles -> (..., q)`` features in which that
+    distance is measured instead (e.g. the muscle lengths [mm] of the postures).
     Impure driver (a host loop over compiled calls).
     """
     order, reached = np.asarray(info.order), np.asarray(info.ik_status) != ik.Status.LEVEL1_INFEASIBLE
@@ -194,8 +200,10 @@ def ranked_tries(executor, models, variables, info, keys, dangerous, rounds: int
     ee_ranked = np.take_along_axis(np.asarray(info.ee_all), rows, -1)
     safe, tries = np.zeros(dangerous.shape, bool), np.zeros(dangerous.shape, np.int32)
     untried = valid.copy()
-    # each candidate's distance to the nearest posture executed dangerous so far [rad]
-    near = np.linalg.norm(ranked - theta[:, :, None], axis=-1)
+    feat = (lambda x: x) if embed is None else (lambda x: np.asarray(embed(x)))  # noqa: E731
+    ranked_f = feat(ranked)
+    # each candidate's distance to the nearest posture executed dangerous so far [rad, or embed's unit]
+    near = np.linalg.norm(ranked_f - feat(theta)[:, :, None], axis=-1)
     name = "multistart_executed" if avoid is None else "multistart_avoiding"
     for r in range(min(rounds, rows.shape[-1])):
         go = pending & untried.any(-1)
@@ -214,7 +222,9 @@ def ranked_tries(executor, models, variables, info, keys, dangerous, rounds: int
             untried, pick[..., None], np.take_along_axis(untried, pick[..., None], -1) & ~go[..., None], -1
         )
         failed = go & ~ok
-        near = np.where(failed[..., None], np.minimum(near, np.linalg.norm(ranked - th[:, :, None], axis=-1)), near)
+        near = np.where(
+            failed[..., None], np.minimum(near, np.linalg.norm(ranked_f - feat(th)[:, :, None], axis=-1)), near
+        )
         tries += go
         safe |= ok
         pending &= ~ok
@@ -517,6 +527,15 @@ def build_parser():
         help="[ours] with --multistart and --exec-resolves: also run multistart_avoiding at each of these distances "
         "[rad] (a sensitivity study of its d; each as metrics' multistart_avoiding_d<RAD>)",
     )
+    p.add_argument(
+        "--avoid-grid-mm",
+        type=cli.nonnegative(1000.0),
+        nargs="+",
+        default=None,
+        metavar="MM",
+        help="[ours] like --avoid-grid, with the distance measured between the postures' muscle lengths [mm] "
+        "(each as metrics' multistart_avoiding_l<MM>mm)",
+    )
     p.add_argument("--render", action="store_true", help="also render the two postures offscreen (MuJoCo)")
     return p
 
@@ -529,8 +548,9 @@ def parse_args(argv=None):
         p.error(f"--ramp {args.ramp:g} s must be <= --hold {args.hold:g} s (the hold includes the ramp)")
     if args.dan is not None and args.fleet_prior:
         p.error("--dan brings learned DANs: not with --fleet-prior (the frozen prior judges)")
-    if args.avoid_grid is not None and (args.multistart == 0 or args.exec_resolves == 0):
-        p.error("--avoid-grid varies multistart_avoiding: it needs --multistart K > 0 and --exec-resolves R > 0")
+    for flag, grid in (("--avoid-grid", args.avoid_grid), ("--avoid-grid-mm", args.avoid_grid_mm)):
+        if grid is not None and (args.multistart == 0 or args.exec_resolves == 0):
+            p.error(f"{flag} varies multistart_avoiding: it needs --multistart K > 0 and --exec-resolves R > 0")
     args.saved = common.adopt(p, args)  # the DANs belong to the arms they learned on
     if args.saved is None:
         common.fit_durations(p, args, snapshot_fractions=(1.0,))
@@ -765,20 +785,34 @@ def main(argv=None):
             "farther than d from every posture that was dangerous when executed (the paper's avoidance postures "
             "applied to the choice among candidates)",
         }
-        ranked_variants = [("multistart_executed", None), ("multistart_avoiding", args.d)]
-        # [ours] the sensitivity study: the same tries at other distances, each kept under its own name
+        ranked_variants = [("multistart_executed", None, None), ("multistart_avoiding", args.d, None)]
+        # [ours] the sensitivity study: the same tries at other distances, each kept under its own name,
+        # in joint space [rad] or between the postures' muscle lengths [mm]
         ranked_variants += [
-            (f"multistart_avoiding_d{a:g}", a) for a in dict.fromkeys(args.avoid_grid or ()) if a != args.d
+            (f"multistart_avoiding_d{a:g}", a, None) for a in dict.fromkeys(args.avoid_grid or ()) if a != args.d
         ]
-        for name, avoid in ranked_variants if args.exec_resolves > 0 else ():
+        if args.avoid_grid_mm:
+            to_l = jax.jit(jax.vmap(lambda th: geo.muscle_length(th, f_t)))
+
+            def lengths(theta):  # (..., n) [rad] -> (..., m) [mm]
+                th = np.asarray(theta, np.float32)
+                return np.asarray(to_l(jnp.asarray(th.reshape(-1, th.shape[-1])))).reshape(th.shape[:-1] + (-1,))
+
+            ranked_variants += [
+                (f"multistart_avoiding_l{a:g}mm", a, lengths) for a in dict.fromkeys(args.avoid_grid_mm)
+            ]
+        for name, avoid, embed in ranked_variants if args.exec_resolves > 0 else ():
             t0 = time.perf_counter()
-            rt = ranked_tries(executor, models, variables, info_ms, keys["first"], D, args.exec_resolves, avoid=avoid)
+            rt = ranked_tries(
+                executor, models, variables, info_ms, keys["first"], D, args.exec_resolves, avoid=avoid, embed=embed
+            )
             timing[f"{name}_s"] = time.perf_counter() - t0
             ee = rt["ee_error"]
             metrics[name] = {
                 "what": what.get(name, what["multistart_avoiding"]),
                 "starts": 1 + args.multistart,
-                "avoid_rad": avoid,
+                "avoid_rad": avoid if embed is None else None,
+                "avoid_mm": avoid if embed is not None else None,
                 "pairs": int(D.size),
                 "dangerous_first": int(D.sum()),
                 "made_safe_fraction": sel(rt["safe"]),

@@ -260,12 +260,14 @@ def test_ik_with_learned_dans_takes_no_prior(capsys, tmp_path):
 
 
 def test_ik_avoid_grid_needs_the_ranked_tries(capsys):
-    """prioritized_ik: --avoid-grid without --multistart or with --exec-resolves 0 is refused."""
+    """prioritized_ik: --avoid-grid(-mm) without --multistart or with --exec-resolves 0 is refused."""
     ik = _load("examples/prioritized_ik.py")
     for argv in (["--avoid-grid", "0.5"], ["--multistart", "4", "--exec-resolves", "0", "--avoid-grid", "0.5"]):
         assert "--avoid-grid" in _refused(ik, argv, capsys)
     assert _refused(ik, ["--multistart", "4", "--avoid-grid", "-1"], capsys)
     assert ik.parse_args(["--multistart", "4", "--avoid-grid", "0.1", "0.5"]).avoid_grid == [0.1, 0.5]
+    assert "--avoid-grid-mm" in _refused(ik, ["--avoid-grid-mm", "5"], capsys)
+    assert ik.parse_args(["--multistart", "4", "--avoid-grid-mm", "2", "5"]).avoid_grid_mm == [2.0, 5.0]
 
 
 def test_huge_and_negative_counts_are_refused(capsys):

@@ -72,3 +72,13 @@ def test_avoid_skips_candidates_near_a_dangerous_posture(ranked_tries):
     np.testing.assert_allclose(rt["theta"][0, :, 1] * 1e3, [1.0, 3.0, 0.0])
     plain = ranked_tries(executor, None, None, info, None, dangerous, 3)
     assert plain["tries"].tolist() == [[2, 2, 0]]
+
+
+def test_embed_sets_the_space_of_the_distance(ranked_tries):
+    """embed: distances are measured between the embedded postures (e.g. muscle lengths), not the angles."""
+    info, executor, _, dangerous = _case()
+    info.thetas[..., 1] *= 1e-3
+    # ten times the first angle: row 2 is now 1.0 from the first solution, beyond avoid=0.5, so nothing is skipped
+    rt = ranked_tries(executor, None, None, info, None, dangerous, 3, avoid=0.5, embed=lambda th: 10.0 * th[..., :1])
+    assert rt["tries"].tolist() == [[2, 2, 0]]
+    assert rt["safe"].tolist() == [[True, True, False]]
