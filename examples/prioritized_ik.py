@@ -200,10 +200,10 @@ def ranked_tries(
     ee_ranked = np.take_along_axis(np.asarray(info.ee_all), rows, -1)
     safe, tries = np.zeros(dangerous.shape, bool), np.zeros(dangerous.shape, np.int32)
     untried = valid.copy()
-    feat = (lambda x: x) if embed is None else (lambda x: np.asarray(embed(x)))  # noqa: E731
-    ranked_f = feat(ranked)
+    thetas_f = thetas if embed is None else np.asarray(embed(thetas))  # embedded once, every candidate
+    ranked_f = np.take_along_axis(thetas_f, rows[..., None], 2)
     # each candidate's distance to the nearest posture executed dangerous so far [rad, or embed's unit]
-    near = np.linalg.norm(ranked_f - feat(theta)[:, :, None], axis=-1)
+    near = np.linalg.norm(ranked_f - thetas_f[:, :, :1], axis=-1)
     name = "multistart_executed" if avoid is None else "multistart_avoiding"
     for r in range(min(rounds, rows.shape[-1])):
         go = pending & untried.any(-1)
@@ -222,9 +222,8 @@ def ranked_tries(
             untried, pick[..., None], np.take_along_axis(untried, pick[..., None], -1) & ~go[..., None], -1
         )
         failed = go & ~ok
-        near = np.where(
-            failed[..., None], np.minimum(near, np.linalg.norm(ranked_f - feat(th)[:, :, None], axis=-1)), near
-        )
+        th_f = np.take_along_axis(ranked_f, pick[..., None, None], 2)
+        near = np.where(failed[..., None], np.minimum(near, np.linalg.norm(ranked_f - th_f, axis=-1)), near)
         tries += go
         safe |= ok
         pending &= ~ok
@@ -792,12 +791,8 @@ def main(argv=None):
             (f"multistart_avoiding_d{a:g}", a, None) for a in dict.fromkeys(args.avoid_grid or ()) if a != args.d
         ]
         if args.avoid_grid_mm:
-            to_l = jax.jit(jax.vmap(lambda th: geo.muscle_length(th, f_t)))
-
-            def lengths(theta):  # (..., n) [rad] -> (..., m) [mm]
-                th = np.asarray(theta, np.float32)
-                return np.asarray(to_l(jnp.asarray(th.reshape(-1, th.shape[-1])))).reshape(th.shape[:-1] + (-1,))
-
+            # (..., n) [rad] -> (..., m) [mm]
+            lengths = jax.jit(jnp.vectorize(lambda th: geo.muscle_length(th, f_t), signature="(n)->(m)"))
             ranked_variants += [
                 (f"multistart_avoiding_l{a:g}mm", a, lengths) for a in dict.fromkeys(args.avoid_grid_mm)
             ]
