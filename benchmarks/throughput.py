@@ -18,6 +18,9 @@ For each arm count, in one process and with the same arms and steps:
   [ours]: ``ModifyParams(method="approach", slew=2, n_relax=4, relax=2)``, the walk toward
   ``l_ref`` and the lengthened candidates judged in one batched DAN call (35 points) instead
   of the paper's line search (up to 30 sequential iterations of 10 candidates).
+* ``loop_learn_compact_fused``, ``loop_full_compact_approach_fused``: the same with each
+  update slot's 30 momentum-SGD steps run as one kernel (``LoopConfig(fused_update=True)``,
+  :mod:`dan_jax.fused`) [ours]; the same updates up to float rounding.
 
 Throughput is arm-control-steps per second (each step = 8 ms of robot time);
 ``overhead = physics time / loop time`` ratio is reported as loop/physics cost
@@ -62,9 +65,16 @@ VARIANTS = {
     # `approach` + slew 2 mm + 4 lengthened candidates, one batched DAN call over the walk instead
     # of the paper's 30 sequential line-search iterations
     "loop_full_compact_approach": LoopConfig(learn=True, modify=True, update_slots=1),
+    # [ours] each update slot's 30 SGD steps in one kernel (LoopConfig.fused_update, dan_jax.fused)
+    "loop_learn_compact_fused": LoopConfig(learn=True, update_slots=1, fused_update=True),
+    "loop_full_compact_approach_fused": LoopConfig(learn=True, modify=True, update_slots=1, fused_update=True),
 }
-# modification options of a variant, on top of LoopParams().modify
-VARIANT_MODIFY = {"loop_full_compact_approach": dict(method="approach", slew=2.0, n_relax=4, relax=2.0)}
+# parameter options of a variant, on top of LoopParams(): {sub-params name: {field: value}}
+_APPROACH = dict(method="approach", slew=2.0, n_relax=4, relax=2.0)
+VARIANT_PARAMS = {
+    "loop_full_compact_approach": dict(modify=_APPROACH),
+    "loop_full_compact_approach_fused": dict(modify=_APPROACH),
+}
 
 
 def variant(name: str, n_arms: int) -> LoopConfig:
@@ -74,6 +84,50 @@ def variant(name: str, n_arms: int) -> LoopConfig:
     if cfg.modify_slots:
         cfg = dataclasses.replace(cfg, modify_slots=loop.auto_modify_slots(n_arms))
     return cfg
+
+
+def population(arm, n: int):
+    """``(models, axes, keys)``: n randomized copies of ``arm`` and their plant keys."""
+    from sims import randomize
+
+    models, axes = randomize.randomize(arm.nominal, jax.random.split(jax.random.key(1), n))
+    return models, axes, jax.random.split(jax.random.key(2), n)
+
+
+def physics_floor(arm, axes):
+    """``fn(plant_states, models, command, n_steps)``: the plant alone under a fixed command, jitted."""
+
+    def physics(s, m, c, nsteps):
+        @jax.named_scope("physics")
+        def body(s, k):
+            s, meas = arm.plant.step(k, c, s, m)
+            return s, meas.tension
+
+        return jax.lax.scan(body, s, jax.random.split(jax.random.key(3), nsteps))
+
+    return jax.jit(jax.vmap(physics, in_axes=(0, axes, 0, None)), static_argnums=3)
+
+
+def loop_states(arm, variables, models, axes, keys, params: LoopParams):
+    """The closed loop's initial states, every arm starting from the same ``variables``."""
+    n = keys.shape[0]
+    v = jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), variables)
+    init = lambda k, v, m: loop.init(k, arm.plant, arm.geometric, v, m, params)  # noqa: E731
+    return jax.jit(jax.vmap(init, in_axes=(0, 0, axes)))(keys, v, models)
+
+
+def flag_threshold(arm, state, models, axes, params: LoopParams, n_steps: int, share: float) -> float:
+    """The p_threshold that the DAN's predictions for these arms' l_ref pass on ``share`` of the steps."""
+    probe = loop.batched_rollout(arm.plant, arm.geometric, LoopConfig(learn=False), model_axes=axes)
+    p_ref = jax.device_get(probe(state, models, params, n_steps)[1].p_ref)
+    return float(jnp.quantile(jnp.asarray(p_ref), 1.0 - share))
+
+
+def variant_params(name: str, params: LoopParams) -> LoopParams:
+    """``params`` with the options of variant ``name`` (VARIANT_PARAMS)."""
+    for sub, fields in VARIANT_PARAMS.get(name, {}).items():
+        params = params.replace(**{sub: getattr(params, sub).replace(**fields)})
+    return params
 
 
 def build_parser():
@@ -129,7 +183,6 @@ def main(argv=None):
     args = parse_args(argv)
     loop_variants = [v for v in args.variants if v != "physics"]
     from sims import arm as arm_lib
-    from sims import randomize
     from sims.config import ArmConfig
 
     info = bench.facts()
@@ -150,20 +203,11 @@ def main(argv=None):
     print(f"{'arms':>6} {'backend':>7} {'variant':>14} {'compile s':>10} {'arm-steps/s':>13} {'x physics time':>15}")
     for n in args.arms:
         for backend, arm in arms.items():
-            models, axes = randomize.randomize(arm.nominal, jax.random.split(jax.random.key(1), n))
-            keys = jax.random.split(jax.random.key(2), n)
+            models, axes, keys = population(arm, n)
             # physics floor
             pstate = jax.vmap(arm.plant.init, in_axes=(0, axes))(keys, models)
             cmd = jnp.broadcast_to(arm.wire0, (n, arm.plant.n_muscles))
-
-            def physics(s, m, c, nsteps, arm=arm):
-                def body(s, k):
-                    s, meas = arm.plant.step(k, c, s, m)
-                    return s, meas.tension
-
-                return jax.lax.scan(body, s, jax.random.split(jax.random.key(3), nsteps))
-
-            pf = jax.jit(jax.vmap(physics, in_axes=(0, axes, 0, None)), static_argnums=3)
+            pf = physics_floor(arm, axes)
             t = time.perf_counter()
             pc = pf.lower(pstate, models, cmd, args.steps).compile()
             t_comp = time.perf_counter() - t
@@ -183,25 +227,15 @@ def main(argv=None):
                 f"{n:>6} {backend:>7} {'physics':>14} {t_comp:>10.1f} {n * args.steps / t_phys:>13,.0f} {1.0:>15.2f}",
                 flush=True,
             )
-            v = jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), variables)
-            state = jax.jit(
-                jax.vmap(
-                    lambda k, v, m, arm=arm: loop.init(k, arm.plant, arm.geometric, v, m, params), in_axes=(0, 0, axes)
-                )
-            )(keys, v, models)
+            state = loop_states(arm, variables, models, axes, keys, params)
             run_params = params
             if args.flag_share is not None:
-                # the threshold the DAN's predictions for these arms' l_ref pass on that share of the steps
-                probe = loop.batched_rollout(arm.plant, arm.geometric, LoopConfig(learn=False), model_axes=axes)
-                p_ref = jax.device_get(probe(state, models, params, args.steps)[1].p_ref)
-                thr = float(jnp.quantile(jnp.asarray(p_ref), 1.0 - args.flag_share))
+                thr = flag_threshold(arm, state, models, axes, params, args.steps, args.flag_share)
                 run_params = params.replace(modify=params.modify.replace(p_threshold=thr))
                 print(f"  flag threshold {thr:.3g} (DAN flags {args.flag_share:.0%} of these steps)", flush=True)
             for name in loop_variants:
                 cfg = variant(name, n)
-                vparams = run_params
-                if name in VARIANT_MODIFY:
-                    vparams = run_params.replace(modify=run_params.modify.replace(**VARIANT_MODIFY[name]))
+                vparams = variant_params(name, run_params)
                 fn = loop.batched_rollout(arm.plant, arm.geometric, cfg, model_axes=axes)
                 t = time.perf_counter()
                 _, rec = jax.block_until_ready(fn(state, models, vparams, args.steps))
@@ -241,12 +275,8 @@ def main(argv=None):
     if args.sweep:
         n = max(args.arms)
         c = 64 if n >= 64 else max(1, n // 2)
-        models, axes = randomize.randomize(arm.nominal, jax.random.split(jax.random.key(1), n))
-        keys = jax.random.split(jax.random.key(2), n)
-        v = jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), variables)
-        state = jax.jit(
-            jax.vmap(lambda k, v, m: loop.init(k, arm.plant, arm.geometric, v, m, params), in_axes=(0, 0, axes))
-        )(keys, v, models)
+        models, axes, keys = population(arm, n)
+        state = loop_states(arm, variables, models, axes, keys, params)
         grid = stack(
             [
                 params.replace(online=params.online.replace(c_diff=5.0 + i, learning_rate=0.001 * (1 + i % 8)))

@@ -8,6 +8,7 @@ for Complex Structures of Musculoskeletal Humanoids and Its Applications":
 * :mod:`dan_jax.network`  — the Danger Avoidance Network (Flax, BatchNorm MLP)
 * :mod:`dan_jax.pretrain` — initial training on the geometric model
 * :mod:`dan_jax.online`   — online learning with a fixed-shape ring buffer
+* :mod:`dan_jax.fused`    — the learner's update as one fused GPU kernel per arm [ours]
 * :mod:`dan_jax.replay`   — online learners replayed on a recorded stream, event by event
 * :mod:`dan_jax.kernel`   — a peer learner: Fastron-style online kernel perceptron
 * :mod:`dan_jax.modify`   — muscle-length modification by line-search descent
@@ -28,6 +29,7 @@ and :mod:`dan_jax.testing` (the toy plant and helpers of the tests and benchmark
 from dan_jax import (
     commands,
     faults,
+    fused,
     ik,
     kernel,
     labels,
@@ -59,6 +61,7 @@ __version__ = "0.1.0"
 __all__ = [
     "commands",
     "faults",
+    "fused",
     "ik",
     "kernel",
     "qp",

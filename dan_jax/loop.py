@@ -48,7 +48,7 @@ import jax.numpy as jnp
 from flax import struct
 from jax.sharding import NamedSharding, PartitionSpec
 
-from dan_jax import commands, faults, labels, modify, network, online, safety, shard
+from dan_jax import commands, faults, fused, labels, modify, network, online, safety, shard
 from dan_jax.params import CommandParams, DANConfig, ModifyParams, OnlineParams, SafetyParams
 from dan_jax.plant import GeometricModel, Plant
 
@@ -116,6 +116,10 @@ class LoopConfig:
         over the arms from step to step. 0 (default): every arm's search is computed.
         With a ``judge``, a slot's judge is built from that arm's whole state and model
         (the look-ahead steps its plant), so the cost saved is the judge's too.
+      fused_update: with ``update_slots``, run each slot's update as one kernel
+        (:func:`dan_jax.fused.update`) instead of XLA's ~660 launches [ours]: the same
+        updates up to float rounding; needs a two-hidden-layer DAN and shared
+        ``LoopParams.online``. Off the GPU the kernel runs interpreted (tests only).
     """
 
     learn: bool = True
@@ -131,12 +135,17 @@ class LoopConfig:
     judge: Callable | None = None
     modifier: Callable | None = None
     modify_slots: int = 0
+    fused_update: bool = False
 
     def __post_init__(self):
         if not isinstance(self.update_every, int) or self.update_every < 1:
             raise ValueError(f"LoopConfig.update_every must be an int >= 1, got {self.update_every!r}")
         if not isinstance(self.update_slots, int) or self.update_slots < 0:
             raise ValueError(f"LoopConfig.update_slots must be an int >= 0, got {self.update_slots!r}")
+        if self.fused_update:
+            if not (self.learn and self.update_slots):
+                raise ValueError("LoopConfig.fused_update needs learn=True and update_slots >= 1")
+            fused.check_config(self.dan)
         if self.dan_input not in DAN_INPUTS:
             raise ValueError(f"LoopConfig.dan_input must be one of {DAN_INPUTS}, got {self.dan_input!r}")
         if self.modify_space not in ("length", "joint"):
@@ -375,12 +384,15 @@ def _parts(plant: Plant, geometric: GeometricModel, config: LoopConfig):
     params, c)`` and ``finish(state, model, params, c, proposal)``, so a batched rollout can
     compute the proposal of only some arms (``LoopConfig.modify_slots``)."""
 
+    # named scopes label the step's parts in profiles (benchmarks/tools/profile_loop.py)
+    @jax.named_scope("commands")
     def command(state: LoopState, params: LoopParams) -> Commanded:
         _check_state(config, state)
         key, k_cmd, k_plant = jax.random.split(state.key, 3)
         cmd_state, cmd = commands.step(k_cmd, state.command, geometric, params.commands, plant.dt)
         return Commanded(key, k_plant, cmd_state, cmd)
 
+    @jax.named_scope("modify")
     def proposal(state: LoopState, model, params: LoopParams, c: Commanded):
         # a judge gets the step's key unsplit: a look-ahead replays the plant noise this arm will see
         h = None if config.judge is None else config.judge(state, model, params, state.key)
@@ -403,22 +415,26 @@ def _parts(plant: Plant, geometric: GeometricModel, config: LoopConfig):
         l_target, p_ref, p_pred, modified = prop
 
         # 3. safety: relaxation from the last tension, 4. physics
-        sent = safety.command(l_target, state.safety)
-        plant_state, meas = plant.step(k_plant, sent, state.plant, model)
+        with jax.named_scope("safety"):
+            sent = safety.command(l_target, state.safety)
+        with jax.named_scope("physics"):
+            plant_state, meas = plant.step(k_plant, sent, state.plant, model)
 
         # 5. label: the safety mechanism reacts to the new tension
-        sensed = sense(config, state.safety, meas, params)
+        with jax.named_scope("label"):
+            sensed = sense(config, state.safety, meas, params)
         safety_state, sinfo, p = sensed.safety, sensed.info, sensed.label
 
         # 6. learn
-        learner, added, updated, loss = learn(
-            config,
-            dan_inputs(config, l_target, cmd.theta, state.f_last),
-            sensed.label_learn,
-            state.learner,
-            params,
-            p_pred,
-        )
+        with jax.named_scope("learn"):
+            learner, added, updated, loss = learn(
+                config,
+                dan_inputs(config, l_target, cmd.theta, state.f_last),
+                sensed.label_learn,
+                state.learner,
+                params,
+                p_pred,
+            )
 
         # 7. metrics
         vectors = ()
@@ -532,8 +548,8 @@ def _compacted_step(plant: Plant, geometric: GeometricModel, config: LoopConfig,
     vslot = jax.vmap(slot, in_axes=(0, 0, 0, 0, params_axes))
     # a judge (e.g. the look-ahead) may read the whole arm: its slots get the arm's state and model
 
-    def step(states: LoopState, models, params: LoopParams):
-        c = vcommand(states, params)
+    @jax.named_scope("modify_slots")
+    def step_proposal(states: LoopState, models, params: LoopParams, c: Commanded):
         held = vcheap(states, models, params, c)
         flagged = held[3]
         n = flagged.shape[0]
@@ -556,8 +572,11 @@ def _compacted_step(plant: Plant, geometric: GeometricModel, config: LoopConfig,
             mask = use.reshape(use.shape + (1,) * (b.ndim - 1))
             return a.at[idx].set(jnp.where(mask, b, a[idx]))
 
-        prop = tuple(merge(a, b) for a, b in zip(held, full))
-        return vfinish(states, models, params, c, prop)
+        return tuple(merge(a, b) for a, b in zip(held, full))
+
+    def step(states: LoopState, models, params: LoopParams):
+        c = vcommand(states, params)
+        return vfinish(states, models, params, c, step_proposal(states, models, params, c))
 
     return step
 
@@ -629,14 +648,20 @@ def _make_compacted_rollout(
 
         def block(s, _):
             s, rec = jax.lax.scan(body, s, None, length=U)
-            if S:
-                learner, updated, _, loss = online.update_some(
-                    s.learner, params.online, min(S, n_arms), config.dan, params_batched=params_axes is not None
-                )
-            else:
-                learner, updated, _, loss = jax.vmap(
-                    lambda ls, po: online.update_pending(ls, po, config.dan), in_axes=(0, params_axes)
-                )(s.learner, params.online)
+            with jax.named_scope("learn"):
+                if S:
+                    learner, updated, _, loss = online.update_some(
+                        s.learner,
+                        params.online,
+                        min(S, n_arms),
+                        config.dan,
+                        params_batched=params_axes is not None,
+                        fused=config.fused_update,
+                    )
+                else:
+                    learner, updated, _, loss = jax.vmap(
+                        lambda ls, po: online.update_pending(ls, po, config.dan), in_axes=(0, params_axes)
+                    )(s.learner, params.online)
             return s._replace(learner=learner), _block_records(rec, updated, loss)
 
         states, rec = jax.lax.scan(block, states, None, length=n_steps // U)

@@ -169,45 +169,56 @@ def push(l, p, state: OnlineState, params: OnlineParams) -> OnlineState:
     )
 
 
+def epoch_batches(key, state: OnlineState, params: OnlineParams):
+    """One epoch's shuffled mini-batches: lengths ``(n_batches, batch_size, m)`` [mm], noise
+    added, and labels ``(n_batches, batch_size)``. Valid rows first, in random order; the
+    last, partial batch wraps around them, so BatchNorm never sees an empty slot."""
+    n_max, bs = params.n_max, params.batch_size
+    n_slots = -(-n_max // bs)
+    count = jnp.maximum(state.count, 1)
+    valid = jnp.arange(n_max) < state.count
+    k_perm, k_noise = jax.random.split(key)
+    # float32 draws whatever the default dtype, so a float64 check replays the same batches
+    order = jnp.argsort(jnp.where(valid, jax.random.uniform(k_perm, (n_max,), jnp.float32), 2.0))
+    slots = order[jnp.arange(n_slots * bs) % count].reshape(n_slots, bs)
+    noise = params.noise_std * jax.random.normal(k_noise, (n_slots, bs, state.buffer_l.shape[-1]), jnp.float32)
+    return state.buffer_l[slots] + noise, state.buffer_p[slots]
+
+
+def live_batches(state: OnlineState, params: OnlineParams) -> jax.Array:
+    """How many of an epoch's ``ceil(n_max / batch_size)`` batches are trained on: ``ceil(count / batch_size)``."""
+    bs = params.batch_size
+    return (jnp.maximum(state.count, 1) + bs - 1) // bs
+
+
 def update(key, state: OnlineState, params: OnlineParams, config: DANConfig = DANConfig()):
     """``epochs`` shuffled passes of mini-batch momentum SGD over the valid rows.
 
     Shapes are fixed at ``ceil(n_max / batch_size)`` batches per epoch; only the
-    first ``ceil(count / batch_size)`` are applied. The last, partial batch is
-    filled by wrapping around the shuffled valid rows, so BatchNorm never sees an
-    empty slot.
+    first ``ceil(count / batch_size)`` are applied (:func:`epoch_batches`).
+    :func:`dan_jax.fused.update` is the same for a batch of arms in one kernel each.
 
     Returns ``(variables, opt_state, mean_loss)``; on an empty buffer nothing is
     trained (the inputs come back unchanged, loss NaN).
     """
-    n_max, bs = params.n_max, params.batch_size
-    n_slots = -(-n_max // bs)
-    count = jnp.maximum(state.count, 1)
-    n_live = (count + bs - 1) // bs
-    valid = jnp.arange(n_max) < state.count
+    n_live = live_batches(state, params)
     tx = optimizer(params)
 
     def epoch(carry, k):
-        k_perm, k_noise = jax.random.split(k)
-        # Valid rows first, in random order.
-        order = jnp.argsort(jnp.where(valid, jax.random.uniform(k_perm, (n_max,)), 2.0))
-        slots = order[jnp.arange(n_slots * bs) % count].reshape(n_slots, bs)
-        noise = params.noise_std * jax.random.normal(k_noise, (n_slots, bs, state.buffer_l.shape[-1]))
+        ls, ps = epoch_batches(k, state, params)
 
         def batch(carry, xs):
             variables, opt_state, loss_sum = carry
-            j, idx, eps = xs
-            new_v, new_o, loss = network.train_step(
-                variables, opt_state, state.buffer_l[idx] + eps, state.buffer_p[idx], tx, config
-            )
+            j, l, p = xs
+            new_v, new_o, loss = network.train_step(variables, opt_state, l, p, tx, config)
             live = (j < n_live) & (state.count > 0)  # an empty buffer has no real row to train on
             pick = lambda a, b: jax.tree.map(lambda x, y: jnp.where(live, x, y), a, b)  # noqa: E731
             return (pick(new_v, variables), pick(new_o, opt_state), loss_sum + jnp.where(live, loss, 0.0)), None
 
-        carry, _ = jax.lax.scan(batch, carry, (jnp.arange(n_slots), slots, noise))
+        carry, _ = jax.lax.scan(batch, carry, (jnp.arange(ls.shape[0]), ls, ps))
         return carry, None
 
-    init = (state.variables, state.opt_state, jnp.zeros((), jnp.float32))
+    init = (state.variables, state.opt_state, jnp.zeros((), state.buffer_l.dtype))
     (variables, opt_state, loss_sum), _ = jax.lax.scan(epoch, init, jax.random.split(key, params.epochs))
     return variables, opt_state, jnp.where(state.count > 0, loss_sum / (n_live * params.epochs), jnp.nan)
 
@@ -257,7 +268,12 @@ def update_pending(state: OnlineState, params: OnlineParams, config: DANConfig =
 
 
 def update_some(
-    states: OnlineState, params: OnlineParams, slots: int, config: DANConfig = DANConfig(), params_batched: bool = False
+    states: OnlineState,
+    params: OnlineParams,
+    slots: int,
+    config: DANConfig = DANConfig(),
+    params_batched: bool = False,
+    fused: bool = False,
 ):
     """:func:`update_pending` for a batch of learners, computing at most ``slots`` updates [ours].
 
@@ -272,12 +288,16 @@ def update_some(
       states: learners with a leading arm axis ``N``.
       params: online params, shared or (``params_batched``) with a leading axis ``N``.
       slots: static number of updates computed per call (1 <= slots <= N).
+      fused: compute the slots' updates with :func:`dan_jax.fused.update` (one kernel each;
+        shared ``params`` only) [ours].
 
     Returns ``(states, updated, rejected, loss)``, each of the last three of shape ``(N,)``.
     """
     n = states.pending.shape[0]
     if not 1 <= slots <= n:
         raise ValueError(f"slots must be in [1, {n}] (the number of arms), got {slots}")
+    if fused and params_batched:
+        raise ValueError("update_some(fused=True) needs params shared by the arms (params_batched=False)")
     keys = jax.vmap(jax.random.split)(states.key)  # every arm's key advances, as under vmap
     key, k_upd = keys[:, 0], keys[:, 1]
     wants = states.pending
@@ -286,9 +306,14 @@ def update_some(
     take = lambda tree: jax.tree.map(lambda x: x[idx], tree)  # noqa: E731
     sub_params = take(params) if params_batched else params
     p_axes = 0 if params_batched else None
-    variables, opt_state, loss = jax.vmap(lambda k, st, pr: update(k, st, pr, config), in_axes=(0, 0, p_axes))(
-        k_upd[idx], take(states), sub_params
-    )
+    if fused:
+        from dan_jax import fused as fused_lib  # imports online
+
+        variables, opt_state, loss = fused_lib.update(k_upd[idx], take(states), params, config)
+    else:
+        variables, opt_state, loss = jax.vmap(lambda k, st, pr: update(k, st, pr, config), in_axes=(0, 0, p_axes))(
+            k_upd[idx], take(states), sub_params
+        )
     ok = jnp.isfinite(loss) & jax.vmap(_all_finite)(variables)
     apply = chosen & ok
 

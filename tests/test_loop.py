@@ -182,6 +182,7 @@ def compact_case(dan, models):
         ("masked", LoopConfig()),
         ("slots4", LoopConfig(update_slots=4)),
         ("slots1", LoopConfig(update_slots=1)),
+        ("fused4", LoopConfig(update_slots=4, fused_update=True)),
     ):
         runs[name] = loop.batched_rollout(tp.PLANT, GEO, cfg)(s, models, params, n)
     return runs
@@ -195,6 +196,18 @@ def test_update_slots_covering_all_arms_equals_masked_update(compact_case):
     np.testing.assert_array_equal(r_m.label, r_c.label)
     np.testing.assert_allclose(r_m.p_pred, r_c.p_pred, rtol=1e-5, atol=1e-6)
     chex.assert_trees_all_close(s_m.learner.variables, s_c.learner.variables, rtol=1e-5, atol=1e-6)
+
+
+def test_fused_updates_give_the_same_loop(compact_case):
+    """LoopConfig.fused_update (dan_jax.fused, interpreted here) serves the same updates: same
+    records; predictions and networks differ by float32 rounding, which each later update
+    carries on (test_fused.py bounds one update's error against a float64 update)."""
+    (s_c, r_c), (s_f, r_f) = compact_case["slots4"], compact_case["fused4"]
+    np.testing.assert_array_equal(r_c.updated, r_f.updated)
+    np.testing.assert_array_equal(r_c.label, r_f.label)
+    assert int(s_f.learner.n_updates.sum()) > 0
+    np.testing.assert_allclose(r_c.p_pred, r_f.p_pred, atol=1e-4)
+    chex.assert_trees_all_close(s_c.learner.variables, s_f.learner.variables, rtol=1e-3, atol=2e-4)
 
 
 def test_update_slots_bound_updates_per_step_and_defer_the_rest(compact_case):

@@ -1,0 +1,83 @@
+"""The learner's update as one fused kernel (dan_jax.fused) [ours], run interpreted on the CPU."""
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dan_jax import DANConfig, OnlineParams, fused, network, online
+from dan_jax.loop import LoopConfig
+
+M = 5
+P = OnlineParams(n_max=12, batch_size=4, epochs=2, n_thre=2, c_diff=0.0, learning_rate=0.05, noise_std=0.5)
+
+
+def arm(seed: int, rows: int, params=P, config=DANConfig(hidden=(8, 24))):
+    v = network.init(jax.random.key(seed), M, config, l_mean=jnp.full(M, 115.0), l_scale=jnp.full(M, 15.0))
+    s = online.init(jax.random.key(seed + 1), v, params)
+    k = jax.random.key(seed + 2)
+    for i in range(rows):
+        k, k1 = jax.random.split(k)
+        y = jnp.float32(i % 3 == 0)
+        s = online.push(100.0 + 30.0 * y + 5.0 * jax.random.normal(k1, (M,)), y, s, params)
+    return s
+
+
+@pytest.fixture(scope="module")
+def batch():
+    """Four arms: a full buffer, partial ones (wrapped batches, masked batches), an empty one."""
+    states = [arm(0, 20), arm(10, 7), arm(20, 3), arm(30, 0)]
+    return jax.tree.map(lambda *x: jnp.stack(x), *states), jax.random.split(jax.random.key(7), 4)
+
+
+def _max_error(a, b):
+    return max(float(jnp.max(jnp.abs(x - y))) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+
+
+def test_equals_the_vmapped_update(batch):
+    """Weights, momentum, BatchNorm statistics and loss are vmap(online.update)'s: the fused
+    kernel's error against a float64 update is float32 rounding, like XLA's own."""
+    states, keys = batch
+    config = DANConfig(hidden=(8, 24))  # padded to 16 and 32 in the kernel
+    ref = jax.jit(jax.vmap(lambda k, s: online.update(k, s, P, config)))(keys, states)
+    out = jax.jit(lambda k, s: fused.update(k, s, P, config))(keys, states)
+    chex.assert_trees_all_equal_structs(out, ref)
+    with jax.enable_x64(True):
+        wide = jax.tree.map(lambda x: x.astype(jnp.float64) if x.dtype == jnp.float32 else x, states)
+        exact = jax.jit(jax.vmap(lambda k, s: online.update(k, s, P, config)))(keys, wide)
+        err_xla, err_fused = _max_error(ref[:2], exact[:2]), _max_error(out[:2], exact[:2])
+    assert err_xla < 1e-4 and err_fused <= 3.0 * err_xla + 1e-6, (err_fused, err_xla)
+    np.testing.assert_allclose(out[2][:3], ref[2][:3], rtol=1e-5)
+    assert np.isnan(float(out[2][3])) and np.isnan(float(ref[2][3]))  # an empty buffer trains nothing
+    chex.assert_trees_all_equal(jax.tree.map(lambda x: x[3], out[0]), jax.tree.map(lambda x: x[3], states.variables))
+
+
+def test_update_some_fused_equals_unfused(batch):
+    """online.update_some(fused=True) serves the same arms with the same updates."""
+    states, _ = batch
+    config = DANConfig(hidden=(8, 24))
+    states = states._replace(pending=jnp.array([True, False, True, True]))
+    ref = jax.jit(lambda s: online.update_some(s, P, 2, config))(states)
+    out = jax.jit(lambda s: online.update_some(s, P, 2, config, fused=True))(states)
+
+    def raw(t):  # keys as their bits, for the comparison
+        return jax.tree.map(
+            lambda x: jax.random.key_data(x) if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key) else x, t
+        )
+
+    chex.assert_trees_all_close(raw(out), raw(ref), rtol=1e-4, atol=2e-5)  # float32 rounding (previous test)
+    assert np.array_equal(np.asarray(out[1]), [True, False, True, False])
+
+
+def test_bad_configs_are_refused():
+    """Shapes the kernel does not implement, and configs it cannot serve, fail before tracing."""
+    with pytest.raises(ValueError, match="length 2"):
+        fused.check_config(DANConfig(hidden=(64, 64, 64)))
+    with pytest.raises(ValueError, match="fused_update"):
+        LoopConfig(fused_update=True)  # no update_slots
+    with pytest.raises(ValueError, match="length 2"):
+        LoopConfig(update_slots=1, fused_update=True, dan=DANConfig(hidden=(32,)))
+    states = jax.tree.map(lambda x: x[None], arm(0, 3))
+    with pytest.raises(ValueError, match="params_batched"):
+        online.update_some(states, P, 1, DANConfig(hidden=(8, 24)), params_batched=True, fused=True)
