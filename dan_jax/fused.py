@@ -38,6 +38,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 from jax.experimental import pallas as pl
+from jax.experimental.pallas import triton as pl_triton
 
 from dan_jax import network, online
 from dan_jax.params import DANConfig, OnlineParams
@@ -97,8 +98,9 @@ def _kernel(bs: int, bn_momentum: float, eps: float):
         loss_ref = refs[4 * n + 8]
         lr, mom = hyper_ref[0], hyper_ref[1]
         n_rows = x_ref.shape[1]
-        r = (jax.lax.broadcasted_iota(jnp.int32, (n_rows, 1), 0) < bs).astype(jnp.float32)  # real rows
-        r1 = r[:, 0]
+        # real rows, as a column and as a vector (no value slicing: GPU kernels tile whole blocks)
+        r = (jax.lax.broadcasted_iota(jnp.int32, (n_rows, 1), 0) < bs).astype(jnp.float32)
+        r1 = (jax.lax.broadcasted_iota(jnp.int32, (n_rows,), 0) < bs).astype(jnp.float32)
 
         def step(t, carry):
             p, tr, st, loss_sum = carry
@@ -109,11 +111,11 @@ def _kernel(bs: int, bn_momentum: float, eps: float):
             h0 = jnp.maximum(y0, 0.0)
             y1, zh1, rs1, mu1, var1 = bn(jnp.dot(h0, w1, precision=hi) + b1[None, :], g1, be1, r)
             h1 = jnp.maximum(y1, 0.0)
-            logit = jnp.sum(h1 * w2[None, :], axis=1) + b2[0]
+            logit = jnp.sum(h1 * w2[None, :], axis=1) + jnp.sum(b2)
             # mean binary cross-entropy over the real rows, and its gradient
             bce = jnp.maximum(logit, 0.0) - logit * y + jnp.log(1.0 + jnp.exp(-jnp.abs(logit)))
             loss = jnp.sum(bce * r1) * inv_b
-            dlogit = (jax.nn.sigmoid(logit) - y) * r1 * inv_b
+            dlogit = (1.0 / (1.0 + jnp.exp(-logit)) - y) * r1 * inv_b
             dw2 = jnp.sum(h1 * dlogit[:, None], axis=0)
             db2 = jnp.sum(dlogit[:, None], axis=0)
             dz1, dg1, dbe1 = bn_back(dlogit[:, None] * w2[None, :] * (y1 > 0.0), zh1, rs1, g1, r)
@@ -227,6 +229,7 @@ def update(keys, states, params: OnlineParams, config: DANConfig = DANConfig(), 
         out_specs=out_specs,
         out_shape=outs,
         interpret=interpret,
+        compiler_params=pl_triton.CompilerParams(num_warps=4, num_stages=1),  # Triton, not Mosaic GPU
     )(*ins[:3], hyper, *ins[3:])
     n = len(_PARAMS)
     p_new, t_new, s_new, loss_sum = res[:n], res[n : 2 * n], res[2 * n : 2 * n + 4], res[-1][:, 0]

@@ -81,3 +81,16 @@ def test_bad_configs_are_refused():
     states = jax.tree.map(lambda x: x[None], arm(0, 3))
     with pytest.raises(ValueError, match="params_batched"):
         online.update_some(states, P, 1, DANConfig(hidden=(8, 24)), params_batched=True, fused=True)
+
+
+def test_kernel_lowers_to_triton_for_a_gpu(batch):
+    """The GPU path lowers (every op inside the kernel has a Triton lowering), from the CPU."""
+    from jax import export
+
+    states, keys = batch
+    target = "__gpu$xla.gpu.triton"
+    f = jax.jit(lambda k, s: fused.update(k, s, P, DANConfig(hidden=(8, 24)), interpret=False))
+    exp = export.export(f, platforms=["cuda"], disabled_checks=[export.DisabledSafetyCheck.custom_call(target)])(
+        keys, states
+    )
+    assert exp.mlir_module().count(target) == 1  # one kernel launch for the whole batch of updates
