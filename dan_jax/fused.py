@@ -168,7 +168,7 @@ def update(keys, states, params: OnlineParams, config: DANConfig = DANConfig(), 
       keys: (S,) the arms' update keys.
       states: :class:`~dan_jax.online.OnlineState` with a leading arm axis ``S``.
       params: online params shared by the arms.
-      interpret: run Pallas' interpreter; default: unless the arrays are on a GPU.
+      interpret: run Pallas' interpreter; default: unless JAX's default backend is a GPU.
 
     Returns ``(variables, opt_state, loss)`` with a leading axis ``S``, as the vmapped
     :func:`online.update` does (equal up to float rounding).
@@ -204,9 +204,9 @@ def update(keys, states, params: OnlineParams, config: DANConfig = DANConfig(), 
         """``[(array, shape)]``: each leaf zero-padded to its kernel shape (Dense_2's kernel as a vector)."""
         out = []
         for a, b in names:
-            x = tree[a][b][..., 0] if (a, b) == ("Dense_2", "kernel") else tree[a][b]
+            leaf = tree[a][b][..., 0] if (a, b) == ("Dense_2", "kernel") else tree[a][b]
             shape = shapes.get((a, b), (widths[a],))
-            out.append((jnp.pad(x, [(0, 0)] + [(0, t - s) for s, t in zip(x.shape[1:], shape)]), shape))
+            out.append((jnp.pad(leaf, [(0, 0)] + [(0, t - s) for s, t in zip(leaf.shape[1:], shape)]), shape))
         return out
 
     p_in = padded(variables["params"], _PARAMS)

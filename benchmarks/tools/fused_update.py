@@ -40,8 +40,13 @@ def build_parser():
     return p
 
 
+def parse_args(argv=None):
+    """Every flag checked before anything is built or compiled."""
+    return build_parser().parse_args(argv)
+
+
 def main(argv=None):
-    args = build_parser().parse_args(argv)
+    args = parse_args(argv)
     params = OnlineParams(noise_std=0.5)
     pair = [learner(0, params.n_max, params), learner(10, 45, params)]
     states = jax.tree.map(lambda *x: jnp.stack(x), *[pair[i % 2] for i in range(args.slots)])

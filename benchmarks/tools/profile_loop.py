@@ -95,8 +95,13 @@ def build_parser():
     return p
 
 
+def parse_args(argv=None):
+    """Every flag checked before anything is built or compiled."""
+    return build_parser().parse_args(argv)
+
+
 def main(argv=None):
-    args = build_parser().parse_args(argv)
+    args = parse_args(argv)
     from sims import arm as arm_lib
     from sims.config import ArmConfig
 
