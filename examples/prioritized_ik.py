@@ -170,7 +170,17 @@ def search_starts(key, k: int, lo, hi, shape) -> jax.Array:
 
 
 def ranked_tries(
-    executor, models, variables, info, keys, dangerous, rounds: int, avoid: float | None = None, embed=None
+    executor,
+    models,
+    variables,
+    info,
+    keys,
+    dangerous,
+    rounds: int,
+    avoid: float | None = None,
+    embed=None,
+    rule: str = "judge",
+    seed: int = 0,
 ) -> dict:
     """[ours] Try the multistart candidates in the judge's order, checking each by executing it.
 
@@ -186,9 +196,16 @@ def ranked_tries(
     applied to the choice among candidates); the best-ranked untried one if none is.
     ``embed`` [ours]: ``(..., n) joint angles -> (..., q)`` features in which that
     distance is measured instead (e.g. the muscle lengths [mm] of the postures).
-    Impure driver (a host loop over compiled calls).
+    ``rule`` [ours]: ``"judge"`` (``info.order``); the judge-free baselines ``"random"``
+    (each pair's candidates in a random order, ``seed``) and ``"farthest"`` (the untried
+    candidate farthest from every posture found dangerous so far, the first solution
+    included). Impure driver (a host loop over compiled calls).
     """
+    if rule not in ("judge", "random", "farthest"):
+        raise ValueError(f"rule must be 'judge', 'random' or 'farthest', got {rule!r}")
     order, reached = np.asarray(info.order), np.asarray(info.ik_status) != ik.Status.LEVEL1_INFEASIBLE
+    if rule == "random":
+        order = np.random.default_rng(seed).permuted(order, axis=-1)
     usable = (order != 0) & np.take_along_axis(reached, order, -1)
     pos = np.argsort(~usable, axis=-1, kind="stable")  # usable rows first, in the judge's order
     rows, valid = np.take_along_axis(order, pos, -1), np.take_along_axis(usable, pos, -1)
@@ -204,13 +221,15 @@ def ranked_tries(
     ranked_f = np.take_along_axis(thetas_f, rows[..., None], 2)
     # each candidate's distance to the nearest posture executed dangerous so far [rad, or embed's unit]
     near = np.linalg.norm(ranked_f - thetas_f[:, :, :1], axis=-1)
-    name = "multistart_executed" if avoid is None else "multistart_avoiding"
+    name = {"judge": "multistart_executed" if avoid is None else "multistart_avoiding"}.get(rule, f"multistart_{rule}")
     for r in range(min(rounds, rows.shape[-1])):
         go = pending & untried.any(-1)
         if not go.any():
             break
         pick = np.argmax(untried, -1)  # the best-ranked untried candidate
-        if avoid is not None:
+        if rule == "farthest":
+            pick = np.argmax(np.where(untried, near, -np.inf), -1)
+        elif avoid is not None:
             far = untried & (near > avoid)
             pick = np.where(far.any(-1), np.argmax(far, -1), pick)
         th = np.take_along_axis(ranked, pick[..., None, None], 2)[:, :, 0]
@@ -535,6 +554,12 @@ def build_parser():
         help="[ours] like --avoid-grid, with the distance measured between the postures' muscle lengths [mm] "
         "(each as metrics' multistart_avoiding_l<MM>mm)",
     )
+    p.add_argument(
+        "--rank-baselines",
+        action="store_true",
+        help="[ours] with --multistart and --exec-resolves: also try the candidates without a judge, in a random "
+        "order (multistart_random) and farthest-first from the postures found dangerous (multistart_farthest)",
+    )
     p.add_argument("--render", action="store_true", help="also render the two postures offscreen (MuJoCo)")
     return p
 
@@ -550,6 +575,8 @@ def parse_args(argv=None):
     for flag, grid in (("--avoid-grid", args.avoid_grid), ("--avoid-grid-mm", args.avoid_grid_mm)):
         if grid is not None and (args.multistart == 0 or args.exec_resolves == 0):
             p.error(f"{flag} varies multistart_avoiding: it needs --multistart K > 0 and --exec-resolves R > 0")
+    if args.rank_baselines and (args.multistart == 0 or args.exec_resolves == 0):
+        p.error("--rank-baselines orders the multistart tries: it needs --multistart K > 0 and --exec-resolves R > 0")
     args.saved = common.adopt(p, args)  # the DANs belong to the arms they learned on
     if args.saved is None:
         common.fit_durations(p, args, snapshot_fractions=(1.0,))
@@ -785,6 +812,15 @@ def main(argv=None):
             "applied to the choice among candidates)",
         }
         ranked_variants = [("multistart_executed", None, None), ("multistart_avoiding", args.d, None)]
+        if args.rank_baselines:
+            what["multistart_random"] = (
+                "[ours] judge-free baseline: the multistart candidates executed in a random order until one is safe"
+            )
+            what["multistart_farthest"] = (
+                "[ours] judge-free baseline: each try the untried candidate farthest (joint space) from every "
+                "posture that was dangerous when executed, the first solution included"
+            )
+            ranked_variants += [("multistart_random", None, None), ("multistart_farthest", None, None)]
         # [ours] the sensitivity study: the same tries at other distances, each kept under its own name,
         # in joint space [rad] or between the postures' muscle lengths [mm]
         ranked_variants += [
@@ -798,14 +834,26 @@ def main(argv=None):
             ]
         for name, avoid, embed in ranked_variants if args.exec_resolves > 0 else ():
             t0 = time.perf_counter()
+            rule = {"multistart_random": "random", "multistart_farthest": "farthest"}.get(name, "judge")
             rt = ranked_tries(
-                executor, models, variables, info_ms, keys["first"], D, args.exec_resolves, avoid=avoid, embed=embed
+                executor,
+                models,
+                variables,
+                info_ms,
+                keys["first"],
+                D,
+                args.exec_resolves,
+                avoid=avoid,
+                embed=embed,
+                rule=rule,
+                seed=args.seed,
             )
             timing[f"{name}_s"] = time.perf_counter() - t0
             ee = rt["ee_error"]
             metrics[name] = {
                 "what": what.get(name, what["multistart_avoiding"]),
                 "starts": 1 + args.multistart,
+                "rule": rule,
                 "avoid_rad": avoid if embed is None else None,
                 "avoid_mm": avoid if embed is not None else None,
                 "pairs": int(D.size),

@@ -268,6 +268,8 @@ def test_ik_avoid_grid_needs_the_ranked_tries(capsys):
     assert ik.parse_args(["--multistart", "4", "--avoid-grid", "0.1", "0.5"]).avoid_grid == [0.1, 0.5]
     assert "--avoid-grid-mm" in _refused(ik, ["--avoid-grid-mm", "5"], capsys)
     assert ik.parse_args(["--multistart", "4", "--avoid-grid-mm", "2", "5"]).avoid_grid_mm == [2.0, 5.0]
+    assert "--rank-baselines" in _refused(ik, ["--rank-baselines"], capsys)
+    assert ik.parse_args(["--multistart", "4", "--rank-baselines"]).rank_baselines
 
 
 def test_huge_and_negative_counts_are_refused(capsys):

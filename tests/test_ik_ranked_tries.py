@@ -82,3 +82,25 @@ def test_embed_sets_the_space_of_the_distance(ranked_tries):
     rt = ranked_tries(executor, None, None, info, None, dangerous, 3, avoid=0.5, embed=lambda th: 10.0 * th[..., :1])
     assert rt["tries"].tolist() == [[2, 2, 0]]
     assert rt["safe"].tolist() == [[True, True, False]]
+
+
+def test_farthest_rule_tries_away_from_the_dangerous_postures(ranked_tries):
+    """rule="farthest" ignores the judge: the first try is the candidate farthest from the first solution."""
+    info, executor, calls, dangerous = _case()
+    rt = ranked_tries(executor, None, None, info, None, dangerous, 3, rule="farthest")
+    assert rt["safe"].tolist() == [[True, True, False]]
+    assert rt["tries"].tolist() == [[1, 1, 0]]
+    assert rt["theta"][0, :, 1].tolist() == [3.0, 3.0, 0.0]  # row 3 is farthest in both pairs
+    assert len(calls) == 1
+
+
+def test_random_rule_tries_only_reaching_candidates(ranked_tries):
+    """rule="random" shuffles the order, never tries row 0 or a candidate that misses, and is seeded."""
+    info, executor, _, dangerous = _case()
+    runs = [ranked_tries(executor, None, None, info, None, dangerous, 3, rule="random", seed=s) for s in (0, 0, 1)]
+    for rt in runs:
+        assert rt["safe"].tolist() == [[True, True, False]]
+        assert rt["theta"][0, 0, 1] in (1.0, 3.0) and rt["theta"][0, 1, 1] == 3.0
+    assert runs[0]["tries"].tolist() == runs[1]["tries"].tolist()
+    with pytest.raises(ValueError, match="rule"):
+        ranked_tries(executor, None, None, info, None, dangerous, 3, rule="best")
