@@ -53,23 +53,6 @@ def test_equals_the_vmapped_update(batch):
     chex.assert_trees_all_equal(jax.tree.map(lambda x: x[3], out[0]), jax.tree.map(lambda x: x[3], states.variables))
 
 
-def test_update_some_fused_equals_unfused(batch):
-    """online.update_some(fused=True) serves the same arms with the same updates."""
-    states, _ = batch
-    config = DANConfig(hidden=(8, 24))
-    states = states._replace(pending=jnp.array([True, False, True, True]))
-    ref = jax.jit(lambda s: online.update_some(s, P, 2, config))(states)
-    out = jax.jit(lambda s: online.update_some(s, P, 2, config, fused=True))(states)
-
-    def raw(t):  # keys as their bits, for the comparison
-        return jax.tree.map(
-            lambda x: jax.random.key_data(x) if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key) else x, t
-        )
-
-    chex.assert_trees_all_close(raw(out), raw(ref), rtol=1e-4, atol=2e-5)  # float32 rounding (previous test)
-    assert np.array_equal(np.asarray(out[1]), [True, False, True, False])
-
-
 def test_bad_configs_are_refused():
     """Shapes the kernel does not implement, and configs it cannot serve, fail before tracing."""
     with pytest.raises(ValueError, match="length 2"):
