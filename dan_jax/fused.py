@@ -156,9 +156,7 @@ def _batches(key, state, params: OnlineParams):
     ``(epochs, n_batches, batch_size, m)`` [mm] (noise added), labels, and which batches run."""
     keys = jax.random.split(key, params.epochs)
     l, p = jax.vmap(lambda k: online.epoch_batches(k, state, params))(keys)
-    n_batches = l.shape[1]
-    live = (jnp.arange(n_batches) < online.live_batches(state, params)) & (state.count > 0)
-    return l, p, jnp.broadcast_to(live, (params.epochs, n_batches))
+    return l, p, jnp.broadcast_to(online.trained_batches(state, params), l.shape[:2])
 
 
 def update(keys, states, params: OnlineParams, config: DANConfig = DANConfig(), interpret: bool | None = None):
@@ -216,7 +214,7 @@ def update(keys, states, params: OnlineParams, config: DANConfig = DANConfig(), 
     def spec(shape):
         return pl.BlockSpec((None, *shape), lambda i, n=len(shape): (i,) + (0,) * n)
 
-    ins = [x, y, live] + [a for a, _ in p_in + t_in + s_in]
+    ins = [x, y, live, hyper] + [a for a, _ in p_in + t_in + s_in]
     in_specs = [spec((Tp, Bp, Mp)), spec((Tp, Bp)), spec((Tp,)), pl.BlockSpec((2,), lambda i: (0,))]
     in_specs += [spec(s) for _, s in p_in + t_in + s_in]
     outs = [jax.ShapeDtypeStruct((S, *s), jnp.float32) for _, s in p_in + t_in + s_in]
@@ -230,12 +228,12 @@ def update(keys, states, params: OnlineParams, config: DANConfig = DANConfig(), 
         out_shape=outs,
         interpret=interpret,
         compiler_params=pl_triton.CompilerParams(num_warps=4, num_stages=1),  # Triton, not Mosaic GPU
-    )(*ins[:3], hyper, *ins[3:])
+    )(*ins)
     n = len(_PARAMS)
     p_new, t_new, s_new, loss_sum = res[:n], res[n : 2 * n], res[2 * n : 2 * n + 4], res[-1][:, 0]
 
     def unpad(tree, names, arrays):
-        out = jax.tree.map(lambda a: a, tree)
+        out = dict(tree)
         for (a, b), new in zip(names, arrays):
             old = tree[a][b]
             if (a, b) == ("Dense_2", "kernel"):

@@ -191,6 +191,13 @@ def live_batches(state: OnlineState, params: OnlineParams) -> jax.Array:
     return (jnp.maximum(state.count, 1) + bs - 1) // bs
 
 
+def trained_batches(state: OnlineState, params: OnlineParams) -> jax.Array:
+    """``(ceil(n_max / batch_size),)`` bool: which of an epoch's batches are trained on (none
+    on an empty buffer, which has no real row)."""
+    n_batches = -(-params.n_max // params.batch_size)
+    return (jnp.arange(n_batches) < live_batches(state, params)) & (state.count > 0)
+
+
 def update(key, state: OnlineState, params: OnlineParams, config: DANConfig = DANConfig()):
     """``epochs`` shuffled passes of mini-batch momentum SGD over the valid rows.
 
@@ -201,7 +208,7 @@ def update(key, state: OnlineState, params: OnlineParams, config: DANConfig = DA
     Returns ``(variables, opt_state, mean_loss)``; on an empty buffer nothing is
     trained (the inputs come back unchanged, loss NaN).
     """
-    n_live = live_batches(state, params)
+    n_live, trained = live_batches(state, params), trained_batches(state, params)
     tx = optimizer(params)
 
     def epoch(carry, k):
@@ -209,13 +216,12 @@ def update(key, state: OnlineState, params: OnlineParams, config: DANConfig = DA
 
         def batch(carry, xs):
             variables, opt_state, loss_sum = carry
-            j, l, p = xs
+            live, l, p = xs
             new_v, new_o, loss = network.train_step(variables, opt_state, l, p, tx, config)
-            live = (j < n_live) & (state.count > 0)  # an empty buffer has no real row to train on
             pick = lambda a, b: jax.tree.map(lambda x, y: jnp.where(live, x, y), a, b)  # noqa: E731
             return (pick(new_v, variables), pick(new_o, opt_state), loss_sum + jnp.where(live, loss, 0.0)), None
 
-        carry, _ = jax.lax.scan(batch, carry, (jnp.arange(ls.shape[0]), ls, ps))
+        carry, _ = jax.lax.scan(batch, carry, (trained, ls, ps))
         return carry, None
 
     init = (state.variables, state.opt_state, jnp.zeros((), state.buffer_l.dtype))

@@ -572,11 +572,14 @@ def parse_args(argv=None):
         p.error(f"--ramp {args.ramp:g} s must be <= --hold {args.hold:g} s (the hold includes the ramp)")
     if args.dan is not None and args.fleet_prior:
         p.error("--dan brings learned DANs: not with --fleet-prior (the frozen prior judges)")
-    for flag, grid in (("--avoid-grid", args.avoid_grid), ("--avoid-grid-mm", args.avoid_grid_mm)):
-        if grid is not None and (args.multistart == 0 or args.exec_resolves == 0):
-            p.error(f"{flag} varies multistart_avoiding: it needs --multistart K > 0 and --exec-resolves R > 0")
-    if args.rank_baselines and (args.multistart == 0 or args.exec_resolves == 0):
-        p.error("--rank-baselines orders the multistart tries: it needs --multistart K > 0 and --exec-resolves R > 0")
+    # flags that add variants of the ranked multistart tries
+    for flag, given in (
+        ("--avoid-grid", args.avoid_grid is not None),
+        ("--avoid-grid-mm", args.avoid_grid_mm is not None),
+        ("--rank-baselines", args.rank_baselines),
+    ):
+        if given and (args.multistart == 0 or args.exec_resolves == 0):
+            p.error(f"{flag} varies the ranked multistart tries: it needs --multistart K > 0 and --exec-resolves R > 0")
     args.saved = common.adopt(p, args)  # the DANs belong to the arms they learned on
     if args.saved is None:
         common.fit_durations(p, args, snapshot_fractions=(1.0,))
@@ -811,7 +814,8 @@ def main(argv=None):
             "farther than d from every posture that was dangerous when executed (the paper's avoidance postures "
             "applied to the choice among candidates)",
         }
-        ranked_variants = [("multistart_executed", None, None), ("multistart_avoiding", args.d, None)]
+        # (name, avoid, embed, rule) of each run of ranked_tries
+        ranked_variants = [("multistart_executed", None, None, "judge"), ("multistart_avoiding", args.d, None, "judge")]
         if args.rank_baselines:
             what["multistart_random"] = (
                 "[ours] judge-free baseline: the multistart candidates executed in a random order until one is safe"
@@ -820,21 +824,25 @@ def main(argv=None):
                 "[ours] judge-free baseline: each try the untried candidate farthest (joint space) from every "
                 "posture that was dangerous when executed, the first solution included"
             )
-            ranked_variants += [("multistart_random", None, None), ("multistart_farthest", None, None)]
+            ranked_variants += [
+                ("multistart_random", None, None, "random"),
+                ("multistart_farthest", None, None, "farthest"),
+            ]
         # [ours] the sensitivity study: the same tries at other distances, each kept under its own name,
         # in joint space [rad] or between the postures' muscle lengths [mm]
         ranked_variants += [
-            (f"multistart_avoiding_d{a:g}", a, None) for a in dict.fromkeys(args.avoid_grid or ()) if a != args.d
+            (f"multistart_avoiding_d{a:g}", a, None, "judge")
+            for a in dict.fromkeys(args.avoid_grid or ())
+            if a != args.d
         ]
         if args.avoid_grid_mm:
             # (..., n) [rad] -> (..., m) [mm]
             lengths = jax.jit(jnp.vectorize(lambda th: geo.muscle_length(th, f_t), signature="(n)->(m)"))
             ranked_variants += [
-                (f"multistart_avoiding_l{a:g}mm", a, lengths) for a in dict.fromkeys(args.avoid_grid_mm)
+                (f"multistart_avoiding_l{a:g}mm", a, lengths, "judge") for a in dict.fromkeys(args.avoid_grid_mm)
             ]
-        for name, avoid, embed in ranked_variants if args.exec_resolves > 0 else ():
+        for name, avoid, embed, rule in ranked_variants if args.exec_resolves > 0 else ():
             t0 = time.perf_counter()
-            rule = {"multistart_random": "random", "multistart_farthest": "farthest"}.get(name, "judge")
             rt = ranked_tries(
                 executor,
                 models,

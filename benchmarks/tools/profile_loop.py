@@ -114,20 +114,19 @@ def main(argv=None):
     state = throughput.loop_states(arm, variables, models, axes, keys, params)
     thr = throughput.flag_threshold(arm, state, models, axes, params, args.steps, args.flag_share)
     params = params.replace(modify=params.modify.replace(p_threshold=thr))
-    reports = []
     for name in args.variants:
         if name == "physics":
             pstate = jax.vmap(arm.plant.init, in_axes=(0, axes))(keys, models)
             cmd = jax.numpy.broadcast_to(arm.wire0, (n, arm.plant.n_muscles))
             exe = throughput.physics_floor(arm, axes).lower(pstate, models, cmd, args.steps).compile()
             call = lambda exe=exe, pstate=pstate, cmd=cmd: exe(pstate, models, cmd)  # noqa: E731
+            jax.block_until_ready(call())  # warm-up
         else:
             fn = loop.batched_rollout(arm.plant, arm.geometric, throughput.variant(name, n), model_axes=axes)
             vparams = throughput.variant_params(name, params)
-            jax.block_until_ready(fn(state, models, vparams, args.steps))
-            (exe,) = fn._compiled.values()
             call = lambda fn=fn, vparams=vparams: fn(state, models, vparams, args.steps)  # noqa: E731
-        jax.block_until_ready(call())
+            jax.block_until_ready(call())  # compiles, and warms up
+            (exe,) = fn._compiled.values()
         t = time.perf_counter()
         jax.block_until_ready(call())
         wall = time.perf_counter() - t
@@ -168,7 +167,6 @@ def main(argv=None):
             instructions=rows,
             p_threshold=thr,
         )
-        reports.append(report)
         print(
             f"{name} [{args.backend}, {n} arms]: wall {report['wall_per_step_us']:.0f} us/step, kernels "
             f"{report['kernel_per_step_us']:.0f} us/step, {report['launches_per_step']:.0f} launches/step",
