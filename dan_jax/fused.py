@@ -159,7 +159,14 @@ def _batches(key, state, params: OnlineParams):
     return l, p, jnp.broadcast_to(online.trained_batches(state, params), l.shape[:2])
 
 
-def update(keys, states, params: OnlineParams, config: DANConfig = DANConfig(), interpret: bool | None = None):
+def update(
+    keys,
+    states,
+    params: OnlineParams,
+    config: DANConfig = DANConfig(),
+    interpret: bool | None = None,
+    num_warps: int = 4,
+):
     """``jax.vmap(online.update)(keys, states, params, config)``, one fused kernel per arm.
 
     Args:
@@ -167,11 +174,16 @@ def update(keys, states, params: OnlineParams, config: DANConfig = DANConfig(), 
       states: :class:`~dan_jax.online.OnlineState` with a leading arm axis ``S``.
       params: online params shared by the arms.
       interpret: run Pallas' interpreter; default: unless JAX's default backend is a GPU.
+      num_warps: GPU warps per arm's kernel (static): the weights and momentum live in
+        their registers for the 30 steps (``benchmarks/tools/fused_update.py --num-warps``
+        times the choices).
 
     Returns ``(variables, opt_state, loss)`` with a leading axis ``S``, as the vmapped
     :func:`online.update` does (equal up to float rounding).
     """
     check_config(config)
+    if num_warps not in (1, 2, 4, 8, 16, 32):
+        raise ValueError(f"num_warps must be a power of two from 1 to 32, got {num_warps!r}")
     if interpret is None:
         interpret = jax.default_backend() != "gpu"
     variables, opt_state = states.variables, states.opt_state
@@ -227,7 +239,7 @@ def update(keys, states, params: OnlineParams, config: DANConfig = DANConfig(), 
         out_specs=out_specs,
         out_shape=outs,
         interpret=interpret,
-        compiler_params=pl_triton.CompilerParams(num_warps=4, num_stages=1),  # Triton, not Mosaic GPU
+        compiler_params=pl_triton.CompilerParams(num_warps=num_warps, num_stages=1),  # Triton, not Mosaic GPU
     )(*ins)
     n = len(_PARAMS)
     p_new, t_new, s_new, loss_sum = res[:n], res[n : 2 * n], res[2 * n : 2 * n + 4], res[-1][:, 0]
