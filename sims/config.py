@@ -54,8 +54,9 @@ class ArmConfig:
         device), ``"warp"`` (MuJoCo Warp through ``mjx.put_model(..., impl="warp")``:
         float32, no autodiff, CUDA GPU or CPU; needs ``pip install warp-lang``) or
         ``"auto"`` (default): ``"warp"`` when JAX's default device is a GPU and warp-lang
-        imports, else ``"jax"`` -- the faster one measured on each (H200, 4096 arms: the
-        full closed loop 703 k vs 435 k arm-steps/s; docs/benchmarks.md). Nothing in
+        imports, else ``"jax"`` -- the faster one measured on each (4096 arms, the full
+        closed loop: H200 703 k vs 435 k arm-steps/s, H100 847 k vs 547 k;
+        docs/benchmarks.md). Nothing in
         the closed loop differentiates the plant. The geometric model always uses the JAX
         implementation (it is differentiated). Runs on different backends differ
         numerically, and their plant states are different trees (a checkpoint resumes only
