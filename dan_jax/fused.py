@@ -69,8 +69,9 @@ def check_config(config: DANConfig) -> None:
         raise ValueError(f"fused.update implements DANConfig.hidden of length 2, got {config.hidden!r}")
 
 
-def _kernel(bs: int, bn_momentum: float, eps: float):
-    """The per-arm kernel: ``T`` masked momentum-SGD steps on batches ``x`` (T, B, M)."""
+def _kernel(n_steps: int, bs: int, bn_momentum: float, eps: float):
+    """The per-arm kernel: ``n_steps`` masked momentum-SGD steps on batches ``x`` (T, B, M),
+    ``T >= n_steps`` (the rows past ``n_steps`` pad the block to a power of two)."""
     inv_b = 1.0 / bs
     hi = jax.lax.Precision.HIGHEST
 
@@ -143,7 +144,7 @@ def _kernel(bs: int, bn_momentum: float, eps: float):
             tuple(ref[...] for ref in s_in),
             jnp.zeros((), jnp.float32),
         )
-        p, tr, st, loss_sum = jax.lax.fori_loop(0, x_ref.shape[0], step, init)
+        p, tr, st, loss_sum = jax.lax.fori_loop(0, n_steps, step, init)
         for ref, v in zip(p_out + t_out + s_out, p + tr + st):
             ref[...] = v
         loss_ref[...] = jnp.full(loss_ref.shape, loss_sum, jnp.float32)
@@ -233,7 +234,7 @@ def update(
     outs.append(jax.ShapeDtypeStruct((S, 1), jnp.float32))
     out_specs = [spec(s) for _, s in p_in + t_in + s_in] + [spec((1,))]
     res = pl.pallas_call(
-        _kernel(bs, config.bn_momentum, config.bn_epsilon),
+        _kernel(T, bs, config.bn_momentum, config.bn_epsilon),
         grid=(S,),
         in_specs=in_specs,
         out_specs=out_specs,
