@@ -69,11 +69,11 @@ def check_config(config: DANConfig) -> None:
         raise ValueError(f"fused.update implements DANConfig.hidden of length 2, got {config.hidden!r}")
 
 
-def _kernel(n_steps: int, bs: int, bn_momentum: float, eps: float):
+def _kernel(n_steps: int, bs: int, bn_momentum: float, eps: float, precision: str):
     """The per-arm kernel: ``n_steps`` masked momentum-SGD steps on batches ``x`` (T, B, M),
     ``T >= n_steps`` (the rows past ``n_steps`` pad the block to a power of two)."""
     inv_b = 1.0 / bs
-    hi = jax.lax.Precision.HIGHEST
+    hi = jax.lax.Precision.HIGHEST if precision == "highest" else jax.lax.Precision.DEFAULT
 
     def bn(z, g, be, r):
         # Flax BatchNorm in train mode: biased batch variance as E[z^2] - E[z]^2
@@ -167,6 +167,7 @@ def update(
     config: DANConfig = DANConfig(),
     interpret: bool | None = None,
     num_warps: int = 4,
+    precision: str = "highest",
 ):
     """``jax.vmap(online.update)(keys, states, params, config)``, one fused kernel per arm.
 
@@ -178,6 +179,9 @@ def update(
       num_warps: GPU warps per arm's kernel (static): the weights and momentum live in
         their registers for the 30 steps (``benchmarks/tools/fused_update.py --num-warps``
         times the choices).
+      precision: the kernel's float32 matmuls (static): ``"highest"`` (full float32) or
+        ``"default"`` (on NVIDIA GPUs TF32 inputs, as XLA's own default for the
+        :func:`online.update` it replaces may be; faster, less exact).
 
     Returns ``(variables, opt_state, loss)`` with a leading axis ``S``, as the vmapped
     :func:`online.update` does (equal up to float rounding).
@@ -185,6 +189,8 @@ def update(
     check_config(config)
     if num_warps not in (1, 2, 4, 8, 16, 32):
         raise ValueError(f"num_warps must be a power of two from 1 to 32, got {num_warps!r}")
+    if precision not in ("highest", "default"):
+        raise ValueError(f"precision must be 'highest' or 'default', got {precision!r}")
     if interpret is None:
         interpret = jax.default_backend() != "gpu"
     variables, opt_state = states.variables, states.opt_state
@@ -234,7 +240,7 @@ def update(
     outs.append(jax.ShapeDtypeStruct((S, 1), jnp.float32))
     out_specs = [spec(s) for _, s in p_in + t_in + s_in] + [spec((1,))]
     res = pl.pallas_call(
-        _kernel(T, bs, config.bn_momentum, config.bn_epsilon),
+        _kernel(T, bs, config.bn_momentum, config.bn_epsilon, precision),
         grid=(S,),
         in_specs=in_specs,
         out_specs=out_specs,

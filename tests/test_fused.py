@@ -64,6 +64,8 @@ def test_bad_configs_are_refused():
     states = jax.tree.map(lambda x: x[None], arm(0, 3))
     with pytest.raises(ValueError, match="num_warps"):
         fused.update(jax.random.split(jax.random.key(0), 1), states, P, DANConfig(hidden=(8, 24)), num_warps=3)
+    with pytest.raises(ValueError, match="precision"):
+        fused.update(jax.random.split(jax.random.key(0), 1), states, P, DANConfig(hidden=(8, 24)), precision="tf32")
     with pytest.raises(ValueError, match="params_batched"):
         online.update_some(states, P, 1, DANConfig(hidden=(8, 24)), params_batched=True, fused=True)
 

@@ -6,7 +6,7 @@ Builds ``--slots`` learners with the paper's DAN and ``OnlineParams`` (full and 
 buffers, noise on the inputs), then times one batched update each way,
 ``jax.vmap(online.update)`` at JAX's default and at ``highest`` matmul precision (on
 GPUs the default may round float32 matmul inputs to TF32; the kernel's dots do not) and
-:func:`dan_jax.fused.update` with each of ``--num-warps`` (median of ``--repeats``
+:func:`dan_jax.fused.update` with each of ``--num-warps`` and ``--precision`` (median of ``--repeats``
 blocked calls after a warm-up), and reports how far each is from the same update in
 float64: the largest absolute error over weights, momentum and BatchNorm statistics,
 and per leaf. On a CPU the kernel runs interpreted, so only the errors mean anything
@@ -57,6 +57,9 @@ def build_parser():
     p.add_argument(
         "--num-warps", type=int, nargs="+", default=[4], choices=[1, 2, 4, 8, 16, 32], help="kernel variants timed"
     )
+    p.add_argument(
+        "--precision", nargs="+", default=["highest"], choices=["highest", "default"], help="the kernel's matmuls"
+    )
     p.add_argument("--out", type=cli.out_dir(), default=None)
     return p
 
@@ -87,24 +90,26 @@ def main(argv=None):
         dict(path="xla_highest", us=t_xla_hi * 1e6, max_abs_error_vs_float64=max_error(ref_hi[:2], exact[:2])),
     ]
     leaves = {"xla": leaf_errors(ref[:2], exact[:2])}
-    for w in args.num_warps:
-        kernel = jax.jit(lambda k, s, w=w: fused.update(k, s, params, num_warps=w))
+    for w, prec in [(w, prec) for prec in args.precision for w in args.num_warps]:
+        kernel = jax.jit(lambda k, s, w=w, prec=prec: fused.update(k, s, params, num_warps=w, precision=prec))
         out = kernel(keys, states)
         t, _ = bench.timed(kernel, keys, states, repeats=args.repeats)
         rows.append(
             dict(
-                path=f"fused_w{w}",
+                path=f"fused_w{w}_{prec}",
+                num_warps=w,
+                precision=prec,
                 us=t * 1e6,
                 max_abs_error_vs_float64=max_error(out[:2], exact[:2]),
                 max_abs_diff_to_xla=max_error(out[:2], ref[:2]),
                 loss_max_abs_diff_to_xla=float(jnp.max(jnp.abs(ref[2] - out[2]))),
             )
         )
-        leaves[f"fused_w{w}"] = leaf_errors(out[:2], exact[:2])
+        leaves[f"fused_w{w}_{prec}"] = leaf_errors(out[:2], exact[:2])
     for r in rows:
         r["speedup_vs_xla"] = t_xla * 1e6 / r["us"]
         print(
-            f"{args.slots} updates, {r['path']:>12}: {r['us']:8.0f} us ({r['speedup_vs_xla']:.2f}x XLA), "
+            f"{args.slots} updates, {r['path']:>20}: {r['us']:8.0f} us ({r['speedup_vs_xla']:.2f}x XLA), "
             f"largest error against float64 {r['max_abs_error_vs_float64']:.2e}"
         )
     record = dict(slots=args.slots, rows=rows, leaf_error_vs_float64=leaves, interpreted=jax.default_backend() != "gpu")
