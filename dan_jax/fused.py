@@ -176,15 +176,16 @@ def update(
       states: :class:`~dan_jax.online.OnlineState` with a leading arm axis ``S``.
       params: online params shared by the arms.
       interpret: run Pallas' interpreter; default: unless JAX's default backend is a GPU.
-      num_warps: GPU warps per arm's kernel (static): the weights and momentum live in
-        their registers for the 30 steps (``benchmarks/tools/fused_update.py --num-warps``
-        times the choices).
-      precision: the kernel's float32 matmuls (static): ``"highest"`` (full float32) or
-        ``"default"`` (on NVIDIA GPUs TF32 inputs, as XLA's own default for the
-        :func:`online.update` it replaces may be; faster, less exact).
+      num_warps: GPU warps per arm's kernel (static). On an H200, 4 are the fastest at
+        full float32 and 8 with TF32 (``benchmarks/tools/fused_update.py --num-warps``).
+      precision: the kernel's float32 matmuls (static): ``"highest"`` (full float32:
+        on an H200 its error against a float64 update is 1.9e-6, XLA's own at
+        ``highest``) or ``"default"`` (TF32 inputs on NVIDIA GPUs, as XLA takes for
+        :func:`online.update` at JAX's default precision: error 5.5e-2; faster).
 
     Returns ``(variables, opt_state, loss)`` with a leading axis ``S``, as the vmapped
-    :func:`online.update` does (equal up to float rounding).
+    :func:`online.update` does (equal up to float32 rounding to the exact update; see
+    ``precision``).
     """
     check_config(config)
     if num_warps not in (1, 2, 4, 8, 16, 32):
