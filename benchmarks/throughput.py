@@ -21,6 +21,9 @@ For each arm count, in one process and with the same arms and steps:
 * ``loop_learn_compact_fused``, ``loop_full_compact_approach_fused``: the same with each
   update slot's 30 momentum-SGD steps run as one kernel (``LoopConfig(fused_update=True)``,
   :mod:`dan_jax.fused`) [ours]; the same updates up to float rounding.
+  ``loop_full_compact_approach_fused_tf32``: the kernel with TF32 matmuls and 8 warps per
+  arm (``fused_precision="default"``, ``fused_warps=8``), XLA's default precision on NVIDIA
+  GPUs, the fastest kernel of ``tools/fused_update.py``.
 
 Throughput is arm-control-steps per second (each step = 8 ms of robot time);
 ``overhead = physics time / loop time`` ratio is reported as loop/physics cost
@@ -68,12 +71,17 @@ VARIANTS = {
     # [ours] each update slot's 30 SGD steps in one kernel (LoopConfig.fused_update, dan_jax.fused)
     "loop_learn_compact_fused": LoopConfig(learn=True, update_slots=1, fused_update=True),
     "loop_full_compact_approach_fused": LoopConfig(learn=True, modify=True, update_slots=1, fused_update=True),
+    # [ours] the same kernel with TF32 matmuls (XLA's default precision on NVIDIA GPUs) and 8 warps per arm
+    "loop_full_compact_approach_fused_tf32": LoopConfig(
+        learn=True, modify=True, update_slots=1, fused_update=True, fused_precision="default", fused_warps=8
+    ),
 }
 # parameter options of a variant, on top of LoopParams(): {sub-params name: {field: value}}
 _APPROACH = dict(method="approach", slew=2.0, n_relax=4, relax=2.0)
 VARIANT_PARAMS = {
     "loop_full_compact_approach": dict(modify=_APPROACH),
     "loop_full_compact_approach_fused": dict(modify=_APPROACH),
+    "loop_full_compact_approach_fused_tf32": dict(modify=_APPROACH),
 }
 
 

@@ -63,10 +63,15 @@ def _pow2(n: int) -> int:
     return max(16, 1 << (int(n) - 1).bit_length())
 
 
-def check_config(config: DANConfig) -> None:
-    """Raise unless ``config`` is a DAN shape the kernel implements (two hidden layers)."""
+def check_config(config: DANConfig, precision: str = "highest", num_warps: int = 4) -> None:
+    """Raise unless ``config`` is a DAN shape the kernel implements (two hidden layers) and
+    ``precision`` and ``num_warps`` are choices :func:`update` takes."""
     if len(config.hidden) != 2:
         raise ValueError(f"fused.update implements DANConfig.hidden of length 2, got {config.hidden!r}")
+    if precision not in ("highest", "default"):
+        raise ValueError(f"fused precision must be 'highest' or 'default', got {precision!r}")
+    if isinstance(num_warps, bool) or num_warps not in (1, 2, 4, 8, 16, 32):
+        raise ValueError(f"fused num_warps must be a power of two from 1 to 32, got {num_warps!r}")
 
 
 def _kernel(n_steps: int, bs: int, bn_momentum: float, eps: float, precision: str):
@@ -187,11 +192,7 @@ def update(
     :func:`online.update` does (equal up to float32 rounding to the exact update; see
     ``precision``).
     """
-    check_config(config)
-    if num_warps not in (1, 2, 4, 8, 16, 32):
-        raise ValueError(f"num_warps must be a power of two from 1 to 32, got {num_warps!r}")
-    if precision not in ("highest", "default"):
-        raise ValueError(f"precision must be 'highest' or 'default', got {precision!r}")
+    check_config(config, precision, num_warps)
     if interpret is None:
         interpret = jax.default_backend() != "gpu"
     variables, opt_state = states.variables, states.opt_state

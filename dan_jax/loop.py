@@ -120,6 +120,9 @@ class LoopConfig:
         (:func:`dan_jax.fused.update`) instead of XLA's ~660 launches [ours]: the same
         updates up to float rounding; needs a two-hidden-layer DAN and shared
         ``LoopParams.online``. Off the GPU the kernel runs interpreted (tests only).
+      fused_precision, fused_warps: the kernel's matmul precision (``"highest"``: full
+        float32; ``"default"``: TF32 on NVIDIA GPUs, faster, XLA's default error) and
+        warps per arm (:func:`dan_jax.fused.update`'s ``precision``, ``num_warps``).
     """
 
     learn: bool = True
@@ -136,6 +139,8 @@ class LoopConfig:
     modifier: Callable | None = None
     modify_slots: int = 0
     fused_update: bool = False
+    fused_precision: str = "highest"
+    fused_warps: int = 4
 
     def __post_init__(self):
         if not isinstance(self.update_every, int) or self.update_every < 1:
@@ -145,7 +150,7 @@ class LoopConfig:
         if self.fused_update:
             if not (self.learn and self.update_slots):
                 raise ValueError("LoopConfig.fused_update needs learn=True and update_slots >= 1")
-            fused.check_config(self.dan)
+            fused.check_config(self.dan, self.fused_precision, self.fused_warps)
         if self.dan_input not in DAN_INPUTS:
             raise ValueError(f"LoopConfig.dan_input must be one of {DAN_INPUTS}, got {self.dan_input!r}")
         if self.modify_space not in ("length", "joint"):
@@ -657,6 +662,8 @@ def _make_compacted_rollout(
                         config.dan,
                         params_batched=params_axes is not None,
                         fused=config.fused_update,
+                        fused_precision=config.fused_precision,
+                        fused_warps=config.fused_warps,
                     )
                 else:
                     learner, updated, _, loss = jax.vmap(

@@ -280,6 +280,8 @@ def update_some(
     config: DANConfig = DANConfig(),
     params_batched: bool = False,
     fused: bool = False,
+    fused_precision: str = "highest",
+    fused_warps: int = 4,
 ):
     """:func:`update_pending` for a batch of learners, computing at most ``slots`` updates [ours].
 
@@ -295,7 +297,7 @@ def update_some(
       params: online params, shared or (``params_batched``) with a leading axis ``N``.
       slots: static number of updates computed per call (1 <= slots <= N).
       fused: compute the slots' updates with :func:`dan_jax.fused.update` (one kernel each;
-        shared ``params`` only) [ours].
+        shared ``params`` only) [ours], with its ``precision`` and ``num_warps``.
 
     Returns ``(states, updated, rejected, loss)``, each of the last three of shape ``(N,)``.
     """
@@ -315,7 +317,9 @@ def update_some(
     if fused:
         from dan_jax import fused as fused_lib  # imports online
 
-        variables, opt_state, loss = fused_lib.update(k_upd[idx], take(states), params, config)
+        variables, opt_state, loss = fused_lib.update(
+            k_upd[idx], take(states), params, config, precision=fused_precision, num_warps=fused_warps
+        )
     else:
         variables, opt_state, loss = jax.vmap(lambda k, st, pr: update(k, st, pr, config), in_axes=(0, 0, p_axes))(
             k_upd[idx], take(states), sub_params

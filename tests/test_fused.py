@@ -61,6 +61,10 @@ def test_bad_configs_are_refused():
         LoopConfig(fused_update=True)  # no update_slots
     with pytest.raises(ValueError, match="length 2"):
         LoopConfig(update_slots=1, fused_update=True, dan=DANConfig(hidden=(32,)))
+    with pytest.raises(ValueError, match="precision"):
+        LoopConfig(update_slots=1, fused_update=True, fused_precision="tf32")
+    with pytest.raises(ValueError, match="num_warps"):
+        LoopConfig(update_slots=1, fused_update=True, fused_warps=6)
     states = jax.tree.map(lambda x: x[None], arm(0, 3))
     with pytest.raises(ValueError, match="num_warps"):
         fused.update(jax.random.split(jax.random.key(0), 1), states, P, DANConfig(hidden=(8, 24)), num_warps=3)
@@ -70,13 +74,15 @@ def test_bad_configs_are_refused():
         online.update_some(states, P, 1, DANConfig(hidden=(8, 24)), params_batched=True, fused=True)
 
 
-def test_kernel_lowers_to_triton_for_a_gpu(batch):
+@pytest.mark.parametrize("precision, warps", [("highest", 4), ("default", 8)])
+def test_kernel_lowers_to_triton_for_a_gpu(batch, precision, warps):
     """The GPU path lowers (every op inside the kernel has a Triton lowering), from the CPU."""
     from jax import export
 
     states, keys = batch
     target = "__gpu$xla.gpu.triton"
-    f = jax.jit(lambda k, s: fused.update(k, s, P, DANConfig(hidden=(8, 24)), interpret=False))
+    cfg = DANConfig(hidden=(8, 24))
+    f = jax.jit(lambda k, s: fused.update(k, s, P, cfg, interpret=False, precision=precision, num_warps=warps))
     exp = export.export(f, platforms=["cuda"], disabled_checks=[export.DisabledSafetyCheck.custom_call(target)])(
         keys, states
     )
