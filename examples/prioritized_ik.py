@@ -181,6 +181,7 @@ def ranked_tries(
     embed=None,
     rule: str = "judge",
     seed: int = 0,
+    label: str = "ranked tries",
 ) -> dict:
     """[ours] Try the multistart candidates in the judge's order, checking each by executing it.
 
@@ -199,7 +200,8 @@ def ranked_tries(
     ``rule`` [ours]: ``"judge"`` (``info.order``); the judge-free baselines ``"random"``
     (each pair's candidates in a random order, ``seed``) and ``"farthest"`` (the untried
     candidate farthest from every posture found dangerous so far, the first solution
-    included). Impure driver (a host loop over compiled calls).
+    included). ``label``: the name its progress lines print. Impure driver (a host loop
+    over compiled calls).
     """
     if rule not in ("judge", "random", "farthest"):
         raise ValueError(f"rule must be 'judge', 'random' or 'farthest', got {rule!r}")
@@ -221,7 +223,6 @@ def ranked_tries(
     ranked_f = np.take_along_axis(thetas_f, rows[..., None], 2)
     # each candidate's distance to the nearest posture executed dangerous so far [rad, or embed's unit]
     near = np.linalg.norm(ranked_f - thetas_f[:, :, :1], axis=-1)
-    name = {"judge": "multistart_executed" if avoid is None else "multistart_avoiding"}.get(rule, f"multistart_{rule}")
     for r in range(min(rounds, rows.shape[-1])):
         go = pending & untried.any(-1)
         if not go.any():
@@ -246,7 +247,7 @@ def ranked_tries(
         tries += go
         safe |= ok
         pending &= ~ok
-        print(f"{name}, try {r + 1}: {int(go.sum())} executed, {int(pending.sum())} still dangerous")
+        print(f"{label}, try {r + 1}: {int(go.sum())} executed, {int(pending.sum())} still dangerous")
     return {"theta": theta, "ee_error": ee, "safe": safe, "tries": tries, "candidates": valid.sum(-1)}
 
 
@@ -855,6 +856,7 @@ def main(argv=None):
                 embed=embed,
                 rule=rule,
                 seed=args.seed,
+                label=name,
             )
             timing[f"{name}_s"] = time.perf_counter() - t0
             ee = rt["ee_error"]
