@@ -39,7 +39,8 @@
 # online_learning_prior_frozen: the fleet prior, never updated (--fleet-prior --no-online), whose OUT/dan serves as DAN=DIR;
 # prioritized_ik_prior: prioritized_ik_posture judged by the frozen l fleet prior, recorded in the same process
 # (IK_AVOID="RAD ...": multistart_avoiding also at these distances, --avoid-grid; IK_BASELINES=1: the judge-free
-# orders of the tries too, --rank-baselines);
+# orders of the tries too, --rank-baselines; IK_RELEARN=1: the judge trained on each arm's executions between tries,
+# --relearn);
 # muscle_modification_own: the paper's method with DANs learned here (the paper's setting, whatever DAN says);
 # modification_prior: approach + slew 2 judged by the frozen l + tension fleet prior (no DAN=DIR needed), recorded
 # from PRIOR_ARMS (256) other arms x PRIOR_SECONDS (300): the recording's wall time follows its steps, not its arms.
@@ -138,7 +139,7 @@ for job in $JOBS; do
     prioritized_ik_prior) run "$job" python examples/prioritized_ik.py --arms 64 --targets "${IK_TARGETS:-64}" --f-thre 200 \
                        --fleet-prior --prior-arms "${PRIOR_ARMS:-1024}" --prior-seconds "${PRIOR_SECONDS:-75}" --no-gradient \
                        --search-starts "${IK_SEARCH:-8}" --multistart "${IK_SEARCH:-8}" ${IK_AVOID:+--avoid-grid $IK_AVOID} \
-                       ${IK_BASELINES:+--rank-baselines} --chunk 500 --no-progress --out "$OUT/$job" ;;
+                       ${IK_BASELINES:+--rank-baselines} ${IK_RELEARN:+--relearn} --chunk 500 --no-progress --out "$OUT/$job" ;;
     sweep) run "$job" python examples/sweep.py --arms 8 --seconds 300 --eval-seconds "${SWEEP_EVAL:-60}" --chunk 500 \
                        --c-diff 5 20 40 --lr 0.003 0.01 0.03 --n-thre 10 30 --f-thre 150 200 --balance 0 1 --no-progress --out "$OUT/$job" ;;
     calibration) run "$job" python benchmarks/sim_calibration.py --arms 256 --seconds 300 --seed 0 --max-wall $((T - 30)) --out "$OUT/$job" ;;

@@ -80,7 +80,19 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dan_jax import CommandParams, OnlineParams, SafetyParams, checkpoint, cli, experiments, ik, labels, network, safety
+from dan_jax import (
+    CommandParams,
+    OnlineParams,
+    SafetyParams,
+    checkpoint,
+    cli,
+    experiments,
+    ik,
+    labels,
+    network,
+    online,
+    safety,
+)
 from dan_jax.loop import LoopConfig, LoopParams
 from sims import scripts as common
 
@@ -182,6 +194,7 @@ def ranked_tries(
     rule: str = "judge",
     seed: int = 0,
     label: str = "ranked tries",
+    relearn=None,
 ) -> dict:
     """[ours] Try the multistart candidates in the judge's order, checking each by executing it.
 
@@ -200,11 +213,19 @@ def ranked_tries(
     ``rule`` [ours]: ``"judge"`` (``info.order``); the judge-free baselines ``"random"``
     (each pair's candidates in a random order, ``seed``) and ``"farthest"`` (the untried
     candidate farthest from every posture found dangerous so far, the first solution
-    included). ``label``: the name its progress lines print. Impure driver (a host loop
-    over compiled calls).
+    included). ``label``: the name its progress lines print.
+    ``relearn`` [ours]: ``(theta (A, T, R, n), danger (A, T, R), mask (A, T, R)) -> p (A, T, K)``,
+    called before every try with every posture executed so far on each arm (the first
+    solutions of all its pairs, then its tries; ``mask`` marks the executed ones) and
+    returning each candidate's predicted danger (``info.thetas``' rows): the next try is
+    the untried candidate of least ``p`` (with ``avoid``, among the far ones first), so
+    the judge learns from the arm's own executions between tries. Impure driver (a host
+    loop over compiled calls).
     """
     if rule not in ("judge", "random", "farthest"):
         raise ValueError(f"rule must be 'judge', 'random' or 'farthest', got {rule!r}")
+    if relearn is not None and rule != "judge":
+        raise ValueError(f"relearn re-ranks the judge's order; rule must be 'judge', got {rule!r}")
     order, reached = np.asarray(info.order), np.asarray(info.ik_status) != ik.Status.LEVEL1_INFEASIBLE
     if rule == "random":
         order = np.random.default_rng(seed).permuted(order, axis=-1)
@@ -223,12 +244,21 @@ def ranked_tries(
     ranked_f = np.take_along_axis(thetas_f, rows[..., None], 2)
     # each candidate's distance to the nearest posture executed dangerous so far [rad, or embed's unit]
     near = np.linalg.norm(ranked_f - thetas_f[:, :, :1], axis=-1)
+    # every posture executed on each arm so far: the first solutions of all its pairs, then its tries
+    seen_th, seen_d, seen_m = [thetas[:, :, 0]], [dangerous.copy()], [np.ones(dangerous.shape, bool)]
     for r in range(min(rounds, rows.shape[-1])):
         go = pending & untried.any(-1)
         if not go.any():
             break
         pick = np.argmax(untried, -1)  # the best-ranked untried candidate
-        if rule == "farthest":
+        if relearn is not None:
+            p = np.asarray(relearn(np.stack(seen_th, 2), np.stack(seen_d, 2), np.stack(seen_m, 2)))
+            score = np.where(untried, np.take_along_axis(p, rows, -1), np.inf)
+            pick = np.argmin(score, -1)  # the untried candidate of least danger, as judged now
+            if avoid is not None:
+                far_score = np.where(near > avoid, score, np.inf)
+                pick = np.where(np.isfinite(far_score).any(-1), np.argmin(far_score, -1), pick)
+        elif rule == "farthest":
             pick = np.argmax(np.where(untried, near, -np.inf), -1)
         elif avoid is not None:
             far = untried & (near > avoid)
@@ -247,8 +277,53 @@ def ranked_tries(
         tries += go
         safe |= ok
         pending &= ~ok
+        seen_th.append(th)
+        seen_d.append(np.asarray(ex["danger_hold"]))
+        seen_m.append(go)
         print(f"{label}, try {r + 1}: {int(go.sum())} executed, {int(pending.sum())} still dangerous")
     return {"theta": theta, "ee_error": ee, "safe": safe, "tries": tries, "candidates": valid.sum(-1)}
+
+
+def make_relearn(variables, lengths, thetas, params: OnlineParams, key):
+    """[ours] ``relearn`` for :func:`ranked_tries`: the DAN learns from the arm's own executions.
+
+    Before each try every arm's DAN is trained again from ``variables`` (the judge the
+    tries started with) on every posture executed on that arm so far, labelled as it
+    executed (1: the safety mechanism relaxed during the hold): the first solutions of
+    all its targets, as a robot that tried each target's plain solution first would
+    have, then its tries. One :func:`dan_jax.online.update` (the paper's ``epochs`` of
+    mini-batch momentum SGD, ``params``) over the newest ``params.n_max`` of those rows;
+    then each candidate (``thetas`` (A, T, K, n) [rad], at its muscle lengths
+    ``lengths(theta)`` [mm]) is judged by the arm's new DAN. Impure (host packing
+    between compiled calls).
+    """
+    A, T, K, _ = thetas.shape
+    l_cand = jnp.asarray(lengths(thetas)).reshape(A, T * K, -1)  # (A, T K, m) [mm]
+    keys = jax.random.split(key, A)
+
+    def fit(v, k, buf_l, buf_p, count):
+        state = online.init(k, v, params)._replace(buffer_l=buf_l, buffer_p=buf_p, count=count)
+        return online.update(k, state, params)[0]
+
+    fit_all = jax.jit(jax.vmap(fit))
+    judge_all = jax.jit(jax.vmap(network.predict))
+
+    def relearn(theta, danger, mask):
+        l = np.asarray(lengths(theta))  # (A, T, R, m) [mm]
+        m = l.shape[-1]
+        buf_l = np.zeros((A, params.n_max, m), np.float32)
+        buf_p = np.zeros((A, params.n_max), np.float32)
+        count = np.zeros((A,), np.int32)
+        for a in range(A):  # round-major, so the newest rows come last
+            rows = np.swapaxes(mask[a], 0, 1).reshape(-1)
+            la = np.swapaxes(l[a], 0, 1).reshape(-1, m)[rows][-params.n_max :]
+            pa = np.swapaxes(danger[a], 0, 1).reshape(-1)[rows][-params.n_max :]
+            count[a] = len(la)
+            buf_l[a, : len(la)], buf_p[a, : len(la)] = la, pa
+        v = fit_all(variables, keys, jnp.asarray(buf_l), jnp.asarray(buf_p), jnp.asarray(count))
+        return np.asarray(judge_all(v, l_cand)).reshape(A, T, K)
+
+    return relearn
 
 
 def execution_feedback(
@@ -561,6 +636,18 @@ def build_parser():
         help="[ours] with --multistart and --exec-resolves: also try the candidates without a judge, in a random "
         "order (multistart_random) and farthest-first from the postures found dangerous (multistart_farthest)",
     )
+    p.add_argument(
+        "--relearn",
+        action="store_true",
+        help="[ours] with --multistart and --exec-resolves: also run multistart_relearning, multistart_avoiding "
+        "with each arm's DAN trained before every try on the postures executed on it so far (make_relearn)",
+    )
+    p.add_argument(
+        "--relearn-epochs",
+        type=cli.count(1, 1000),
+        default=OnlineParams().epochs,
+        help="[ours] epochs of the --relearn update (the paper's online update: 3)",
+    )
     p.add_argument("--render", action="store_true", help="also render the two postures offscreen (MuJoCo)")
     return p
 
@@ -578,6 +665,7 @@ def parse_args(argv=None):
         ("--avoid-grid", args.avoid_grid is not None),
         ("--avoid-grid-mm", args.avoid_grid_mm is not None),
         ("--rank-baselines", args.rank_baselines),
+        ("--relearn", args.relearn),
     ):
         if given and (args.multistart == 0 or args.exec_resolves == 0):
             p.error(f"{flag} varies the ranked multistart tries: it needs --multistart K > 0 and --exec-resolves R > 0")
@@ -815,6 +903,8 @@ def main(argv=None):
             "farther than d from every posture that was dangerous when executed (the paper's avoidance postures "
             "applied to the choice among candidates)",
         }
+        # (..., n) [rad] -> (..., m) [mm]: the postures' muscle lengths at f_target
+        lengths_mm = jax.jit(jnp.vectorize(lambda th: geo.muscle_length(th, f_t), signature="(n)->(m)"))
         # (name, avoid, embed, rule) of each run of ranked_tries
         ranked_variants = [("multistart_executed", None, None, "judge"), ("multistart_avoiding", args.d, None, "judge")]
         if args.rank_baselines:
@@ -829,6 +919,22 @@ def main(argv=None):
                 ("multistart_random", None, None, "random"),
                 ("multistart_farthest", None, None, "farthest"),
             ]
+        relearn = None
+        if args.relearn:
+            what["multistart_relearning"] = (
+                "[ours] multistart_avoiding, with each arm's DAN trained before every try on every posture executed "
+                "on that arm so far (the first solutions of all its targets, then its tries), labelled as executed"
+            )
+            # room for every execution of an arm: its first solutions and one try per target per round
+            n_max = -(-T * (1 + args.exec_resolves) // 10) * 10
+            relearn = make_relearn(
+                variables,
+                lengths_mm,
+                np.asarray(info_ms.thetas),
+                OnlineParams(n_max=n_max, epochs=args.relearn_epochs),
+                jax.random.fold_in(k_exec, 5),
+            )
+            ranked_variants += [("multistart_relearning", args.d, None, "judge")]
         # [ours] the sensitivity study: the same tries at other distances, each kept under its own name,
         # in joint space [rad] or between the postures' muscle lengths [mm]
         ranked_variants += [
@@ -837,10 +943,8 @@ def main(argv=None):
             if a != args.d
         ]
         if args.avoid_grid_mm:
-            # (..., n) [rad] -> (..., m) [mm]
-            lengths = jax.jit(jnp.vectorize(lambda th: geo.muscle_length(th, f_t), signature="(n)->(m)"))
             ranked_variants += [
-                (f"multistart_avoiding_l{a:g}mm", a, lengths, "judge") for a in dict.fromkeys(args.avoid_grid_mm)
+                (f"multistart_avoiding_l{a:g}mm", a, lengths_mm, "judge") for a in dict.fromkeys(args.avoid_grid_mm)
             ]
         for name, avoid, embed, rule in ranked_variants if args.exec_resolves > 0 else ():
             t0 = time.perf_counter()
@@ -857,6 +961,7 @@ def main(argv=None):
                 rule=rule,
                 seed=args.seed,
                 label=name,
+                relearn=relearn if name == "multistart_relearning" else None,
             )
             timing[f"{name}_s"] = time.perf_counter() - t0
             ee = rt["ee_error"]

@@ -104,3 +104,41 @@ def test_random_rule_tries_only_reaching_candidates(ranked_tries):
     assert runs[0]["tries"].tolist() == runs[1]["tries"].tolist()
     with pytest.raises(ValueError, match="rule"):
         ranked_tries(executor, None, None, info, None, dangerous, 3, rule="best")
+
+
+def test_relearn_reranks_between_tries(ranked_tries):
+    """relearn: each try takes the untried candidate the re-trained judge finds least dangerous."""
+    info, executor, calls, dangerous = _case()
+    seen = []
+
+    def relearn(theta, danger, mask):
+        seen.append((theta.shape, danger.copy(), mask.copy()))
+        p = np.zeros((1, 3, 4), np.float32)
+        p[0, :, 3] = -1.0  # row 3 first, against the judge's order for pair 0
+        return p
+
+    rt = ranked_tries(executor, None, None, info, None, dangerous, 3, relearn=relearn)
+    assert rt["safe"].tolist() == [[True, True, False]]
+    assert rt["tries"].tolist() == [[1, 1, 0]]
+    assert rt["theta"][0, :, 1].tolist() == [3.0, 3.0, 0.0]
+    assert seen[0][0] == (1, 3, 1, 2)  # before the first try: the first solutions of all pairs
+    assert seen[0][1].tolist() == [[[True], [True], [False]]] and seen[0][2].all()
+    assert len(seen) == 1 and len(calls) == 1
+
+
+def test_relearn_sees_failed_tries(ranked_tries):
+    """A try that failed is passed to relearn, labelled dangerous, before the next one."""
+    info, executor, _, dangerous = _case()
+    seen = []
+
+    def relearn(theta, danger, mask):
+        seen.append((danger.copy(), mask.copy()))
+        return np.broadcast_to(np.array([0.0, 0.2, 0.1, 0.3], np.float32), (1, 3, 4))  # the judge's own order
+
+    rt = ranked_tries(executor, None, None, info, None, dangerous, 3, relearn=relearn)
+    assert rt["tries"].tolist() == [[2, 2, 0]]
+    danger, mask = seen[1]
+    assert danger.shape == (1, 3, 2) and mask[0, :, 1].tolist() == [True, True, False]
+    assert danger[0, :2, 1].tolist() == [True, True]  # rows 2 of both pairs were dangerous
+    with pytest.raises(ValueError, match="relearn"):
+        ranked_tries(executor, None, None, info, None, dangerous, 3, rule="farthest", relearn=relearn)
