@@ -207,6 +207,21 @@ def main(argv=None):
     variables = jax.jit(lambda k: pretrain.pretrain(k, arm.geometric)[0])(jax.random.key(0))
     params = LoopParams()
     rows = []
+
+    def save(sweep=None, complete=False):  # impure: after every row, so a run stopped by a time limit keeps its rows
+        return bench.write(
+            args.out,
+            "throughput.json",
+            {
+                "rows": rows,
+                "sweep": sweep,
+                "steps_per_call": args.steps,
+                "backends": args.backend,
+                "complete": complete,
+                **info,
+            },
+        )
+
     print(f"device {info['device']}  steps/call {args.steps}  backends {' '.join(args.backend)}")
     print(f"{'arms':>6} {'backend':>7} {'variant':>14} {'compile s':>10} {'arm-steps/s':>13} {'x physics time':>15}")
     for n in args.arms:
@@ -235,6 +250,7 @@ def main(argv=None):
                 f"{n:>6} {backend:>7} {'physics':>14} {t_comp:>10.1f} {n * args.steps / t_phys:>13,.0f} {1.0:>15.2f}",
                 flush=True,
             )
+            save()
             state = loop_states(arm, variables, models, axes, keys, params)
             run_params = params
             if args.flag_share is not None:
@@ -275,8 +291,10 @@ def main(argv=None):
                     f"{t_loop / t_phys:>15.2f}",
                     flush=True,
                 )
+                save()
             # process peak so far (covers the backends timed before this one)
             rows[-1]["peak_memory_bytes"] = bench.peak_memory_bytes()
+            save()
     arm = arms[args.backend[0]]
 
     sweep = None
@@ -307,11 +325,7 @@ def main(argv=None):
             backend=args.backend[0],
         )
         print(f"sweep: {c} configs x {n // c} arms vs {n} arms of one config: efficiency {t_one / t_many:.2f}")
-    path = bench.write(
-        args.out,
-        "throughput.json",
-        {"rows": rows, "sweep": sweep, "steps_per_call": args.steps, "backends": args.backend, **info},
-    )
+    path = save(sweep, complete=True)
     if path:
         print(f"wrote {path}")
 
