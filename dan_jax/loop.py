@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import warnings
 from typing import Any, Callable, NamedTuple
 
 import jax
@@ -781,6 +782,13 @@ def batched_rollout(
         states, records = fn(states, models, LoopParams(), 250)
     """
     compacted = bool((config.learn and config.update_slots) or config.modify_slots)
+    if config.learn and config.fused_update and jax.default_backend() != "gpu":
+        warnings.warn(
+            "LoopConfig(fused_update=True) off a GPU runs the kernel in Pallas' interpreter: the same updates, "
+            "far slower than XLA's; use fused_update=False on this backend",
+            RuntimeWarning,
+            stacklevel=2,
+        )
     if mesh is not None:
         if compacted:
             inner = _make_compacted_rollout(plant, geometric, config, model_axes, params_axes)

@@ -1,5 +1,7 @@
 """The learner's update as one fused kernel (dan_jax.fused) [ours], run interpreted on the CPU."""
 
+import warnings
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -87,3 +89,17 @@ def test_kernel_lowers_to_triton_for_a_gpu(batch, precision, warps):
         keys, states
     )
     assert exp.mlir_module().count(target) == 1  # one kernel launch for the whole batch of updates
+
+
+def test_fused_loop_off_a_gpu_warns():
+    """Building the fused loop where the kernel would run interpreted warns; the XLA loop does not."""
+    from dan_jax import loop, testing
+
+    if jax.default_backend() == "gpu":
+        pytest.skip("the kernel compiles through Triton on a GPU")
+    plant, geo = testing.PLANT, testing.GEOMETRIC
+    with pytest.warns(RuntimeWarning, match="interpreter"):
+        loop.batched_rollout(plant, geo, LoopConfig(update_slots=1, fused_update=True))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        loop.batched_rollout(plant, geo, LoopConfig(update_slots=1))
