@@ -40,7 +40,9 @@ from every posture found dangerous so far (the paper's avoidance postures, appli
 choice among the candidates); ``--avoid-grid RAD ...`` [ours] repeats it at other
 distances (``multistart_avoiding_d<RAD>`` in the metrics), a sensitivity study of ``d``;
 ``--avoid-grid-mm MM ...`` [ours] measures that distance between the postures' muscle
-lengths instead (``multistart_avoiding_l<MM>mm``).
+lengths instead (``multistart_avoiding_l<MM>mm``); ``--relearn`` [ours] re-trains each
+arm's DAN before every try on the postures executed on that arm so far and re-ranks the
+untried candidates with it (``multistart_relearning``).
 
 ``--search-starts K`` [ours] puts them in perspective: for every target it
 executes the joint angles the target was made from and plain IK from ``K`` random
