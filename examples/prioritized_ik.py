@@ -418,6 +418,7 @@ def safe_posture_search(
         "goal_safe": safe[0],
         "n_safe": safe.sum(axis=0),
         "n_reached": reached.sum(axis=0),
+        "safe": safe,  # (1 + starts, A, T): row 0 the goal posture, then each start's plain-IK solution
     }
 
 
@@ -650,6 +651,13 @@ def build_parser():
         default=OnlineParams().epochs,
         help="[ours] epochs of the --relearn update (the paper's online update: 3)",
     )
+    p.add_argument(
+        "--save-candidates",
+        action="store_true",
+        help="[ours] with --multistart K and --search-starts K: write OUT/candidates.npz, every multistart "
+        "candidate with its predicted danger and its executed label, for ranking rules replayed offline "
+        "(benchmarks/tools/ik_rankings.py)",
+    )
     p.add_argument("--render", action="store_true", help="also render the two postures offscreen (MuJoCo)")
     return p
 
@@ -671,6 +679,11 @@ def parse_args(argv=None):
     ):
         if given and (args.multistart == 0 or args.exec_resolves == 0):
             p.error(f"{flag} varies the ranked multistart tries: it needs --multistart K > 0 and --exec-resolves R > 0")
+    if args.save_candidates and not (args.multistart > 0 and args.search_starts == args.multistart):
+        p.error(
+            "--save-candidates labels the multistart candidates by the search's executions: it needs "
+            "--multistart K > 0 and --search-starts K (the same K)"
+        )
     args.saved = common.adopt(p, args)  # the DANs belong to the arms they learned on
     if args.saved is None:
         common.fit_durations(p, args, snapshot_fractions=(1.0,))
@@ -1034,6 +1047,19 @@ def main(argv=None):
             "made_safe_of_fixable": {v: sel(ms, D & fixable) for v, ms in made_safe.items()},
             "fixable_per_arm": (D & fixable).sum(axis=1).tolist(),
         }
+        if args.save_candidates:  # [ours] the search executed the multistart candidates with the same keys
+            np.savez_compressed(
+                out / "candidates.npz",
+                thetas=info_ms.thetas,  # (A, T, 1 + K, n) [rad]; row 0 plain IK from theta0, the first solution
+                p_all=info_ms.p_all,  # (A, T, 1 + K) the judge's predicted danger
+                order=info_ms.order,
+                ik_status=info_ms.ik_status,
+                ee_all=info_ms.ee_all,  # [m]
+                dangerous_first=D,  # (A, T) the first solution executed dangerous
+                candidate_safe=np.concatenate([~D[None], sr["safe"][1:]]),  # (1 + K, A, T) executed safe
+                goal_safe=sr["goal_safe"],
+                safe_any=fixable,  # (A, T) some reaching posture (the goal's own angles included) is safe
+            )
         m = metrics["safe_posture_search"]
         print(
             f"search   : a safe reaching posture exists for {m['safe_posture_exists_fraction']} of the "
