@@ -18,7 +18,6 @@ the mean number of tries; beside them the ceiling (any candidate safe). Writes
 
 from __future__ import annotations
 
-import argparse
 import functools
 import json
 from pathlib import Path
@@ -97,18 +96,26 @@ def ceiling(cands: dict) -> dict:
     return summarize(cands, ok[..., 1:].any(-1))
 
 
-def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("candidates", type=Path, help="a candidates.npz of examples/prioritized_ik.py --save-candidates")
+def build_parser() -> cli.ArgumentParser:
+    p = cli.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument(
+        "candidates", type=cli.existing_file(), help="a candidates.npz of examples/prioritized_ik.py --save-candidates"
+    )
     p.add_argument("--rounds", type=cli.count(1, 100), default=3, help="tries per pair (the goal: 3)")
     p.add_argument(
-        "--avoid", type=cli.nonnegative(10.0), nargs="*", default=[0.2], help="avoidance distances [rad] to replay"
+        "--avoid", type=cli.nonnegative(10.0), nargs="+", default=[0.2], help="avoidance distances [rad] to replay"
     )
     p.add_argument("--seeds", type=cli.count(0, 1000), default=3, help="random orders to replay (seeds 0..N-1)")
     p.add_argument("--out", type=cli.out_dir(), default=None)
-    args = p.parse_args(argv)
-    if not args.candidates.is_file():
-        p.error(f"{args.candidates}: no such file")
+    return p
+
+
+def parse_args(argv=None):
+    return build_parser().parse_args(argv)
+
+
+def main(argv=None):
+    args = parse_args(argv)
     cands = load(args.candidates)
     rows = {"ceiling (any candidate)": ceiling(cands)}
     rows["judge (multistart_executed)"] = replay(cands, args.rounds)
