@@ -1,6 +1,7 @@
 """The closed loop on a toy pure-JAX plant: compiles once, batches exactly, resumes bit-exactly, learns."""
 
 import dataclasses
+import warnings
 
 import chex
 import jax
@@ -184,7 +185,9 @@ def compact_case(dan, models):
         ("slots1", LoopConfig(update_slots=1)),
         ("fused4", LoopConfig(update_slots=4, fused_update=True)),
     ):
-        runs[name] = loop.batched_rollout(tp.PLANT, GEO, cfg)(s, models, params, n)
+        with warnings.catch_warnings():  # the fused kernel runs interpreted here, as intended
+            warnings.filterwarnings("ignore", "LoopConfig\\(fused_update=True\\) off a GPU", RuntimeWarning)
+            runs[name] = loop.batched_rollout(tp.PLANT, GEO, cfg)(s, models, params, n)
     return runs
 
 
