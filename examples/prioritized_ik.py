@@ -418,7 +418,6 @@ def safe_posture_search(
         "goal_safe": safe[0],
         "n_safe": safe.sum(axis=0),
         "n_reached": reached.sum(axis=0),
-        "safe": safe,  # (1 + starts, A, T): row 0 the goal posture, then each start's plain-IK solution
     }
 
 
@@ -654,8 +653,8 @@ def build_parser():
     p.add_argument(
         "--save-candidates",
         action="store_true",
-        help="[ours] with --multistart K and --search-starts K: write OUT/candidates.npz, every multistart "
-        "candidate with its predicted danger and its executed label, for ranking rules replayed offline "
+        help="[ours] with --multistart: execute every multistart candidate and write OUT/candidates.npz, each "
+        "with its predicted danger and executed label, for orders of the tries replayed offline "
         "(benchmarks/tools/ik_rankings.py)",
     )
     p.add_argument("--render", action="store_true", help="also render the two postures offscreen (MuJoCo)")
@@ -679,11 +678,8 @@ def parse_args(argv=None):
     ):
         if given and (args.multistart == 0 or args.exec_resolves == 0):
             p.error(f"{flag} varies the ranked multistart tries: it needs --multistart K > 0 and --exec-resolves R > 0")
-    if args.save_candidates and not (args.multistart > 0 and args.search_starts == args.multistart):
-        p.error(
-            "--save-candidates labels the multistart candidates by the search's executions: it needs "
-            "--multistart K > 0 and --search-starts K (the same K)"
-        )
+    if args.save_candidates and args.multistart == 0:
+        p.error("--save-candidates writes the multistart candidates: it needs --multistart K > 0")
     args.saved = common.adopt(p, args)  # the DANs belong to the arms they learned on
     if args.saved is None:
         common.fit_durations(p, args, snapshot_fractions=(1.0,))
@@ -905,6 +901,20 @@ def main(argv=None):
             "solve_s": timing["solve_multistart_s"],
         }
         made_safe_extra = {"multistart": safe}
+        cand_safe = None
+        if args.save_candidates:  # [ours] every candidate executed with the pair's key, as ranked_tries executes it
+            t0 = time.perf_counter()
+            reached_ms = info_ms.ik_status != ik.Status.LEVEL1_INFEASIBLE
+            cand_safe = np.stack(
+                [
+                    reached_ms[:, :, k]
+                    & ~np.asarray(
+                        executor(models, variables, jnp.asarray(info_ms.thetas[:, :, k]), keys["first"])["danger_hold"]
+                    )
+                    for k in range(info_ms.thetas.shape[2])
+                ]
+            )  # (1 + K, A, T)
+            timing["execute_candidates_s"] = time.perf_counter() - t0
         m = metrics["multistart"]
         print(
             f"multistart x{1 + args.multistart}: dangerous first {m['dangerous_first']}/{m['pairs']}, made safe "
@@ -1047,24 +1057,25 @@ def main(argv=None):
             "made_safe_of_fixable": {v: sel(ms, D & fixable) for v, ms in made_safe.items()},
             "fixable_per_arm": (D & fixable).sum(axis=1).tolist(),
         }
-        if args.save_candidates:  # [ours] the search executed the multistart candidates with the same keys
-            np.savez_compressed(
-                out / "candidates.npz",
-                thetas=info_ms.thetas,  # (A, T, 1 + K, n) [rad]; row 0 plain IK from theta0, the first solution
-                p_all=info_ms.p_all,  # (A, T, 1 + K) the judge's predicted danger
-                order=info_ms.order,
-                ik_status=info_ms.ik_status,
-                ee_all=info_ms.ee_all,  # [m]
-                dangerous_first=D,  # (A, T) the first solution executed dangerous
-                candidate_safe=np.concatenate([~D[None], sr["safe"][1:]]),  # (1 + K, A, T) executed safe
-                goal_safe=sr["goal_safe"],
-                safe_any=fixable,  # (A, T) some reaching posture (the goal's own angles included) is safe
-            )
         m = metrics["safe_posture_search"]
         print(
             f"search   : a safe reaching posture exists for {m['safe_posture_exists_fraction']} of the "
             f"{m['dangerous_first']} dangerous first solutions; made safe of those: {m['made_safe_of_fixable']}"
         )
+    if args.save_candidates:
+        searched = {"safe_any": sr["safe_any"]} if args.search_starts > 0 else {}
+        np.savez_compressed(
+            out / "candidates.npz",
+            thetas=info_ms.thetas,  # (A, T, 1 + K, n) [rad]; row 0 plain IK from theta0, the first solution
+            p_all=info_ms.p_all,  # (A, T, 1 + K) the judge's predicted danger
+            order=info_ms.order,
+            ik_status=info_ms.ik_status,
+            ee_all=info_ms.ee_all,  # [m]
+            dangerous_first=dang_first,  # (A, T) the first solution executed dangerous
+            candidate_safe=cand_safe,  # (1 + K, A, T) reaches the target and executed safe
+            **searched,  # (A, T) some reaching posture of the search (the goal's own angles included) is safe
+        )
+        print(f"wrote {out / 'candidates.npz'}")
     # The paper's case.
     info = infos["posture"]
     a, t, tier = pick_paper_case(info, dang_first, ex_final["posture"]["danger_hold"], 0.1)

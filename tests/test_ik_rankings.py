@@ -56,3 +56,14 @@ def test_a_file_without_labels_is_refused(tool, tmp_path):
     np.savez(bad, thetas=np.zeros((1, 1, 2, 2)))
     with pytest.raises(ValueError, match="--save-candidates"):
         tool.load(bad)
+
+
+def test_without_the_search_the_candidates_set_what_is_fixable(tool, tmp_path):
+    """A file written without --search-starts counts as fixable the pairs whose candidates include a safe one."""
+    path = _file(tmp_path)
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z if k != "safe_any"}
+    np.savez(path, **arrays)
+    cands = tool.load(path)
+    assert cands["safe_any"].tolist() == [[True, False, True]]
+    assert tool.replay(cands, 3)["fixable"] == 1

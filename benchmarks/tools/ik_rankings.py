@@ -1,8 +1,9 @@
 """Replay orders of the IK multistart tries offline, from a candidates file [ours].
 
-``python examples/prioritized_ik.py ... --multistart K --search-starts K --save-candidates --out RUN``
+``python examples/prioritized_ik.py ... --multistart K [--search-starts K] --save-candidates --out RUN``
 writes ``RUN/candidates.npz``: every candidate posture of every pair, the judge's
-predicted danger and the label its execution got. This tool runs
+predicted danger and the label its execution got (reaches the target and executes
+safely, with the pair's key, as the ranked tries execute it). This tool runs
 ``examples/prioritized_ik.py``'s own ``ranked_tries`` on those labels, with an executor
 that looks a posture up instead of simulating it. A posture's label does not depend on
 when it is tried (each execution starts from rest with the pair's key), so every order
@@ -25,7 +26,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from dan_jax import cli, ik
+from dan_jax import cli
 from dan_jax.testing import load_script
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -36,7 +37,7 @@ def _script():
     return load_script(ROOT / "examples" / "prioritized_ik.py")
 
 
-FIELDS = ("thetas", "p_all", "order", "ik_status", "ee_all", "dangerous_first", "candidate_safe", "safe_any")
+FIELDS = ("thetas", "p_all", "order", "ik_status", "ee_all", "dangerous_first", "candidate_safe")
 
 
 def load(path) -> dict:
@@ -46,9 +47,12 @@ def load(path) -> dict:
         if missing:
             raise ValueError(f"{path}: not a candidates file (missing {missing}); write one with --save-candidates")
         c = {f: z[f] for f in FIELDS}
+        searched = z["safe_any"] if "safe_any" in z else None
     A, T, K, _ = c["thetas"].shape
     if c["candidate_safe"].shape != (K, A, T) or c["dangerous_first"].shape != (A, T):
         raise ValueError(f"{path}: candidate_safe must be ({K}, {A}, {T}) and dangerous_first ({A}, {T})")
+    # fixable: some reaching posture is safe (the search's, the goal's own angles included, when it ran)
+    c["safe_any"] = c["candidate_safe"][1:].any(0) if searched is None else searched | c["candidate_safe"][1:].any(0)
     return c
 
 
@@ -91,9 +95,7 @@ def summarize(cands: dict, safe, tries=None) -> dict:
 
 def ceiling(cands: dict) -> dict:
     """Any reaching candidate but row 0 (the first solution) executed safe: the best any order can do."""
-    reached = cands["ik_status"] != int(ik.Status.LEVEL1_INFEASIBLE)
-    ok = np.moveaxis(cands["candidate_safe"], 0, -1) & reached
-    return summarize(cands, ok[..., 1:].any(-1))
+    return summarize(cands, cands["candidate_safe"][1:].any(0))  # labels are "reaches and executes safely"
 
 
 def build_parser() -> cli.ArgumentParser:
