@@ -63,6 +63,12 @@ def _pow2(n: int) -> int:
     return max(16, 1 << (int(n) - 1).bit_length())
 
 
+def interpreted() -> bool:
+    """Whether :func:`update` runs in Pallas' interpreter by default: unless JAX's default
+    backend is a GPU (correct there, far slower than XLA's update)."""
+    return jax.default_backend() != "gpu"
+
+
 def check_config(config: DANConfig, precision: str = "highest", num_warps: int = 4) -> None:
     """Raise unless ``config`` is a DAN shape the kernel implements (two hidden layers) and
     ``precision`` and ``num_warps`` are choices :func:`update` takes."""
@@ -194,7 +200,7 @@ def update(
     """
     check_config(config, precision, num_warps)
     if interpret is None:
-        interpret = jax.default_backend() != "gpu"
+        interpret = interpreted()
     variables, opt_state = states.variables, states.opt_state
     trace_state = opt_state[0]
     if not hasattr(trace_state, "trace"):

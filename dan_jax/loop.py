@@ -782,7 +782,7 @@ def batched_rollout(
         states, records = fn(states, models, LoopParams(), 250)
     """
     compacted = bool((config.learn and config.update_slots) or config.modify_slots)
-    if config.learn and config.fused_update and jax.default_backend() != "gpu":
+    if config.learn and config.fused_update and fused.interpreted():
         warnings.warn(
             "LoopConfig(fused_update=True) off a GPU runs the kernel in Pallas' interpreter: the same updates, "
             "far slower than XLA's; use fused_update=False on this backend",

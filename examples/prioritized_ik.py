@@ -252,19 +252,17 @@ def ranked_tries(
         go = pending & untried.any(-1)
         if not go.any():
             break
-        pick = np.argmax(untried, -1)  # the best-ranked untried candidate
-        if relearn is not None:
+        rank = np.broadcast_to(np.arange(rows.shape[-1], dtype=np.float32), untried.shape)  # the judge's order
+        if relearn is not None:  # the danger each candidate is predicted now
             p = np.asarray(relearn(np.stack(seen_th, 2), np.stack(seen_d, 2), np.stack(seen_m, 2)))
-            score = np.where(untried, np.take_along_axis(p, rows, -1), np.inf)
-            pick = np.argmin(score, -1)  # the untried candidate of least danger, as judged now
-            if avoid is not None:
-                far_score = np.where(near > avoid, score, np.inf)
-                pick = np.where(np.isfinite(far_score).any(-1), np.argmin(far_score, -1), pick)
-        elif rule == "farthest":
+            rank = np.take_along_axis(p, rows, -1)
+        score = np.where(untried, rank, np.inf)
+        pick = np.argmin(score, -1)  # the best-ranked untried candidate
+        if rule == "farthest":
             pick = np.argmax(np.where(untried, near, -np.inf), -1)
         elif avoid is not None:
-            far = untried & (near > avoid)
-            pick = np.where(far.any(-1), np.argmax(far, -1), pick)
+            far = np.where(near > avoid, score, np.inf)
+            pick = np.where(np.isfinite(far).any(-1), np.argmin(far, -1), pick)
         th = np.take_along_axis(ranked, pick[..., None, None], 2)[:, :, 0]
         ex = jax.tree.map(np.asarray, executor(models, variables, jnp.asarray(th), keys))
         ok = go & ~ex["danger_hold"]

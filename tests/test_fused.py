@@ -95,7 +95,7 @@ def test_fused_loop_off_a_gpu_warns():
     """Building the fused loop where the kernel would run interpreted warns; the XLA loop does not."""
     from dan_jax import loop, testing
 
-    if jax.default_backend() == "gpu":
+    if not fused.interpreted():
         pytest.skip("the kernel compiles through Triton on a GPU")
     plant, geo = testing.PLANT, testing.GEOMETRIC
     with pytest.warns(RuntimeWarning, match="interpreter"):

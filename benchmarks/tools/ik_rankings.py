@@ -20,7 +20,6 @@ the mean number of tries; beside them the ceiling (any candidate safe). Writes
 from __future__ import annotations
 
 import functools
-import json
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -28,6 +27,7 @@ import numpy as np
 
 from dan_jax import cli
 from dan_jax.testing import load_script
+from sims import bench
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -51,8 +51,8 @@ def load(path) -> dict:
     A, T, K, _ = c["thetas"].shape
     if c["candidate_safe"].shape != (K, A, T) or c["dangerous_first"].shape != (A, T):
         raise ValueError(f"{path}: candidate_safe must be ({K}, {A}, {T}) and dangerous_first ({A}, {T})")
-    # fixable: some reaching posture is safe (the search's, the goal's own angles included, when it ran)
-    c["safe_any"] = c["candidate_safe"][1:].any(0) if searched is None else searched | c["candidate_safe"][1:].any(0)
+    # fixable: some reaching posture is safe (the search's too, the goal's own angles included, when it ran)
+    c["safe_any"] = c["candidate_safe"][1:].any(0) | (False if searched is None else searched)
     return c
 
 
@@ -76,7 +76,7 @@ def replay(cands: dict, rounds: int, rule: str = "judge", avoid: float | None = 
     rt = ranked_tries(
         lookup_executor(cands), None, None, info, None, D, rounds, avoid=avoid, rule=rule, seed=seed, label=rule
     )
-    return summarize(cands, rt["safe"] & (rt["tries"] <= rounds), rt["tries"])
+    return summarize(cands, rt["safe"], rt["tries"])  # at most ``rounds`` tries each
 
 
 def summarize(cands: dict, safe, tries=None) -> dict:
@@ -136,12 +136,10 @@ def main(argv=None):
             f"  {name:48s} {r['made_safe_of_fixable']:4d} of the fixable ({r['made_safe_of_fixable_fraction']:.1%}){tries}"
         )
     if args.out is not None:
-        path = Path(args.out) / "ik_rankings.json"
-        if path.exists():
-            raise SystemExit(f"{path} exists: choose another --out (nothing is overwritten)")
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps({"candidates": str(args.candidates), "rounds": args.rounds, "rows": rows}, indent=2))
-        print(f"wrote {path}")
+        if (Path(args.out) / "ik_rankings.json").exists():
+            raise SystemExit(f"{args.out}/ik_rankings.json exists: choose another --out (nothing is overwritten)")
+        record = {"candidates": str(args.candidates), "rounds": args.rounds, "rows": rows}
+        print(f"wrote {bench.write(args.out, 'ik_rankings.json', record)}")
 
 
 if __name__ == "__main__":
