@@ -3,7 +3,9 @@
 Every arm gets a DAN that has learned danger online (``--dan DIR``: the networks
 saved by ``online_learning.py``; else a short online-learning run here, with the
 IK experiment's ``f_thre = 150 N``; ``--fleet-prior`` [ours]: one DAN trained on the geometric
-model and another population's labelled motion, recorded first, never updated). Then, for ``--targets`` random reachable
+model and another population's labelled motion, recorded first, never updated; ``--posture-prior``
+[ours]: one DAN trained on the geometric model and another population's *executed reaching
+postures*, the questions the IK asks, recorded first, never updated). Then, for ``--targets`` random reachable
 targets per arm (``x_ref = FK(theta)`` of random joint angles within the
 geometric model's limits, random start postures), :func:`dan_jax.ik.solve_avoiding`
 runs with two level-2 variants:
@@ -69,6 +71,7 @@ end-effector error of the final posture and the predicted danger.
     python examples/prioritized_ik.py --arms 64 --targets 64 --seconds 300   # GPU
     python examples/prioritized_ik.py --fleet-prior --prior-arms 64 --prior-seconds 60 \
         --no-gradient --search-starts 8 --multistart 8    # [ours] the frozen prior ranks, execution decides
+    python examples/prioritized_ik.py --posture-prior --no-gradient --search-starts 8 --multistart 8  # [ours]
 
 Writes ``OUT/metrics.json`` and ``OUT/ik.png`` (the paper's case: p / p_pred
 timeline of the first and the re-solved posture, executed, and the two postures).
@@ -76,6 +79,7 @@ timeline of the first and the re-solved posture, executed, and the two postures)
 
 from __future__ import annotations
 
+import argparse
 import time
 
 import jax
@@ -93,6 +97,7 @@ from dan_jax import (
     labels,
     network,
     online,
+    pretrain,
     safety,
 )
 from dan_jax.loop import LoopConfig, LoopParams
@@ -136,6 +141,70 @@ def get_dan(args, arm, models, axes, safety_params, saved):
         "learn_wall_s": t_learn,
         "danger_fraction": summary["danger_fraction"],
     }
+
+
+def posture_prior(args, arm, solver, executor, f_target, lengths_mm):
+    """[ours] A judge of postures: one frozen DAN fitted on other arms' executed reaching postures.
+
+    The motion prior (``--fleet-prior``) learns from random motion; the IK asks about
+    postures held still. So the rows here are what the IK asks: on ``--prior-arms`` arms
+    of another population (the fleet prior's seed offset, never the arms tested),
+    ``--targets`` random reachable targets each, plain IK from ``theta0`` and
+    ``--multistart`` random starts (``solver``: the candidates the tries choose among),
+    every reaching candidate executed as the tested postures are (``executor``) and
+    labelled 1 if the safety mechanism relaxed during the hold. Then
+    :func:`dan_jax.pretrain.fleet_prior` on their muscle lengths at ``f_target`` [mm]
+    (``lengths_mm``) with the geometric model's samples. With as many prior arms as arms
+    tested, the solver and executor compiled here are the ones the test reuses.
+    Returns ``(variables (args.arms, ...), facts)``. Impure (runs, prints).
+    """
+    n = args.prior_arms or args.arms
+    other = argparse.Namespace(**{**vars(args), "arms": n, "seed": args.seed + common.PRIOR_SEED_OFFSET})
+    other.__dict__.pop("population", None)
+    t0 = time.perf_counter()
+    _, models, _ = common.make_arms(other, max_batch=3 * n * args.targets)
+    geo = arm.geometric
+    lo, hi = jnp.asarray(geo.joint_lower), jnp.asarray(geo.joint_upper)
+    k_goal, k_start, k_exec = jax.random.split(jax.random.key(other.seed + 7), 3)
+    shape = (n, args.targets, geo.n_joints)
+    x_ref = jax.jit(jax.vmap(jax.vmap(geo.forward_kinematics)))(lo + jax.random.uniform(k_goal, shape) * (hi - lo))
+    starts = search_starts(k_start, 1 + args.multistart, lo, hi, shape)
+    v0 = common.broadcast(network.init(jax.random.key(other.seed), geo.n_muscles), n)  # its p is not used
+    thetas, info = solver(v0, starts, x_ref)
+    keys = jax.random.split(k_exec, n * args.targets).reshape(n, args.targets)
+    usable, danger = posture_rows(executor, models, v0, np.asarray(info.thetas), np.asarray(info.ik_status), keys)
+    th = np.asarray(info.thetas)[usable]
+    l, p = np.asarray(lengths_mm(jnp.asarray(th))), danger[usable].astype(np.float32)
+    v, loss = jax.jit(lambda k: pretrain.fleet_prior(k, geo, l, p))(jax.random.key(other.seed + 1000))
+    jax.block_until_ready(v)
+    facts = {
+        "source": "the posture prior, frozen",
+        "prior_input": "length",
+        "prior_arms": n,
+        "prior_targets": args.targets,
+        "prior_candidates": 1 + args.multistart,
+        "prior_seed": other.seed,
+        "prior_rows": int(usable.sum()),
+        "prior_danger_fraction": float(p.mean()) if p.size else None,
+        "prior_loss_last": float(loss[-1]),
+        "prior_wall_s": time.perf_counter() - t0,
+    }
+    print(
+        f"posture prior: {n} other arms x {args.targets} targets x {1 + args.multistart} candidates, "
+        f"{facts['prior_rows']} rows ({facts['prior_danger_fraction']:.3f} dangerous), {facts['prior_wall_s']:.0f} s"
+    )
+    return common.broadcast(v, args.arms), facts
+
+
+def posture_rows(executor, models, variables, thetas, ik_status, keys):
+    """``(usable, danger)``, each (A, T, K): every candidate ``thetas`` (A, T, K, n) [rad]
+    executed with its pair's key; usable = it reaches the target and its execution stayed
+    finite, danger = the safety mechanism relaxed during the hold."""
+    reached = ik_status != ik.Status.LEVEL1_INFEASIBLE
+    ex = [executor(models, variables, jnp.asarray(thetas[:, :, k]), keys) for k in range(thetas.shape[2])]
+    danger = np.stack([np.asarray(e["danger_hold"]) for e in ex], -1)
+    finite = np.stack([np.asarray(e["finite"]) for e in ex], -1)
+    return reached & finite, danger
 
 
 # --------------------------------------------------------------------------- IK and execution
@@ -197,6 +266,7 @@ def ranked_tries(
     seed: int = 0,
     label: str = "ranked tries",
     relearn=None,
+    danger_weight: float = 0.0,
 ) -> dict:
     """[ours] Try the multistart candidates in the judge's order, checking each by executing it.
 
@@ -215,7 +285,11 @@ def ranked_tries(
     ``rule`` [ours]: ``"judge"`` (``info.order``); the judge-free baselines ``"random"``
     (each pair's candidates in a random order, ``seed``) and ``"farthest"`` (the untried
     candidate farthest from every posture found dangerous so far, the first solution
-    included). ``label``: the name its progress lines print.
+    included). ``danger_weight`` [ours, rad per unit of ``p``]: with ``"farthest"``, the
+    next try maximises that distance minus ``danger_weight * p`` (``p``: ``info.p_all``,
+    the judge's predicted danger of each candidate, or ``relearn``'s), a trade between
+    diversity and the judge; 0 is the judge-free rule. ``label``: the name its progress
+    lines print.
     ``relearn`` [ours]: ``(theta (A, T, R, n), danger (A, T, R), mask (A, T, R)) -> p (A, T, K)``,
     called before every try with every posture executed so far on each arm (the first
     solutions of all its pairs, then its tries; ``mask`` marks the executed ones) and
@@ -226,8 +300,14 @@ def ranked_tries(
     """
     if rule not in ("judge", "random", "farthest"):
         raise ValueError(f"rule must be 'judge', 'random' or 'farthest', got {rule!r}")
-    if relearn is not None and rule != "judge":
-        raise ValueError(f"relearn re-ranks the judge's order; rule must be 'judge', got {rule!r}")
+    if relearn is not None and not (rule == "judge" or (rule == "farthest" and danger_weight)):
+        raise ValueError(
+            f"relearn re-ranks by the judge: rule 'judge', or 'farthest' with danger_weight > 0; got {rule!r}"
+        )
+    if not (np.isfinite(danger_weight) and danger_weight >= 0):
+        raise ValueError(f"danger_weight must be a finite number >= 0 [rad], got {danger_weight!r}")
+    if danger_weight and rule != "farthest":
+        raise ValueError(f"danger_weight trades the judge against distance: it needs rule='farthest', got {rule!r}")
     order, reached = np.asarray(info.order), np.asarray(info.ik_status) != ik.Status.LEVEL1_INFEASIBLE
     if rule == "random":
         order = np.random.default_rng(seed).permuted(order, axis=-1)
@@ -253,13 +333,18 @@ def ranked_tries(
         if not go.any():
             break
         rank = np.broadcast_to(np.arange(rows.shape[-1], dtype=np.float32), untried.shape)  # the judge's order
+        p = np.asarray(info.p_all) if danger_weight else None
         if relearn is not None:  # the danger each candidate is predicted now
             p = np.asarray(relearn(np.stack(seen_th, 2), np.stack(seen_d, 2), np.stack(seen_m, 2)))
             rank = np.take_along_axis(p, rows, -1)
         score = np.where(untried, rank, np.inf)
         pick = np.argmin(score, -1)  # the best-ranked untried candidate
         if rule == "farthest":
-            pick = np.argmax(np.where(untried, near, -np.inf), -1)
+            p_r = (
+                np.take_along_axis(np.where(np.isfinite(p), p, 1.0), rows, -1) if danger_weight else 0.0
+            )  # NaN: dangerous
+            trade = near - danger_weight * p_r
+            pick = np.argmax(np.where(untried, trade, -np.inf), -1)
         elif avoid is not None:
             far = np.where(near > avoid, score, np.inf)
             pick = np.where(np.isfinite(far).any(-1), np.argmin(far, -1), pick)
@@ -655,6 +740,12 @@ def build_parser():
         "with its predicted danger and executed label, for orders of the tries replayed offline "
         "(benchmarks/tools/ik_rankings.py)",
     )
+    p.add_argument(
+        "--posture-prior",
+        action="store_true",
+        help="[ours] the judge: one frozen DAN fitted on the geometric model and on another population's executed "
+        "reaching postures (--prior-arms arms x --targets targets x the 1 + --multistart candidates), recorded first",
+    )
     p.add_argument("--render", action="store_true", help="also render the two postures offscreen (MuJoCo)")
     return p
 
@@ -667,6 +758,10 @@ def parse_args(argv=None):
         p.error(f"--ramp {args.ramp:g} s must be <= --hold {args.hold:g} s (the hold includes the ramp)")
     if args.dan is not None and args.fleet_prior:
         p.error("--dan brings learned DANs: not with --fleet-prior (the frozen prior judges)")
+    if args.posture_prior and (args.dan is not None or args.fleet_prior):
+        p.error("--posture-prior is the judge: not with --dan or --fleet-prior (one judge per run)")
+    if args.posture_prior and args.multistart == 0:
+        p.error("--posture-prior records the multistart candidates of other arms: it needs --multistart K > 0")
     # flags that add variants of the ranked multistart tries
     for flag, given in (
         ("--avoid-grid", args.avoid_grid is not None),
@@ -699,9 +794,21 @@ def main(argv=None):
     geo = arm.geometric
     dt = arm.plant.dt
     sp = SafetyParams(f_thre=args.f_thre, f_fault=max(400.0, 2 * args.f_thre))
+    f_t = jnp.full((geo.n_muscles,), args.f_target, jnp.float32)
+    level1 = {"level1": "box", "target_slack": args.target_slack} if args.target_slack > 0 else {}
+    n_steps = int(round(args.hold / dt))
+    n_ramp = max(1, int(round(args.ramp / dt)))
+    # built once: the posture prior's recording compiles them for the test's shapes
+    executor = make_executor(arm, axes, f_t, sp, n_ramp, n_steps, n_ramp)
+    ms_solver = make_multistart(geo, f_t, ik.IKParams(d=args.d, **level1))
+    # (..., n) [rad] -> (..., m) [mm]: the postures' muscle lengths at f_target
+    lengths_mm = jax.jit(jnp.vectorize(lambda th: geo.muscle_length(th, f_t), signature="(n)->(m)"))
     timing = {}
     t0 = time.perf_counter()
-    variables, dan_info = get_dan(args, arm, models, axes, sp, saved)
+    if args.posture_prior:
+        variables, dan_info = posture_prior(args, arm, ms_solver, executor, f_t, lengths_mm)
+    else:
+        variables, dan_info = get_dan(args, arm, models, axes, sp, saved)
     timing["dan_s"] = time.perf_counter() - t0
 
     # Random reachable targets and random starts (the search for the paper's case too).
@@ -711,9 +818,7 @@ def main(argv=None):
     theta_goal = lo + jax.random.uniform(k_goal, (A, T, n)) * (hi - lo)
     theta0 = lo + jax.random.uniform(k_start, (A, T, n)) * (hi - lo)
     x_ref = jax.jit(jax.vmap(jax.vmap(geo.forward_kinematics)))(theta_goal)
-    f_t = jnp.full((geo.n_muscles,), args.f_target, jnp.float32)
 
-    level1 = {"level1": "box", "target_slack": args.target_slack} if args.target_slack > 0 else {}
     variants = (
         ["posture"] + ([] if args.no_gradient else ["gradient"]) + ([] if args.no_restarts else ["posture_restarts"])
     )
@@ -743,9 +848,6 @@ def main(argv=None):
     # Execute: plain first solution, every variant's final posture.
     first = infos["posture"].thetas[:, :, 0]
     final = {v: infos[v].thetas[np.arange(A)[:, None], np.arange(T)[None, :], infos[v].chosen] for v in infos}
-    n_steps = int(round(args.hold / dt))
-    n_ramp = max(1, int(round(args.ramp / dt)))
-    executor = make_executor(arm, axes, f_t, sp, n_ramp, n_steps, n_ramp)
     # Noise keys per group of postures, fixed by name, so adding a variant leaves the others' draws unchanged.
     k3 = jax.random.split(k_exec, A * 3 * T).reshape(A, 3, T)
     keys = {
@@ -874,7 +976,7 @@ def main(argv=None):
         ms_starts = jnp.concatenate(
             [theta0[:, :, None], search_starts(jax.random.fold_in(k_start, 1), args.multistart, lo, hi, (A, T, n))], 2
         )
-        th_ms, info_ms = make_multistart(geo, f_t, ik.IKParams(d=args.d, **level1))(variables, ms_starts, x_ref)
+        th_ms, info_ms = ms_solver(variables, ms_starts, x_ref)
         info_ms = jax.tree.map(np.asarray, jax.block_until_ready(info_ms))
         timing["solve_multistart_s"] = time.perf_counter() - t0  # incl. compile
         k_ms = jax.random.split(jax.random.fold_in(k_exec, 4), A * T).reshape(A, T)
@@ -926,8 +1028,6 @@ def main(argv=None):
             "farther than d from every posture that was dangerous when executed (the paper's avoidance postures "
             "applied to the choice among candidates)",
         }
-        # (..., n) [rad] -> (..., m) [mm]: the postures' muscle lengths at f_target
-        lengths_mm = jax.jit(jnp.vectorize(lambda th: geo.muscle_length(th, f_t), signature="(n)->(m)"))
         # (name, avoid, embed, rule) of each run of ranked_tries
         ranked_variants = [("multistart_executed", None, None, "judge"), ("multistart_avoiding", args.d, None, "judge")]
         if args.rank_baselines:

@@ -259,6 +259,17 @@ def test_ik_with_learned_dans_takes_no_prior(capsys, tmp_path):
     assert args.fleet_prior and (args.prior_arms, args.prior_seconds) == (16, 10.0)
 
 
+def test_ik_posture_prior_is_the_only_judge(capsys, tmp_path):
+    """prioritized_ik: --posture-prior beside --fleet-prior or --dan, or without --multistart, is refused."""
+    ik = _load("examples/prioritized_ik.py")
+    (tmp_path / "step_100").mkdir()
+    assert "--posture-prior" in _refused(ik, ["--posture-prior", "--fleet-prior", "--multistart", "4"], capsys)
+    assert "--posture-prior" in _refused(ik, ["--posture-prior", "--dan", str(tmp_path), "--multistart", "4"], capsys)
+    assert "--multistart" in _refused(ik, ["--posture-prior"], capsys)
+    args = ik.parse_args(["--posture-prior", "--multistart", "4", "--prior-arms", "8"])
+    assert args.posture_prior and args.prior_arms == 8
+
+
 def test_ik_avoid_grid_needs_the_ranked_tries(capsys):
     """prioritized_ik: --avoid-grid(-mm) without --multistart or with --exec-resolves 0 is refused."""
     ik = _load("examples/prioritized_ik.py")

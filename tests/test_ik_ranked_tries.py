@@ -94,6 +94,30 @@ def test_farthest_rule_tries_away_from_the_dangerous_postures(ranked_tries):
     assert len(calls) == 1
 
 
+def test_danger_weight_trades_distance_against_the_judge(ranked_tries):
+    """rule="farthest" with danger_weight: a far candidate the judge finds dangerous waits for a near safe one."""
+    info, _, _, dangerous = _case()
+    info.thetas[..., 1] *= 1e-3
+    info.thetas[0, 0, :, 0] = [0.0, 0.6, 0.1, 0.9]  # row 3 farthest and dangerous (> 0.8), row 1 safe
+    danger = lambda th: (th[..., 0] < 0.5) | (th[..., 0] > 0.8)  # noqa: E731
+
+    def executor(models, variables, theta, keys):
+        return {"danger_hold": danger(np.asarray(theta))}
+
+    info.p_all = np.zeros((1, 3, 4), np.float32)
+    info.p_all[0, 0] = [1.0, 0.0, 1.0, 1.0]  # the judge: only row 1 safe
+    far = ranked_tries(executor, None, None, info, None, dangerous, 3, rule="farthest")
+    traded = ranked_tries(executor, None, None, info, None, dangerous, 3, rule="farthest", danger_weight=1.0)
+    assert far["tries"][0, 0] == 2 and traded["tries"][0, 0] == 1  # 0.9 - 1.0 < 0.6 - 0.0
+    assert traded["safe"][0, 0] and traded["theta"][0, 0, 0] == np.float32(0.6)
+    info.p_all[0, 0, 1] = np.nan  # a non-finite prediction counts as dangerous, never as a pick
+    nan = ranked_tries(executor, None, None, info, None, dangerous, 1, rule="farthest", danger_weight=1.0)
+    assert nan["theta"][0, 0, 0] == np.float32(0.9)
+    for bad in ({"rule": "judge", "danger_weight": 1.0}, {"rule": "farthest", "danger_weight": -1.0}):
+        with pytest.raises(ValueError, match="danger_weight"):
+            ranked_tries(executor, None, None, info, None, dangerous, 3, **bad)
+
+
 def test_random_rule_tries_only_reaching_candidates(ranked_tries):
     """rule="random" shuffles the order, never tries row 0 or a candidate that misses, and is seeded."""
     info, executor, _, dangerous = _case()
@@ -104,6 +128,23 @@ def test_random_rule_tries_only_reaching_candidates(ranked_tries):
     assert runs[0]["tries"].tolist() == runs[1]["tries"].tolist()
     with pytest.raises(ValueError, match="rule"):
         ranked_tries(executor, None, None, info, None, dangerous, 3, rule="best")
+
+
+def test_posture_rows_label_every_reaching_candidate():
+    """posture_rows: each candidate executed with its pair's key; a missed target or a non-finite run is unusable."""
+    rows = load_script(ROOT / "examples" / "prioritized_ik.py").posture_rows
+    info, _, _, _ = _case()
+    seen = []
+
+    def executor(models, variables, theta, keys):
+        seen.append(keys)
+        theta = np.asarray(theta)
+        return {"danger_hold": theta[..., 0] < 0.5, "finite": theta[..., 1] != 2}  # row 2 "blew up"
+
+    usable, danger = rows(executor, None, None, info.thetas, info.ik_status, "pair keys")
+    assert usable.shape == danger.shape == (1, 3, 4) and seen == ["pair keys"] * 4
+    assert usable[0].tolist() == [[True, True, False, True], [True, False, False, True], [True, True, False, True]]
+    assert danger[0, 0].tolist() == [True, False, True, False]
 
 
 def test_relearn_reranks_between_tries(ranked_tries):

@@ -67,3 +67,42 @@ def test_without_the_search_the_candidates_set_what_is_fixable(tool, tmp_path):
     cands = tool.load(path)
     assert cands["safe_any"].tolist() == [[True, False, True]]
     assert tool.replay(cands, 3)["fixable"] == 1
+
+
+def test_replay_ranks_by_another_judges_p(tool, tmp_path):
+    """replay(p=...): the order follows the given danger, so a judge that ranks the safe row first needs one try."""
+    cands = tool.load(_file(tmp_path))
+    p = np.ones((1, 3, 4), np.float32)
+    p[0, 0, 1] = 0.0  # row 1 of pair 0 is safe
+    assert tool.replay(cands, 1)["made_safe"] == 0
+    assert tool.replay(cands, 1, p=p)["made_safe"] == 1
+
+
+def test_offline_judges_never_see_the_pair_they_rank(tool, tmp_path):
+    """Flipping one pair's labels leaves both offline judges' predictions for that pair unchanged."""
+    import jax.numpy as jnp
+
+    from dan_jax.params import FitParams, PretrainParams
+    from dan_jax.plant import GeometricModel
+
+    geo = GeometricModel(
+        jnp.full(2, -1.0), jnp.full(2, 1.0), lambda th, f: 300.0 + 20.0 * jnp.concatenate([th, -th]), 4, 2
+    )
+    rng = np.random.default_rng(0)
+    A, T, K = 2, 2, 3
+    thetas = rng.uniform(-1, 1, (A, T, K, 2)).astype(np.float32)
+    safe = thetas[..., 0] > 0  # (A, T, K)
+    cands = {
+        "thetas": thetas,
+        "candidate_safe": np.moveaxis(safe, -1, 0),
+        "ik_status": np.full((A, T, K), int(ik.Status.CONVERGED), np.int32),
+    }
+    small = {"fit_params": FitParams(epochs=2), "pretrain_params": PretrainParams(n_samples=200)}
+    base = tool.offline_judges(cands, geo, 10.0, **small)
+    flipped = dict(cands, candidate_safe=cands["candidate_safe"].copy())
+    flipped["candidate_safe"][:, 0, 0] ^= True  # arm 0, target 0
+    other = tool.offline_judges(flipped, geo, 10.0, **small)
+    for name in ("posture prior", "per-arm offline"):
+        assert base[name].shape == (A, T, K) and np.all((base[name] >= 0) & (base[name] <= 1))
+        np.testing.assert_array_equal(base[name][0, 0], other[name][0, 0])
+        assert not np.array_equal(base[name], other[name])  # the labels are used: elsewhere they change p

@@ -25,9 +25,10 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from dan_jax import cli
+from dan_jax import cli, ik
 from dan_jax.testing import load_script
 from sims import bench
+from sims import cli as sims_cli
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -68,15 +69,122 @@ def lookup_executor(cands: dict):
     return execute
 
 
-def replay(cands: dict, rounds: int, rule: str = "judge", avoid: float | None = None, seed: int = 0) -> dict:
-    """``ranked_tries`` with the candidates' own labels; counts over the dangerous first solutions."""
+def replay(
+    cands: dict,
+    rounds: int,
+    rule: str = "judge",
+    avoid: float | None = None,
+    seed: int = 0,
+    danger_weight: float = 0.0,
+    p: np.ndarray | None = None,
+) -> dict:
+    """``ranked_tries`` with the candidates' own labels; counts over the dangerous first solutions.
+
+    ``p`` (A, T, K): another judge's predicted danger of the candidates, in place of the
+    file's (its order follows, as ``ik.solve_multistart`` orders: reaching rows first,
+    least danger first).
+    """
     ranked_tries = _script().ranked_tries
-    info = SimpleNamespace(**{f: cands[f] for f in ("thetas", "order", "ik_status", "ee_all")})
+    info = SimpleNamespace(**{f: cands[f] for f in ("thetas", "order", "ik_status", "ee_all", "p_all")})
+    if p is not None:
+        reached = cands["ik_status"] != ik.Status.LEVEL1_INFEASIBLE
+        info.p_all = p
+        info.order = np.lexsort((np.where(np.isfinite(p), p, np.inf), ~reached), axis=-1).astype(np.int32)
     D = cands["dangerous_first"]
     rt = ranked_tries(
-        lookup_executor(cands), None, None, info, None, D, rounds, avoid=avoid, rule=rule, seed=seed, label=rule
+        lookup_executor(cands),
+        None,
+        None,
+        info,
+        None,
+        D,
+        rounds,
+        avoid=avoid,
+        rule=rule,
+        seed=seed,
+        label=rule,
+        danger_weight=danger_weight,
     )
     return summarize(cands, rt["safe"], rt["tries"])  # at most ``rounds`` tries each
+
+
+def offline_judges(cands: dict, geometric, f_target, fit_params=None, key=None, pretrain_params=None) -> dict:
+    """Two judges fitted on the file's own labels [ours, offline]: denominators for a learned judge.
+
+    Each candidate is judged at its muscle lengths ``geometric.muscle_length(theta,
+    f_target)`` [mm]; a label is 1 when the candidate was dangerous when executed (or did
+    not reach). Neither judge ever sees the labels of the pair it ranks:
+
+    - ``"posture prior"``: one DAN (:func:`dan_jax.pretrain.fleet_prior`) fitted on every
+      candidate of the *other* half of the arms (two folds): what a prior recorded from
+      other arms' executed reaching postures could know;
+    - ``"per-arm offline"``: that DAN fitted again, on each arm separately, to every
+      candidate of the arm's *other* half of targets (two folds; 8 K labelled postures
+      per target, more than a robot trying 3 would have): what a judge that knew the arm
+      well could rank.
+
+    ``fit_params`` / ``pretrain_params``: the prior's fit and geometric samples (defaults:
+    the fleet prior's). Returns ``{name: p (A, T, K)}``. Impure only in its cost (six fits,
+    about a minute on a 2-core CPU for 64 x 64 x 17 candidates).
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from dan_jax.params import FitParams, PretrainParams
+
+    fit_params = FitParams() if fit_params is None else fit_params
+    pretrain_params = PretrainParams() if pretrain_params is None else pretrain_params
+    key = jax.random.key(0) if key is None else key
+    thetas = cands["thetas"]
+    A, T, K, n = thetas.shape
+    f_t = jnp.broadcast_to(jnp.asarray(f_target, jnp.float32), (geometric.n_muscles,))
+    lengths = jax.jit(jax.vmap(lambda th: geometric.muscle_length(th, f_t)))
+    L = np.asarray(lengths(jnp.asarray(thetas.reshape(-1, n)))).reshape(A, T, K, -1)  # [mm]
+    y = (~np.moveaxis(cands["candidate_safe"], 0, -1)).astype(np.float32)
+    reached = cands["ik_status"] != ik.Status.LEVEL1_INFEASIBLE
+    prior_fit, fit_arm, predict = _fitters(geometric, fit_params, pretrain_params)
+    out = {"posture prior": np.zeros((A, T, K), np.float32), "per-arm offline": np.zeros((A, T, K), np.float32)}
+    arm_half = np.arange(A) >= A // 2
+    target_half = np.arange(T) >= T // 2
+    for a_fold in (False, True):
+        test_arms = arm_half == a_fold
+        train = (~test_arms)[:, None, None] & reached
+        k_prior, k_arm = jax.random.split(jax.random.fold_in(key, int(a_fold)))
+        v = prior_fit(k_prior, jnp.asarray(L[train]), jnp.asarray(y[train]))
+        vs = jax.tree.map(lambda x: jnp.broadcast_to(x, (A, *x.shape)), v)
+        p = np.asarray(predict(vs, jnp.asarray(L.reshape(A, T * K, -1)))).reshape(A, T, K)
+        out["posture prior"][test_arms] = p[test_arms]
+        for t_fold in (False, True):
+            test_t = target_half == t_fold
+            # an unreached candidate trains as a copy of its pair's first solution (shapes stay fixed under vmap)
+            Lt = np.where(reached[..., None], L, L[:, :, :1])[:, ~test_t].reshape(A, -1, L.shape[-1])
+            yt = np.where(reached, y, y[:, :, :1])[:, ~test_t].reshape(A, -1)
+            keys = jax.random.split(jax.random.fold_in(k_arm, int(t_fold)), A)
+            va = fit_arm(keys, v, jnp.asarray(Lt), jnp.asarray(yt))
+            pa = np.asarray(predict(va, jnp.asarray(L.reshape(A, T * K, -1)))).reshape(A, T, K)
+            sel = test_arms[:, None] & test_t[None, :]
+            out["per-arm offline"][sel] = pa[sel]
+    return out
+
+
+_FITTERS = {}  # compiled once per (geometric, fit_params, pretrain_params): the folds share shapes
+
+
+def _fitters(geometric, fit_params, pretrain_params):
+    """``(prior_fit(key, l, y) -> v, fit_arm(keys, v, l, y) -> per-arm v, predict(vs, l) -> p)``, jitted."""
+    import jax
+
+    from dan_jax import network, pretrain
+    from dan_jax.params import FitParams
+
+    key = (id(geometric), id(fit_params), id(pretrain_params))
+    if key not in _FITTERS:
+        prior_fit = jax.jit(lambda k, l, y: pretrain.fleet_prior(k, geometric, l, y, pretrain_params, fit_params)[0])
+        arm_params = FitParams(fit_params.learning_rate / 3, 64, 10)  # a few hundred rows per arm
+        fit_arm = jax.jit(jax.vmap(lambda k, v, l, y: pretrain.fit(k, v, l, y, arm_params)[0], (0, None, 0, 0)))
+        predict = jax.jit(jax.vmap(jax.vmap(network.predict, (None, 0)), (0, 0)))  # per-arm DANs, (A, rows, m)
+        _FITTERS[key] = (prior_fit, fit_arm, predict, (geometric, fit_params, pretrain_params))  # ids stay taken
+    return _FITTERS[key][:3]
 
 
 def summarize(cands: dict, safe, tries=None) -> dict:
@@ -108,6 +216,26 @@ def build_parser() -> cli.ArgumentParser:
         "--avoid", type=cli.nonnegative(10.0), nargs="+", default=[0.2], help="avoidance distances [rad] to replay"
     )
     p.add_argument("--seeds", type=cli.count(0, 1000), default=3, help="random orders to replay (seeds 0..N-1)")
+    p.add_argument(
+        "--weights",
+        type=cli.nonnegative(100.0),
+        nargs="+",
+        default=[],
+        metavar="RAD",
+        help="[ours] also farthest-first traded against the judge: distance [rad] minus W times p, for each W",
+    )
+    p.add_argument(
+        "--offline",
+        action="store_true",
+        help="[ours] also rank with two judges fitted on the file's labels, none on the pair it ranks: a posture "
+        "prior from the other half of the arms, and that prior fitted per arm on the arm's other targets",
+    )
+    p.add_argument(
+        "--f-target", type=cli.nonnegative(1e5), default=20.0, help="--offline: the run's target tension [N]"
+    )
+    p.add_argument(
+        "--model", type=sims_cli.model, default=None, help="--offline: the run's arm model (MJCF; default: built-in)"
+    )
     p.add_argument("--out", type=cli.out_dir(), default=None)
     return p
 
@@ -124,8 +252,19 @@ def main(argv=None):
     for d in args.avoid:
         rows[f"judge, avoid {d:g} rad (multistart_avoiding)"] = replay(cands, args.rounds, avoid=d)
     rows["farthest (multistart_farthest)"] = replay(cands, args.rounds, rule="farthest")
+    for w in args.weights:
+        rows[f"judge, farthest - {w:g} p"] = replay(cands, args.rounds, rule="farthest", danger_weight=w)
     for s in range(args.seeds):
         rows[f"random, seed {s} (multistart_random)"] = replay(cands, args.rounds, rule="random", seed=s)
+    if args.offline:
+        from sims import arm as arm_lib
+
+        for name, p in offline_judges(cands, arm_lib.make_arm(args.model).geometric, args.f_target).items():
+            rows[f"{name}"] = replay(cands, args.rounds, p=p)
+            for d in args.avoid:
+                rows[f"{name}, avoid {d:g} rad"] = replay(cands, args.rounds, avoid=d, p=p)
+            for w in args.weights:
+                rows[f"{name}, farthest - {w:g} p"] = replay(cands, args.rounds, rule="farthest", danger_weight=w, p=p)
     first = next(iter(rows.values()))
     print(
         f"{first['dangerous_first']} dangerous first solutions, {first['fixable']} fixable; within {args.rounds} tries:"
@@ -133,12 +272,17 @@ def main(argv=None):
     for name, r in rows.items():
         tries = f"  tries {r['tries_mean']:.2f}" if r.get("tries_mean") is not None else ""
         print(
-            f"  {name:48s} {r['made_safe_of_fixable']:4d} of the fixable ({r['made_safe_of_fixable_fraction']:.1%}){tries}"
+            f"  {name:52s} {r['made_safe_of_fixable']:4d} of the fixable ({r['made_safe_of_fixable_fraction']:.1%}){tries}"
         )
     if args.out is not None:
         if (Path(args.out) / "ik_rankings.json").exists():
             raise SystemExit(f"{args.out}/ik_rankings.json exists: choose another --out (nothing is overwritten)")
-        record = {"candidates": str(args.candidates), "rounds": args.rounds, "rows": rows}
+        record = {
+            "candidates": str(args.candidates),
+            "rounds": args.rounds,
+            "offline": {"f_target_N": args.f_target, "model": args.model or "built-in"} if args.offline else None,
+            "rows": rows,
+        }
         print(f"wrote {bench.write(args.out, 'ik_rankings.json', record)}")
 
 
