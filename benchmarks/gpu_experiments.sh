@@ -40,7 +40,8 @@
 # prioritized_ik_prior: prioritized_ik_posture judged by the frozen l fleet prior, recorded in the same process
 # (IK_AVOID="RAD ...": multistart_avoiding also at these distances, --avoid-grid; IK_BASELINES=1: the judge-free
 # orders of the tries too, --rank-baselines; IK_RELEARN=1: the judge trained on each arm's executions between tries,
-# --relearn);
+# --relearn; IK_POSTURE=1: judged by the posture prior instead, other arms' executed reaching postures, --posture-prior;
+# IK_SAVE=1: every candidate executed and saved for benchmarks/tools/ik_rankings.py, --save-candidates);
 # muscle_modification_own: the paper's method with DANs learned here (the paper's setting, whatever DAN says);
 # modification_prior: approach + slew 2 judged by the frozen l + tension fleet prior (no DAN=DIR needed), recorded
 # from PRIOR_ARMS (256) other arms x PRIOR_SECONDS (300): the recording's wall time follows its steps, not its arms.
@@ -136,8 +137,10 @@ for job in $JOBS; do
                        ${DAN_ARGS[@]+"${DAN_ARGS[@]}" --dan-arms 64 --f-thre 200} ${IKV[@]+"${IKV[@]}"} \
                        --chunk 500 --no-progress --out "$OUT/$job" ;;
     # [ours] the posture variants judged by the frozen l fleet prior (PRIOR_ARMS 1024 x PRIOR_SECONDS 75 other arms)
-    prioritized_ik_prior) run "$job" python examples/prioritized_ik.py --arms 64 --targets "${IK_TARGETS:-64}" --f-thre 200 \
-                       --fleet-prior --prior-arms "${PRIOR_ARMS:-1024}" --prior-seconds "${PRIOR_SECONDS:-75}" --no-gradient \
+    prioritized_ik_prior) IK_JUDGE=(--fleet-prior --prior-arms "${PRIOR_ARMS:-1024}" --prior-seconds "${PRIOR_SECONDS:-75}")
+                       [ -n "${IK_POSTURE:-}" ] && IK_JUDGE=(--posture-prior)
+                       run "$job" python examples/prioritized_ik.py --arms 64 --targets "${IK_TARGETS:-64}" --f-thre 200 \
+                       "${IK_JUDGE[@]}" ${IK_SAVE:+--save-candidates} --no-gradient \
                        --search-starts "${IK_SEARCH:-8}" --multistart "${IK_SEARCH:-8}" ${IK_AVOID:+--avoid-grid $IK_AVOID} \
                        ${IK_BASELINES:+--rank-baselines} ${IK_RELEARN:+--relearn} --chunk 500 --no-progress --out "$OUT/$job" ;;
     sweep) run "$job" python examples/sweep.py --arms 8 --seconds 300 --eval-seconds "${SWEEP_EVAL:-60}" --chunk 500 \
