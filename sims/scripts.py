@@ -319,6 +319,13 @@ def add_prior_args(p: argparse.ArgumentParser) -> None:
         default=None,
         help="robot time each prior arm records [s] (default: --seconds; rounded up to whole chunks)",
     )
+    p.add_argument(
+        "--prior-horizon",
+        type=cli.count(1, 250),
+        default=1,
+        help="[ours] a prior row is dangerous if the safety mechanism relaxes within this many control steps from "
+        "it (1: at its step, the paper's label; 10: a learned 80-ms look-ahead)",
+    )
 
 
 def fleet_prior(args, arm, params, chunk: int, tension: bool = False):
@@ -331,6 +338,7 @@ def fleet_prior(args, arm, params, chunk: int, tension: bool = False):
     from dan_jax.loop import LoopConfig
 
     n = args.prior_arms or args.arms
+    horizon = getattr(args, "prior_horizon", 1)
     dt = arm.plant.dt
     seconds = -(-int(round((args.prior_seconds or args.seconds) / dt)) // chunk) * chunk * dt  # whole chunks
     t0 = time.perf_counter()
@@ -349,7 +357,7 @@ def fleet_prior(args, arm, params, chunk: int, tension: bool = False):
         seconds,
         arm.plant.dt,
         chunk,
-        lambda r: _prior_rows(r, stride, tension),
+        lambda r: _prior_rows(r, stride, tension, horizon),
         progress=not args.no_progress,
     )
     ok = rec["ok"]
@@ -364,6 +372,7 @@ def fleet_prior(args, arm, params, chunk: int, tension: bool = False):
         "prior_arms": n,
         "prior_seconds": seconds,
         "prior_seed": other.seed,
+        "prior_horizon_steps": horizon,
         "prior_rows": int(ok.sum()),
         "prior_danger_fraction": float(p.mean()) if p.size else None,
         "prior_loss_last": float(loss[-1]),
@@ -373,14 +382,23 @@ def fleet_prior(args, arm, params, chunk: int, tension: bool = False):
     return v, facts
 
 
-def _prior_rows(r, stride: int, tension: bool) -> dict:
+def _prior_rows(r, stride: int, tension: bool, horizon: int = 1) -> dict:
     """Every ``stride``-th step of one recorded chunk: command, label, usable; with ``tension``
     also the reading of the step before (the DAN's tension input), so the rows start at the
-    chunk's second step and each pairs with a reading inside the chunk."""
+    chunk's second step and each pairs with a reading inside the chunk. ``horizon`` [ours]:
+    a row's label is the most dangerous of its step and the ``horizon - 1`` after it within
+    the chunk (faulted steps' labels ignored)."""
     ok = (r.fault == 0) & r.finite
+    label = r.label
+    if horizon > 1:  # fmax skips the NaN of faulted steps and of steps past the chunk's end
+        lab = jnp.where(ok, label, jnp.nan)
+        for k in range(1, horizon):
+            lab_k = jnp.pad(jnp.where(ok, label, jnp.nan)[:, k:], ((0, 0), (0, k)), constant_values=jnp.nan)
+            lab = jnp.fmax(lab, lab_k)
+        label = jnp.where(ok, lab, label)
     if not tension:
-        return dict(l=r.vectors["l_target"][:, ::stride], p=r.label[:, ::stride], ok=ok[:, ::stride])
-    l, p, ok_l = (a[:, 1::stride] for a in (r.vectors["l_target"], r.label, ok))
+        return dict(l=r.vectors["l_target"][:, ::stride], p=label[:, ::stride], ok=ok[:, ::stride])
+    l, p, ok_l = (a[:, 1::stride] for a in (r.vectors["l_target"], label, ok))
     n = l.shape[1]
     f, ok_f = r.vectors["tension"][:, ::stride][:, :n], r.finite[:, ::stride][:, :n]
     return dict(l=l, p=p, f=f, ok=ok_l & ok_f)

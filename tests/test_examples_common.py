@@ -83,3 +83,27 @@ def test_prior_rows_pair_each_command_with_the_reading_before_it():
     assert common._prior_rows(r, stride, tension=True)["ok"].tolist() == [[True, True], [True, False]]
     plain = common._prior_rows(r, stride, tension=False)
     assert set(plain) == {"l", "p", "ok"} and plain["l"][0, :, 0].tolist() == [1000.0, 1025.0]
+
+
+def test_prior_rows_horizon_labels_danger_ahead():
+    """--prior-horizon H: a row is dangerous if any of its step and the H - 1 after it is, faults skipped."""
+    from types import SimpleNamespace
+
+    A, T, stride = 1, 50, 25
+    label = np.zeros((A, T), np.float32)
+    label[0, 30] = 1.0  # danger 5 steps after the row at step 25
+    r = SimpleNamespace(
+        vectors={"l_target": np.zeros((A, T, 2), np.float32), "tension": np.zeros((A, T, 2), np.float32)},
+        label=label,
+        fault=np.zeros((A, T), np.int32),
+        finite=np.ones((A, T), bool),
+    )
+    assert np.asarray(common._prior_rows(r, stride, False)["p"]).tolist() == [[0.0, 0.0]]
+    assert np.asarray(common._prior_rows(r, stride, False, horizon=5)["p"]).tolist() == [[0.0, 0.0]]
+    assert np.asarray(common._prior_rows(r, stride, False, horizon=6)["p"]).tolist() == [[0.0, 1.0]]
+    r.fault[0, 30] = 1  # a faulted step's label is not danger ahead
+    assert np.asarray(common._prior_rows(r, stride, False, horizon=10)["p"]).tolist() == [[0.0, 0.0]]
+    r.fault[0, 30] = 0
+    assert np.asarray(common._prior_rows(r, stride, True, horizon=6)["p"]).tolist() == [[0.0, 1.0]]  # row at step 26
+    label[0, 49], label[0, 30] = 1.0, 0.0  # the chunk's last step
+    assert np.asarray(common._prior_rows(r, stride, False, horizon=40)["p"]).tolist() == [[0.0, 1.0]]  # past the end
