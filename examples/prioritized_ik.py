@@ -170,7 +170,7 @@ def posture_prior(args, arm, solver, executor, f_target, lengths_mm):
     x_ref = jax.jit(jax.vmap(jax.vmap(geo.forward_kinematics)))(lo + jax.random.uniform(k_goal, shape) * (hi - lo))
     starts = search_starts(k_start, 1 + args.multistart, lo, hi, shape)
     v0 = common.broadcast(network.init(jax.random.key(other.seed), geo.n_muscles), n)  # its p is not used
-    thetas, info = solver(v0, starts, x_ref)
+    _, info = solver(v0, starts, x_ref)
     keys = jax.random.split(k_exec, n * args.targets).reshape(n, args.targets)
     usable, danger = posture_rows(executor, models, v0, np.asarray(info.thetas), np.asarray(info.ik_status), keys)
     th = np.asarray(info.thetas)[usable]
