@@ -328,12 +328,13 @@ def ranked_tries(
     near = np.linalg.norm(ranked_f - thetas_f[:, :, :1], axis=-1)
     # every posture executed on each arm so far: the first solutions of all its pairs, then its tries
     seen_th, seen_d, seen_m = [thetas[:, :, 0]], [dangerous.copy()], [np.ones(dangerous.shape, bool)]
+    p_judge = np.asarray(info.p_all) if danger_weight else None  # the candidates' danger, unless relearn re-judges
     for r in range(min(rounds, rows.shape[-1])):
         go = pending & untried.any(-1)
         if not go.any():
             break
         rank = np.broadcast_to(np.arange(rows.shape[-1], dtype=np.float32), untried.shape)  # the judge's order
-        p = np.asarray(info.p_all) if danger_weight else None
+        p = p_judge
         if relearn is not None:  # the danger each candidate is predicted now
             p = np.asarray(relearn(np.stack(seen_th, 2), np.stack(seen_d, 2), np.stack(seen_m, 2)))
             rank = np.take_along_axis(p, rows, -1)
@@ -341,7 +342,7 @@ def ranked_tries(
         pick = np.argmin(score, -1)  # the best-ranked untried candidate
         if rule == "farthest":
             p_r = (
-                np.take_along_axis(np.where(np.isfinite(p), p, 1.0), rows, -1) if danger_weight else 0.0
+                np.take_along_axis(np.asarray(ik.avoid.judged(p)), rows, -1) if danger_weight else 0.0
             )  # NaN: dangerous
             trade = near - danger_weight * p_r
             pick = np.argmax(np.where(untried, trade, -np.inf), -1)
@@ -1004,16 +1005,9 @@ def main(argv=None):
         cand_safe = None
         if args.save_candidates:  # [ours] every candidate executed with the pair's key, as ranked_tries executes it
             t0 = time.perf_counter()
+            _, cand_danger = posture_rows(executor, models, variables, info_ms.thetas, info_ms.ik_status, keys["first"])
             reached_ms = info_ms.ik_status != ik.Status.LEVEL1_INFEASIBLE
-            cand_safe = np.stack(
-                [
-                    reached_ms[:, :, k]
-                    & ~np.asarray(
-                        executor(models, variables, jnp.asarray(info_ms.thetas[:, :, k]), keys["first"])["danger_hold"]
-                    )
-                    for k in range(info_ms.thetas.shape[2])
-                ]
-            )  # (1 + K, A, T)
+            cand_safe = np.moveaxis(reached_ms & ~cand_danger, -1, 0)  # (1 + K, A, T)
             timing["execute_candidates_s"] = time.perf_counter() - t0
         m = metrics["multistart"]
         print(

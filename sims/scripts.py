@@ -390,12 +390,10 @@ def _prior_rows(r, stride: int, tension: bool, horizon: int = 1) -> dict:
     the chunk (faulted steps' labels ignored)."""
     ok = (r.fault == 0) & r.finite
     label = r.label
-    if horizon > 1:  # fmax skips the NaN of faulted steps and of steps past the chunk's end
-        lab = jnp.where(ok, label, jnp.nan)
-        for k in range(1, horizon):
-            lab_k = jnp.pad(jnp.where(ok, label, jnp.nan)[:, k:], ((0, 0), (0, k)), constant_values=jnp.nan)
-            lab = jnp.fmax(lab, lab_k)
-        label = jnp.where(ok, lab, label)
+    if horizon > 1:  # the max over [t, t + horizon) within the chunk; faulted steps' labels left out
+        lab = jnp.where(ok, label, -jnp.inf)
+        ahead = jax.lax.reduce_window(lab, -jnp.inf, jax.lax.max, (1, horizon), (1, 1), ((0, 0), (0, horizon - 1)))
+        label = jnp.where(ok, ahead, label)
     if not tension:
         return dict(l=r.vectors["l_target"][:, ::stride], p=label[:, ::stride], ok=ok[:, ::stride])
     l, p, ok_l = (a[:, 1::stride] for a in (r.vectors["l_target"], label, ok))

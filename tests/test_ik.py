@@ -463,6 +463,14 @@ def test_multistart_order_ranks_rows_by_predicted_danger(multistart_case):
     assert order.tolist() == [1, 0, 2]  # rows 0 and 2 tie (the same posture): the lower row first
 
 
+def test_try_order_puts_reaching_rows_first_and_nan_as_danger():
+    """ik.try_order: reaching rows by danger (NaN counts as 1), then the rest by end-effector error."""
+    p = np.array([[0.5, np.nan, 0.9, 0.0, 0.2]], np.float32)
+    ee = np.array([[0.0, 0.0, 0.0, 0.3, 0.1]], np.float32)
+    reached = np.array([[True, True, True, False, False]])
+    assert np.asarray(ik.try_order(p, ee, reached)).tolist() == [[0, 2, 1, 4, 3]]
+
+
 def test_multistart_with_one_start_is_plain_ik(multistart_case):
     """With one start it returns that start's solution, flagged UNSAFE when the judge says so."""
     _, (_, many), (theta, info) = multistart_case

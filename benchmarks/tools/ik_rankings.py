@@ -81,15 +81,13 @@ def replay(
     """``ranked_tries`` with the candidates' own labels; counts over the dangerous first solutions.
 
     ``p`` (A, T, K): another judge's predicted danger of the candidates, in place of the
-    file's (its order follows, as ``ik.solve_multistart`` orders: reaching rows first,
-    least danger first).
+    file's (its order follows, :func:`dan_jax.ik.try_order`).
     """
     ranked_tries = _script().ranked_tries
     info = SimpleNamespace(**{f: cands[f] for f in ("thetas", "order", "ik_status", "ee_all", "p_all")})
     if p is not None:
         reached = cands["ik_status"] != ik.Status.LEVEL1_INFEASIBLE
-        info.p_all = p
-        info.order = np.lexsort((np.where(np.isfinite(p), p, np.inf), ~reached), axis=-1).astype(np.int32)
+        info.p_all, info.order = p, np.asarray(ik.try_order(p, cands["ee_all"], reached))
     D = cands["dangerous_first"]
     rt = ranked_tries(
         lookup_executor(cands),

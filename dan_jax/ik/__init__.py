@@ -131,7 +131,7 @@ from dan_jax.ik.avoid import _Tries as _Tries
 from dan_jax.ik.gauss_newton import IKInfo, Status, solve
 from dan_jax.ik.hierarchy import HierarchyInfo, solve_hierarchy
 from dan_jax.ik.hierarchy import _null_projector as _null_projector
-from dan_jax.ik.multistart import MultiStartInfo, solve_multistart
+from dan_jax.ik.multistart import MultiStartInfo, solve_multistart, try_order
 from dan_jax.ik.params import IKParams
 from dan_jax.ik.params import static as static
 from dan_jax.ik.tasks import Array as Array
@@ -158,4 +158,5 @@ __all__ = [
     "solve_hierarchy",
     "solve_multistart",
     "stack_tasks",
+    "try_order",
 ]

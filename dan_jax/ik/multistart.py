@@ -93,10 +93,7 @@ def solve_multistart(
 
     thetas, ps, ees, status = jax.vmap(one)(starts)
     reached = status != Status.LEVEL1_INFEASIBLE
-    score = jnp.where(reached, ps, 2.0 + jnp.where(jnp.isfinite(ees), ees, jnp.inf))
-    # A robot that can try a posture and check it (the safety mechanism relaxes on danger) tries
-    # the rows in this order; stable, so ties keep the lower row as ``chosen`` does.
-    order = jnp.argsort(score, stable=True).astype(jnp.int32)
+    order = try_order(ps, ees, reached)
     chosen = order[0]
     p_c = ps[chosen]
     out_status = jnp.where(
@@ -116,3 +113,15 @@ def solve_multistart(
         ik_status=status,
         order=order,
     )
+
+
+def try_order(p: Array, ee_error: Array, reached: Array) -> Array:
+    """(..., K) int32: the rows of ``p`` (..., K) from least to most predicted danger, the
+    reaching ones first, the others after them by end-effector error [m].
+
+    A robot that can try a posture and check it (the safety mechanism relaxes on danger)
+    tries the rows in this order (:attr:`MultiStartInfo.order`); stable, so ties keep the
+    lower row as ``chosen`` does; a non-finite ``p`` counts as danger (1).
+    """
+    score = jnp.where(reached, judged(p), 2.0 + jnp.where(jnp.isfinite(ee_error), ee_error, jnp.inf))
+    return jnp.argsort(score, axis=-1, stable=True).astype(jnp.int32)
