@@ -55,7 +55,8 @@
 # lengthened copies of a flagged current command to the candidates of every approach job (--n-relax K --relax MM).
 # THRESHOLD=paper|validation|tuned sets modification_prior's --threshold (tuned: the p_threshold of --tune-grid that
 # leaves the least danger on a third motion within 5 mm of lag, then the compared motion with it and with 0.1).
-# TUNE_GRID="P ..." sets its --tune-grid (default 0.01 0.02 0.05 0.1 0.2).
+# TUNE_GRID="P ..." sets its --tune-grid (default 0.01 0.02 0.05 0.1 0.2). PRIOR_LABEL=lookahead fits its prior to
+# the look-ahead's answers on the other arms' candidates instead of the safety labels (--prior-label lookahead).
 set -u
 OUT=${1:?usage: gpu_experiments.sh OUT [JOB ...]}
 shift
@@ -125,7 +126,8 @@ for job in $JOBS; do
     # [ours] modification judged by the frozen l + tension fleet prior (from 256 other arms x 300 s)
     modification_prior) run "$job" python examples/muscle_modification.py --arms 256 --seconds 300 --fleet-prior \
                        --prior-arms "${PRIOR_ARMS:-256}" --prior-seconds "${PRIOR_SECONDS:-300}" --dan-input length+tension --no-online --eval-seconds "${MOD_EVAL:-60}" --chunk 250 \
-                       --method approach --slew 2 ${RELAX_ARGS[@]+"${RELAX_ARGS[@]}"} ${THR_ARGS[@]+"${THR_ARGS[@]}"} --no-progress --out "$OUT/$job" ;;
+                       --method approach --slew 2 ${RELAX_ARGS[@]+"${RELAX_ARGS[@]}"} ${THR_ARGS[@]+"${THR_ARGS[@]}"} \
+                       ${PRIOR_LABEL:+--prior-label $PRIOR_LABEL} --no-progress --out "$OUT/$job" ;;
     online_learning_tension) run "$job" python examples/online_learning.py --arms 256 --seconds 300 --eval-seconds "${OL_EVAL:-60}" \
                        --dan-input length+tension --chunk 500 --no-progress --out "$OUT/$job" ;;
     # prioritized_ik runs every variant in one process; _posture (with the executed-feedback

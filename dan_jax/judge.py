@@ -17,6 +17,11 @@ The closed loop builds one per control step from what it knows at that step
   advanced by it (tested);
 * :func:`constant` — a fixed ``l -> p`` (a user's own model, a rule, a stand-in).
 
+:func:`lookahead_rows` [ours, simulation only] turns the look-ahead into training data: a
+motion whose every ``stride``-th step asks it about the candidates modification would
+weigh there, so a DAN can be fitted to the ceiling's answers (the distilled look-ahead,
+``examples/muscle_modification.py --prior-label lookahead``).
+
 A look-ahead judge is a step function (p in {0, 1}) with no useful gradient: use it
 with ``ModifyParams(method="approach")`` (candidates along the way to ``l_ref``) or
 ``"hold"``, not with the gradient line search.
@@ -38,7 +43,7 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 
-from dan_jax import loop, network, safety
+from dan_jax import loop, modify, network, safety
 from dan_jax.params import DANConfig
 
 Judge = Callable[[jax.Array], jax.Array]  # l (m,) [mm] -> p ()
@@ -92,3 +97,54 @@ def lookahead(plant, horizon: int = 10) -> Builder:
         return h
 
     return build
+
+
+def lookahead_rows(plant, geometric, horizon: int = 10, stride: int = 50, n_walk: int = 2):
+    """One arm's rollout whose every ``stride``-th step labels modification's candidates [ours].
+
+    ``rollout(state, model, params, n_steps) -> (state, rows)`` runs the loop of
+    ``LoopConfig(learn=False, dan_input="length+tension")`` (no modification; the state
+    needs a 2m-input DAN) and, at every ``stride``-th step, holds each candidate that
+    :func:`dan_jax.modify.modify` (``method="approach"``) would weigh there on a copy of
+    the arm for ``horizon`` steps (:func:`lookahead`, with the step's key, as
+    ``LoopConfig.judge`` calls it): ``l_ref``, the command already sent, ``n_walk``
+    random interior points of the walk between them, and the ``params.modify.n_relax``
+    lengthened copies (:func:`dan_jax.modify.approach_points`). The judge steps copies,
+    so the motion is the plain loop's.
+
+    ``rows`` (leading axis ``n_steps // stride``): ``l`` (K, m) [mm] the candidates,
+    ``f`` (m,) [N] the reading before the step (what a tension DAN sees beside each),
+    ``p`` (K,) the look-ahead's 0/1 labels, ``ok`` () the step was healthy. Rows from
+    other arms than those a DAN will judge make it a prior of the look-ahead's answers.
+    """
+    if not (isinstance(stride, int) and stride >= 1 and isinstance(n_walk, int) and n_walk >= 0):
+        raise ValueError(f"stride must be an int >= 1 and n_walk an int >= 0, got {stride!r}, {n_walk!r}")
+    from dan_jax.loop import LoopConfig  # the loop's config type, kept out of the module's names
+
+    step = loop.make_step(plant, geometric, LoopConfig(learn=False, record_vectors=True, dan_input="length+tension"))
+    look = lookahead(plant, horizon)
+
+    def rollout(state, model, params, n_steps: int):
+        if n_steps % stride:
+            raise ValueError(f"n_steps ({n_steps}) must be a multiple of stride ({stride})")
+        mp = params.modify
+        n_path = mp.n_iter + 1
+        walk = min(n_walk, max(n_path - 2, 0))
+
+        def plain(s, _):
+            return step(s, model, params)[0], None
+
+        def block(s, _):
+            s, _ = jax.lax.scan(plain, s, None, length=stride - 1)
+            new, rec = step(s, model, params)
+            pts = modify.approach_points(rec.vectors["l_ref"], s.l_sent, mp)
+            inner = 1 + jax.random.choice(jax.random.fold_in(s.key, 1), max(n_path - 2, 1), (walk,), replace=False)
+            idx = jnp.concatenate([jnp.array([n_path - 1, 0]), inner, jnp.arange(n_path, pts.shape[0])])
+            cands = pts[idx]
+            p = jax.vmap(look(s, model, params, s.key))(cands)
+            ok = (rec.fault == 0) & rec.finite & jnp.all(jnp.isfinite(s.f_last))
+            return new, dict(l=cands, f=s.f_last, p=p, ok=ok)
+
+        return jax.lax.scan(block, state, None, length=n_steps // stride)
+
+    return rollout

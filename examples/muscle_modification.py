@@ -11,6 +11,8 @@ on the steps it changed.
     python examples/muscle_modification.py --judge lookahead --method approach   # [ours] the ceiling
     python examples/muscle_modification.py --fleet-prior --dan-input length+tension --no-online \
         --method approach --slew 2 --n-relax 4       # [ours] the frozen l + tension fleet prior judges
+    python examples/muscle_modification.py --fleet-prior --prior-label lookahead --dan-input length+tension \
+        --no-online --method approach --slew 2 --n-relax 4   # [ours] the look-ahead distilled into that prior
 
 ``--n-relax K --relax MM`` [ours] (``ModifyParams.n_relax``, ``relax``): when the command
 already sent is itself flagged, the approach also tries it with every muscle lengthened
@@ -20,6 +22,12 @@ by up to ``MM`` mm in ``K`` steps, and sends the least-lengthened one judged saf
 by :func:`dan_jax.judge.lookahead`: each candidate command is held for ``--horizon``
 steps on a copy of the arm, and is dangerous if a tension would pass ``f_thre``. It is a
 0/1 judge without gradient, so it needs ``--method approach`` or ``hold``.
+
+``--prior-label lookahead`` [ours, simulation only] fits the fleet prior to the look-ahead's
+answers instead: on the prior's other arms, every 50th step's candidates of the approach
+(``l_ref``, the command sent, two points of the walk, the lengthened copies) are each
+held for ``--horizon`` steps on a copy of the arm (:func:`dan_jax.judge.lookahead_rows`),
+and the DAN learns which ones passed ``f_thre``: the ceiling's judge, distilled.
 
 ``--threshold validation`` [ours] sets each arm's ``p_threshold`` to the threshold of the
 grid at which its DAN's balanced accuracy is best on a third motion run without
@@ -98,7 +106,12 @@ def build_parser():
         default="dan",
         help="who judges modification's candidates: the DAN (the paper) or the simulation-only look-ahead [ours]",
     )
-    p.add_argument("--horizon", type=cli.count(1, 1000), default=10, help="--judge lookahead: control steps held")
+    p.add_argument(
+        "--horizon",
+        type=cli.count(1, 1000),
+        default=10,
+        help="--judge lookahead / --prior-label lookahead: control steps each candidate is held",
+    )
     p.add_argument(
         "--modify-slots",
         type=cli.count(0),
@@ -145,6 +158,14 @@ def build_parser():
     )
     common.add_prior_args(p)
     p.add_argument(
+        "--prior-label",
+        choices=["safety", "lookahead"],
+        default="safety",
+        help="with --fleet-prior: the prior's rows are the commands sent labelled by the safety mechanism (the "
+        "paper's label), or [ours, simulation only] lookahead: modification's candidates on the other arms' motion "
+        "labelled by the --horizon-step look-ahead judge (the ceiling's answers distilled into the DAN)",
+    )
+    p.add_argument(
         "--no-online",
         action="store_true",
         help="no learning run: modify with the initial DAN as it is (with --fleet-prior: the frozen prior, "
@@ -171,6 +192,13 @@ def parse_args(argv=None):
     if args.judge == "lookahead" and args.threshold != "paper":
         p.error(
             f"--threshold {args.threshold} chooses the DAN's threshold; the look-ahead judge has none (--judge dan)"
+        )
+    if args.prior_label == "lookahead" and (
+        not args.fleet_prior or args.method != "approach" or args.prior_horizon > 1
+    ):
+        p.error(
+            "--prior-label lookahead labels the candidates of --method approach for a --fleet-prior "
+            "(and is its own look-ahead: not with --prior-horizon)"
         )
     if args.dan is not None and (args.fleet_prior or args.no_online):
         p.error("--dan brings learned DANs: not with --fleet-prior or --no-online")

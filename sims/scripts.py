@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import os
 import time
 from pathlib import Path
@@ -301,6 +302,12 @@ def initial_dan(
 
 #: The fleet prior's arms are those of seed ``--seed + PRIOR_SEED_OFFSET``: never the arms learning.
 PRIOR_SEED_OFFSET = 7919
+#: [ours] a look-ahead-labelled prior (``--prior-label lookahead``) labels one step in this
+#: many (0.4 s apart, or the largest divisor of ``--chunk`` below: the look-ahead costs
+#: ``--horizon`` plant steps per candidate), with this many random points of the walk
+#: beside ``l_ref``, the command already sent and the lengthened copies
+LOOKAHEAD_STRIDE = 50
+LOOKAHEAD_WALK = 2
 
 
 def add_prior_args(p: argparse.ArgumentParser) -> None:
@@ -333,12 +340,16 @@ def fleet_prior(args, arm, params, chunk: int, tension: bool = False):
     :func:`dan_jax.pretrain.fleet_prior`, and with ``tension`` also
     :func:`dan_jax.pretrain.fleet_prior_tension` on the tension read before each command,
     a 2m-input DAN for ``--dan-input length+tension`` (impure: runs the loop, prints).
-    Returns ``(variables, facts)``."""
+    With ``args.prior_label == "lookahead"`` [ours] the rows are modification's candidates
+    on the other arms' motion labelled by the ``args.horizon``-step look-ahead
+    (:func:`dan_jax.judge.lookahead_rows`; the candidates follow ``params.modify``), not
+    the commands sent labelled by the safety mechanism. Returns ``(variables, facts)``."""
     from dan_jax import experiments, pretrain
     from dan_jax.loop import LoopConfig
 
     n = args.prior_arms or args.arms
     horizon = getattr(args, "prior_horizon", 1)
+    label = getattr(args, "prior_label", "safety")
     dt = arm.plant.dt
     seconds = -(-int(round((args.prior_seconds or args.seconds) / dt)) // chunk) * chunk * dt  # whole chunks
     t0 = time.perf_counter()
@@ -346,20 +357,42 @@ def fleet_prior(args, arm, params, chunk: int, tension: bool = False):
     other.__dict__.pop("population", None)
     _, models, axes = make_arms(other)
     geometric_dan, _ = initial_dan(arm, other.seed)
-    state = init_states(arm, broadcast(geometric_dan, n), models, axes, params, other.seed + 1, n)
-    stride = 25  # 0.2 s apart: consecutive 8-ms commands are nearly the same datum
-    fn = loop.batched_rollout(arm.plant, arm.geometric, LoopConfig(learn=False, record_vectors=True), model_axes=axes)
-    rec = experiments.record(
-        fn,
-        state,
-        models,
-        params,
-        seconds,
-        arm.plant.dt,
-        chunk,
-        lambda r: _prior_rows(r, stride, tension, horizon),
-        progress=not args.no_progress,
-    )
+    if label == "lookahead":  # [ours] modification's candidates labelled by the look-ahead judge
+        from dan_jax import judge, network
+
+        look_h = args.horizon
+        stride = math.gcd(chunk, LOOKAHEAD_STRIDE)
+        v_rec = broadcast(network.with_tension(geometric_dan), n)
+        state = init_states(arm, v_rec, models, axes, params, other.seed + 1, n)
+        rollout = judge.lookahead_rows(arm.plant, arm.geometric, look_h, stride, LOOKAHEAD_WALK)
+        fn = loop.Batched(rollout, model_axes=axes)
+        rec = experiments.record(
+            fn, state, models, params, seconds, dt, chunk, lambda r: r, progress=not args.no_progress
+        )
+        k = rec["l"].shape[2]  # candidates per labelled step
+        ok = np.repeat(rec["ok"][:, :, None], k, axis=2).reshape(-1)
+        m = rec["l"].shape[-1]
+        l_all = rec["l"].reshape(-1, m)
+        f_all = np.broadcast_to(rec["f"][:, :, None, :], rec["l"].shape).reshape(-1, m)
+        rec = {"l": l_all, "p": rec["p"].reshape(-1), "f": f_all, "ok": ok}
+    else:
+        look_h = None
+        state = init_states(arm, broadcast(geometric_dan, n), models, axes, params, other.seed + 1, n)
+        stride = 25  # 0.2 s apart: consecutive 8-ms commands are nearly the same datum
+        fn = loop.batched_rollout(
+            arm.plant, arm.geometric, LoopConfig(learn=False, record_vectors=True), model_axes=axes
+        )
+        rec = experiments.record(
+            fn,
+            state,
+            models,
+            params,
+            seconds,
+            arm.plant.dt,
+            chunk,
+            lambda r: _prior_rows(r, stride, tension, horizon),
+            progress=not args.no_progress,
+        )
     ok = rec["ok"]
     l, p = rec["l"][ok], rec["p"][ok]
     v, loss = jax.jit(lambda k: pretrain.fleet_prior(k, arm.geometric, l, p))(jax.random.key(other.seed + 1000))
@@ -373,6 +406,9 @@ def fleet_prior(args, arm, params, chunk: int, tension: bool = False):
         "prior_seconds": seconds,
         "prior_seed": other.seed,
         "prior_horizon_steps": horizon,
+        "prior_label": label,
+        "prior_lookahead_horizon_steps": look_h,
+        "prior_stride_steps": stride,
         "prior_rows": int(ok.sum()),
         "prior_danger_fraction": float(p.mean()) if p.size else None,
         "prior_loss_last": float(loss[-1]),

@@ -379,3 +379,14 @@ def test_fitted_durations_are_whole_chunks_for_any_lengths():
         assert d.snapshots[0] == 0.0 and d.snapshots[-1] == d.seconds
 
     check()
+
+
+def test_lookahead_prior_labels_the_approachs_candidates_for_a_fleet_prior(capsys):
+    """--prior-label lookahead without --fleet-prior, with another method or with --prior-horizon is refused."""
+    mm = _load("examples/muscle_modification.py")
+    ok = ["--prior-label", "lookahead", "--fleet-prior", "--method", "approach"]
+    assert "--prior-label lookahead" in _refused(mm, ["--prior-label", "lookahead", "--method", "approach"], capsys)
+    assert "--method approach" in _refused(mm, [*ok[:3], "--method", "hold"], capsys)
+    assert "--prior-horizon" in _refused(mm, [*ok, "--prior-horizon", "5"], capsys)
+    args = mm.parse_args([*ok, "--horizon", "8"])
+    assert (args.prior_label, args.horizon) == ("lookahead", 8)

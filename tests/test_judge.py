@@ -141,3 +141,63 @@ def test_judge_needs_length_space_modification():
         LoopConfig(judge=judge.dan())
     with pytest.raises(ValueError, match="judge"):
         LoopConfig(modify=True, modify_space="joint", judge=judge.dan())
+
+
+@pytest.fixture(scope="module")
+def rows_case():
+    """Four toy arms pressing the wall, a 2m-input DAN, and the look-ahead rows of 30 x 10 steps."""
+    from dan_jax import CommandParams
+
+    models = tp.models(jax.random.key(1), 4)
+    models["limit"] = jnp.tile(jnp.array([0.45, 1.3]), (4, 1))
+    v = network.with_tension(network.init(jax.random.key(0), tp.M))
+    params = LoopParams(commands=CommandParams(period=0.4), modify=ModifyParams(method="approach", n_iter=6, n_relax=2))
+    keys = jax.random.split(jax.random.key(5), 4)
+    state = jax.vmap(lambda k, m: loop.init(k, tp.PLANT, GEO, v, m, params))(keys, models)
+    stride, horizon = 10, 4
+    rollout = judge.lookahead_rows(tp.PLANT, GEO, horizon=horizon, stride=stride, n_walk=2)
+    fn = loop.Batched(rollout)
+    end, rows = fn(state, models, params, 30 * stride)
+    return models, params, state, stride, horizon, end, rows
+
+
+def test_lookahead_rows_leave_the_motion_the_plain_loops(rows_case):
+    """Asking the look-ahead at every stride-th step does not change the motion: the end state is the plain loop's."""
+    from dan_jax.loop import LoopConfig
+
+    models, params, state, stride, _, end, _ = rows_case
+    config = LoopConfig(learn=False, record_vectors=True, dan_input="length+tension")
+    plain = jax.jit(jax.vmap(loop.make_rollout(tp.PLANT, GEO, config), in_axes=(0, 0, None, None)), static_argnums=3)
+    tp.assert_trees_equal(plain(state, models, params, 30 * stride)[0], end)
+
+
+def test_lookahead_rows_are_the_judges_answers_on_modifications_candidates(rows_case):
+    """Each row holds l_ref, the command sent, 2 walk points and the lengthened copies, labelled as lookahead would."""
+    from dan_jax.loop import LoopConfig
+
+    models, params, state, stride, horizon, _, rows = rows_case
+    assert rows["l"].shape == (4, 30, 2 + 2 + 2, tp.M) and rows["p"].shape == (4, 30, 6)
+    config = LoopConfig(learn=False, record_vectors=True, dan_input="length+tension")
+    pre = jax.jit(jax.vmap(loop.make_rollout(tp.PLANT, GEO, config), in_axes=(0, 0, None, None)), static_argnums=3)
+    s, rec = pre(state, models, params, stride)  # the labelled step is the stride-th: its state is after stride - 1
+    s_before = pre(state, models, params, stride - 1)[0]
+    l_ref = rec.vectors["l_ref"][:, -1]
+    np.testing.assert_allclose(rows["l"][:, 0, 0], l_ref, rtol=1e-6)
+    np.testing.assert_allclose(rows["l"][:, 0, 1], s_before.l_sent, rtol=1e-6)
+    np.testing.assert_allclose(rows["l"][:, 0, -1], s_before.l_sent + params.modify.relax, rtol=1e-6)
+    np.testing.assert_array_equal(rows["f"][:, 0], s_before.f_last)
+    look = judge.lookahead(tp.PLANT, horizon)
+    for a in range(4):
+        sa, ma = jax.tree.map(lambda x: x[a], (s_before, models))
+        p = jax.vmap(look(sa, ma, params, sa.key))(rows["l"][a, 0])
+        np.testing.assert_array_equal(np.asarray(p), np.asarray(rows["p"][a, 0]))
+    assert float(np.asarray(rows["p"]).max()) == 1.0 and float(np.asarray(rows["p"]).min()) == 0.0  # both answers
+    assert bool(np.asarray(rows["ok"]).all())
+
+
+def test_lookahead_rows_refuse_a_bad_stride():
+    """A stride or walk count that is not a non-negative int is refused when the rollout is made."""
+    with pytest.raises(ValueError, match="stride"):
+        judge.lookahead_rows(tp.PLANT, GEO, stride=0)
+    with pytest.raises(ValueError, match="n_walk"):
+        judge.lookahead_rows(tp.PLANT, GEO, n_walk=-1)
