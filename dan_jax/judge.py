@@ -47,6 +47,7 @@ from dan_jax import loop, modify, network, safety
 from dan_jax.params import DANConfig
 
 Judge = Callable[[jax.Array], jax.Array]  # l (m,) [mm] -> p ()
+_FRESH = 0x5EED  # lookahead(noise="fresh") folds this into the loop's key: a draw the arm never sees
 Builder = Callable  # (loop_state, model, loop_params, key) -> Judge
 
 
@@ -68,21 +69,26 @@ def constant(fn: Judge) -> Builder:
     return lambda state, model, params, key: fn
 
 
-def lookahead(plant, horizon: int = 10) -> Builder:
+def lookahead(plant, horizon: int = 10, noise: str = "replay") -> Builder:
     """Simulation-only ceiling [ours]: would holding ``l`` for ``horizon`` steps pass ``f_thre``?
 
     Each call steps a *copy* of the plant and safety state (``horizon`` control periods
-    of ``plant.step``, the relaxation applied as the loop applies it). Given the loop's
-    key (as ``LoopConfig.judge`` gives it), it replays the plant noise the arm will see on
-    those steps (:func:`dan_jax.loop.plant_keys`); every candidate sees the same noise.
-    ``p`` is 1 if any measured tension exceeds ``params.safety.f_thre`` (or is non-finite)
-    on any of those steps, else 0. Cost: ``horizon`` plant steps per candidate.
+    of ``plant.step``, the relaxation applied as the loop applies it). With
+    ``noise="replay"`` and the loop's key (as ``LoopConfig.judge`` gives it), it replays
+    the plant noise the arm will see on those steps (:func:`dan_jax.loop.plant_keys`): a
+    clairvoyant judge. ``noise="fresh"`` draws other noise instead (keys folded from the
+    loop's, never the arm's own): a judge that knows the arm but not its future noise.
+    Every candidate sees the same noise. ``p`` is 1 if any measured tension exceeds
+    ``params.safety.f_thre`` (or is non-finite) on any of those steps, else 0. Cost:
+    ``horizon`` plant steps per candidate.
     """
     if not isinstance(horizon, int) or horizon < 1:
         raise ValueError(f"horizon must be an int >= 1 (control steps), got {horizon!r}")
+    if noise not in ("replay", "fresh"):
+        raise ValueError(f"noise must be 'replay' or 'fresh', got {noise!r}")
 
     def build(state, model, params, key) -> Judge:
-        keys = loop.plant_keys(key, horizon)
+        keys = loop.plant_keys(key if noise == "replay" else jax.random.fold_in(key, _FRESH), horizon)
 
         def h(l):
             def body(carry, k):

@@ -113,6 +113,13 @@ def build_parser():
         help="--judge lookahead / --prior-label lookahead: control steps each candidate is held",
     )
     p.add_argument(
+        "--lookahead-noise",
+        choices=["replay", "fresh"],
+        default="replay",
+        help="--judge lookahead: replay the plant noise the arm will see (clairvoyant, the ceiling) or [ours] draw "
+        "fresh noise (a judge that knows the arm but not its future noise)",
+    )
+    p.add_argument(
         "--modify-slots",
         type=cli.count(0),
         default=0,
@@ -193,6 +200,8 @@ def parse_args(argv=None):
         p.error(
             f"--threshold {args.threshold} chooses the DAN's threshold; the look-ahead judge has none (--judge dan)"
         )
+    if args.lookahead_noise != "replay" and args.judge != "lookahead":
+        p.error("--lookahead-noise sets the look-ahead judge's noise: use it with --judge lookahead")
     if args.prior_label == "lookahead" and (
         not args.fleet_prior or args.method != "approach" or args.prior_horizon > 1
     ):
@@ -316,6 +325,7 @@ def main(argv=None):
             "online": not args.no_online and saved is None,
             **prior_facts,
             "horizon": args.horizon if args.judge == "lookahead" else None,
+            "lookahead_noise": args.lookahead_noise if args.judge == "lookahead" else None,
             "modify_slots": min(args.modify_slots, args.arms),
             "slew_mm_per_step": args.slew if np.isfinite(args.slew) else None,
             "n_relax": args.n_relax,
@@ -355,7 +365,9 @@ def motion_config(args, arm, modify: bool) -> LoopConfig:
         modify=modify,
         record_vectors=True,
         modify_space=args.modify_space,
-        judge=judge.lookahead(arm.plant, args.horizon) if modify and args.judge == "lookahead" else None,
+        judge=judge.lookahead(arm.plant, args.horizon, args.lookahead_noise)
+        if modify and args.judge == "lookahead"
+        else None,
         dan_input=args.dan_input,
         modify_slots=min(args.modify_slots, args.arms) if modify else 0,
     )

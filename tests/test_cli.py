@@ -390,3 +390,11 @@ def test_lookahead_prior_labels_the_approachs_candidates_for_a_fleet_prior(capsy
     assert "--prior-horizon" in _refused(mm, [*ok, "--prior-horizon", "5"], capsys)
     args = mm.parse_args([*ok, "--horizon", "8"])
     assert (args.prior_label, args.horizon) == ("lookahead", 8)
+
+
+def test_lookahead_noise_belongs_to_the_lookahead_judge(capsys):
+    """--lookahead-noise fresh without --judge lookahead is refused; with it, it is kept."""
+    mm = _load("examples/muscle_modification.py")
+    assert "--judge lookahead" in _refused(mm, ["--lookahead-noise", "fresh"], capsys)
+    args = mm.parse_args(["--judge", "lookahead", "--method", "approach", "--lookahead-noise", "fresh"])
+    assert args.lookahead_noise == "fresh"

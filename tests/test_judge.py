@@ -84,9 +84,30 @@ def test_every_judge_plugs_into_ik(pressed):
 
 
 def test_lookahead_horizon_is_checked():
-    """A horizon that is not a positive int is refused when the judge is made."""
+    """A horizon that is not a positive int, or an unknown noise mode, is refused when the judge is made."""
     with pytest.raises(ValueError, match="horizon"):
         judge.lookahead(tp.PLANT, horizon=0)
+    with pytest.raises(ValueError, match="noise"):
+        judge.lookahead(tp.PLANT, noise="none")
+
+
+def test_fresh_noise_lookahead_sees_other_noise_than_the_arms(pressed):
+    """noise='fresh' answers as 'replay' on a noise-free arm, and on a noisy one holds the command through other noise."""
+    model, state, safe, into_wall = pressed
+    key = jax.random.key(2)
+    for l in (safe, into_wall):
+        a = judge.lookahead(tp.PLANT, horizon=20)(state, model, PARAMS, key)(l)
+        b = judge.lookahead(tp.PLANT, horizon=20, noise="fresh")(state, model, PARAMS, key)(l)
+        assert float(a) == float(b)
+    noisy = {**model, "noise": jnp.asarray(1.0)}
+
+    def reading(noise):  # the first tension the judge's copy measures for the safe command
+        keys = loop.plant_keys(key if noise == "replay" else jax.random.fold_in(key, judge._FRESH), 1)
+        return tp.PLANT.step(keys[0], safe, state.plant, noisy)[1].tension
+
+    seen = tp.PLANT.step(loop.plant_keys(key, 1)[0], safe, state.plant, noisy)[1].tension  # what the arm reads
+    np.testing.assert_array_equal(reading("replay"), seen)
+    assert not np.allclose(reading("fresh"), seen)
 
 
 @pytest.fixture(scope="module")
