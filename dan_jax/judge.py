@@ -125,9 +125,8 @@ def lookahead_rows(plant, geometric, horizon: int = 10, stride: int = 50, n_walk
     """
     if not (isinstance(stride, int) and stride >= 1 and isinstance(n_walk, int) and n_walk >= 0):
         raise ValueError(f"stride must be an int >= 1 and n_walk an int >= 0, got {stride!r}, {n_walk!r}")
-    from dan_jax.loop import LoopConfig  # the loop's config type, kept out of the module's names
-
-    step = loop.make_step(plant, geometric, LoopConfig(learn=False, record_vectors=True, dan_input="length+tension"))
+    config = loop.LoopConfig(learn=False, record_vectors=True, dan_input="length+tension")
+    step = loop.make_step(plant, geometric, config)
     look = lookahead(plant, horizon)
 
     def rollout(state, model, params, n_steps: int):
