@@ -369,12 +369,7 @@ def fleet_prior(args, arm, params, chunk: int, tension: bool = False):
         rec = experiments.record(
             fn, state, models, params, seconds, dt, chunk, lambda r: r, progress=not args.no_progress
         )
-        k = rec["l"].shape[2]  # candidates per labelled step
-        ok = np.repeat(rec["ok"][:, :, None], k, axis=2).reshape(-1)
-        m = rec["l"].shape[-1]
-        l_all = rec["l"].reshape(-1, m)
-        f_all = np.broadcast_to(rec["f"][:, :, None, :], rec["l"].shape).reshape(-1, m)
-        rec = {"l": l_all, "p": rec["p"].reshape(-1), "f": f_all, "ok": ok}
+        rec = _candidate_rows(rec)
     else:
         look_h = None
         state = init_states(arm, broadcast(geometric_dan, n), models, axes, params, other.seed + 1, n)
@@ -436,6 +431,19 @@ def _prior_rows(r, stride: int, tension: bool, horizon: int = 1) -> dict:
     n = l.shape[1]
     f, ok_f = r.vectors["tension"][:, ::stride][:, :n], r.finite[:, ::stride][:, :n]
     return dict(l=l, p=p, f=f, ok=ok_l & ok_f)
+
+
+def _candidate_rows(rec: dict) -> dict:
+    """:func:`dan_jax.judge.lookahead_rows`' records (arms, steps, K candidates, ...) as flat
+    rows: each candidate ``l`` with its step's reading ``f`` beside it, its label ``p``,
+    and its step's ``ok``."""
+    shape = rec["l"].shape  # (A, S, K, m)
+    return {
+        "l": rec["l"].reshape(-1, shape[-1]),
+        "p": rec["p"].reshape(-1),
+        "f": np.broadcast_to(rec["f"][:, :, None, :], shape).reshape(-1, shape[-1]),
+        "ok": np.broadcast_to(rec["ok"][:, :, None], shape[:3]).reshape(-1),
+    }
 
 
 def broadcast(tree, n: int):

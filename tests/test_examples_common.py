@@ -107,3 +107,20 @@ def test_prior_rows_horizon_labels_danger_ahead():
     assert np.asarray(common._prior_rows(r, stride, True, horizon=6)["p"]).tolist() == [[0.0, 1.0]]  # row at step 26
     label[0, 49], label[0, 30] = 1.0, 0.0  # the chunk's last step
     assert np.asarray(common._prior_rows(r, stride, False, horizon=40)["p"]).tolist() == [[0.0, 1.0]]  # past the end
+
+
+def test_candidate_rows_pair_each_candidate_with_its_steps_reading():
+    """--prior-label lookahead: every candidate row carries its step's tension and health, in order."""
+    A, S, K, m = 2, 3, 4, 2
+    step = np.arange(A * S, dtype=np.float32).reshape(A, S)
+    rec = {
+        "l": np.broadcast_to(step[:, :, None, None] * 10 + np.arange(K)[None, None, :, None], (A, S, K, m)),
+        "p": np.broadcast_to(np.arange(K, dtype=np.float32), (A, S, K)),
+        "f": np.broadcast_to(step[:, :, None], (A, S, m)),
+        "ok": step != 4,
+    }
+    rows = common._candidate_rows(rec)
+    assert rows["l"].shape == (A * S * K, m) and rows["f"].shape == (A * S * K, m)
+    np.testing.assert_array_equal(rows["l"][:, 0] // 10, rows["f"][:, 0])  # the candidate's own step's reading
+    np.testing.assert_array_equal(rows["p"][:K], np.arange(K))
+    assert rows["ok"].sum() == (A * S - 1) * K and not rows["ok"][4 * K : 5 * K].any()
