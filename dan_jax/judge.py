@@ -47,8 +47,8 @@ from dan_jax import loop, modify, network, safety
 from dan_jax.params import DANConfig
 
 Judge = Callable[[jax.Array], jax.Array]  # l (m,) [mm] -> p ()
-_FRESH = 0x5EED  # lookahead(noise="fresh") folds this into the loop's key: a draw the arm never sees
 Builder = Callable  # (loop_state, model, loop_params, key) -> Judge
+_FRESH = 0x5EED  # lookahead(noise="fresh") folds this into the loop's key: a draw the arm never sees
 
 
 def dan(config: DANConfig = DANConfig()) -> Builder:

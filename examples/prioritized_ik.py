@@ -165,7 +165,7 @@ def posture_prior(args, arm, solver, executor, f_target, lengths_mm):
     _, models, _ = common.make_arms(other, max_batch=3 * n * args.targets)
     geo = arm.geometric
     lo, hi = jnp.asarray(geo.joint_lower), jnp.asarray(geo.joint_upper)
-    k_goal, k_start, k_exec = jax.random.split(jax.random.key(other.seed + 7), 3)
+    k_goal, k_start, k_exec = run_keys(other.seed)
     shape = (n, args.targets, geo.n_joints)
     x_ref = jax.jit(jax.vmap(jax.vmap(geo.forward_kinematics)))(lo + jax.random.uniform(k_goal, shape) * (hi - lo))
     starts = search_starts(k_start, 1 + args.multistart, lo, hi, shape)
@@ -194,6 +194,23 @@ def posture_prior(args, arm, solver, executor, f_target, lengths_mm):
         f"{facts['prior_rows']} rows ({facts['prior_danger_fraction']:.3f} dangerous), {facts['prior_wall_s']:.0f} s"
     )
     return common.broadcast(v, args.arms), facts
+
+
+def run_keys(seed: int):
+    """``(k_goal, k_start, k_exec)``: the keys of a run of ``--seed seed`` for its targets, starts and executions."""
+    return jax.random.split(jax.random.key(seed + 7), 3)
+
+
+def execution_keys(k_exec, A: int, T: int) -> dict:
+    """(A, T) noise keys per group of executed postures, fixed by name so that adding a variant
+    leaves the others' draws unchanged; ``"first"`` also executes every multistart candidate."""
+    k3 = jax.random.split(k_exec, A * 3 * T).reshape(A, 3, T)
+    return {
+        "first": k3[:, 0],
+        "posture": k3[:, 1],
+        "gradient": k3[:, 2],
+        "posture_restarts": jax.random.split(jax.random.fold_in(k_exec, 3), A * T).reshape(A, T),
+    }
 
 
 def posture_rows(executor, models, variables, thetas, ik_status, keys):
@@ -815,7 +832,7 @@ def main(argv=None):
     # Random reachable targets and random starts (the search for the paper's case too).
     A, T, n = args.arms, args.targets, geo.n_joints
     lo, hi = jnp.asarray(geo.joint_lower), jnp.asarray(geo.joint_upper)
-    k_goal, k_start, k_exec = jax.random.split(jax.random.key(args.seed + 7), 3)
+    k_goal, k_start, k_exec = run_keys(args.seed)
     theta_goal = lo + jax.random.uniform(k_goal, (A, T, n)) * (hi - lo)
     theta0 = lo + jax.random.uniform(k_start, (A, T, n)) * (hi - lo)
     x_ref = jax.jit(jax.vmap(jax.vmap(geo.forward_kinematics)))(theta_goal)
@@ -849,14 +866,7 @@ def main(argv=None):
     # Execute: plain first solution, every variant's final posture.
     first = infos["posture"].thetas[:, :, 0]
     final = {v: infos[v].thetas[np.arange(A)[:, None], np.arange(T)[None, :], infos[v].chosen] for v in infos}
-    # Noise keys per group of postures, fixed by name, so adding a variant leaves the others' draws unchanged.
-    k3 = jax.random.split(k_exec, A * 3 * T).reshape(A, 3, T)
-    keys = {
-        "first": k3[:, 0],
-        "posture": k3[:, 1],
-        "gradient": k3[:, 2],
-        "posture_restarts": jax.random.split(jax.random.fold_in(k_exec, 3), A * T).reshape(A, T),
-    }
+    keys = execution_keys(k_exec, A, T)
     t0 = time.perf_counter()
     # T postures per arm per call: the one shape every later stage executes, so one compile.
     groups = {"first": first, **final}

@@ -365,29 +365,17 @@ def fleet_prior(args, arm, params, chunk: int, tension: bool = False):
         v_rec = broadcast(network.with_tension(geometric_dan), n)
         state = init_states(arm, v_rec, models, axes, params, other.seed + 1, n)
         rollout = judge.lookahead_rows(arm.plant, arm.geometric, look_h, stride, LOOKAHEAD_WALK)
-        fn = loop.Batched(rollout, model_axes=axes)
-        rec = experiments.record(
-            fn, state, models, params, seconds, dt, chunk, lambda r: r, progress=not args.no_progress
-        )
-        rec = _candidate_rows(rec)
+        fn, select = loop.Batched(rollout, model_axes=axes), lambda r: r
     else:
         look_h = None
         state = init_states(arm, broadcast(geometric_dan, n), models, axes, params, other.seed + 1, n)
         stride = 25  # 0.2 s apart: consecutive 8-ms commands are nearly the same datum
-        fn = loop.batched_rollout(
-            arm.plant, arm.geometric, LoopConfig(learn=False, record_vectors=True), model_axes=axes
-        )
-        rec = experiments.record(
-            fn,
-            state,
-            models,
-            params,
-            seconds,
-            arm.plant.dt,
-            chunk,
-            lambda r: _prior_rows(r, stride, tension, horizon),
-            progress=not args.no_progress,
-        )
+        config = LoopConfig(learn=False, record_vectors=True)
+        fn = loop.batched_rollout(arm.plant, arm.geometric, config, model_axes=axes)
+        select = lambda r: _prior_rows(r, stride, tension, horizon)  # noqa: E731
+    rec = experiments.record(fn, state, models, params, seconds, dt, chunk, select, progress=not args.no_progress)
+    if label == "lookahead":
+        rec = _candidate_rows(rec)
     ok = rec["ok"]
     l, p = rec["l"][ok], rec["p"][ok]
     v, loss = jax.jit(lambda k: pretrain.fleet_prior(k, arm.geometric, l, p))(jax.random.key(other.seed + 1000))

@@ -92,22 +92,28 @@ def test_lookahead_horizon_is_checked():
 
 
 def test_fresh_noise_lookahead_sees_other_noise_than_the_arms(pressed):
-    """noise='fresh' answers as 'replay' on a noise-free arm, and on a noisy one holds the command through other noise."""
+    """On a noise-free arm 'fresh' answers as 'replay'; on a noisy one at the threshold, replay foresees the
+    arm's own reading and fresh does not."""
+    from dan_jax import safety
+
     model, state, safe, into_wall = pressed
     key = jax.random.key(2)
     for l in (safe, into_wall):
         a = judge.lookahead(tp.PLANT, horizon=20)(state, model, PARAMS, key)(l)
         b = judge.lookahead(tp.PLANT, horizon=20, noise="fresh")(state, model, PARAMS, key)(l)
         assert float(a) == float(b)
-    noisy = {**model, "noise": jnp.asarray(1.0)}
-
-    def reading(noise):  # the first tension the judge's copy measures for the safe command
-        keys = loop.plant_keys(key if noise == "replay" else jax.random.fold_in(key, judge._FRESH), 1)
-        return tp.PLANT.step(keys[0], safe, state.plant, noisy)[1].tension
-
-    seen = tp.PLANT.step(loop.plant_keys(key, 1)[0], safe, state.plant, noisy)[1].tension  # what the arm reads
-    np.testing.assert_array_equal(reading("replay"), seen)
-    assert not np.allclose(reading("fresh"), seen)
+    cmd = safety.command(into_wall, state.safety)
+    f_thre = float(jnp.max(tp.PLANT.step(key, cmd, state.plant, model)[1].tension))  # its noise-free tension
+    params = PARAMS.replace(safety=PARAMS.safety.replace(f_thre=f_thre))
+    noisy = {**model, "noise": jnp.asarray(5.0)}  # [N]: each reading passes f_thre by chance
+    replay, fresh, read = [], [], []
+    for k in jax.random.split(jax.random.key(3), 32):
+        replay.append(float(judge.lookahead(tp.PLANT, horizon=1)(state, noisy, params, k)(into_wall)))
+        fresh.append(float(judge.lookahead(tp.PLANT, horizon=1, noise="fresh")(state, noisy, params, k)(into_wall)))
+        f = tp.PLANT.step(loop.plant_keys(k, 1)[0], cmd, state.plant, noisy)[1].tension  # what the arm will read
+        read.append(float(jnp.any(f > f_thre)))
+    assert replay == read and 0 < sum(read) < 32
+    assert fresh != read
 
 
 @pytest.fixture(scope="module")
@@ -200,7 +206,7 @@ def test_lookahead_rows_are_the_judges_answers_on_modifications_candidates(rows_
     assert rows["l"].shape == (4, 30, 2 + 2 + 2, tp.M) and rows["p"].shape == (4, 30, 6)
     config = LoopConfig(learn=False, record_vectors=True, dan_input="length+tension")
     pre = jax.jit(jax.vmap(loop.make_rollout(tp.PLANT, GEO, config), in_axes=(0, 0, None, None)), static_argnums=3)
-    s, rec = pre(state, models, params, stride)  # the labelled step is the stride-th: its state is after stride - 1
+    _, rec = pre(state, models, params, stride)  # the labelled step is the stride-th: its state is after stride - 1
     s_before = pre(state, models, params, stride - 1)[0]
     l_ref = rec.vectors["l_ref"][:, -1]
     np.testing.assert_allclose(rows["l"][:, 0, 0], l_ref, rtol=1e-6)

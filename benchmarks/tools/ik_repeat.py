@@ -119,8 +119,8 @@ def main(argv=None):
     executor = script.make_executor(arm, axes, f_t, sp, n_ramp, int(round(cfg["hold_s"] / dt)), n_ramp)
     v = network.init(jax.random.key(0), geo.n_muscles)  # the executor's p_pred only: not used here
     variables = jax.tree.map(lambda x: jnp.broadcast_to(x, (A, *x.shape)), v)
-    k_exec = jax.random.split(jax.random.key(cfg["seed"] + 7), 3)[2]  # the run's execution key
-    own = jax.random.split(k_exec, A * 3 * T).reshape(A, 3, T)[:, 0]  # its "first" group: the candidates'
+    k_exec = script.run_keys(cfg["seed"])[2]
+    own = script.execution_keys(k_exec, A, T)["first"]  # the keys the run executed its candidates with
     reached = cands["ik_status"] != ik.Status.LEVEL1_INFEASIBLE
 
     def draw(keys):
