@@ -54,7 +54,9 @@ from dan_jax.params import CommandParams, DANConfig, ModifyParams, OnlineParams,
 from dan_jax.plant import GeometricModel, Plant
 
 #: What the DAN sees (:attr:`LoopConfig.dan_input`).
-DAN_INPUTS = ("length", "joint", "length+tension")
+DAN_INPUTS = ("length", "joint", "length+tension", "length+tension+wire")
+#: The DAN inputs that carry the last reading (``LoopState.f_last``).
+READING_INPUTS = ("length+tension", "length+tension+wire")
 
 
 @struct.dataclass
@@ -84,7 +86,13 @@ class LoopConfig:
         DAN sees ``[l, f]``, the command and the tension measured before it (the reading
         the safety mechanism's relaxation for this command comes from), a 2m-input
         network from :func:`dan_jax.network.with_tension`. Modification then asks
-        ``l -> h([l, f])`` with ``f`` held at the newest reading.
+        ``l -> h([l, f])`` with ``f`` held at the newest reading. ``"length+tension+wire"``
+        [ours]: DAN sees ``[l, f, l - w]``, also the wire travel the command asks for from
+        the measured wire length ``w`` (``Measurement.length``, the winding motor's
+        encoder), a 3m-input network from :func:`dan_jax.network.with_wire`. The tension
+        tells how stretched each elastic unit is; only the travel tells how much a
+        candidate command would stretch or slacken it, which is what tells
+        modification's candidates apart at one state.
       dan: network shape.
       record_vectors: also record per-step vectors (``l_ref``, ``l_target``,
         joint targets/angles, tensions) for figures; off for long runs.
@@ -176,7 +184,7 @@ class LoopConfig:
                 "of the length-space search: it needs modify=True, modify_space='length'"
             )
         if self.modify and self.dan_input == "joint":
-            raise ValueError("LoopConfig.modify needs dan_input='length' or 'length+tension' (it edits muscle lengths)")
+            raise ValueError("LoopConfig.modify needs a dan_input other than 'joint' (it edits muscle lengths)")
 
 
 class LoopState(NamedTuple):
@@ -190,6 +198,8 @@ class LoopState(NamedTuple):
     # (m,) [N] the tension the safety mechanism used last, for a DAN on [l, f]; () otherwise,
     # so a length DAN's state (and its checkpoints) keep their layout
     f_last: Any = ()
+    # (m,) [mm] the wire length measured last, for a DAN on [l, f, l - w]; () otherwise
+    w_last: Any = ()
 
 
 class StepRecord(NamedTuple):
@@ -209,23 +219,29 @@ class StepRecord(NamedTuple):
     extras: Any = ()  # the plant's Measurement.extras when LoopConfig.record_extras
 
 
-def dan_inputs(config: LoopConfig, l, theta, f_last=()):
+def dan_inputs(config: LoopConfig, l, theta, f_last=(), w_last=()):
     """What the DAN sees for command ``l`` [mm] (:attr:`LoopConfig.dan_input`): ``l``, the joint
-    target ``theta`` [rad], or ``[l, f_last]`` with the reading before the command [N]."""
+    target ``theta`` [rad], ``[l, f_last]`` with the reading before the command [N], or
+    ``[l, f_last, l - w_last]`` with also the travel from the measured wire length [mm]."""
     if config.dan_input == "joint":
         return theta
     if config.dan_input == "length+tension":
         return jnp.concatenate([l, f_last], -1)
+    if config.dan_input == "length+tension+wire":
+        return jnp.concatenate([l, f_last, l - w_last], -1)
     return l
 
 
 def _check_state(config: LoopConfig, state: LoopState):
     """Trace-time check that the state was built for the config's DAN input."""
     has_f = not isinstance(state.f_last, tuple)
-    if (config.dan_input == "length+tension") != has_f:
+    has_w = not isinstance(state.w_last, tuple)
+    if (config.dan_input in READING_INPUTS) != has_f or (config.dan_input == "length+tension+wire") != has_w:
         raise ValueError(
             "LoopConfig(dan_input='length+tension') needs a state built by loop.init with a 2m-input DAN "
-            "(network.with_tension), and a 2m-input DAN needs dan_input='length+tension'"
+            "(network.with_tension), dan_input='length+tension+wire' one with a 3m-input DAN "
+            f"(network.with_wire); got dan_input={config.dan_input!r} with a state "
+            f"{'with' if has_f else 'without'} a tension slot and {'with' if has_w else 'without'} a wire slot"
         )
 
 
@@ -240,13 +256,17 @@ def init(
     """Initial state of one arm: plant at rest, no relaxation, empty buffer.
 
     A DAN of ``2 * n_muscles`` inputs (:func:`dan_jax.network.with_tension`) gets a
-    last-tension slot (zero: no reading yet) for ``LoopConfig(dan_input="length+tension")``.
+    last-tension slot (zero: no reading yet) for ``LoopConfig(dan_input="length+tension")``;
+    one of ``3 * n_muscles`` (:func:`dan_jax.network.with_wire`) also a last-wire-length
+    slot (the first command: no travel yet) for ``dan_input="length+tension+wire"``.
     """
     k_plant, k_cmd, k_learn, k_loop = jax.random.split(key, 4)
     cmd = commands.init(k_cmd, geometric, params.commands)
     l0 = geometric.muscle_length(cmd.theta_from, cmd.f_from)
     m = geometric.n_muscles
-    f_last = jnp.zeros((m,), jnp.float32) if network.n_inputs(variables) == 2 * m else ()
+    width = network.n_inputs(variables)
+    f_last = jnp.zeros((m,), jnp.float32) if width in (2 * m, 3 * m) else ()
+    w_last = jnp.asarray(l0, jnp.float32) if width == 3 * m else ()
     return LoopState(
         plant=plant.init(k_plant, model),
         safety=safety.init(geometric.n_muscles),
@@ -256,6 +276,7 @@ def init(
         key=k_loop,
         t=jnp.zeros((), jnp.int32),
         f_last=f_last,
+        w_last=w_last,
     )
 
 
@@ -270,19 +291,21 @@ def propose(
     geometric: GeometricModel | None = None,
     judge: Callable | None = None,
     tension=(),
+    wire=(),
 ):
     """Step 2 of the loop: the target command ``l_target`` for ``l_ref`` (modified or not).
 
     Shared by :func:`make_step` and :mod:`dan_jax.controller`. ``theta``/``f_target``
     (the posture and tension behind ``l_ref``) are needed by ``dan_input="joint"`` and
     ``modify_space="joint"`` only, ``tension`` (m,) [N] (the newest reading) by
-    ``dan_input="length+tension"`` only. Returns ``(l_target, p_ref, p_pred, modified)`` with
+    ``dan_input="length+tension"`` and ``"length+tension+wire"`` only, ``wire`` (m,) [mm] (the
+    newest measured wire length) by the latter only. Returns ``(l_target, p_ref, p_pred, modified)`` with
     ``p_pred`` the DAN's prediction for ``l_target`` before this step's update.
     ``judge`` (``l -> p``, from ``LoopConfig.judge``) replaces the DAN in the length-space
     search; ``p_pred`` is then the DAN's own prediction for the result.
     """
     # h(l): the DAN on what it sees for command l (l, [l, f], or the joint target, which ignores l)
-    dan = lambda l: network.predict(variables, dan_inputs(config, l, theta, tension), config.dan)  # noqa: E731
+    dan = lambda l: network.predict(variables, dan_inputs(config, l, theta, tension, wire), config.dan)  # noqa: E731
     # a judge may be a simulation (the look-ahead): it sees l_ref and the walk in one batched call
     search = functools.partial(modify.modify, fused=judge is not None) if config.modifier is None else config.modifier
     if config.modify and judge is not None:
@@ -413,6 +436,7 @@ def _parts(plant: Plant, geometric: GeometricModel, config: LoopConfig):
             geometric,
             judge=h,
             tension=state.f_last,
+            wire=state.w_last,
         )
 
     def finish(state: LoopState, model, params: LoopParams, c: Commanded, prop):
@@ -435,7 +459,7 @@ def _parts(plant: Plant, geometric: GeometricModel, config: LoopConfig):
         with jax.named_scope("learn"):
             learner, added, updated, loss = learn(
                 config,
-                dan_inputs(config, l_target, cmd.theta, state.f_last),
+                dan_inputs(config, l_target, cmd.theta, state.f_last, state.w_last),
                 sensed.label_learn,
                 state.learner,
                 params,
@@ -450,6 +474,7 @@ def _parts(plant: Plant, geometric: GeometricModel, config: LoopConfig):
                 l_target=l_target,
                 sent=sent,
                 tension=meas.tension,
+                length=meas.length,
                 theta_ref=cmd.theta,
                 theta=meas.theta,
                 dl=safety_state.dl,
@@ -478,11 +503,18 @@ def _parts(plant: Plant, geometric: GeometricModel, config: LoopConfig):
             l_sent=l_target,
             key=key,
             t=state.t + 1,
-            f_last=sinfo.tension if config.dan_input == "length+tension" else state.f_last,
+            f_last=sinfo.tension if config.dan_input in READING_INPUTS else state.f_last,
+            # an unreadable encoder keeps the last travel's origin: a NaN never reaches the DAN
+            w_last=_wire(meas.length, state.w_last) if config.dan_input == "length+tension+wire" else state.w_last,
         )
         return new, record
 
     return command, proposal, finish
+
+
+def _wire(length, last):
+    """The measured wire length [mm], muscle by muscle the last one where it is not finite."""
+    return jnp.where(jnp.isfinite(length), length, last).astype(jnp.float32)
 
 
 def make_step(plant: Plant, geometric: GeometricModel, config: LoopConfig = LoopConfig()):
@@ -548,10 +580,21 @@ def _compacted_step(plant: Plant, geometric: GeometricModel, config: LoopConfig,
 
     vcheap = jax.vmap(cheap, in_axes=(0, model_axes, params_axes, 0))
 
-    def slot(variables, l_prev, f_last, cmd, params):
-        return propose(config, variables, cmd.l_ref, l_prev, params, cmd.theta, cmd.f_target, geometric, tension=f_last)
+    def slot(variables, l_prev, f_last, w_last, cmd, params):
+        return propose(
+            config,
+            variables,
+            cmd.l_ref,
+            l_prev,
+            params,
+            cmd.theta,
+            cmd.f_target,
+            geometric,
+            tension=f_last,
+            wire=w_last,
+        )
 
-    vslot = jax.vmap(slot, in_axes=(0, 0, 0, 0, params_axes))
+    vslot = jax.vmap(slot, in_axes=(0, 0, 0, 0, 0, params_axes))
     # a judge (e.g. the look-ahead) may read the whole arm: its slots get the arm's state and model
 
     @jax.named_scope("modify_slots")
@@ -566,7 +609,14 @@ def _compacted_step(plant: Plant, geometric: GeometricModel, config: LoopConfig,
         take = lambda tree: jax.tree.map(lambda x: x[idx], tree)  # noqa: E731
         p_slots = params if params_axes is None else take(params)
         if config.judge is None:
-            full = vslot(take(states.learner.variables), states.l_sent[idx], take(states.f_last), take(c.cmd), p_slots)
+            full = vslot(
+                take(states.learner.variables),
+                states.l_sent[idx],
+                take(states.f_last),
+                take(states.w_last),
+                take(c.cmd),
+                p_slots,
+            )
         else:
             rows_axes = state_axes(states)
             rows = map_arm_leaves(lambda x: x[idx], states, rows_axes)

@@ -166,6 +166,8 @@ def train_step(
 
 #: [N] default scale of the tension inputs of :func:`with_tension` (about half the paper's f_thre).
 F_SCALE = 100.0
+#: [mm] default scale of the wire-travel inputs of :func:`with_wire` (a few steps' travel).
+W_SCALE = 5.0
 
 
 def with_tension(variables: Variables, f_scale: float = F_SCALE) -> Variables:
@@ -202,6 +204,42 @@ def with_tension(variables: Variables, f_scale: float = F_SCALE) -> Variables:
     return {**variables, "norm": new_norm, "params": {**params, "Dense_0": new_first}}
 
 
+def with_wire(variables: Variables, w_scale: float = W_SCALE) -> Variables:
+    """A DAN on ``x = [l, f, l - w]`` (3m inputs: lengths [mm], tensions [N], then the wire
+    travel [mm] from the measured wire length ``w``) that predicts exactly what the
+    ``[l, f]`` DAN ``variables`` (:func:`with_tension`) predicts, for any travel [ours].
+
+    The travel inputs are normalised by ``(l - w - 0) / w_scale`` and enter the first layer
+    with zero weights. Works on one network or a stack of them.
+
+    >>> import jax, jax.numpy as jnp
+    >>> v = with_tension(init(jax.random.key(0), 3, l_mean=jnp.full(3, 300.0), l_scale=jnp.full(3, 20.0)))
+    >>> x = jnp.array([290.0, 300.0, 310.0, 0.0, 250.0, 9.0])
+    >>> bool(predict(with_wire(v), jnp.concatenate([x, jnp.array([1.0, -2.0, 0.5])])) == predict(v, x))
+    True
+    """
+    if not (isinstance(w_scale, (int, float)) and w_scale > 0):
+        raise ValueError(f"w_scale must be a positive number [mm], got {w_scale!r}")
+    norm, params = variables["norm"], variables["params"]
+    first = params.get("Dense_0")
+    if first is None:
+        raise ValueError("variables are not a DAN's (no first Dense layer 'Dense_0')")
+    width = norm["mean"].shape[-1]
+    if width % 2:
+        raise ValueError(f"with_wire widens an [l, f] DAN (2m inputs, network.with_tension), got {width} inputs")
+    m, lead = width // 2, norm["mean"].shape[:-1]
+    kernel = first["kernel"]  # (..., 2m, width)
+    new_norm = {
+        **norm,
+        "mean": jnp.concatenate([norm["mean"], jnp.zeros(lead + (m,), norm["mean"].dtype)], -1),
+        "scale": jnp.concatenate([norm["scale"], jnp.full(lead + (m,), w_scale, norm["scale"].dtype)], -1),
+    }
+    pad = jnp.zeros(kernel.shape[:-2] + (m, kernel.shape[-1]), kernel.dtype)
+    new_first = {**first, "kernel": jnp.concatenate([kernel, pad], -2)}
+    return {**variables, "norm": new_norm, "params": {**params, "Dense_0": new_first}}
+
+
 def n_inputs(variables: Variables) -> int:
-    """The DAN's input size (``m`` for a length DAN, ``2m`` after :func:`with_tension`)."""
+    """The DAN's input size (``m`` for a length DAN, ``2m`` after :func:`with_tension`,
+    ``3m`` after :func:`with_wire`)."""
     return int(variables["norm"]["mean"].shape[-1])

@@ -193,6 +193,7 @@ def fleet_prior_tension(
     p: jax.Array,
     fit_params: FitParams = FitParams(),
     config: DANConfig = DANConfig(),
+    w: jax.Array | None = None,
 ) -> tuple[network.Variables, jax.Array]:
     """A fleet prior on ``x = [l, f]`` [ours]: the length prior widened, then fitted on the tensions.
 
@@ -201,6 +202,9 @@ def fleet_prior_tension(
     other arms' rows ``[l, f] -> p``: ``l`` (N, m) [mm] the commands, ``f`` (N, m) [N] the
     tension measured *before* each command (what ``LoopConfig(dan_input="length+tension")``
     feeds the DAN), ``p`` (N,) their labels. The result is an initial DAN for that loop.
+    With ``w`` (N, m) [mm], the wire length measured before each command, the prior is a
+    3m-input DAN on ``x = [l, f, l - w]`` (:func:`dan_jax.network.with_wire`), for
+    ``LoopConfig(dan_input="length+tension+wire")``.
     On the 256 learnability arms (``benchmarks/learnability.py``), kept frozen, it scores
     a balanced accuracy of 0.919 on a held-out motion against 0.887 for a DAN trained
     offline on 1500 s of the arm's own motion.
@@ -216,13 +220,27 @@ def fleet_prior_tension(
     (6, (2,))
     """
     n, m = jnp.shape(l)[0], network.n_inputs(prior)
-    if jnp.ndim(l) != 2 or jnp.shape(l)[1] != m or jnp.shape(f) != jnp.shape(l) or jnp.shape(p) != (n,):
+    if (
+        jnp.ndim(l) != 2
+        or jnp.shape(l)[1] != m
+        or jnp.shape(f) != jnp.shape(l)
+        or jnp.shape(p) != (n,)
+        or (w is not None and jnp.shape(w) != jnp.shape(l))
+    ):
         raise ValueError(
-            f"l and f must be (N, {m}) [mm] / [N] and p (N,) for a prior on {m} lengths, got "
-            f"{jnp.shape(l)}, {jnp.shape(f)}, {jnp.shape(p)}"
+            f"l, f (and w) must be (N, {m}) [mm] / [N] / [mm] and p (N,) for a prior on {m} lengths, got "
+            f"{jnp.shape(l)}, {jnp.shape(f)}, {None if w is None else jnp.shape(w)}, {jnp.shape(p)}"
         )
     # checked where the values are known (under jit a traced argument is the caller's to clean)
-    if not all(np.all(np.isfinite(np.asarray(a))) for a in (p, f) if not isinstance(a, jax.core.Tracer)):
-        raise ValueError("p and f must be finite: drop steps without a label or a reading before fleet_prior_tension")
-    x = jnp.concatenate([jnp.asarray(l, jnp.float32), jnp.asarray(f, jnp.float32)], -1)
-    return fit(key, network.with_tension(prior), x, jnp.asarray(p, jnp.float32), fit_params, config)
+    known = [a for a in (p, f, w) if a is not None and not isinstance(a, jax.core.Tracer)]
+    if not all(np.all(np.isfinite(np.asarray(a))) for a in known):
+        raise ValueError(
+            "p, f and w must be finite: drop steps without a label or a reading before fleet_prior_tension"
+        )
+    l = jnp.asarray(l, jnp.float32)
+    x = jnp.concatenate([l, jnp.asarray(f, jnp.float32)], -1)
+    start = network.with_tension(prior)
+    if w is not None:
+        x = jnp.concatenate([x, l - jnp.asarray(w, jnp.float32)], -1)
+        start = network.with_wire(start)
+    return fit(key, start, x, jnp.asarray(p, jnp.float32), fit_params, config)

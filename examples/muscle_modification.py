@@ -159,9 +159,10 @@ def build_parser():
     )
     p.add_argument(
         "--dan-input",
-        choices=["length", "length+tension"],
+        choices=["length", "length+tension", "length+tension+wire"],
         default="length",
-        help="what the DAN sees: the command (paper) or [ours] the command and the tension measured before it",
+        help="what the DAN sees: the command (paper) or [ours] the command and the tension measured before it, "
+        "and also the wire travel the command asks for from the measured wire length",
     )
     common.add_prior_args(p)
     p.add_argument(
@@ -209,6 +210,8 @@ def parse_args(argv=None):
             "--prior-label lookahead labels the candidates of --method approach for a --fleet-prior "
             "(and is its own look-ahead: not with --prior-horizon)"
         )
+    if args.prior_label == "lookahead" and args.dan_input == "length+tension+wire":
+        p.error("--prior-label lookahead fits an [l, f] DAN: use it with --dan-input length+tension")
     if args.dan is not None and (args.fleet_prior or args.no_online):
         p.error("--dan brings learned DANs: not with --fleet-prior or --no-online")
     if args.threshold != "tuned" and (args.tune_grid is not None or args.lag_budget is not None):
@@ -245,12 +248,12 @@ def main(argv=None):
         )
     )
 
-    tension = args.dan_input == "length+tension"
+    tension, wire = args.dan_input in loop.READING_INPUTS, args.dan_input == "length+tension+wire"
     prior_facts = {}
     if args.fleet_prior:  # [ours] the initial DAN from another population's streams (sims.scripts.fleet_prior)
-        v_one, prior_facts = common.fleet_prior(args, arm, params, args.chunk, tension=tension)
+        v_one, prior_facts = common.fleet_prior(args, arm, params, args.chunk, tension=tension, wire=wire)
     else:
-        v_one, _ = common.initial_dan(arm, args.seed, noise_std=args.pretrain_noise, tension=tension)
+        v_one, _ = common.initial_dan(arm, args.seed, noise_std=args.pretrain_noise, tension=tension, wire=wire)
     v0 = common.broadcast(v_one, args.arms)
     if saved is not None:
         step, variables = common.restore_dans(args, v_one, saved)

@@ -42,7 +42,7 @@ def build_parser():
         choices=list(loop.DAN_INPUTS),
         default="length",
         help="what the DAN sees: the command (paper), the joint target (ablation) or [ours] the command and the "
-        "tension measured before it",
+        "tension measured before it (and the wire travel from the measured wire length)",
     )
     p.add_argument("--own-dan", action="store_true", help="each arm pretrains its own initial DAN")
     p.add_argument("--learning-rate", type=cli.positive(10.0), default=OnlineParams().learning_rate)
@@ -93,8 +93,8 @@ def main(argv=None):
     prior_facts = {}
     if args.fleet_prior:
         # with the tension input, the prior is fitted on the other arms' [l, f] rows too
-        tension = args.dan_input == "length+tension"
-        variables, prior_facts = common.fleet_prior(args, arm, params, args.chunk, tension=tension)
+        tension, wire = args.dan_input in loop.READING_INPUTS, args.dan_input == "length+tension+wire"
+        variables, prior_facts = common.fleet_prior(args, arm, params, args.chunk, tension=tension, wire=wire)
         t_pre = prior_facts["prior_wall_s"]
     else:
         variables, t_pre = common.initial_dan(
@@ -103,7 +103,8 @@ def main(argv=None):
             args.arms if args.own_dan else None,
             joint=args.dan_input == "joint",
             noise_std=args.pretrain_noise,
-            tension=args.dan_input == "length+tension",
+            tension=args.dan_input in loop.READING_INPUTS,
+            wire=args.dan_input == "length+tension+wire",
         )
     print(f"initial training: {t_pre:.1f} s")
     if not args.own_dan:

@@ -275,10 +275,12 @@ def initial_dan(
     joint: bool = False,
     noise_std: float | None = None,
     tension: bool = False,
+    wire: bool = False,
 ):
     """Initial training on the geometric model (one network, or one per arm); ``noise_std``
     [mm] overrides ``PretrainParams.noise_std`` (``C_st``, e.g. from ``--auto-scale``);
-    ``tension``: widened to lengths and tensions (:func:`dan_jax.network.with_tension`)."""
+    ``tension``: widened to lengths and tensions (:func:`dan_jax.network.with_tension`),
+    and with ``wire`` to the wire travel too (:func:`dan_jax.network.with_wire`)."""
     from dan_jax import PretrainParams, network, pretrain
     from dan_jax.plant import GeometricModel
 
@@ -294,8 +296,10 @@ def initial_dan(
         v = jax.jit(jax.vmap(lambda k: pretrain.pretrain(k, geo, pp)[0]))(
             jax.random.split(jax.random.key(seed + 1000), n_arms)
         )
-    if tension:
+    if tension or wire:
         v = network.with_tension(v)
+    if wire:
+        v = network.with_wire(v)
     jax.block_until_ready(v)
     return v, time.perf_counter() - t
 
@@ -335,11 +339,13 @@ def add_prior_args(p: argparse.ArgumentParser) -> None:
     )
 
 
-def fleet_prior(args, arm, params, chunk: int, tension: bool = False):
+def fleet_prior(args, arm, params, chunk: int, tension: bool = False, wire: bool = False):
     """The fleet prior [ours]: record another population's labelled motion, then
     :func:`dan_jax.pretrain.fleet_prior`, and with ``tension`` also
     :func:`dan_jax.pretrain.fleet_prior_tension` on the tension read before each command,
-    a 2m-input DAN for ``--dan-input length+tension`` (impure: runs the loop, prints).
+    a 2m-input DAN for ``--dan-input length+tension``, and with ``wire`` also on the wire
+    length measured before each command, a 3m-input DAN for ``--dan-input
+    length+tension+wire`` (impure: runs the loop, prints).
     With ``args.prior_label == "lookahead"`` [ours] the rows are modification's candidates
     on the other arms' motion labelled by the ``args.horizon``-step look-ahead
     (:func:`dan_jax.judge.lookahead_rows`; the candidates follow ``params.modify``), not
@@ -350,6 +356,8 @@ def fleet_prior(args, arm, params, chunk: int, tension: bool = False):
     n = args.prior_arms or args.arms
     horizon = getattr(args, "prior_horizon", 1)
     label = getattr(args, "prior_label", "safety")
+    if wire and (label == "lookahead" or not tension):
+        raise ValueError("a wire prior is a tension prior on the safety mechanism's labels (prior_label 'safety')")
     dt = arm.plant.dt
     seconds = -(-int(round((args.prior_seconds or args.seconds) / dt)) // chunk) * chunk * dt  # whole chunks
     t0 = time.perf_counter()
@@ -372,7 +380,7 @@ def fleet_prior(args, arm, params, chunk: int, tension: bool = False):
         stride = 25  # 0.2 s apart: consecutive 8-ms commands are nearly the same datum
         config = LoopConfig(learn=False, record_vectors=True)
         fn = loop.batched_rollout(arm.plant, arm.geometric, config, model_axes=axes)
-        select = lambda r: _prior_rows(r, stride, tension, horizon)  # noqa: E731
+        select = lambda r: _prior_rows(r, stride, tension, horizon, wire)  # noqa: E731
     rec = experiments.record(fn, state, models, params, seconds, dt, chunk, select, progress=not args.no_progress)
     if label == "lookahead":
         rec = _candidate_rows(rec)
@@ -381,10 +389,11 @@ def fleet_prior(args, arm, params, chunk: int, tension: bool = False):
     v, loss = jax.jit(lambda k: pretrain.fleet_prior(k, arm.geometric, l, p))(jax.random.key(other.seed + 1000))
     if tension:
         f = rec["f"][ok]
-        v, loss = jax.jit(lambda k: pretrain.fleet_prior_tension(k, v, l, f, p))(jax.random.key(other.seed + 1001))
+        w = rec["w"][ok] if wire else None
+        v, loss = jax.jit(lambda k: pretrain.fleet_prior_tension(k, v, l, f, p, w=w))(jax.random.key(other.seed + 1001))
     jax.block_until_ready(v)
     facts = {
-        "prior_input": "length+tension" if tension else "length",
+        "prior_input": "length+tension+wire" if wire else "length+tension" if tension else "length",
         "prior_arms": n,
         "prior_seconds": seconds,
         "prior_seed": other.seed,
@@ -401,10 +410,11 @@ def fleet_prior(args, arm, params, chunk: int, tension: bool = False):
     return v, facts
 
 
-def _prior_rows(r, stride: int, tension: bool, horizon: int = 1) -> dict:
+def _prior_rows(r, stride: int, tension: bool, horizon: int = 1, wire: bool = False) -> dict:
     """Every ``stride``-th step of one recorded chunk: command, label, usable; with ``tension``
     also the reading of the step before (the DAN's tension input), so the rows start at the
-    chunk's second step and each pairs with a reading inside the chunk. ``horizon`` [ours]:
+    chunk's second step and each pairs with a reading inside the chunk; with ``wire`` also
+    that step's measured wire length ``w`` [mm]. ``horizon`` [ours]:
     a row's label is the most dangerous of its step and the ``horizon - 1`` after it within
     the chunk (faulted steps' labels ignored)."""
     ok = (r.fault == 0) & r.finite
@@ -418,7 +428,10 @@ def _prior_rows(r, stride: int, tension: bool, horizon: int = 1) -> dict:
     l, p, ok_l = (a[:, 1::stride] for a in (r.vectors["l_target"], label, ok))
     n = l.shape[1]
     f, ok_f = r.vectors["tension"][:, ::stride][:, :n], r.finite[:, ::stride][:, :n]
-    return dict(l=l, p=p, f=f, ok=ok_l & ok_f)
+    if not wire:
+        return dict(l=l, p=p, f=f, ok=ok_l & ok_f)
+    w = r.vectors["length"][:, ::stride][:, :n]
+    return dict(l=l, p=p, f=f, w=w, ok=ok_l & ok_f & jnp.all(jnp.isfinite(w), -1))
 
 
 def _candidate_rows(rec: dict) -> dict:

@@ -81,6 +81,10 @@ def test_prior_rows_pair_each_command_with_the_reading_before_it():
     assert rows["ok"].shape == (A, 2) and rows["ok"].all()
     r.finite[1, 25] = False  # a bad reading makes the row after it unusable
     assert common._prior_rows(r, stride, tension=True)["ok"].tolist() == [[True, True], [True, False]]
+    r.vectors["length"] = 500.0 + t
+    wired = common._prior_rows(r, stride, tension=True, wire=True)
+    np.testing.assert_array_equal(wired["w"][0, :, 0], [500.0, 525.0])  # the wire beside the reading
+    assert wired["ok"].tolist() == [[True, True], [True, False]]
     plain = common._prior_rows(r, stride, tension=False)
     assert set(plain) == {"l", "p", "ok"} and plain["l"][0, :, 0].tolist() == [1000.0, 1025.0]
 

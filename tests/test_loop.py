@@ -259,6 +259,62 @@ def test_tension_input_needs_a_matching_dan(dan, models):
         jax.eval_shape(lambda s, m: step(s, m, PARAMS), take(s0, 0), take(models, 0))
 
 
+def _wire_dan(dan):
+    return network.with_wire(network.with_tension(dan))
+
+
+def test_wire_input_sees_the_travel_from_the_wire_measured_before_each_command(dan, models):
+    """dan_input='length+tension+wire': rows are [l_target, f before it, l_target - wire before it]."""
+    cfg = LoopConfig(dan_input="length+tension+wire", record_vectors=True)
+    s0 = init_states(_wire_dan(dan), models, 8)
+    s, rec = jax.jit(jax.vmap(loop.make_rollout(tp.PLANT, GEO, cfg), in_axes=(0, 0, None, None)), static_argnums=3)(
+        s0, models, PARAMS, 200
+    )
+    v = jax.device_get(rec.vectors)
+    np.testing.assert_array_equal(s.w_last, v["length"][:, -1])
+    np.testing.assert_array_equal(s.f_last, v["tension"][:, -1])
+    arm = int(np.argmax(np.asarray(s.learner.count)))
+    n = int(s.learner.count[arm])
+    assert n >= 3, "the run must keep data"
+    m = GEO.n_muscles
+    f_prev = np.concatenate([np.zeros((1, m), np.float32), v["tension"][arm, :-1]])
+    w_prev = np.concatenate([np.asarray(s0.w_last[arm])[None], v["length"][arm, :-1]])
+    x = np.concatenate([v["l_target"][arm], f_prev, v["l_target"][arm] - w_prev], -1)
+    for r in np.asarray(s.learner.buffer_l[arm, :n]):  # every kept row is one step's
+        assert np.any(np.all(x == r, axis=1))
+
+
+def test_wire_input_needs_a_matching_dan(dan, models):
+    """A 2m-input state under dan_input='length+tension+wire', and a 3m-input one under 'length+tension', are refused."""
+    for dan_input, variables in (
+        ("length+tension+wire", network.with_tension(dan)),
+        ("length+tension", _wire_dan(dan)),
+    ):
+        s0 = init_states(variables, models, 8)
+        step = loop.make_step(tp.PLANT, GEO, LoopConfig(dan_input=dan_input))
+        with pytest.raises(ValueError, match="with_wire"):
+            jax.eval_shape(lambda s, m: step(s, m, PARAMS), take(s0, 0), take(models, 0))
+
+
+def test_wire_reading_that_is_not_finite_keeps_the_last():
+    """An unreadable encoder (NaN) keeps that muscle's last wire length: the DAN never sees a NaN travel."""
+    out = loop._wire(jnp.array([300.0, jnp.nan, jnp.inf]), jnp.array([1.0, 2.0, 3.0]))
+    np.testing.assert_array_equal(out, [300.0, 2.0, 3.0])
+
+
+def test_modify_slots_with_the_wire_dan_equal_the_full_batch(dan, models):
+    """The compacted search sees each slot's own reading and wire length: it equals the full batch."""
+    params = PARAMS.replace(modify=ModifyParams(method="approach", n_relax=3, relax=1.0, p_threshold=0.02))
+    s0 = init_states(_wire_dan(dan), models, 8)
+    cfg = LoopConfig(modify=True, learn=False, record_vectors=True, dan_input="length+tension+wire")
+    full = loop.batched_rollout(tp.PLANT, GEO, cfg)
+    comp = loop.batched_rollout(tp.PLANT, GEO, dataclasses.replace(cfg, modify_slots=4))
+    (s_a, r_a), (s_b, r_b) = full(s0, models, params, CHUNK), comp(s0, models, params, CHUNK)
+    assert bool(r_a.modified.any())
+    chex.assert_trees_all_equal(r_a, r_b)
+    chex.assert_trees_all_equal(s_a, s_b)
+
+
 def test_pluggable_modifier_runs_in_place_of_the_papers(dan, models):
     """LoopConfig.modifier gets (h, l_ref, l_current, params.modify): a user 'hold' equals the built-in one."""
 

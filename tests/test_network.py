@@ -115,3 +115,26 @@ def test_with_tension_starts_from_the_length_dans_predictions(trained):
     assert network.n_inputs(network.with_tension(stacked)) == 2 * m
     with pytest.raises(ValueError, match="f_scale"):
         network.with_tension(v, f_scale=0.0)
+
+
+def test_with_wire_starts_from_the_tension_dans_predictions(trained):
+    """A DAN widened to [l, f, l - w] predicts what the [l, f] DAN predicts, whatever the travel."""
+    v = trained[2]
+    m = network.n_inputs(v)
+    t = network.with_tension(v)
+    t = {
+        **t,
+        "params": {
+            **t["params"],
+            "Dense_0": {**t["params"]["Dense_0"], "kernel": t["params"]["Dense_0"]["kernel"] + 0.1},
+        },
+    }
+    w = network.with_wire(t)
+    assert network.n_inputs(w) == 3 * m
+    x = jnp.concatenate([300.0 + 20.0 * jax.random.normal(jax.random.key(3), (16, m)), jnp.full((16, m), 150.0)], -1)
+    travel = 3.0 * jax.random.normal(jax.random.key(4), (16, m))
+    np.testing.assert_array_equal(network.predict(w, jnp.concatenate([x, travel], -1)), network.predict(t, x))
+    with pytest.raises(ValueError, match="2m inputs"):
+        network.with_wire(network.init(jax.random.key(0), 3))
+    with pytest.raises(ValueError, match="w_scale"):
+        network.with_wire(t, w_scale=-1.0)
