@@ -105,12 +105,14 @@ def lookahead(plant, horizon: int = 10, noise: str = "replay") -> Builder:
     return build
 
 
-def lookahead_rows(plant, geometric, horizon: int = 10, stride: int = 50, n_walk: int = 2):
+def lookahead_rows(
+    plant, geometric, horizon: int = 10, stride: int = 50, n_walk: int = 2, dan_input: str = "length+tension"
+):
     """One arm's rollout whose every ``stride``-th step labels modification's candidates [ours].
 
     ``rollout(state, model, params, n_steps) -> (state, rows)`` runs the loop of
-    ``LoopConfig(learn=False, dan_input="length+tension")`` (no modification; the state
-    needs a 2m-input DAN) and, at every ``stride``-th step, holds each candidate that
+    ``LoopConfig(learn=False, dan_input=dan_input)`` (no modification; the state needs a
+    2m-input DAN, or a 3m-input one for ``"length+tension+wire"``) and, at every ``stride``-th step, holds each candidate that
     :func:`dan_jax.modify.modify` (``method="approach"``) would weigh there on a copy of
     the arm for ``horizon`` steps (:func:`lookahead`, with the step's key, as
     ``LoopConfig.judge`` calls it): ``l_ref``, the command already sent, ``n_walk``
@@ -120,12 +122,15 @@ def lookahead_rows(plant, geometric, horizon: int = 10, stride: int = 50, n_walk
 
     ``rows`` (leading axis ``n_steps // stride``): ``l`` (K, m) [mm] the candidates,
     ``f`` (m,) [N] the reading before the step (what a tension DAN sees beside each),
+    with ``"length+tension+wire"`` also ``w`` (m,) [mm] the wire length measured before it,
     ``p`` (K,) the look-ahead's 0/1 labels, ``ok`` () the step was healthy. Rows from
     other arms than those a DAN will judge make it a prior of the look-ahead's answers.
     """
     if not (isinstance(stride, int) and stride >= 1 and isinstance(n_walk, int) and n_walk >= 0):
         raise ValueError(f"stride must be an int >= 1 and n_walk an int >= 0, got {stride!r}, {n_walk!r}")
-    config = loop.LoopConfig(learn=False, record_vectors=True, dan_input="length+tension")
+    if dan_input not in loop.READING_INPUTS:
+        raise ValueError(f"dan_input must be one of {loop.READING_INPUTS}, got {dan_input!r}")
+    config = loop.LoopConfig(learn=False, record_vectors=True, dan_input=dan_input)
     step = loop.make_step(plant, geometric, config)
     look = lookahead(plant, horizon)
 
@@ -148,7 +153,8 @@ def lookahead_rows(plant, geometric, horizon: int = 10, stride: int = 50, n_walk
             cands = pts[idx]
             p = jax.vmap(look(s, model, params, s.key))(cands)
             ok = (rec.fault == 0) & rec.finite & jnp.all(jnp.isfinite(s.f_last))
-            return new, dict(l=cands, f=s.f_last, p=p, ok=ok)
+            wire = {} if isinstance(s.w_last, tuple) else dict(w=s.w_last)
+            return new, dict(l=cands, f=s.f_last, p=p, ok=ok, **wire)
 
         return jax.lax.scan(block, state, None, length=n_steps // stride)
 

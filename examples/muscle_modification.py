@@ -210,8 +210,6 @@ def parse_args(argv=None):
             "--prior-label lookahead labels the candidates of --method approach for a --fleet-prior "
             "(and is its own look-ahead: not with --prior-horizon)"
         )
-    if args.prior_label == "lookahead" and args.dan_input == "length+tension+wire":
-        p.error("--prior-label lookahead fits an [l, f] DAN: use it with --dan-input length+tension")
     if args.dan is not None and (args.fleet_prior or args.no_online):
         p.error("--dan brings learned DANs: not with --fleet-prior or --no-online")
     if args.threshold != "tuned" and (args.tune_grid is not None or args.lag_budget is not None):

@@ -356,8 +356,8 @@ def fleet_prior(args, arm, params, chunk: int, tension: bool = False, wire: bool
     n = args.prior_arms or args.arms
     horizon = getattr(args, "prior_horizon", 1)
     label = getattr(args, "prior_label", "safety")
-    if wire and (label == "lookahead" or not tension):
-        raise ValueError("a wire prior is a tension prior on the safety mechanism's labels (prior_label 'safety')")
+    if wire and not tension:
+        raise ValueError("a wire prior is a tension prior that also sees the wire travel: wire needs tension")
     dt = arm.plant.dt
     seconds = -(-int(round((args.prior_seconds or args.seconds) / dt)) // chunk) * chunk * dt  # whole chunks
     t0 = time.perf_counter()
@@ -370,9 +370,11 @@ def fleet_prior(args, arm, params, chunk: int, tension: bool = False, wire: bool
 
         look_h = args.horizon
         stride = math.gcd(chunk, LOOKAHEAD_STRIDE)
-        v_rec = broadcast(network.with_tension(geometric_dan), n)
+        v_rec = network.with_tension(geometric_dan)
+        v_rec = broadcast(network.with_wire(v_rec) if wire else v_rec, n)
         state = init_states(arm, v_rec, models, axes, params, other.seed + 1, n)
-        rollout = judge.lookahead_rows(arm.plant, arm.geometric, look_h, stride, LOOKAHEAD_WALK)
+        dan_input = "length+tension+wire" if wire else "length+tension"
+        rollout = judge.lookahead_rows(arm.plant, arm.geometric, look_h, stride, LOOKAHEAD_WALK, dan_input)
         fn, select = loop.Batched(rollout, model_axes=axes), lambda r: r
     else:
         look_h = None
@@ -439,10 +441,11 @@ def _candidate_rows(rec: dict) -> dict:
     rows: each candidate ``l`` with its step's reading ``f`` beside it, its label ``p``,
     and its step's ``ok``."""
     shape = rec["l"].shape  # (A, S, K, m)
+    beside = {k: np.broadcast_to(rec[k][:, :, None, :], shape).reshape(-1, shape[-1]) for k in ("f", "w") if k in rec}
     return {
         "l": rec["l"].reshape(-1, shape[-1]),
         "p": rec["p"].reshape(-1),
-        "f": np.broadcast_to(rec["f"][:, :, None, :], shape).reshape(-1, shape[-1]),
+        **beside,
         "ok": np.broadcast_to(rec["ok"][:, :, None], shape[:3]).reshape(-1),
     }
 

@@ -382,13 +382,12 @@ def test_fitted_durations_are_whole_chunks_for_any_lengths():
 
 
 def test_lookahead_prior_labels_the_approachs_candidates_for_a_fleet_prior(capsys):
-    """--prior-label lookahead without --fleet-prior, with another method, --prior-horizon or the wire input is refused."""
+    """--prior-label lookahead without --fleet-prior, with another method or with --prior-horizon is refused."""
     mm = _load("examples/muscle_modification.py")
     ok = ["--prior-label", "lookahead", "--fleet-prior", "--method", "approach"]
     assert "--prior-label lookahead" in _refused(mm, ["--prior-label", "lookahead", "--method", "approach"], capsys)
     assert "--method approach" in _refused(mm, [*ok[:3], "--method", "hold"], capsys)
     assert "--prior-horizon" in _refused(mm, [*ok, "--prior-horizon", "5"], capsys)
-    assert "length+tension" in _refused(mm, [*ok, "--dan-input", "length+tension+wire"], capsys)
     args = mm.parse_args([*ok, "--horizon", "8"])
     assert (args.prior_label, args.horizon) == ("lookahead", 8)
 

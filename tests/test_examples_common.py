@@ -128,3 +128,6 @@ def test_candidate_rows_pair_each_candidate_with_its_steps_reading():
     np.testing.assert_array_equal(rows["l"][:, 0] // 10, rows["f"][:, 0])  # the candidate's own step's reading
     np.testing.assert_array_equal(rows["p"][:K], np.arange(K))
     assert rows["ok"].sum() == (A * S - 1) * K and not rows["ok"][4 * K : 5 * K].any()
+    assert "w" not in rows
+    wired = common._candidate_rows({**rec, "w": rec["f"] + 100.0})
+    np.testing.assert_array_equal(wired["w"], rows["f"] + 100.0)

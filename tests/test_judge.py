@@ -7,7 +7,7 @@ import pytest
 
 from dan_jax import ModifyParams, ik, judge, loop, modify, network
 from dan_jax import testing as tp
-from dan_jax.loop import LoopParams
+from dan_jax.loop import LoopConfig, LoopParams
 
 GEO = tp.GEOMETRIC
 PARAMS = LoopParams()
@@ -228,3 +228,21 @@ def test_lookahead_rows_refuse_a_bad_stride():
         judge.lookahead_rows(tp.PLANT, GEO, stride=0)
     with pytest.raises(ValueError, match="n_walk"):
         judge.lookahead_rows(tp.PLANT, GEO, n_walk=-1)
+    with pytest.raises(ValueError, match="dan_input"):
+        judge.lookahead_rows(tp.PLANT, GEO, dan_input="length")
+
+
+def test_lookahead_rows_with_the_wire_carry_the_wire_length_before_each_step():
+    """dan_input='length+tension+wire': each row also holds the wire length the state measured before its step."""
+    models = tp.models(jax.random.key(1), 2)
+    v = network.with_wire(network.with_tension(network.init(jax.random.key(0), tp.M)))
+    params = LoopParams(modify=ModifyParams(method="approach", n_iter=6, n_relax=2))
+    state = jax.vmap(lambda k, m: loop.init(k, tp.PLANT, GEO, v, m, params))(
+        jax.random.split(jax.random.key(5), 2), models
+    )
+    rollout = judge.lookahead_rows(tp.PLANT, GEO, horizon=2, stride=5, dan_input="length+tension+wire")
+    _, rows = loop.Batched(rollout)(state, models, params, 10)
+    config = LoopConfig(learn=False, dan_input="length+tension+wire")
+    pre = jax.jit(jax.vmap(loop.make_rollout(tp.PLANT, GEO, config), in_axes=(0, 0, None, None)), static_argnums=3)
+    np.testing.assert_array_equal(rows["w"][:, 0], pre(state, models, params, 4)[0].w_last)
+    assert rows["w"].shape == (2, 2, tp.M)
