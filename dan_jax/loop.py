@@ -87,12 +87,16 @@ class LoopConfig:
         the safety mechanism's relaxation for this command comes from), a 2m-input
         network from :func:`dan_jax.network.with_tension`. Modification then asks
         ``l -> h([l, f])`` with ``f`` held at the newest reading. ``"length+tension+wire"``
-        [ours]: DAN sees ``[l, f, l - w]``, also the wire travel the command asks for from
-        the measured wire length ``w`` (``Measurement.length``, the winding motor's
-        encoder), a 3m-input network from :func:`dan_jax.network.with_wire`. The tension
+        [ours]: DAN sees ``[l, f, clip(l - w, ±wire_reach)]``, also the wire travel the
+        command asks for from the measured wire length ``w`` (``Measurement.length``, the
+        winding motor's encoder), up to the motor's reach in one control period
+        (:func:`dan_jax.network.wire_travel`), a 3m-input network from
+        :func:`dan_jax.network.with_wire`. The tension
         tells how stretched each elastic unit is; only the travel tells how much a
         candidate command would stretch or slacken it, which is what tells
         modification's candidates apart at one state.
+      wire_reach: [mm] the winding motor's travel in one control period, the clip of the
+        wire DAN's travel input (default: the simulated arm's, 200 mm/s x 8 ms).
       dan: network shape.
       record_vectors: also record per-step vectors (``l_ref``, ``l_target``,
         joint targets/angles, tensions) for figures; off for long runs.
@@ -138,6 +142,7 @@ class LoopConfig:
     modify: bool = False
     label: Callable = labels.safety_active
     dan_input: str = "length"
+    wire_reach: float = network.WIRE_REACH
     dan: DANConfig = DANConfig()
     record_vectors: bool = False
     update_every: int = 1
@@ -162,6 +167,8 @@ class LoopConfig:
             fused.check_config(self.dan, self.fused_precision, self.fused_warps)
         if self.dan_input not in DAN_INPUTS:
             raise ValueError(f"LoopConfig.dan_input must be one of {DAN_INPUTS}, got {self.dan_input!r}")
+        if not (isinstance(self.wire_reach, (int, float)) and self.wire_reach > 0):
+            raise ValueError(f"LoopConfig.wire_reach must be a positive number [mm], got {self.wire_reach!r}")
         if self.modify_space not in ("length", "joint"):
             raise ValueError(f"LoopConfig.modify_space must be 'length' or 'joint', got {self.modify_space!r}")
         if self.judge is not None and not (self.modify and self.modify_space == "length"):
@@ -198,7 +205,7 @@ class LoopState(NamedTuple):
     # (m,) [N] the tension the safety mechanism used last, for a DAN on [l, f]; () otherwise,
     # so a length DAN's state (and its checkpoints) keep their layout
     f_last: Any = ()
-    # (m,) [mm] the wire length measured last, for a DAN on [l, f, l - w]; () otherwise
+    # (m,) [mm] the wire length measured last, for a DAN on [l, f, travel]; () otherwise
     w_last: Any = ()
 
 
@@ -222,13 +229,14 @@ class StepRecord(NamedTuple):
 def dan_inputs(config: LoopConfig, l, theta, f_last=(), w_last=()):
     """What the DAN sees for command ``l`` [mm] (:attr:`LoopConfig.dan_input`): ``l``, the joint
     target ``theta`` [rad], ``[l, f_last]`` with the reading before the command [N], or
-    ``[l, f_last, l - w_last]`` with also the travel from the measured wire length [mm]."""
+    ``[l, f_last, travel]`` with also the travel from the measured wire length [mm]
+    (:func:`dan_jax.network.wire_travel`, up to ``config.wire_reach``)."""
     if config.dan_input == "joint":
         return theta
     if config.dan_input == "length+tension":
         return jnp.concatenate([l, f_last], -1)
     if config.dan_input == "length+tension+wire":
-        return jnp.concatenate([l, f_last, l - w_last], -1)
+        return jnp.concatenate([l, f_last, network.wire_travel(l, w_last, config.wire_reach)], -1)
     return l
 
 

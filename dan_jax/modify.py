@@ -199,6 +199,10 @@ def modify(h: Callable, l_ref, l_current, params: ModifyParams = ModifyParams(),
         searched = line_search(h, target, start, params, active=run)
     out = jnp.where(run, searched, target)
     out = jnp.where(jnp.all(jnp.isfinite(out)), out, start)
+    # Leash [ours]: at most params.leash from l_ref; applied only where it binds, so inf is exact.
+    e = out - target
+    ne = jnp.linalg.norm(e)
+    out = jnp.where(ne > params.leash, target + e * (params.leash / jnp.maximum(ne, 1e-12)), out)
     # Slew limit [ours]: on every step, flagged or not, so the return to l_ref after a
     # flag clears cannot jump either. Applied only where it binds, so inf is exact.
     d = out - start

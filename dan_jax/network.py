@@ -166,8 +166,28 @@ def train_step(
 
 #: [N] default scale of the tension inputs of :func:`with_tension` (about half the paper's f_thre).
 F_SCALE = 100.0
-#: [mm] default scale of the wire-travel inputs of :func:`with_wire` (a few steps' travel).
+#: [mm] default scale of the wire-travel inputs of :func:`with_wire`.
 W_SCALE = 5.0
+#: [mm] default reach of :func:`wire_travel`: the simulated arm's winding motor in one
+#: 8-ms control period (200 mm/s); set your motor's (``LoopConfig.wire_reach``).
+WIRE_REACH = 1.6
+
+
+def wire_travel(l, w, reach=WIRE_REACH):
+    """The wire travel a DAN on ``[l, f, travel]`` sees for command ``l`` [mm] from the
+    measured wire length ``w`` [mm]: ``clip(l - w, -reach, reach)`` [ours].
+
+    A command farther than the motor's ``reach`` [mm] in one control period is judged by
+    the period's move toward it, which is all the arm will feel before the next reading
+    and the next judgement. Unclipped, a command many millimetres away is outside
+    anything a DAN learned from recorded motion (whose commands move smoothly), and a
+    DAN extrapolates there.
+
+    >>> import jax.numpy as jnp
+    >>> wire_travel(jnp.array([300.0, 310.0, 290.0]), jnp.array([300.5, 300.0, 300.0])).tolist()
+    [-0.5, 1.600000023841858, -1.600000023841858]
+    """
+    return jnp.clip(l - w, -reach, reach)
 
 
 def with_tension(variables: Variables, f_scale: float = F_SCALE) -> Variables:
@@ -205,11 +225,11 @@ def with_tension(variables: Variables, f_scale: float = F_SCALE) -> Variables:
 
 
 def with_wire(variables: Variables, w_scale: float = W_SCALE) -> Variables:
-    """A DAN on ``x = [l, f, l - w]`` (3m inputs: lengths [mm], tensions [N], then the wire
-    travel [mm] from the measured wire length ``w``) that predicts exactly what the
+    """A DAN on ``x = [l, f, travel]`` (3m inputs: lengths [mm], tensions [N], then the wire
+    travel [mm] from the measured wire length, :func:`wire_travel`) that predicts exactly what the
     ``[l, f]`` DAN ``variables`` (:func:`with_tension`) predicts, for any travel [ours].
 
-    The travel inputs are normalised by ``(l - w - 0) / w_scale`` and enter the first layer
+    The travel inputs are normalised by ``(travel - 0) / w_scale`` and enter the first layer
     with zero weights. Works on one network or a stack of them.
 
     >>> import jax, jax.numpy as jnp

@@ -271,6 +271,11 @@ class ModifyParams:
         Without it, the command snaps back to ``l_ref`` in one step when the flag clears
         (benchmarks/results/modification_study_cpu.md); 2 mm is above the random
         motion's own speed (< 1.93 mm per step), so unmodified motion is not limited.
+      leash: [mm] the command sent stays at most this far (norm) from ``l_ref`` [ours];
+        ``inf`` (default) is the paper. A judge that flags every fast shortening (the
+        wire DAN, ``dan_input="length+tension+wire"``) otherwise lets the command drift
+        from ``l_ref`` step by step until the arm hangs slack. Applied before ``slew``,
+        which still bounds the move sent.
       method: ``"gradient"`` (default: the paper's equation, line search on ``L``),
         ``"approach"`` (the paper's prose: walk from the current command toward
         ``l_ref`` in ``n_iter`` equal steps and stop before predicted danger) or
@@ -294,6 +299,7 @@ class ModifyParams:
     max_step: Any = 5.0
     max_step_joint: Any = 0.05
     slew: Any = float("inf")
+    leash: Any = float("inf")
     method: str = static("gradient")
     n_batch: int = static(10)
     n_iter: int = static(30)
@@ -303,9 +309,11 @@ class ModifyParams:
     def __post_init__(self):
         _nonnegative(self, "c_loss", "relax")
         _positive(self, "gamma_max", "length_unit", "max_step", "max_step_joint")
-        slew = _concrete(self.slew)  # +inf allowed: no limit (the paper)
-        if isinstance(self.slew, (str, bytes)) or slew is not None and (np.any(np.isnan(slew)) or np.any(slew <= 0)):
-            raise ValueError(f"ModifyParams.slew must be > 0 (inf: no limit), got {self.slew!r}")
+        for name in ("slew", "leash"):  # +inf allowed: no limit (the paper)
+            raw = getattr(self, name)
+            v = _concrete(raw)
+            if isinstance(raw, (str, bytes)) or v is not None and (np.any(np.isnan(v)) or np.any(v <= 0)):
+                raise ValueError(f"ModifyParams.{name} must be > 0 (inf: no limit), got {raw!r}")
         if self.method not in ("gradient", "approach", "hold"):
             raise ValueError(f"ModifyParams.method must be 'gradient', 'approach' or 'hold', got {self.method!r}")
         _probability(self, "p_threshold")

@@ -194,6 +194,7 @@ def fleet_prior_tension(
     fit_params: FitParams = FitParams(),
     config: DANConfig = DANConfig(),
     w: jax.Array | None = None,
+    reach: float = network.WIRE_REACH,
 ) -> tuple[network.Variables, jax.Array]:
     """A fleet prior on ``x = [l, f]`` [ours]: the length prior widened, then fitted on the tensions.
 
@@ -203,8 +204,9 @@ def fleet_prior_tension(
     tension measured *before* each command (what ``LoopConfig(dan_input="length+tension")``
     feeds the DAN), ``p`` (N,) their labels. The result is an initial DAN for that loop.
     With ``w`` (N, m) [mm], the wire length measured before each command, the prior is a
-    3m-input DAN on ``x = [l, f, l - w]`` (:func:`dan_jax.network.with_wire`), for
-    ``LoopConfig(dan_input="length+tension+wire")``.
+    3m-input DAN on ``x = [l, f, wire_travel(l, w, reach)]`` (:func:`dan_jax.network.with_wire`,
+    :func:`dan_jax.network.wire_travel`), for ``LoopConfig(dan_input="length+tension+wire",
+    wire_reach=reach)``.
     On the 256 learnability arms (``benchmarks/learnability.py``), kept frozen, it scores
     a balanced accuracy of 0.919 on a held-out motion against 0.887 for a DAN trained
     offline on 1500 s of the arm's own motion.
@@ -241,6 +243,6 @@ def fleet_prior_tension(
     x = jnp.concatenate([l, jnp.asarray(f, jnp.float32)], -1)
     start = network.with_tension(prior)
     if w is not None:
-        x = jnp.concatenate([x, l - jnp.asarray(w, jnp.float32)], -1)
+        x = jnp.concatenate([x, network.wire_travel(l, jnp.asarray(w, jnp.float32), reach)], -1)
         start = network.with_wire(start)
     return fit(key, start, x, jnp.asarray(p, jnp.float32), fit_params, config)

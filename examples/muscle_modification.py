@@ -82,6 +82,12 @@ def build_parser():
         help="ModifyParams.slew [mm per step]: bound on the sent command's move (inf: the paper)",
     )
     p.add_argument(
+        "--leash",
+        type=cli.positive(inf=True),
+        default=float("inf"),
+        help="ModifyParams.leash [mm]: bound on the sent command's distance from l_ref (inf: the paper)",
+    )
+    p.add_argument(
         "--n-relax",
         type=cli.count(0, 1000),
         default=0,
@@ -164,6 +170,7 @@ def build_parser():
         help="what the DAN sees: the command (paper) or [ours] the command and the tension measured before it, "
         "and also the wire travel the command asks for from the measured wire length",
     )
+    common.add_wire_args(p)
     common.add_prior_args(p)
     p.add_argument(
         "--prior-label",
@@ -240,6 +247,7 @@ def main(argv=None):
             c_loss=c_loss,
             p_threshold=p_thr,
             slew=args.slew,
+            leash=args.leash,
             method=args.method,
             relax=args.relax,
             n_relax=args.n_relax,
@@ -260,7 +268,9 @@ def main(argv=None):
         variables = v0
         source = "the fleet prior, frozen" if args.fleet_prior else "the initial DAN, no learning"
     else:
-        learn_fn = common.learn_rollout(arm, LoopConfig(dan_input=args.dan_input), axes, args)
+        learn_fn = common.learn_rollout(
+            arm, LoopConfig(dan_input=args.dan_input, wire_reach=args.wire_reach), axes, args
+        )
         state = common.init_states(arm, v0, models, axes, params, args.seed + 1, args.arms)
         state, snaps, _, _ = experiments.learn(
             learn_fn, state, models, params, args.seconds, [args.seconds], dt, args.chunk, progress=not args.no_progress
@@ -370,6 +380,7 @@ def motion_config(args, arm, modify: bool) -> LoopConfig:
         if modify and args.judge == "lookahead"
         else None,
         dan_input=args.dan_input,
+        wire_reach=args.wire_reach,
         modify_slots=min(args.modify_slots, args.arms) if modify else 0,
     )
 
@@ -390,7 +401,7 @@ THRESHOLD_GRID = np.concatenate([[0.005, 0.01, 0.02, 0.03], np.arange(0.05, 0.96
 def validation_thresholds(args, arm, models, axes, params, v0, variables, seconds):
     """Per arm, the grid threshold of best balanced accuracy of its DAN (p_pred vs label) on a
     motion of its own run without modification (seed + 5: not the compared motion's)."""
-    cfg = LoopConfig(learn=False, modify=False, dan_input=args.dan_input)
+    cfg = LoopConfig(learn=False, modify=False, dan_input=args.dan_input, wire_reach=args.wire_reach)
     s = common.init_states(arm, v0, models, axes, params, args.seed + 5, args.arms)
     _, rec = run_motion(args, arm, cfg, axes, s, models, params, variables, seconds, "validation motion")
     ok = (np.asarray(rec.fault) == 0) & np.asarray(rec.finite)

@@ -49,6 +49,7 @@ def build_parser():
     p.add_argument("--c-diff", type=cli.nonnegative(1e4), default=OnlineParams().c_diff, help="[mm]")
     p.add_argument("--n-max", type=cli.count(1, 10**6), default=OnlineParams().n_max)
     p.add_argument("--f-thre", type=cli.positive(1e5), default=SafetyParams().f_thre, help="[N]")
+    common.add_wire_args(p)
     common.add_prior_args(p)
     p.add_argument(
         "--balance",
@@ -109,10 +110,13 @@ def main(argv=None):
     print(f"initial training: {t_pre:.1f} s")
     if not args.own_dan:
         variables = common.broadcast(variables, args.arms)
-    cfg = LoopConfig(learn=not args.no_online, dan_input=args.dan_input)
+    cfg = LoopConfig(learn=not args.no_online, dan_input=args.dan_input, wire_reach=args.wire_reach)
     learn_fn = common.learn_rollout(arm, cfg, axes, args)
     eval_fn = loop.batched_rollout(
-        arm.plant, arm.geometric, LoopConfig(learn=False, dan_input=args.dan_input), model_axes=axes
+        arm.plant,
+        arm.geometric,
+        LoopConfig(learn=False, dan_input=args.dan_input, wire_reach=args.wire_reach),
+        model_axes=axes,
     )
 
     state = common.init_states(arm, variables, models, axes, params, args.seed + 1, args.arms)

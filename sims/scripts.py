@@ -314,6 +314,18 @@ LOOKAHEAD_STRIDE = 50
 LOOKAHEAD_WALK = 2
 
 
+def add_wire_args(p: argparse.ArgumentParser) -> None:
+    from dan_jax import network
+
+    p.add_argument(
+        "--wire-reach",
+        type=cli.positive(1e4, inf=True),
+        default=network.WIRE_REACH,
+        help="[ours] with --dan-input length+tension+wire: the clip of the wire travel the DAN sees, the winding "
+        "motor's reach in one control period [mm] (LoopConfig.wire_reach; inf: unclipped)",
+    )
+
+
 def add_prior_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--fleet-prior",
@@ -350,7 +362,7 @@ def fleet_prior(args, arm, params, chunk: int, tension: bool = False, wire: bool
     on the other arms' motion labelled by the ``args.horizon``-step look-ahead
     (:func:`dan_jax.judge.lookahead_rows`; the candidates follow ``params.modify``), not
     the commands sent labelled by the safety mechanism. Returns ``(variables, facts)``."""
-    from dan_jax import experiments, pretrain
+    from dan_jax import experiments, network, pretrain
     from dan_jax.loop import LoopConfig
 
     n = args.prior_arms or args.arms
@@ -366,7 +378,7 @@ def fleet_prior(args, arm, params, chunk: int, tension: bool = False, wire: bool
     _, models, axes = make_arms(other)
     geometric_dan, _ = initial_dan(arm, other.seed)
     if label == "lookahead":  # [ours] modification's candidates labelled by the look-ahead judge
-        from dan_jax import judge, network
+        from dan_jax import judge
 
         look_h = args.horizon
         stride = math.gcd(chunk, LOOKAHEAD_STRIDE)
@@ -392,7 +404,10 @@ def fleet_prior(args, arm, params, chunk: int, tension: bool = False, wire: bool
     if tension:
         f = rec["f"][ok]
         w = rec["w"][ok] if wire else None
-        v, loss = jax.jit(lambda k: pretrain.fleet_prior_tension(k, v, l, f, p, w=w))(jax.random.key(other.seed + 1001))
+        reach = getattr(args, "wire_reach", network.WIRE_REACH)
+        v, loss = jax.jit(lambda k: pretrain.fleet_prior_tension(k, v, l, f, p, w=w, reach=reach))(
+            jax.random.key(other.seed + 1001)
+        )
     jax.block_until_ready(v)
     facts = {
         "prior_input": "length+tension+wire" if wire else "length+tension" if tension else "length",
@@ -402,6 +417,7 @@ def fleet_prior(args, arm, params, chunk: int, tension: bool = False, wire: bool
         "prior_horizon_steps": horizon,
         "prior_label": label,
         "prior_lookahead_horizon_steps": look_h,
+        "prior_wire_reach_mm": getattr(args, "wire_reach", network.WIRE_REACH) if wire else None,
         "prior_stride_steps": stride,
         "prior_rows": int(ok.sum()),
         "prior_danger_fraction": float(p.mean()) if p.size else None,

@@ -264,8 +264,8 @@ def _wire_dan(dan):
 
 
 def test_wire_input_sees_the_travel_from_the_wire_measured_before_each_command(dan, models):
-    """dan_input='length+tension+wire': rows are [l_target, f before it, l_target - wire before it]."""
-    cfg = LoopConfig(dan_input="length+tension+wire", record_vectors=True)
+    """dan_input='length+tension+wire': rows are [l_target, f before it, its travel from the wire before it]."""
+    cfg = LoopConfig(dan_input="length+tension+wire", record_vectors=True, wire_reach=0.05)  # [mm]
     s0 = init_states(_wire_dan(dan), models, 8)
     s, rec = jax.jit(jax.vmap(loop.make_rollout(tp.PLANT, GEO, cfg), in_axes=(0, 0, None, None)), static_argnums=3)(
         s0, models, PARAMS, 200
@@ -279,7 +279,9 @@ def test_wire_input_sees_the_travel_from_the_wire_measured_before_each_command(d
     m = GEO.n_muscles
     f_prev = np.concatenate([np.zeros((1, m), np.float32), v["tension"][arm, :-1]])
     w_prev = np.concatenate([np.asarray(s0.w_last[arm])[None], v["length"][arm, :-1]])
-    x = np.concatenate([v["l_target"][arm], f_prev, v["l_target"][arm] - w_prev], -1)
+    travel = np.asarray(network.wire_travel(v["l_target"][arm], w_prev, cfg.wire_reach))
+    assert np.abs(v["l_target"][arm] - w_prev).max() > cfg.wire_reach  # the clip is exercised
+    x = np.concatenate([v["l_target"][arm], f_prev, travel], -1)
     for r in np.asarray(s.learner.buffer_l[arm, :n]):  # every kept row is one step's
         assert np.any(np.all(x == r, axis=1))
 

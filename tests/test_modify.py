@@ -216,12 +216,24 @@ def test_slew_bounds_the_move_every_step():
     np.testing.assert_array_equal(modify.modify(h, near, L_CUR, p)[0], near)
 
 
+def test_leash_keeps_the_command_near_l_ref():
+    """leash caps ||l_sent - l_ref|| however far the search went; within it the command is the search's."""
+    free, _ = modify.modify(h, L_REF, L_CUR, ModifyParams(method="hold"))
+    far = float(jnp.linalg.norm(free - L_REF))
+    out, info = modify.modify(h, L_REF, L_CUR, ModifyParams(method="hold", leash=far / 3))
+    assert bool(info.modified)
+    np.testing.assert_allclose(float(jnp.linalg.norm(out - L_REF)), far / 3, rtol=1e-5)
+    np.testing.assert_array_equal(modify.modify(h, L_REF, L_CUR, ModifyParams(method="hold", leash=2 * far))[0], free)
+
+
 def test_bad_method_refused():
-    """An unknown method or a non-positive slew is refused at construction."""
+    """An unknown method or a non-positive slew or leash is refused at construction."""
     with pytest.raises(ValueError, match="method"):
         ModifyParams(method="teleport")
     with pytest.raises(ValueError, match="slew"):
         ModifyParams(slew=0.0)
+    with pytest.raises(ValueError, match="leash"):
+        ModifyParams(leash=-1.0)
 
 
 def test_normalized_candidates_span_the_trust_region():

@@ -118,7 +118,7 @@ def test_with_tension_starts_from_the_length_dans_predictions(trained):
 
 
 def test_with_wire_starts_from_the_tension_dans_predictions(trained):
-    """A DAN widened to [l, f, l - w] predicts what the [l, f] DAN predicts, whatever the travel."""
+    """A DAN widened to [l, f, travel] predicts what the [l, f] DAN predicts, whatever the travel."""
     v = trained[2]
     m = network.n_inputs(v)
     t = network.with_tension(v)

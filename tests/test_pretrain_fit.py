@@ -70,12 +70,12 @@ def test_fleet_prior_tension_learns_what_only_the_tension_shows():
 
 
 def test_fleet_prior_wire_learns_what_only_the_travel_shows():
-    """With the wire lengths the prior is a 3m-input DAN that ranks a danger set by the travel l - w."""
+    """With the wire lengths the prior is a 3m-input DAN that ranks a danger set by the travel (l - w, clipped)."""
 
     def stream(key, n=2000):
         l, f, _ = _tension_stream(key, n)
-        w = l + 4.0 * jax.random.normal(jax.random.fold_in(key, 9), l.shape)  # [mm]
-        return l, f, w, ((l - w)[:, 1] < -3.0).astype(jnp.float32)  # a short command on a taut wire
+        w = l + 1.0 * jax.random.normal(jax.random.fold_in(key, 9), l.shape)  # [mm]
+        return l, f, w, ((l - w)[:, 1] < -0.8).astype(jnp.float32)  # a short command on a taut wire
 
     l, f, w, p = stream(jax.random.key(0))
     v0 = network.init(jax.random.key(1), 4, l_mean=jnp.mean(l, 0), l_scale=jnp.std(l, 0))
@@ -83,7 +83,8 @@ def test_fleet_prior_wire_learns_what_only_the_travel_shows():
     v, _ = jax.jit(lambda k: pretrain.fleet_prior_tension(k, v0, l, f, p, fit, w=w))(jax.random.key(2))
     lt, ft, wt, pt = stream(jax.random.key(3), 1000)
     assert network.n_inputs(v) == 12
-    assert float(metrics.roc_auc(network.predict(v, jnp.concatenate([lt, ft, lt - wt], -1)), pt)) > 0.95
+    x = jnp.concatenate([lt, ft, network.wire_travel(lt, wt)], -1)
+    assert float(metrics.roc_auc(network.predict(v, x), pt)) > 0.95
     with pytest.raises(ValueError, match=r"\(N, 4\)"):
         pretrain.fleet_prior_tension(jax.random.key(1), v0, l, f, p, w=w[:, :3])
     with pytest.raises(ValueError, match="finite"):

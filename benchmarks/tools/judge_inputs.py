@@ -8,7 +8,8 @@ reading, and differ by a few millimetres of length.
 
 This tool fits the fleet priors of ``examples/muscle_modification.py --fleet-prior``
 (``sims.scripts.fleet_prior``, the same recording and fit) on one population of arms,
-for each DAN input (``[l, f]``, ``[l, f, l - w]``) and label (the safety mechanism's on
+for each DAN input (``[l, f]``, ``[l, f, travel]`` with the travel from the measured wire
+length, :func:`dan_jax.network.wire_travel`) and label (the safety mechanism's on
 the commands sent, or the look-ahead's on modification's candidates,
 ``--prior-label lookahead``), and scores them on *another* population's candidates,
 labelled by the look-ahead judge (:func:`dan_jax.judge.lookahead_rows`, 10 steps, every
@@ -160,7 +161,8 @@ def main(argv=None):
 
     results = {}
     for (dan_input, label), (v, pf) in priors.items():
-        x = np.concatenate([l, f_k] + ([l - w_k] if dan_input == "length+tension+wire" else []), -1)
+        travel = [np.asarray(network.wire_travel(l, w_k))] if dan_input == "length+tension+wire" else []
+        x = np.concatenate([l, f_k, *travel], -1)
         q = np.asarray(jax.jit(lambda xx, v=v: network.predict(v, xx))(jnp.asarray(x, jnp.float32)))
         r = scores(p, q)
         r.update({k: pf[k] for k in ("prior_rows", "prior_danger_fraction", "prior_loss_last", "prior_wall_s")})
