@@ -208,19 +208,25 @@ def with_tension(variables: Variables, f_scale: float = F_SCALE) -> Variables:
     """
     if not (isinstance(f_scale, (int, float)) and f_scale > 0):
         raise ValueError(f"f_scale must be a positive number [N], got {f_scale!r}")
+    return _widen(variables, n_inputs(variables), f_scale)
+
+
+def _widen(variables: Variables, k: int, scale: float) -> Variables:
+    """``variables`` with ``k`` more inputs, normalised by ``(x - 0) / scale``, entering the
+    first layer with zero weights (so every prediction is unchanged)."""
     norm, params = variables["norm"], variables["params"]
     first = params.get("Dense_0")
     if first is None:
         raise ValueError("variables are not a DAN's (no first Dense layer 'Dense_0')")
-    m = norm["mean"].shape[-1]
     lead = norm["mean"].shape[:-1]
-    kernel = first["kernel"]  # (..., m, width)
+    kernel = first["kernel"]  # (..., inputs, width)
     new_norm = {
         **norm,
-        "mean": jnp.concatenate([norm["mean"], jnp.zeros(lead + (m,), norm["mean"].dtype)], -1),
-        "scale": jnp.concatenate([norm["scale"], jnp.full(lead + (m,), f_scale, norm["scale"].dtype)], -1),
+        "mean": jnp.concatenate([norm["mean"], jnp.zeros(lead + (k,), norm["mean"].dtype)], -1),
+        "scale": jnp.concatenate([norm["scale"], jnp.full(lead + (k,), scale, norm["scale"].dtype)], -1),
     }
-    new_first = {**first, "kernel": jnp.concatenate([kernel, jnp.zeros_like(kernel)], -2)}
+    pad = jnp.zeros(kernel.shape[:-2] + (k, kernel.shape[-1]), kernel.dtype)
+    new_first = {**first, "kernel": jnp.concatenate([kernel, pad], -2)}
     return {**variables, "norm": new_norm, "params": {**params, "Dense_0": new_first}}
 
 
@@ -240,23 +246,10 @@ def with_wire(variables: Variables, w_scale: float = W_SCALE) -> Variables:
     """
     if not (isinstance(w_scale, (int, float)) and w_scale > 0):
         raise ValueError(f"w_scale must be a positive number [mm], got {w_scale!r}")
-    norm, params = variables["norm"], variables["params"]
-    first = params.get("Dense_0")
-    if first is None:
-        raise ValueError("variables are not a DAN's (no first Dense layer 'Dense_0')")
-    width = norm["mean"].shape[-1]
+    width = n_inputs(variables)
     if width % 2:
         raise ValueError(f"with_wire widens an [l, f] DAN (2m inputs, network.with_tension), got {width} inputs")
-    m, lead = width // 2, norm["mean"].shape[:-1]
-    kernel = first["kernel"]  # (..., 2m, width)
-    new_norm = {
-        **norm,
-        "mean": jnp.concatenate([norm["mean"], jnp.zeros(lead + (m,), norm["mean"].dtype)], -1),
-        "scale": jnp.concatenate([norm["scale"], jnp.full(lead + (m,), w_scale, norm["scale"].dtype)], -1),
-    }
-    pad = jnp.zeros(kernel.shape[:-2] + (m, kernel.shape[-1]), kernel.dtype)
-    new_first = {**first, "kernel": jnp.concatenate([kernel, pad], -2)}
-    return {**variables, "norm": new_norm, "params": {**params, "Dense_0": new_first}}
+    return _widen(variables, width // 2, w_scale)
 
 
 def n_inputs(variables: Variables) -> int:

@@ -304,19 +304,6 @@ def test_wire_reading_that_is_not_finite_keeps_the_last():
     np.testing.assert_array_equal(out, [300.0, 2.0, 3.0])
 
 
-def test_modify_slots_with_the_wire_dan_equal_the_full_batch(dan, models):
-    """The compacted search sees each slot's own reading and wire length: it equals the full batch."""
-    params = PARAMS.replace(modify=ModifyParams(method="approach", n_relax=3, relax=1.0, p_threshold=0.02))
-    s0 = init_states(_wire_dan(dan), models, 8)
-    cfg = LoopConfig(modify=True, learn=False, record_vectors=True, dan_input="length+tension+wire")
-    full = loop.batched_rollout(tp.PLANT, GEO, cfg)
-    comp = loop.batched_rollout(tp.PLANT, GEO, dataclasses.replace(cfg, modify_slots=4))
-    (s_a, r_a), (s_b, r_b) = full(s0, models, params, CHUNK), comp(s0, models, params, CHUNK)
-    assert bool(r_a.modified.any())
-    chex.assert_trees_all_equal(r_a, r_b)
-    chex.assert_trees_all_equal(s_a, s_b)
-
-
 def test_pluggable_modifier_runs_in_place_of_the_papers(dan, models):
     """LoopConfig.modifier gets (h, l_ref, l_current, params.modify): a user 'hold' equals the built-in one."""
 
@@ -357,11 +344,17 @@ def test_modify_slots_covering_all_arms_equals_the_full_batch(dan, models, kw):
     chex.assert_trees_all_equal(s_a, s_b)
 
 
-def test_modify_slots_with_the_lookahead_judge_equals_the_full_batch(dan, models):
-    """A judge that reads the arm's plant (the look-ahead) sees the same arm in a slot as in the full batch."""
-    params = PARAMS.replace(modify=ModifyParams(method="approach"))
-    s0 = init_states(dan, models, 8)
-    cfg = LoopConfig(modify=True, learn=False, judge=judge.lookahead(tp.PLANT, 2))
+@pytest.mark.parametrize("case", ["lookahead", "wire"])
+def test_modify_slots_with_a_judge_or_the_wire_dan_equal_the_full_batch(dan, models, case):
+    """A slot sees its own arm: the look-ahead judge its plant, the wire DAN its reading and wire length."""
+    if case == "lookahead":
+        params = PARAMS.replace(modify=ModifyParams(method="approach"))
+        s0 = init_states(dan, models, 8)
+        cfg = LoopConfig(modify=True, learn=False, judge=judge.lookahead(tp.PLANT, 2))
+    else:
+        params = PARAMS.replace(modify=ModifyParams(method="approach", n_relax=3, relax=1.0, p_threshold=0.02))
+        s0 = init_states(_wire_dan(dan), models, 8)
+        cfg = LoopConfig(modify=True, learn=False, record_vectors=True, dan_input="length+tension+wire")
     full = loop.batched_rollout(tp.PLANT, GEO, cfg)
     comp = loop.batched_rollout(tp.PLANT, GEO, dataclasses.replace(cfg, modify_slots=4))
     (s_a, r_a), (s_b, r_b) = full(s0, models, params, CHUNK), comp(s0, models, params, CHUNK)
