@@ -361,8 +361,34 @@ def fleet_prior(args, arm, params, chunk: int, tension: bool = False, wire: bool
     With ``args.prior_label == "lookahead"`` [ours] the rows are modification's candidates
     on the other arms' motion labelled by the ``args.horizon``-step look-ahead
     (:func:`dan_jax.judge.lookahead_rows`; the candidates follow ``params.modify``), not
-    the commands sent labelled by the safety mechanism. Returns ``(variables, facts)``."""
-    from dan_jax import experiments, network, pretrain
+    the commands sent labelled by the safety mechanism. Returns ``(variables, facts)``;
+    :func:`prior_recording` and :func:`fit_prior` are its two halves."""
+    from dan_jax import network
+
+    t0 = time.perf_counter()
+    rec, facts = prior_recording(args, arm, params, chunk, tension, wire)
+    reach = getattr(args, "wire_reach", network.WIRE_REACH)
+    v, loss, ok, p = fit_prior(arm, rec, facts["prior_seed"], tension, wire, reach)
+    facts = {
+        "prior_input": "length+tension+wire" if wire else "length+tension" if tension else "length",
+        **facts,
+        "prior_wire_reach_mm": reach if wire else None,
+        "prior_rows": int(ok.sum()),
+        "prior_danger_fraction": float(p.mean()) if p.size else None,
+        "prior_loss_last": float(loss[-1]),
+        "prior_wall_s": time.perf_counter() - t0,
+    }
+    n, seconds = facts["prior_arms"], facts["prior_seconds"]
+    print(f"fleet prior: {n} other arms x {seconds:g} s, {facts['prior_rows']} rows, {facts['prior_wall_s']:.0f} s")
+    return v, facts
+
+
+def prior_recording(args, arm, params, chunk: int, tension: bool = False, wire: bool = False):
+    """:func:`fleet_prior`'s rows: another population's motion (seed ``args.seed +
+    PRIOR_SEED_OFFSET``) recorded with ``args.prior_label``'s labels (impure: runs the
+    loop). With ``wire`` the rows also carry ``w``, so one recording serves the ``[l, f]``
+    and the ``[l, f, travel]`` fits. Returns ``(rows, facts)``."""
+    from dan_jax import experiments, network
     from dan_jax.loop import LoopConfig
 
     n = args.prior_arms or args.arms
@@ -372,7 +398,6 @@ def fleet_prior(args, arm, params, chunk: int, tension: bool = False, wire: bool
         raise ValueError("a wire prior is a tension prior that also sees the wire travel: wire needs tension")
     dt = arm.plant.dt
     seconds = -(-int(round((args.prior_seconds or args.seconds) / dt)) // chunk) * chunk * dt  # whole chunks
-    t0 = time.perf_counter()
     other = argparse.Namespace(**{**vars(args), "arms": n, "seed": args.seed + PRIOR_SEED_OFFSET})
     other.__dict__.pop("population", None)
     _, models, axes = make_arms(other)
@@ -398,41 +423,44 @@ def fleet_prior(args, arm, params, chunk: int, tension: bool = False, wire: bool
     rec = experiments.record(fn, state, models, params, seconds, dt, chunk, select, progress=not args.no_progress)
     if label == "lookahead":
         rec = _candidate_rows(rec)
-    ok = rec["ok"]
-    l, p = rec["l"][ok], rec["p"][ok]
-    v, loss = jax.jit(lambda k: pretrain.fleet_prior(k, arm.geometric, l, p))(jax.random.key(other.seed + 1000))
-    if tension:
-        f = rec["f"][ok]
-        w = rec["w"][ok] if wire else None
-        reach = getattr(args, "wire_reach", network.WIRE_REACH)
-        v, loss = jax.jit(lambda k: pretrain.fleet_prior_tension(k, v, l, f, p, w=w, reach=reach))(
-            jax.random.key(other.seed + 1001)
-        )
-    jax.block_until_ready(v)
     facts = {
-        "prior_input": "length+tension+wire" if wire else "length+tension" if tension else "length",
         "prior_arms": n,
         "prior_seconds": seconds,
         "prior_seed": other.seed,
         "prior_horizon_steps": horizon,
         "prior_label": label,
         "prior_lookahead_horizon_steps": look_h,
-        "prior_wire_reach_mm": getattr(args, "wire_reach", network.WIRE_REACH) if wire else None,
         "prior_stride_steps": stride,
-        "prior_rows": int(ok.sum()),
-        "prior_danger_fraction": float(p.mean()) if p.size else None,
-        "prior_loss_last": float(loss[-1]),
-        "prior_wall_s": time.perf_counter() - t0,
     }
-    print(f"fleet prior: {n} other arms x {seconds:g} s, {facts['prior_rows']} rows, {facts['prior_wall_s']:.0f} s")
-    return v, facts
+    return rec, facts
+
+
+def fit_prior(arm, rec: dict, seed: int, tension: bool, wire: bool, reach: float):
+    """:func:`fleet_prior`'s fit of :func:`prior_recording`'s rows (prior seed ``seed``): the
+    length prior, widened to ``[l, f]`` with ``tension`` and to ``[l, f, travel]`` with
+    ``wire`` (rows whose wire length is not finite left out). Returns ``(variables, loss,
+    ok, p)`` with ``ok`` the rows used and ``p`` their labels."""
+    from dan_jax import pretrain
+
+    ok = rec["ok"] & np.all(np.isfinite(rec["w"]), -1) if wire else rec["ok"]
+    l, p = rec["l"][ok], rec["p"][ok]
+    v, loss = jax.jit(lambda k: pretrain.fleet_prior(k, arm.geometric, l, p))(jax.random.key(seed + 1000))
+    if tension:
+        f = rec["f"][ok]
+        w = rec["w"][ok] if wire else None
+        v, loss = jax.jit(lambda k: pretrain.fleet_prior_tension(k, v, l, f, p, w=w, reach=reach))(
+            jax.random.key(seed + 1001)
+        )
+    jax.block_until_ready(v)
+    return v, loss, ok, p
 
 
 def _prior_rows(r, stride: int, tension: bool, horizon: int = 1, wire: bool = False) -> dict:
     """Every ``stride``-th step of one recorded chunk: command, label, usable; with ``tension``
     also the reading of the step before (the DAN's tension input), so the rows start at the
     chunk's second step and each pairs with a reading inside the chunk; with ``wire`` also
-    that step's measured wire length ``w`` [mm]. ``horizon`` [ours]:
+    that step's measured wire length ``w`` [mm] (:func:`fit_prior` leaves out the rows
+    where it is not finite). ``horizon`` [ours]:
     a row's label is the most dangerous of its step and the ``horizon - 1`` after it within
     the chunk (faulted steps' labels ignored)."""
     ok = (r.fault == 0) & r.finite
@@ -446,10 +474,8 @@ def _prior_rows(r, stride: int, tension: bool, horizon: int = 1, wire: bool = Fa
     l, p, ok_l = (a[:, 1::stride] for a in (r.vectors["l_target"], label, ok))
     n = l.shape[1]
     f, ok_f = r.vectors["tension"][:, ::stride][:, :n], r.finite[:, ::stride][:, :n]
-    if not wire:
-        return dict(l=l, p=p, f=f, ok=ok_l & ok_f)
-    w = r.vectors["length"][:, ::stride][:, :n]
-    return dict(l=l, p=p, f=f, w=w, ok=ok_l & ok_f & jnp.all(jnp.isfinite(w), -1))
+    wired = dict(w=r.vectors["length"][:, ::stride][:, :n]) if wire else {}
+    return dict(l=l, p=p, f=f, ok=ok_l & ok_f, **wired)
 
 
 def _candidate_rows(rec: dict) -> dict:

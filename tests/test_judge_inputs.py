@@ -20,7 +20,8 @@ def test_scores_count_hard_steps_and_the_safe_pick():
     assert s["l_ref_recall_0.1"] == 1.0 and s["candidates"] == 12
 
 
-def test_auc_is_the_share_of_pairs_ordered_right_with_ties_half():
-    """The AUC of scores [2, 1] against [1, 0] is (1 + 1 + 0.5 + 1) / 4."""
-    assert TOOL._auc(np.array([2.0, 1.0]), np.array([1.0, 0.0])) == 0.875
-    assert TOOL._auc(np.array([1.0]), np.array([])) is None
+def test_within_step_auc_is_the_share_of_pairs_ordered_right_with_ties_half():
+    """Dangerous candidates scored [2, 1] against safe ones scored [1, 0]: (1 + 1 + 0.5 + 1) / 4."""
+    s = TOOL.scores(np.array([[1, 1, 0, 0]], np.float32), np.array([[2.0, 1.0, 1.0, 0.0]], np.float32))
+    assert s["within_step_auc"] == 0.875 and s["roc_auc"] == 0.875
+    assert TOOL.scores(np.zeros((2, 3)), np.zeros((2, 3)))["within_step_auc"] is None  # no hard step

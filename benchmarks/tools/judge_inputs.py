@@ -68,51 +68,29 @@ def parse_args(argv=None):
 
 def scores(p: np.ndarray, q: np.ndarray) -> dict:
     """The judge's ranking of one population's candidates: ``p`` (S, K) the look-ahead's 0/1
-    labels (candidate 0 is ``l_ref``), ``q`` (S, K) the DAN's predictions, one row per step."""
-    p, q = np.asarray(p) > 0.5, np.asarray(q, np.float64)
-    flat_p, flat_q = p.reshape(-1), q.reshape(-1)
-    pos, neg = flat_q[flat_p], flat_q[~flat_p]
-    auc = _auc(pos, neg)
+    labels (candidate 0 is ``l_ref``), ``q`` (S, K) the DAN's predictions, one row per step.
+    AUCs are :func:`dan_jax.metrics.roc_auc` (ties count half)."""
+    from dan_jax import metrics
+
+    p, q = np.asarray(p) > 0.5, np.asarray(q, np.float32)
     hard = p[:, 0] & ~p.all(1)
-    pairs, safe_pick = [], []
-    for lab, pred in zip(p[hard], q[hard]):
-        pairs.append(_auc(pred[lab], pred[~lab]))
-        safe_pick.append(not lab[np.argmin(pred)])
+    pick = np.argmin(q[hard], 1)
     ref = q[p[:, 0], 0]
+
+    def mean(x):
+        return float(np.mean(x)) if np.size(x) else None
+
+    auc = float(metrics.roc_auc(q.reshape(-1), p.reshape(-1)))
     return {
         "candidates": int(p.size),
         "danger_fraction": float(p.mean()),
-        "roc_auc": auc,
+        "roc_auc": None if np.isnan(auc) else auc,
         "hard_steps": int(hard.sum()),
-        "within_step_auc": float(np.mean(pairs)) if pairs else None,
-        "argmin_safe": float(np.mean(safe_pick)) if safe_pick else None,
-        "l_ref_recall_0.1": float(np.mean(ref > 0.1)) if ref.size else None,
-        "l_ref_recall_0.01": float(np.mean(ref > 0.01)) if ref.size else None,
+        "within_step_auc": mean(np.asarray(metrics.roc_auc(q[hard], p[hard]))) if hard.any() else None,
+        "argmin_safe": mean(~p[hard][np.arange(pick.size), pick]),
+        "l_ref_recall_0.1": mean(ref > 0.1),
+        "l_ref_recall_0.01": mean(ref > 0.01),
     }
-
-
-def _auc(pos: np.ndarray, neg: np.ndarray) -> float | None:
-    """P(a dangerous candidate scores above a safe one), ties half."""
-    if not (pos.size and neg.size):
-        return None
-    allq = np.concatenate([pos, neg])
-    ranks = _ranks(allq)
-    return float((ranks[: pos.size].sum() - pos.size * (pos.size + 1) / 2) / (pos.size * neg.size))
-
-
-def _ranks(x: np.ndarray) -> np.ndarray:
-    """1-based ranks, ties averaged."""
-    order = np.argsort(x, kind="mergesort")
-    ranks = np.empty(x.size, np.float64)
-    sx = x[order]
-    i = 0
-    while i < x.size:
-        j = i
-        while j + 1 < x.size and sx[j + 1] == sx[i]:
-            j += 1
-        ranks[order[i : j + 1]] = (i + j) / 2 + 1
-        i = j + 1
-    return ranks
 
 
 def main(argv=None):
@@ -134,11 +112,25 @@ def main(argv=None):
     params = LoopParams(safety=SafetyParams(f_thre=f_thre, f_fault=max(400.0, 2 * f_thre)))
     params = params.replace(modify=ModifyParams(method="approach", slew=2.0, n_relax=4, relax=2.0))
 
-    priors = {}
+    priors, recordings = {}, {}
     for dan_input, label in CASES:  # the fleet priors of examples/muscle_modification.py, on the prior seed's arms
-        a = argparse.Namespace(**vars(base), prior_arms=args.arms, prior_seconds=args.seconds, prior_label=label)
+        if label not in recordings:  # one recording per label, with the wire lengths: both inputs fit on it
+            a = argparse.Namespace(**vars(base), prior_arms=args.arms, prior_seconds=args.seconds, prior_label=label)
+            t0 = time.perf_counter()
+            rec, rf = common.prior_recording(a, arm, params, chunk, tension=True, wire=True)
+            recordings[label] = rec, rf, time.perf_counter() - t0
+        rec, rf, record_s = recordings[label]
+        t0 = time.perf_counter()
         wire = dan_input == "length+tension+wire"
-        v, pf = common.fleet_prior(a, arm, params, chunk, tension=True, wire=wire)
+        v, loss, ok, p = common.fit_prior(arm, rec, rf["prior_seed"], True, wire, network.WIRE_REACH)
+        pf = {
+            "prior_rows": int(ok.sum()),
+            "prior_danger_fraction": float(p.mean()),
+            "prior_loss_last": float(loss[-1]),
+            "prior_record_s": record_s,
+            "prior_fit_s": time.perf_counter() - t0,
+        }
+        print(f"prior {dan_input} / {label}: {pf['prior_rows']} rows, fit {pf['prior_fit_s']:.0f} s")
         priors[(dan_input, label)] = (v, pf)
 
     # another population's candidates, labelled by the look-ahead, with the reading and wire length beside
@@ -165,7 +157,7 @@ def main(argv=None):
         x = np.concatenate([l, f_k, *travel], -1)
         q = np.asarray(jax.jit(lambda xx, v=v: network.predict(v, xx))(jnp.asarray(x, jnp.float32)))
         r = scores(p, q)
-        r.update({k: pf[k] for k in ("prior_rows", "prior_danger_fraction", "prior_loss_last", "prior_wall_s")})
+        r.update(pf)
         results[f"{dan_input}/{label}"] = r
         print(dan_input, label, {k: round(vv, 3) if isinstance(vv, float) else vv for k, vv in r.items()})
 
