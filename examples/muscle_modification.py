@@ -45,6 +45,7 @@ Writes ``OUT/metrics.json`` and ``OUT/modification.png``.
 
 from __future__ import annotations
 
+import itertools
 from pathlib import Path
 
 import jax
@@ -84,8 +85,8 @@ def build_parser():
     p.add_argument(
         "--leash",
         type=cli.positive(inf=True),
-        default=float("inf"),
-        help="ModifyParams.leash [mm]: bound on the sent command's distance from l_ref (inf: the paper)",
+        default=None,
+        help="ModifyParams.leash [mm]: bound on the sent command's distance from l_ref (default inf: the paper)",
     )
     p.add_argument(
         "--n-relax",
@@ -149,6 +150,14 @@ def build_parser():
         help="--threshold tuned: the p_threshold values tried on the validation motion (default: "
         + " ".join(f"{t:g}" for t in TUNE_GRID)
         + ")",
+    )
+    p.add_argument(
+        "--tune-leash",
+        type=cli.positive(inf=True),
+        nargs="+",
+        default=None,
+        help="[ours] --threshold tuned: also try each of these --leash values [mm] on the validation motion, with "
+        "every --tune-grid threshold, and keep the pair of least danger within --lag-budget (default: --leash only)",
     )
     p.add_argument(
         "--lag-budget",
@@ -219,9 +228,18 @@ def parse_args(argv=None):
         )
     if args.dan is not None and (args.fleet_prior or args.no_online):
         p.error("--dan brings learned DANs: not with --fleet-prior or --no-online")
-    if args.threshold != "tuned" and (args.tune_grid is not None or args.lag_budget is not None):
-        p.error("--tune-grid and --lag-budget set --threshold tuned's search: not with --threshold " + args.threshold)
+    if args.threshold != "tuned" and (
+        args.tune_grid is not None or args.tune_leash is not None or args.lag_budget is not None
+    ):
+        p.error(
+            "--tune-grid, --tune-leash and --lag-budget set --threshold tuned's search: not with --threshold "
+            + args.threshold
+        )
+    if args.tune_leash is not None and args.leash is not None:
+        p.error("--tune-leash chooses the leash on the validation motion: not with --leash")
+    args.leash = float("inf") if args.leash is None else args.leash
     args.tune_grid = list(TUNE_GRID) if args.tune_grid is None else args.tune_grid
+    args.tune_leash = [args.leash] if args.tune_leash is None else args.tune_leash
     args.lag_budget = LAG_BUDGET if args.lag_budget is None else args.lag_budget
     args.saved = common.adopt(p, args)
     # with --dan nothing is learned here: --seconds only sets the default --eval-seconds
@@ -288,9 +306,13 @@ def main(argv=None):
         params_axes = 0
         print(f"p_threshold per arm (validation motion): {np.round(chosen, 3).tolist()}")
     elif args.threshold == "tuned":
-        thr, val_scores = tuned_threshold(args, arm, models, axes, params, v0, variables, eval_s)
+        (thr, leash), val_scores = tuned_threshold(args, arm, models, axes, params, v0, variables, eval_s)
+        params = params.replace(modify=params.modify.replace(leash=leash))  # the paper's-threshold row keeps it
         params_with = params.replace(modify=params.modify.replace(p_threshold=thr))
-        print(f"p_threshold (tuned on the validation motion, lag budget {args.lag_budget:g} mm): {thr:g}")
+        print(
+            f"p_threshold, leash (tuned on the validation motion, lag budget {args.lag_budget:g} mm): "
+            f"{thr:g}, {leash:g} mm"
+        )
     runs = {}
     plan = [("without", False, params, None), ("with", True, params_with, params_axes)]
     if args.threshold != "paper":
@@ -339,6 +361,7 @@ def main(argv=None):
             "lookahead_noise": args.lookahead_noise if args.judge == "lookahead" else None,
             "modify_slots": min(args.modify_slots, args.arms),
             "slew_mm_per_step": args.slew if np.isfinite(args.slew) else None,
+            "leash_mm": float(params_with.modify.leash) if np.isfinite(params_with.modify.leash) else None,
             "n_relax": args.n_relax,
             "relax_mm": args.relax if args.n_relax else None,
             "model": args.model or "built-in",
@@ -417,23 +440,27 @@ def validation_thresholds(args, arm, models, axes, params, v0, variables, second
 
 
 def tuned_threshold(args, arm, models, axes, params, v0, variables, seconds):
-    """The ``--tune-grid`` value whose modification leaves the least pooled danger on a motion
-    of its own (seed + 5: not the compared motion's), among those that move the steps safe
-    without modification by at most ``--lag-budget`` mm on average (``mod_dist_safe_steps_mean``,
-    mean over arms); the smallest lag if none fits. Returns ``(threshold, scores)``."""
+    """The ``(p_threshold, leash)`` of ``--tune-grid`` x ``--tune-leash`` whose modification
+    leaves the least pooled danger on a motion of its own (seed + 5: not the compared
+    motion's), among those that move the steps safe without modification by at most
+    ``--lag-budget`` mm on average (``mod_dist_safe_steps_mean``, mean over arms); the
+    smallest lag if none fits. Returns ``((threshold, leash), scores)``."""
     s = common.init_states(arm, v0, models, axes, params, args.seed + 5, args.arms)
     without = run_motion(
         args, arm, motion_config(args, arm, False), axes, s, models, params, variables, seconds, "validation, off"
     )
     cfg = motion_config(args, arm, True)
     rows = []
-    for thr in args.tune_grid:  # p_threshold is traced: one compiled program for the whole grid
-        run_params = params.replace(modify=params.modify.replace(p_threshold=thr))
-        with_ = run_motion(args, arm, cfg, axes, s, models, run_params, variables, seconds, f"validation, {thr:g}")
+    # p_threshold and leash are traced: one compiled program for the whole grid
+    for leash, thr in itertools.product(args.tune_leash, args.tune_grid):
+        run_params = params.replace(modify=params.modify.replace(p_threshold=thr, leash=leash))
+        desc = f"validation, {thr:g}, leash {leash:g}"
+        with_ = run_motion(args, arm, cfg, axes, s, models, run_params, variables, seconds, desc)
         c = compared(without, with_, seconds)
         rows.append(
             {
                 "p_threshold": float(thr),
+                "leash_mm": float(leash) if np.isfinite(leash) else None,
                 "danger_fraction_pooled": c["danger_fraction_pooled"],
                 "danger_fraction_pooled_after_start": c["danger_fraction_pooled_after_start"],
                 "mod_dist_safe_steps_mean": c["mod_dist_safe_steps_mean"]["mean"],
@@ -443,14 +470,18 @@ def tuned_threshold(args, arm, models, axes, params, v0, variables, seconds):
     return choose_tuned(rows, args.lag_budget), {"seconds": seconds, "lag_budget_mm": args.lag_budget, "grid": rows}
 
 
-def choose_tuned(rows: list[dict], lag_budget: float) -> float:
-    """The threshold of least pooled danger among ``rows`` whose lag on safe steps is within
-    ``lag_budget`` [mm] (a tie goes to the higher threshold: fewer false alarms); the row
-    of least lag if none is."""
+def choose_tuned(rows: list[dict], lag_budget: float) -> tuple[float, float]:
+    """The ``(p_threshold, leash)`` of least pooled danger among ``rows`` whose lag on safe
+    steps is within ``lag_budget`` [mm] (a tie goes to the higher threshold, then the
+    shorter leash: fewer false alarms, less drift); the row of least lag if none is.
+    A row without ``leash_mm`` (or ``None``) is unleashed (inf)."""
+    leash = lambda r: np.inf if r.get("leash_mm") is None else r["leash_mm"]  # noqa: E731
     fits = [r for r in rows if r["mod_dist_safe_steps_mean"] <= lag_budget]
     if not fits:
-        return min(rows, key=lambda r: r["mod_dist_safe_steps_mean"])["p_threshold"]
-    return min(fits, key=lambda r: (r["danger_fraction_pooled"]["with"], -r["p_threshold"]))["p_threshold"]
+        best = min(rows, key=lambda r: r["mod_dist_safe_steps_mean"])
+    else:
+        best = min(fits, key=lambda r: (r["danger_fraction_pooled"]["with"], -r["p_threshold"], leash(r)))
+    return best["p_threshold"], float(leash(best))
 
 
 def compared(without, with_, eval_s) -> dict:

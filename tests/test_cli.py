@@ -16,6 +16,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from dan_jax import cli
@@ -206,9 +207,9 @@ def test_tuned_modification_threshold_is_checked(capsys):
     assert mm.parse_args(["--threshold", "tuned"]).tune_grid == list(mm.TUNE_GRID)
 
 
-@pytest.mark.parametrize("flag", [["--tune-grid", "0.05"], ["--lag-budget", "3"]])
+@pytest.mark.parametrize("flag", [["--tune-grid", "0.05"], ["--tune-leash", "10"], ["--lag-budget", "3"]])
 def test_tuning_flags_without_a_tuned_threshold_are_refused(flag, capsys):
-    """--tune-grid / --lag-budget without --threshold tuned are refused, not silently unused."""
+    """--tune-grid / --tune-leash / --lag-budget without --threshold tuned are refused, not silently unused."""
     mm = _load("examples/muscle_modification.py")
     for threshold in ("paper", "validation"):
         err = _refused(mm, ["--threshold", threshold, *flag], capsys)
@@ -224,9 +225,38 @@ def test_tuned_threshold_is_the_least_danger_within_the_lag_budget():
         "mod_dist_safe_steps_mean": lag,
     }
     rows = [row(0.01, 0.010, 6.0), row(0.02, 0.012, 4.0), row(0.05, 0.012, 2.0), row(0.1, 0.02, 1.0)]
-    assert mm.choose_tuned(rows, 5.0) == 0.05  # 0.01 lags too much; 0.02 and 0.05 tie, the higher wins
-    assert mm.choose_tuned(rows, 10.0) == 0.01
-    assert mm.choose_tuned(rows, 0.5) == 0.1  # nothing fits: the least lag
+    assert mm.choose_tuned(rows, 5.0) == (0.05, np.inf)  # 0.01 lags too much; 0.02 and 0.05 tie, the higher wins
+    assert mm.choose_tuned(rows, 10.0) == (0.01, np.inf)
+    assert mm.choose_tuned(rows, 0.5) == (0.1, np.inf)  # nothing fits: the least lag
+
+
+def test_tuned_leash_is_the_pair_of_least_danger_within_the_lag_budget():
+    """--tune-leash: the (threshold, leash) pair of least danger that fits; a tie goes to the shorter leash."""
+    mm = _load("examples/muscle_modification.py")
+    row = lambda thr, leash, danger, lag: {  # noqa: E731
+        "p_threshold": thr,
+        "leash_mm": leash,
+        "danger_fraction_pooled": {"with": danger},
+        "mod_dist_safe_steps_mean": lag,
+    }
+    rows = [
+        row(0.05, 5.0, 0.07, 0.4),
+        row(0.05, 20.0, 0.03, 1.7),
+        row(0.05, 40.0, 0.03, 3.0),
+        row(0.05, None, 0.01, 99),
+    ]
+    assert mm.choose_tuned(rows, 5.0) == (0.05, 20.0)
+    assert mm.choose_tuned(rows, 100.0) == (0.05, np.inf)
+
+
+def test_tune_leash_is_parsed_and_excludes_a_fixed_leash(capsys):
+    """--tune-leash takes leashes (inf too), defaults to --leash, and is refused beside --leash."""
+    mm = _load("examples/muscle_modification.py")
+    args = mm.parse_args(["--threshold", "tuned", "--tune-leash", "10", "inf"])
+    assert args.tune_leash == [10.0, np.inf] and args.leash == np.inf
+    assert mm.parse_args(["--threshold", "tuned", "--leash", "5"]).tune_leash == [5.0]
+    assert "--tune-leash" in _refused(mm, ["--threshold", "tuned", "--leash", "5", "--tune-leash", "10"], capsys)
+    assert "--tune-leash" in _refused(mm, ["--threshold", "tuned", "--tune-leash", "0"], capsys)
 
 
 def test_modification_with_learned_dans_takes_no_prior(capsys, tmp_path):
