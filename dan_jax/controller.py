@@ -3,7 +3,8 @@
 :mod:`dan_jax.loop` runs the whole system with the plant *inside* ``jit``; a real
 robot's driver does I/O and cannot be traced. This module is the other half: a pure,
 jitted ``step(state, l_ref, tension, params) -> (state, sent, info)`` that the driver
-calls with the newest measured tension, built from the same pieces as
+calls with the newest measured tension (and, for a DAN that sees the wire travel, the
+newest measured wire lengths: ``wire=``), built from the same pieces as
 :func:`dan_jax.loop.make_step` (:func:`dan_jax.loop.propose`, :func:`~dan_jax.loop.sense`,
 :func:`~dan_jax.loop.learn`), so that both send the same commands for the same
 measurements (tested bit for bit on a replayed toy plant).
@@ -54,7 +55,7 @@ from typing import Any, Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from dan_jax import checkpoint, faults, labels, loop, online, packing, safety
+from dan_jax import checkpoint, faults, labels, loop, network, online, packing, safety
 from dan_jax.loop import LoopConfig, LoopParams
 from dan_jax.params import DANConfig
 
@@ -62,6 +63,7 @@ from dan_jax.params import DANConfig
 ControllerParams = LoopParams
 
 SCHEDULES = ("sync", "async")
+DAN_INPUTS = ("length", "length+tension", "length+tension+wire")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -79,9 +81,13 @@ class ControllerConfig:
         (the paper; its worst case is the latency tail); ``"async"`` [ours]: the step only
         buffers and marks ``learner.pending``; :class:`dan_jax.driver.AsyncLearner` trains
         on a snapshot in a worker thread and swaps the weights in between periods.
-      dan_input: ``"length"`` (the paper) or ``"length+tension"`` [ours]: the DAN (2m
+      dan_input: ``"length"`` (the paper), ``"length+tension"`` [ours]: the DAN (2m
         inputs, :func:`dan_jax.network.with_tension`) sees the target and the reading the
-        call got (see :class:`dan_jax.loop.LoopConfig`).
+        call got, or ``"length+tension+wire"`` [ours]: also the travel from the wire
+        lengths the call got (3m inputs, :func:`dan_jax.network.with_wire`; the step then
+        needs ``wire=``) (see :class:`dan_jax.loop.LoopConfig`).
+      wire_reach: [mm] the clip of the wire travel (the winding motor's reach in one
+        period), as :attr:`dan_jax.loop.LoopConfig.wire_reach`.
       modifier: ``None`` (the paper's modification) or a pluggable length-space search,
         as :attr:`dan_jax.loop.LoopConfig.modifier`.
     """
@@ -93,10 +99,11 @@ class ControllerConfig:
     schedule: str = "sync"
     dan_input: str = "length"
     modifier: Callable | None = None
+    wire_reach: float = network.WIRE_REACH
 
     def __post_init__(self):
-        if self.dan_input not in ("length", "length+tension"):
-            raise ValueError(f"ControllerConfig.dan_input must be 'length' or 'length+tension', got {self.dan_input!r}")
+        if self.dan_input not in DAN_INPUTS:
+            raise ValueError(f"ControllerConfig.dan_input must be one of {DAN_INPUTS}, got {self.dan_input!r}")
         if self.schedule not in SCHEDULES:
             raise ValueError(f"ControllerConfig.schedule must be one of {SCHEDULES}, got {self.schedule!r}")
         if not callable(self.label):
@@ -114,6 +121,7 @@ class ControllerConfig:
             dan=self.dan,
             dan_input=self.dan_input,
             modifier=self.modifier,
+            wire_reach=self.wire_reach,
         )
 
 
@@ -126,6 +134,8 @@ class ControllerState(NamedTuple):
     t: jax.Array  # () int32 steps taken
     # (m,) [N] the reading l_target was chosen with, for a DAN on [l, f]; () for a length DAN
     f_prev: Any = ()
+    # (m,) [mm] the wire lengths l_target was chosen with, for a DAN on [l, f, travel]; () otherwise
+    w_prev: Any = ()
 
 
 class Extras(NamedTuple):
@@ -167,18 +177,21 @@ def init(
       key: PRNG key of the learner (shuffling).
       variables: DAN variables (:func:`dan_jax.pretrain.pretrain`, or a DAN learned in
         simulation: see docs/robot.md).
-      n_muscles: ``m``; the network takes ``m`` inputs, or ``2m`` (lengths and tensions,
-        for ``ControllerConfig(dan_input="length+tension")``).
+      n_muscles: ``m``; the network takes ``m`` inputs, ``2m`` (lengths and tensions,
+        for ``ControllerConfig(dan_input="length+tension")``) or ``3m`` (and wire travels,
+        for ``"length+tension+wire"``).
       params: controller parameters (only ``online`` is read here).
       l_current: (m,) [mm] the robot's current commanded lengths: where the first
-        modification search starts, and what a non-finite first ``l_ref`` holds.
+        modification search starts, what a non-finite first ``l_ref`` holds, and (for a
+        wire DAN) the wire lengths assumed until a finite reading comes.
     """
     if not isinstance(n_muscles, int) or isinstance(n_muscles, bool) or n_muscles < 1:
         raise ValueError(f"n_muscles must be a positive int, got {n_muscles!r}")
     m_net = int(variables["norm"]["mean"].shape[-1])
-    if m_net not in (n_muscles, 2 * n_muscles):
+    if m_net not in (n_muscles, 2 * n_muscles, 3 * n_muscles):
         raise ValueError(
-            f"the DAN takes {m_net} inputs, but n_muscles={n_muscles} (a DAN takes m lengths, or 2m: lengths and tensions)"
+            f"the DAN takes {m_net} inputs, but n_muscles={n_muscles} (a DAN takes m lengths, 2m: lengths and "
+            "tensions, or 3m: and wire travels)"
         )
     if l_current is None:
         l0 = jnp.full((n_muscles,), jnp.nan, jnp.float32)
@@ -193,16 +206,18 @@ def init(
         p_pred=jnp.full((), jnp.nan, jnp.float32),
         has_prev=jnp.zeros((), bool),
         t=jnp.zeros((), jnp.int32),
-        f_prev=jnp.zeros((n_muscles,), jnp.float32) if m_net == 2 * n_muscles else (),
+        f_prev=jnp.zeros((n_muscles,), jnp.float32) if m_net > n_muscles else (),
+        w_prev=l0 if m_net == 3 * n_muscles else (),
     )
 
 
 def make_step(config: ControllerConfig = ControllerConfig()):
-    """The pure, unjitted ``step(state, l_ref, tension, params, fault=None, sensor_fault=None)``
-    for ``config``; :func:`step` is it jitted. Wrap it yourself to count traces or vmap it."""
+    """The pure, unjitted ``step(state, l_ref, tension, params, fault=None, sensor_fault=None,
+    wire=None)`` for ``config``; :func:`step` is it jitted. Wrap it yourself to count traces or vmap it."""
     lc = config.loop_config()
     sync = config.schedule == "sync"
-    with_f = config.dan_input == "length+tension"
+    with_f = config.dan_input in loop.READING_INPUTS
+    with_w = config.dan_input == "length+tension+wire"
 
     def step_fn(
         state: ControllerState,
@@ -211,6 +226,7 @@ def make_step(config: ControllerConfig = ControllerConfig()):
         params: ControllerParams = ControllerParams(),
         fault=None,
         sensor_fault=None,
+        wire=None,
     ):
         m = state.l_target.shape[0]
         l_ref = jnp.asarray(l_ref, jnp.float32)
@@ -225,12 +241,23 @@ def make_step(config: ControllerConfig = ControllerConfig()):
         code = jnp.zeros((), jnp.int32) if fault is None else jnp.asarray(fault, jnp.int32)
         if code.shape != ():
             raise ValueError(f"fault must be a scalar int bitmask, got shape {code.shape}")
-        if with_f == isinstance(state.f_prev, tuple):
+        if with_f == isinstance(state.f_prev, tuple) or with_w == isinstance(state.w_prev, tuple):
             raise ValueError(
                 "ControllerConfig(dan_input='length+tension') needs a state from controller.init with a 2m-input "
-                "DAN (network.with_tension), and a 2m-input DAN needs dan_input='length+tension'"
+                "DAN (network.with_tension), 'length+tension+wire' one with a 3m-input DAN (network.with_wire), "
+                f"and the DAN's input size fixes dan_input (this config: {config.dan_input!r})"
             )
-        x_prev = loop.dan_inputs(lc, state.l_target, None, state.f_prev)  # what the DAN saw when l_target was chosen
+        if with_w != (wire is not None):
+            raise ValueError(
+                "wire= (m,) [mm], the newest measured wire lengths, is what a DAN on the wire travel needs "
+                "(ControllerConfig(dan_input='length+tension+wire')), and only it"
+            )
+        if with_w:
+            wire = jnp.asarray(wire, jnp.float32)
+            if wire.shape != (m,):
+                raise ValueError(f"wire must have shape ({m},) [mm], one length per muscle, got {wire.shape}")
+        # what the DAN saw when l_target was chosen
+        x_prev = loop.dan_inputs(lc, state.l_target, None, state.f_prev, state.w_prev)
 
         # 1. sense: the label belongs to the previous command
         sensed = loop.sense(lc, state.safety, Reading(tension, Extras(code, flags)), params)
@@ -248,8 +275,13 @@ def make_step(config: ControllerConfig = ControllerConfig()):
         # 3. modify, with the network after this step's update; a non-finite l_ref holds the last target
         ref_ok = jnp.all(jnp.isfinite(l_ref))
         l_ref_used = jnp.where(ref_ok, l_ref, state.l_target)
+        w = ()
+        if with_w:
+            # fail-safe: a length that is not finite keeps that muscle's last; none known yet: no travel
+            w = jnp.where(jnp.isfinite(wire), wire, state.w_prev)
+            w = jnp.where(jnp.isfinite(w), w, l_ref_used)
         l_target, p_ref, p_pred, modified = loop.propose(
-            lc, learner.variables, l_ref_used, state.l_target, params, tension=sensed.info.tension
+            lc, learner.variables, l_ref_used, state.l_target, params, tension=sensed.info.tension, wire=w
         )
 
         # 4. send with the relaxation from this reading
@@ -278,6 +310,7 @@ def make_step(config: ControllerConfig = ControllerConfig()):
             has_prev=jnp.ones((), bool),
             t=state.t + 1,
             f_prev=sensed.info.tension if with_f else state.f_prev,
+            w_prev=w if with_w else state.w_prev,
         )
         return new, sent, info
 
@@ -295,6 +328,7 @@ def step(
     config: ControllerConfig = ControllerConfig(),
     fault=None,
     sensor_fault=None,
+    wire=None,
 ):
     """One control period (jitted once per config and input signature).
 
@@ -306,6 +340,9 @@ def step(
       config: static switches.
       fault: () int the driver's error bits for this reading (0 or None: healthy).
       sensor_fault: (m,) bool readings the driver knows to be invalid (relaxed, not learned).
+      wire: (m,) [mm] the newest measured wire lengths (the winding motors' encoders),
+        for ``dan_input="length+tension+wire"`` only; a non-finite one keeps that
+        muscle's last.
 
     Returns:
       ``(state, sent, info)``: ``sent`` (m,) [mm] goes to the robot now.
@@ -313,12 +350,13 @@ def step(
     fn = _STEPS.get(config)
     if fn is None:
         fn = _STEPS[config] = jax.jit(make_step(config))
-    return fn(state, l_ref, tension, params, fault, sensor_fault)
+    return fn(state, l_ref, tension, params, fault, sensor_fault, wire)
 
 
 class _PackedFns(NamedTuple):
     info_layout: packing.Layout
-    step: Callable  # (state buffers, l_ref, tension, params buffers, fault, sensor_fault) -> (buffers, sent, info buffers)
+    # (state buffers, l_ref, tension, params buffers, fault, sensor_fault, wire) -> (buffers, sent, info buffers)
+    step: Callable
     pack: Callable
     unpack: Callable
     learner: Callable
@@ -330,17 +368,18 @@ def _packed_fns(config: ControllerConfig, state_l: packing.Layout, params_l: pac
     """The jitted programs of one :class:`PackedStep` layout (cached: a second driver run compiles nothing)."""
     raw = make_step(config)
 
-    def inner(sb, l_ref, tension, pb, fault, sensor_fault):
-        state, sent, info = raw(state_l.unpack(sb), l_ref, tension, params_l.unpack(pb), fault, sensor_fault)
+    def inner(sb, l_ref, tension, pb, fault, sensor_fault, wire):
+        state, sent, info = raw(state_l.unpack(sb), l_ref, tension, params_l.unpack(pb), fault, sensor_fault, wire)
         return state_l.pack(state), sent, info
 
     buf = lambda layout: tuple(jax.ShapeDtypeStruct((n,), d) for n, d in zip(layout.sizes, layout.dtypes))  # noqa: E731
     f32 = jax.ShapeDtypeStruct((m,), jnp.float32)
     code, flags = jax.ShapeDtypeStruct((), jnp.int32), jax.ShapeDtypeStruct((m,), bool)
-    info_l = packing.Layout.of(jax.eval_shape(inner, buf(state_l), f32, f32, buf(params_l), code, flags)[2])
+    w = f32 if config.dan_input == "length+tension+wire" else None
+    info_l = packing.Layout.of(jax.eval_shape(inner, buf(state_l), f32, f32, buf(params_l), code, flags, w)[2])
 
-    def step_fn(sb, l_ref, tension, pb, fault, sensor_fault):
-        sb, sent, info = inner(sb, l_ref, tension, pb, fault, sensor_fault)
+    def step_fn(sb, l_ref, tension, pb, fault, sensor_fault, wire):
+        sb, sent, info = inner(sb, l_ref, tension, pb, fault, sensor_fault, wire)
         return sb, sent, info_l.pack(info)
 
     def replace_fn(sb, fields):
@@ -412,8 +451,9 @@ class PackedStep:
         self._params = jax.device_put(self.params_layout.pack(params))
         self._no_fault = (jnp.zeros((), jnp.int32), jnp.zeros((m,), bool))
 
-    def __call__(self, packed, l_ref, tension, fault=None, sensor_fault=None):
-        """One period: ``(packed, sent, info_buffers)``; decode the info with :meth:`info` after the write."""
+    def __call__(self, packed, l_ref, tension, fault=None, sensor_fault=None, wire=None):
+        """One period: ``(packed, sent, info_buffers)``; decode the info with :meth:`info` after the write.
+        ``wire`` (m,) [mm]: the measured wire lengths, for a wire DAN only (as :func:`step`)."""
         code, flags = self._no_fault
         return self._step(
             packed,
@@ -422,6 +462,7 @@ class PackedStep:
             self._params,
             code if fault is None else fault,
             flags if sensor_fault is None else sensor_fault,
+            wire,
         )
 
     def info(self, buffers) -> StepInfo:
@@ -436,7 +477,8 @@ class PackedStep:
         """Compile the step, the learner's extraction and the replacement of each set of learner
         fields (e.g. ``("pending",)``), before the robot starts."""
         l_target = self.unpack(packed).l_target
-        jax.block_until_ready(self(packed, l_target, jnp.zeros_like(l_target)))
+        wire = l_target if self.config.dan_input == "length+tension+wire" else None
+        jax.block_until_ready(self(packed, l_target, jnp.zeros_like(l_target), wire=wire))
         learner = self.learner(packed)
         for fields in field_sets:
             jax.block_until_ready(self.replace_learner(packed, **{k: getattr(learner, k) for k in fields}))
@@ -465,6 +507,7 @@ def describe(config: ControllerConfig, n_muscles: int) -> dict:
         "schedule": config.schedule,
         # written only when not the paper's, so checkpoints from before the option still match
         **({"dan_input": config.dan_input} if config.dan_input != "length" else {}),
+        **({"wire_reach": float(config.wire_reach)} if config.dan_input == "length+tension+wire" else {}),
         **({"modifier": getattr(config.modifier, "__qualname__", repr(config.modifier))} if config.modifier else {}),
     }
 

@@ -71,11 +71,16 @@ class Robot(Protocol):
     def stop(self) -> None:
         """Stop streaming; hold or release the motors as the hardware requires."""
 
-    def read(self, timeout: float = 1.0) -> np.ndarray:
-        """Block until the measurement of the period that just ended: (m,) tension [N].
+    def read(self, timeout: float = 1.0):
+        """Block until the measurement of the period that just ended: (m,) tension [N];
+        for a controller whose DAN sees the wire travel
+        (``ControllerConfig(dan_input="length+tension+wire")``), the pair
+        ``(tension [N], wire length [mm])``, both (m,), the lengths from the winding
+        motors' encoders.
 
         NaN marks a reading the driver knows to be invalid (the controller relaxes that
-        muscle and learns nothing from the step). Raise ``TimeoutError`` if none comes.
+        muscle and learns nothing from the step; a NaN length keeps the last one). Raise
+        ``TimeoutError`` if none comes.
         """
 
     def write(self, lengths: np.ndarray) -> None:
@@ -296,8 +301,8 @@ class _TreeStep:
         self.params, self.config = params, config
         self.pack = self.unpack = lambda s: s
 
-    def __call__(self, state, l_ref, tension, fault=None, sensor_fault=None):
-        return controller.step(state, l_ref, tension, self.params, self.config, fault, sensor_fault)
+    def __call__(self, state, l_ref, tension, fault=None, sensor_fault=None, wire=None):
+        return controller.step(state, l_ref, tension, self.params, self.config, fault, sensor_fault, wire)
 
     def info(self, info):
         return jax.device_get(info)
@@ -403,6 +408,8 @@ def run(
     f_last = np.zeros(m, np.float32)
     all_invalid = jnp.ones((m,), bool)
     l_last = np.asarray(state.l_target, np.float32)
+    wired = config.dan_input == "length+tension+wire"
+    w_last = l_last if wired else None
     clock = PeriodClock(robot.dt)
     if freeze_gc:
         gc.collect()
@@ -418,17 +425,18 @@ def run(
                         wait_until(at)
                         # discarded: warms the caches. Every reading marked invalid, so it keeps no datum and
                         # never runs the (sync) update: it must end well before the measurement comes
-                        jax.block_until_ready(fast(held, l_last, f_last, sensor_fault=all_invalid)[1])
+                        jax.block_until_ready(fast(held, l_last, f_last, sensor_fault=all_invalid, wire=w_last)[1])
                 f = robot.read()  # impure: blocks until the robot's period ends
                 t0 = time.perf_counter()
                 clock.observe(t0)
+                f, w = _measurement(f, wired, m)
                 l_ref = next(refs)
-                held, sent, info_buffers = fast(held, l_ref, f)
+                held, sent, info_buffers = fast(held, l_ref, f, wire=w)
                 robot.write(np.asarray(sent))  # waits for the step's result
                 lat[i] = time.perf_counter() - t0
                 info = fast.info(info_buffers)  # host copies, after the write
                 labels[i], updated[i] = info.label, info.updated
-                f_last, l_last = f, l_ref
+                f_last, l_last, w_last = f, l_ref, w
                 if learner is not None:
                     held = learner.exchange_packed(held, fast, info.pending)
                 if on_step is not None:
@@ -446,6 +454,18 @@ def run(
             gc.unfreeze()
     state = fast.unpack(held)
     return state, RunStats(steps=n_steps, latency_s=lat, budget_s=budget, labels=labels, updated=updated)
+
+
+def _measurement(read, wired: bool, m: int):
+    """``robot.read()``'s answer as ``(tension, wire lengths or None)``, checked."""
+    if not wired:
+        return read, None
+    if not (isinstance(read, tuple) and len(read) == 2):
+        raise ValueError(
+            "a controller whose DAN sees the wire travel needs robot.read() to return (tension [N], "
+            f"wire length [mm]), each ({m},); got {type(read).__name__}"
+        )
+    return read
 
 
 def cpu_inline_dispatch() -> None:

@@ -39,8 +39,17 @@ def plain_run(dan):
     return closed_loop(dan, False)
 
 
+def wire_at(s0, rec, config, t):
+    """The wire lengths call ``t`` gets: the loop's measured length after command ``t - 1`` (None
+    for a controller without the wire input); before any command, the arm's initial lengths."""
+    if config.dan_input != "length+tension+wire":
+        return None
+    return np.asarray(s0.l_sent) if t == 0 else rec.vectors["length"][t - 1]
+
+
 def replay(dan, key, s0, rec, config, n=None):
-    """Feed the controller the loop's l_ref and, one call later, the tension each command produced."""
+    """Feed the controller the loop's l_ref and, one call later, the tension (and wire length)
+    each command produced."""
     k_learn = jax.random.split(key, 4)[2]  # the learner's key in loop.init
     state = controller.init(k_learn, dan, GEO.n_muscles, PARAMS, l_current=s0.l_sent)
     chex.clear_trace_counter()  # the counter is per function code, shared by every config
@@ -50,29 +59,40 @@ def replay(dan, key, s0, rec, config, n=None):
     n = T if n is None else n
     for t in range(n):
         f = np.zeros(GEO.n_muscles, np.float32) if t == 0 else v["tension"][t - 1]
-        state, out, info = fn(state, v["l_ref"][t], f, PARAMS)
+        state, out, info = fn(state, v["l_ref"][t], f, PARAMS, None, None, wire_at(s0, rec, config, t))
         sent.append(np.asarray(out))
         infos.append(jax.device_get(info))
     return state, np.stack(sent), infos, fn
 
 
-@pytest.mark.parametrize("modify,dan_input", [(False, "length"), (True, "length"), (True, "length+tension")])
+@pytest.mark.parametrize(
+    "modify,dan_input",
+    [(False, "length"), (True, "length"), (True, "length+tension"), (True, "length+tension+wire")],
+)
 def test_commands_bit_identical_to_closed_loop(dan, plain_run, modify, dan_input):
     """Same commands, same labels, same learner as loop.make_step, on the plant's measurements replayed."""
-    if dan_input == "length+tension":
+    if dan_input in loop.READING_INPUTS:
         dan = network.with_tension(dan)
+    if dan_input == "length+tension+wire":
+        dan = wire_dan(dan)
     key, s0, s_loop, rec = closed_loop(dan, True, dan_input=dan_input) if modify else plain_run
     assert rec.updated.sum() >= 3, "the run must exercise online updates"
     if modify:
         assert rec.modified.any()
     state, sent, infos, fn = replay(dan, key, s0, rec, ControllerConfig(modify=modify, dan_input=dan_input))
+    if dan_input == "length+tension+wire":
+        travel = rec.vectors["sent"][1:] - rec.vectors["length"][:-1]  # [mm] each command from the last length
+        assert np.ptp(travel) > 0.1, "the travel must vary"
     np.testing.assert_array_equal(sent, rec.vectors["sent"])
     labels = np.array([i.label for i in infos])
     assert np.isnan(labels[0])
     np.testing.assert_array_equal(labels[1:], rec.label[:-1])
     np.testing.assert_array_equal([i.updated for i in infos][1:], rec.updated[:-1])
     # one more reading labels the last command; the learner then equals the loop's
-    state, _, _ = fn(state, rec.vectors["l_ref"][-1], rec.vectors["tension"][-1], PARAMS)
+    config = ControllerConfig(modify=modify, dan_input=dan_input)
+    state, _, _ = fn(
+        state, rec.vectors["l_ref"][-1], rec.vectors["tension"][-1], PARAMS, None, None, wire_at(s0, rec, config, T)
+    )
     chex.assert_trees_all_equal(state.learner, s_loop.learner)
     chex.assert_trees_all_equal(state.safety, s_loop.safety)
     # the packed step (driver.run's) gives the same commands and, unpacked, the same state
@@ -94,11 +114,57 @@ def replay_packed(dan, key, s0, rec, config):
     sent, labels = [], []
     for t in range(T + 1):
         f = np.zeros(GEO.n_muscles, np.float32) if t == 0 else v["tension"][t - 1]
-        packed, out, info = fast(packed, v["l_ref"][min(t, T - 1)], f)
+        packed, out, info = fast(packed, v["l_ref"][min(t, T - 1)], f, wire=wire_at(s0, rec, config, t))
         if t < T:
             sent.append(np.asarray(out))
             labels.append(fast.info(info).label)
     return fast.unpack(packed), np.stack(sent), np.array(labels)
+
+
+def wire_dan(dan_f):
+    """A wire DAN whose travel weights are not zero, so the travel changes its predictions."""
+    v = network.with_wire(dan_f)
+    k = v["params"]
+    kernel = k["Dense_0"]["kernel"]
+    m = GEO.n_muscles
+    bump = 0.5 * jax.random.normal(jax.random.key(3), kernel[2 * m :].shape)
+    return {**v, "params": {**k, "Dense_0": {**k["Dense_0"], "kernel": kernel.at[2 * m :].set(bump)}}}
+
+
+def test_wire_controller_refuses_a_missing_or_unwanted_wire(dan):
+    """A wire DAN's step needs wire= of shape (m,); the other controllers refuse one."""
+    m = GEO.n_muscles
+    wired = ControllerConfig(dan_input="length+tension+wire")
+    s = controller.init(
+        jax.random.key(0), network.with_wire(network.with_tension(dan)), m, PARAMS, l_current=jnp.full(m, 0.5)
+    )
+    with pytest.raises(ValueError, match="wire="):
+        controller.step(s, jnp.full(m, 0.5), jnp.zeros(m), PARAMS, wired)
+    with pytest.raises(ValueError, match="wire must have shape"):
+        controller.step(s, jnp.full(m, 0.5), jnp.zeros(m), PARAMS, wired, wire=jnp.zeros(m + 1))
+    plain = controller.init(jax.random.key(0), dan, m, PARAMS)
+    with pytest.raises(ValueError, match="wire="):
+        controller.step(plain, jnp.full(m, 0.5), jnp.zeros(m), PARAMS, wire=jnp.zeros(m))
+    with pytest.raises(ValueError, match="3m-input"):
+        controller.step(s, jnp.full(m, 0.5), jnp.zeros(m), PARAMS, ControllerConfig(dan_input="length+tension"))
+
+
+def test_nan_wire_length_keeps_the_last(dan):
+    """A non-finite wire length is that muscle's last finite one: the same command, never a NaN."""
+    m = GEO.n_muscles
+    wired = ControllerConfig(dan_input="length+tension+wire", modify=True, learn=False)
+    v = wire_dan(network.with_tension(dan))
+    s0 = controller.init(jax.random.key(0), v, m, PARAMS, l_current=jnp.full(m, 0.5))
+    s1, _, _ = controller.step(s0, jnp.full(m, 0.5), jnp.zeros(m), PARAMS, wired, wire=jnp.full(m, 0.49))
+    bad = jnp.full(m, 0.49).at[0].set(jnp.nan)
+    s_nan, sent_nan, _ = controller.step(s1, jnp.full(m, 0.52), jnp.zeros(m), PARAMS, wired, wire=bad)
+    _, sent, _ = controller.step(s1, jnp.full(m, 0.52), jnp.zeros(m), PARAMS, wired, wire=jnp.full(m, 0.49))
+    np.testing.assert_array_equal(sent_nan, sent)
+    assert np.all(np.isfinite(np.asarray(s_nan.w_prev)))
+    # with nothing known (no l_current, NaN readings) the travel is zero, not NaN
+    s = controller.init(jax.random.key(0), v, m, PARAMS)
+    _, sent, info = controller.step(s, jnp.full(m, 0.5), jnp.zeros(m), PARAMS, wired, wire=jnp.full(m, jnp.nan))
+    assert bool(info.ok) and np.isfinite(float(info.p_pred))
 
 
 def test_async_schedule_buffers_without_updating(dan, plain_run):

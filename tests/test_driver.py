@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dan_jax import CommandParams, OnlineParams, PretrainParams, controller, driver, loop, pretrain
+from dan_jax import CommandParams, OnlineParams, PretrainParams, controller, driver, loop, network, pretrain
 from dan_jax import testing as tp
 from dan_jax.controller import ControllerConfig
 from dan_jax.loop import LoopConfig, LoopParams
@@ -227,6 +227,40 @@ def test_prewarm_and_packing_change_no_command(dan, stream):
         tp.assert_trees_equal(state, runs[0][1])
     with pytest.raises(ValueError, match="prewarm_s"):
         driver.run(ListRobot(tensions), state, iter(l_refs), 1, PARAMS, ControllerConfig(), prewarm_s=0.01)
+
+
+class WireRobot(ListRobot):
+    """A ListRobot whose encoders read back the last command written (an ideal winding motor)."""
+
+    def __init__(self, tensions, l0):
+        super().__init__(tensions)
+        self.length = np.asarray(l0, np.float32)
+
+    def read(self, timeout=1.0):
+        return super().read(timeout), self.length
+
+    def write(self, lengths):
+        super().write(lengths)
+        self.length = np.array(lengths, np.float32)
+
+
+def test_wire_controller_reads_tension_and_length(dan, stream):
+    """With a wire DAN, driver.run passes robot.read()'s (tension, length) to the step; a bare tension is refused."""
+    l_refs, tensions, l0 = stream
+    config = ControllerConfig(dan_input="length+tension+wire", modify=True)
+    v = network.with_wire(network.with_tension(dan))
+    robot = WireRobot(tensions, l0)
+    state = controller.init(jax.random.key(2), v, M, PARAMS, l_current=l0)
+    got, _ = driver.run(robot, state, iter(l_refs), 40, PARAMS, config)
+    want, w = state, np.asarray(l0, np.float32)
+    for t in range(40):
+        f = np.zeros(M, np.float32) if t == 0 else tensions[t - 1]
+        want, sent, _ = controller.step(want, l_refs[t], f, PARAMS, config, wire=w)
+        np.testing.assert_array_equal(robot.sent[t], sent)
+        w = np.asarray(sent)
+    tp.assert_trees_equal(got, want)
+    with pytest.raises(ValueError, match="robot.read"):
+        driver.run(ListRobot(tensions), state, iter(l_refs), 2, PARAMS, config)
 
 
 def _fifo_permitted() -> bool:
