@@ -57,6 +57,10 @@
 # leaves the least danger on a third motion within 5 mm of lag, then the compared motion with it and with 0.1).
 # TUNE_GRID="P ..." sets its --tune-grid (default 0.01 0.02 0.05 0.1 0.2). PRIOR_LABEL=lookahead fits its prior to
 # the look-ahead's answers on the other arms' candidates instead of the safety labels (--prior-label lookahead).
+# PRIOR_INPUT=length+tension+wire gives modification_prior's DAN the wire travel too (--dan-input), and
+# TUNE_LEASH="L ..." [mm] tunes the leash beside the threshold (--tune-leash, with THRESHOLD=tuned): the
+# modification record is THRESHOLD=tuned TUNE_GRID="0.02 0.05 0.1" TUNE_LEASH="10 20 40" PRIOR_INPUT=length+tension+wire
+# N_RELAX=4 PRIOR_ARMS=1024 PRIOR_SECONDS=75 MOD_EVAL=10 (H200, 2026-12-25: 525 s).
 set -u
 OUT=${1:?usage: gpu_experiments.sh OUT [JOB ...]}
 shift
@@ -69,6 +73,7 @@ RELAX_ARGS=()
 THR_ARGS=()
 [ -n "${THRESHOLD:-}" ] && THR_ARGS=(--threshold "$THRESHOLD")
 [ -n "${TUNE_GRID:-}" ] && THR_ARGS+=(--tune-grid $TUNE_GRID)
+[ -n "${TUNE_LEASH:-}" ] && THR_ARGS+=(--tune-leash $TUNE_LEASH)
 HERE=$(cd "$(dirname "$0")/.." && pwd)
 export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1 JAX_COMPILATION_CACHE_DIR=${JAX_CACHE:-/tmp/jax_cache}
 mkdir -p "$OUT"
@@ -125,7 +130,7 @@ for job in $JOBS; do
                        --eval-seconds "${MOD_EVAL:-60}" --chunk 250 --no-progress --out "$OUT/$job" ;;
     # [ours] modification judged by the frozen l + tension fleet prior (from 256 other arms x 300 s)
     modification_prior) run "$job" python examples/muscle_modification.py --arms 256 --seconds 300 --fleet-prior \
-                       --prior-arms "${PRIOR_ARMS:-256}" --prior-seconds "${PRIOR_SECONDS:-300}" --dan-input length+tension --no-online --eval-seconds "${MOD_EVAL:-60}" --chunk 250 \
+                       --prior-arms "${PRIOR_ARMS:-256}" --prior-seconds "${PRIOR_SECONDS:-300}" --dan-input "${PRIOR_INPUT:-length+tension}" --no-online --eval-seconds "${MOD_EVAL:-60}" --chunk 250 \
                        --method approach --slew 2 ${RELAX_ARGS[@]+"${RELAX_ARGS[@]}"} ${THR_ARGS[@]+"${THR_ARGS[@]}"} \
                        ${PRIOR_LABEL:+--prior-label $PRIOR_LABEL} --no-progress --out "$OUT/$job" ;;
     online_learning_tension) run "$job" python examples/online_learning.py --arms 256 --seconds 300 --eval-seconds "${OL_EVAL:-60}" \
