@@ -13,6 +13,9 @@ on the steps it changed.
         --method approach --slew 2 --n-relax 4       # [ours] the frozen l + tension fleet prior judges
     python examples/muscle_modification.py --fleet-prior --prior-label lookahead --dan-input length+tension \
         --no-online --method approach --slew 2 --n-relax 4   # [ours] the look-ahead distilled into that prior
+    python examples/muscle_modification.py --fleet-prior --dan-input length+tension+wire --no-online \
+        --method approach --slew 2 --n-relax 4 --threshold tuned --tune-grid 0.02 0.05 0.1 \
+        --tune-leash 10 20 40                                # [ours] the best: the wire prior, leashed
 
 ``--n-relax K --relax MM`` [ours] (``ModifyParams.n_relax``, ``relax``): when the command
 already sent is itself flagged, the approach also tries it with every muscle lengthened
@@ -36,7 +39,9 @@ same arms and motion too (``paper_threshold`` in the metrics). ``--threshold tun
 modification on that third motion once per ``--tune-grid`` value and keeps the one that
 leaves the least danger while moving the commands that were safe anyway by at most
 ``--lag-budget`` mm on average (5 mm by default, the goal in docs/experiments/modification.md); the compared
-motion then runs with it and with the paper's 0.1. ``--p-threshold X`` sets one
+motion then runs with it and with the paper's 0.1. ``--tune-leash L ...`` [ours] tries every
+``(p_threshold, leash)`` pair instead (``ModifyParams.leash``: the command stays within ``L`` mm
+of ``l_ref``), and both compared runs keep the chosen leash. ``--p-threshold X`` sets one
 threshold for every arm instead of the paper's 0.1 (e.g. one chosen on another motion with
 ``benchmarks/modification_study.py``).
 
