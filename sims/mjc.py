@@ -43,6 +43,7 @@ class Physics:
         self.offset, self.jam_length = f(muscle.offset), f(muscle.jam_length)
         self.k_jam, self.v_max, self.f_max = float(muscle.k_jam), float(muscle.v_max), float(muscle.f_max)
         self.tension_noise = float(muscle.tension_noise)
+        self.length_noise = float(muscle.length_noise)
         self.rng = np.random.default_rng(seed)
 
     def _elastic(self, s):
@@ -95,6 +96,10 @@ class Physics:
             mujoco.mj_step2(m, d)  # actuation, constraints, implicitfast integration
         return tension + self.tension_noise * self.rng.standard_normal(tension.shape)
 
+    def measured_length(self) -> np.ndarray:
+        """(m,) [mm] the wire lengths the winding motors' encoders report now (with their noise)."""
+        return self.wire + self.length_noise * self.rng.standard_normal(self.wire.shape)
+
     @property
     def theta(self) -> np.ndarray:
         """(n,) [rad] true joint angles (evaluation only; a controller never sees them)."""
@@ -119,10 +124,15 @@ class RealTimeArm:
     Counters (read after :meth:`stop`): ``periods``, ``missed`` (commands that came too
     late), ``overruns`` (periods whose physics itself took longer than ``dt``),
     ``wake_late_s`` (how late the thread woke at each boundary).
+
+    ``wire=True``: each measurement is the pair ``(tension [N], wire length [mm])``, the
+    lengths from :meth:`Physics.measured_length`, for a controller whose DAN sees the wire
+    travel (``ControllerConfig(dan_input="length+tension+wire")``).
     """
 
-    def __init__(self, physics: Physics, dt: float = 0.008, l_initial=None):
+    def __init__(self, physics: Physics, dt: float = 0.008, l_initial=None, wire: bool = False):
         self.physics = physics
+        self.reads_wire = bool(wire)
         self.n_muscles = int(physics.wire.shape[0])
         self.dt = float(dt)
         self._cmd = np.array(physics.wire if l_initial is None else l_initial, np.float64)
@@ -155,8 +165,9 @@ class RealTimeArm:
         if self._thread is not None:
             self._thread.join(timeout=5.0)
 
-    def read(self, timeout: float = 1.0) -> np.ndarray:
-        """The newest measurement not read yet: (m,) tension [N] (blocks up to ``timeout`` s)."""
+    def read(self, timeout: float = 1.0):
+        """The newest measurement not read yet: (m,) tension [N], or with ``wire`` the pair
+        ``(tension [N], wire length [mm])`` (blocks up to ``timeout`` s)."""
         with self._cv:
             if not self._cv.wait_for(lambda: self._seq > self._read_seq or self._error is not None, timeout):
                 raise TimeoutError(f"no measurement from the arm within {timeout} s")
@@ -164,6 +175,8 @@ class RealTimeArm:
                 raise RuntimeError("the arm's physics thread failed") from self._error
             self.skipped_reads += self._seq - self._read_seq - 1
             self._read_seq = self._seq
+            if self.reads_wire:
+                return self._meas[0].astype(np.float32), self._meas[1].astype(np.float32)
             return self._meas.astype(np.float32)
 
     def write(self, lengths: np.ndarray) -> None:
@@ -191,6 +204,8 @@ class RealTimeArm:
                 if not fresh:
                     self.missed += 1
                 f = self.physics.step(cmd)
+                if self.reads_wire:
+                    f = (f, self.physics.measured_length())
                 self.theta_log.append(self.physics.theta)
                 with self._cv:
                     self._meas = f

@@ -138,6 +138,9 @@ class FakePhysics:
         self.wire = np.asarray(cmd)
         return np.full(M, 20.0)
 
+    def measured_length(self):
+        return self.wire + 0.0
+
 
 def test_realtime_loop_counts_missed_deadlines(dan, stream):
     """Commands delayed on purpose past the period are counted by the robot as missed."""
@@ -159,6 +162,21 @@ def test_realtime_loop_counts_missed_deadlines(dan, stream):
     assert robot.periods >= n
     summary = stats.summary()
     assert summary["steps"] == n and summary["max_ms"] >= summary["p99_ms"] >= summary["median_ms"] > 0
+
+
+def test_realtime_arm_reads_the_wire_for_a_wire_controller(dan, stream):
+    """RealTimeArm(wire=True) measures (tension, wire length): a wire controller runs on it, each length the
+    command the arm was last given."""
+    l_refs, _, l0 = stream
+    robot = RealTimeArm(FakePhysics(), dt=0.008, l_initial=l0, wire=True)
+    config = ControllerConfig(dan_input="length+tension+wire", learn=False)
+    state = controller.init(jax.random.key(2), network.with_wire(network.with_tension(dan)), M, PARAMS, l_current=l0)
+    lengths = []
+    state, stats = driver.run(
+        robot, state, iter(l_refs), 20, PARAMS, config, on_step=lambda i, s, info: lengths.append(np.asarray(s.w_prev))
+    )
+    assert stats.steps == 20 and np.all(np.isfinite(np.stack(lengths)))
+    assert not np.allclose(lengths[-1], 300.0)  # FakePhysics starts at 300 mm; the lengths follow the commands
 
 
 def test_run_refuses_mismatched_schedules(dan):
