@@ -251,3 +251,17 @@ def test_save_restore_round_trip_and_never_overwrites(dan, plain_run, tmp_path):
         controller.save(tmp_path, state)
     with pytest.raises(ValueError, match="another controller config"):
         controller.restore(tmp_path, like, ControllerConfig(modify=True))
+
+
+def test_wire_state_round_trips_and_another_reach_is_refused(dan, tmp_path):
+    """A wire controller's state (its last wire lengths too) restores; a checkpoint of another wire_reach is refused."""
+    m = GEO.n_muscles
+    wired = ControllerConfig(dan_input="length+tension+wire")
+    v = network.with_wire(network.with_tension(dan))
+    s = controller.init(jax.random.key(0), v, m, PARAMS, l_current=jnp.full(m, 0.5))
+    s, _, _ = controller.step(s, jnp.full(m, 0.5), jnp.zeros(m), PARAMS, wired, wire=jnp.full(m, 0.49))
+    controller.save(tmp_path, s, wired)
+    back = controller.restore(tmp_path, s, wired, new_session=False)
+    np.testing.assert_array_equal(back.w_prev, s.w_prev)
+    with pytest.raises(ValueError, match="wire_reach"):
+        controller.restore(tmp_path, s, ControllerConfig(dan_input="length+tension+wire", wire_reach=3.0))
