@@ -41,7 +41,8 @@ leaves the least danger while moving the commands that were safe anyway by at mo
 ``--lag-budget`` mm on average (5 mm by default, the goal in docs/experiments/modification.md); the compared
 motion then runs with it and with the paper's 0.1. ``--tune-leash L ...`` [ours] tries every
 ``(p_threshold, leash)`` pair instead (``ModifyParams.leash``: the command stays within ``L`` mm
-of ``l_ref``), and both compared runs keep the chosen leash. ``--p-threshold X`` sets one
+of ``l_ref``), and both compared runs keep the chosen leash. The grid's ``G`` values (pairs)
+run on the validation motion as ``G x --arms`` arms of one compiled program. ``--p-threshold X`` sets one
 threshold for every arm instead of the paper's 0.1 (e.g. one chosen on another motion with
 ``benchmarks/modification_study.py``).
 
@@ -50,10 +51,12 @@ Writes ``OUT/metrics.json`` and ``OUT/modification.png``.
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from dan_jax import ModifyParams, SafetyParams, cli, experiments, judge, loop, metrics, runner
@@ -416,7 +419,8 @@ def motion_config(args, arm, modify: bool) -> LoopConfig:
 def run_motion(args, arm, cfg, axes, state, models, params, variables, seconds, desc, params_axes=None):
     """One motion of every arm with fixed DANs: ``(tally, timeline)`` (impure: progress bar)."""
     fn = loop.batched_rollout(arm.plant, arm.geometric, cfg, model_axes=axes, params_axes=params_axes)
-    tallier = experiments.Tallier(args.arms, keep_arms=args.arms)
+    n_arms = int(state.t.shape[0])
+    tallier = experiments.Tallier(n_arms, keep_arms=n_arms)
     s = loop.set_variables(state, jax.tree.map(jax.numpy.asarray, variables))
     n = int(round(seconds / arm.plant.dt))
     runner.run(fn, s, models, params, n, chunk=args.chunk, reduce=tallier, progress=not args.no_progress, desc=desc)
@@ -449,18 +453,26 @@ def tuned_threshold(args, arm, models, axes, params, v0, variables, seconds):
     leaves the least pooled danger on a motion of its own (seed + 5: not the compared
     motion's), among those that move the steps safe without modification by at most
     ``--lag-budget`` mm on average (``mod_dist_safe_steps_mean``, mean over arms); the
-    smallest lag if none fits. Returns ``((threshold, leash), scores)``."""
+    smallest lag if none fits. Returns ``((threshold, leash), scores)``.
+
+    The grid runs as one program: its ``G`` pairs x ``A`` arms are ``G * A`` arms of one
+    batched rollout (:func:`grid_batch`), arm ``i`` of every pair with arm ``i``'s model,
+    network, motion and noise."""
     s = common.init_states(arm, v0, models, axes, params, args.seed + 5, args.arms)
     without = run_motion(
         args, arm, motion_config(args, arm, False), axes, s, models, params, variables, seconds, "validation, off"
     )
-    cfg = motion_config(args, arm, True)
+    pairs = list(itertools.product(args.tune_leash, args.tune_grid))
+    g = len(pairs)
+    cfg = dataclasses.replace(
+        motion_config(args, arm, True),
+        record_vectors=False,  # the grid's figures need the labels and moves only
+        modify_slots=min(args.modify_slots * g, args.arms * g),  # each pair keeps its slots
+    )
+    s_g, models_g, params_g, variables_g = grid_batch(pairs, s, models, axes, params, variables)
+    with_g = run_motion(args, arm, cfg, axes, s_g, models_g, params_g, variables_g, seconds, "validation grid", 0)
     rows = []
-    # p_threshold and leash are traced: one compiled program for the whole grid
-    for leash, thr in itertools.product(args.tune_leash, args.tune_grid):
-        run_params = params.replace(modify=params.modify.replace(p_threshold=thr, leash=leash))
-        desc = f"validation, {thr:g}, leash {leash:g}"
-        with_ = run_motion(args, arm, cfg, axes, s, models, run_params, variables, seconds, desc)
+    for (leash, thr), with_ in zip(pairs, grid_split(with_g, g)):
         c = compared(without, with_, seconds)
         rows.append(
             {
@@ -473,6 +485,33 @@ def tuned_threshold(args, arm, models, axes, params, v0, variables, seconds):
             }
         )
     return choose_tuned(rows, args.lag_budget), {"seconds": seconds, "lag_budget_mm": args.lag_budget, "grid": rows}
+
+
+def grid_batch(pairs, states, models, axes, params: LoopParams, variables):
+    """``A`` arms' states, models and networks repeated for each ``(leash, p_threshold)`` of
+    ``pairs``, pair-major (arm ``i`` of pair ``j`` is batch element ``j * A + i``), with one
+    :class:`LoopParams` per batch element (``params_axes=0``)."""
+    g, a = len(pairs), int(states.t.shape[0])
+    tile = lambda x: jnp.tile(x, (g,) + (1,) * (jnp.ndim(x) - 1))  # noqa: E731
+    if axes is None or isinstance(axes, int):  # one in_axes for every field
+        axes = jax.tree.map(lambda _: axes, models)
+    models_g = jax.tree.map(lambda x, ax: x if ax is None else tile(x), models, axes)
+    per_arm = jax.tree.map(lambda x: np.broadcast_to(np.asarray(x), (g * a,) + np.shape(x)), params)
+    per_arm = per_arm.replace(
+        modify=per_arm.modify.replace(
+            p_threshold=np.repeat(np.float32([t for _, t in pairs]), a),
+            leash=np.repeat(np.float32([lsh for lsh, _ in pairs]), a),
+        )
+    )
+    return jax.tree.map(tile, states), models_g, per_arm, jax.tree.map(tile, variables)
+
+
+def grid_split(run, g: int) -> list:
+    """A grid run's ``(tally, timeline)`` as ``g`` runs of its ``A`` arms each (pair-major)."""
+    tally, rec = run
+    a = tally.steps.shape[0] // g
+    part = lambda tree, j: jax.tree.map(lambda x: x[j * a : (j + 1) * a], tree)  # noqa: E731
+    return [(part(tally, j), part(rec, j)) for j in range(g)]
 
 
 def choose_tuned(rows: list[dict], lag_budget: float) -> tuple[float, float]:
