@@ -14,6 +14,15 @@ On exit (the end of ``--seconds``, or Ctrl-C) the controller state is saved to
     python examples/robot_loop.py --seconds 60 --checkpoint out/robot_loop/ckpt
     python examples/robot_loop.py --seconds 60 --checkpoint out/robot_loop/ckpt   # resumes
     python examples/robot_loop.py --dan out/online_learning/dan --dan-arm 0        # warm start from simulation
+    python examples/robot_loop.py --dan out/prior_lfw/dan --dan-input length+tension+wire \
+        --modify --leash 20 --p-threshold 0.02     # [ours] the leashed wire prior modifies the commands
+
+``--dan-input length+tension+wire`` [ours] gives the controller a DAN on ``[l, f, travel]``
+(a saved one: ``online_learning.py --dan-input length+tension+wire --fleet-prior --no-online``)
+and the arm encoders' wire lengths with each tension (``RealTimeArm(wire=True)``).
+``--modify`` runs modification before each command with the measured best of
+docs/experiments/modification.md: ``approach``, ``slew`` 2 mm, four lengthened candidates
+up to 2 mm, and ``--leash`` / ``--p-threshold``.
 
 Prints (and writes to ``--out``) the step latency, the commands the arm received too
 late (missed deadlines), danger and learning counts.
@@ -33,6 +42,7 @@ import numpy as np
 
 from dan_jax import (
     CommandParams,
+    ModifyParams,
     OnlineParams,
     PretrainParams,
     checkpoint,
@@ -68,17 +78,29 @@ def references(arm, seed: int, start: int, n_steps: int, chunk: int = 1250) -> n
     return np.concatenate(out)[:n_steps]
 
 
+def widen(variables, dan_input: str):
+    """A length DAN widened to what ``dan_input`` needs (new inputs with zero weights)."""
+    if dan_input != "length":
+        variables = network.with_tension(variables)
+    if dan_input == "length+tension+wire":
+        variables = network.with_wire(variables)
+    return variables
+
+
 def initial_variables(arm, args):
-    """A DAN learned in simulation (``--dan``), or initial training on the geometric model."""
+    """A DAN learned in simulation (``--dan``, of ``--dan-input``'s width), or initial training on the
+    geometric model (widened to ``--dan-input``)."""
     if args.dan:
         like = pretrain.pretrain(jax.random.key(0), arm.geometric, PretrainParams(n_samples=100, epochs=1))[0]
+        like = widen(like, args.dan_input)
         n = checkpoint.metadata(args.dan).get("arms")
         if n is None:  # one network
             return checkpoint.restore(args.dan, like)[1]
         pop = jax.tree.map(lambda x: jnp.broadcast_to(x, (int(n),) + x.shape), like)
         return jax.tree.map(lambda x: x[args.dan_arm], checkpoint.restore(args.dan, pop)[1])
     pp = PretrainParams(epochs=args.pretrain_epochs)
-    return jax.jit(lambda k: pretrain.pretrain(k, arm.geometric, pp)[0])(jax.random.key(args.seed + 1000))
+    v = jax.jit(lambda k: pretrain.pretrain(k, arm.geometric, pp)[0])(jax.random.key(args.seed + 1000))
+    return widen(v, args.dan_input)
 
 
 def build_parser():
@@ -102,6 +124,25 @@ def build_parser():
     p.add_argument("--dan-arm", type=cli.integer(0), default=0, help="which arm's DAN of a saved population")
     p.add_argument("--pretrain-epochs", type=cli.count(1, 10**5), default=100, help="initial training without --dan")
     p.add_argument("--c-diff", type=cli.nonnegative(1e4), default=20.0, help="[mm] OnlineParams.c_diff")
+    p.add_argument(
+        "--dan-input",
+        type=cli.choice("length", "length+tension", "length+tension+wire"),
+        default="length",
+        help="what the DAN sees: the command (paper), [ours] and the tension, and the wire travel",
+    )
+    p.add_argument("--modify", action="store_true", help="muscle-length modification before each command")
+    p.add_argument(
+        "--leash",
+        type=cli.positive(inf=True),
+        default=float("inf"),
+        help="with --modify: ModifyParams.leash [mm] (inf: none)",
+    )
+    p.add_argument(
+        "--p-threshold",
+        type=cli.real(0.0, 1.0, lo_open=True),
+        default=ModifyParams().p_threshold,
+        help="with --modify: ModifyParams.p_threshold (the paper's 0.1)",
+    )
     cli.driver_flags(p)  # --prewarm-ms, --realtime-priority
     p.add_argument("--seed", type=cli.integer(0), default=0)
     p.add_argument("--out", type=cli.out_dir(), default=None, help="folder for robot_loop.json")
@@ -110,7 +151,11 @@ def build_parser():
 
 def parse_args(argv=None):
     """Every flag checked before anything is built."""
-    return build_parser().parse_args(argv)
+    p = build_parser()
+    args = p.parse_args(argv)
+    if not args.modify and (np.isfinite(args.leash) or args.p_threshold != ModifyParams().p_threshold):
+        p.error("--leash and --p-threshold set modification: use them with --modify")
+    return args
 
 
 def main(argv=None, arm=None) -> dict:
@@ -124,11 +169,16 @@ def main(argv=None, arm=None) -> dict:
     if arm is None:
         arm = arm_lib.make_arm(None, ArmConfig(impl="jax"))
     m = arm.info.n_muscles
-    params = ControllerParams(online=OnlineParams(c_diff=args.c_diff))
-    config = ControllerConfig(schedule=args.schedule)
+    params = ControllerParams(
+        online=OnlineParams(c_diff=args.c_diff),
+        modify=ModifyParams(
+            method="approach", slew=2.0, n_relax=4, relax=2.0, leash=args.leash, p_threshold=args.p_threshold
+        ),
+    )
+    config = ControllerConfig(schedule=args.schedule, dan_input=args.dan_input, modify=args.modify)
     resume = bool(args.checkpoint and checkpoint.steps(args.checkpoint))
     # resuming restores the learned network: a fresh one only gives the checkpoint's layout (no initial training)
-    variables = network.init(jax.random.key(0), m) if resume else initial_variables(arm, args)
+    variables = widen(network.init(jax.random.key(0), m), args.dan_input) if resume else initial_variables(arm, args)
     state = controller.init(jax.random.key(args.seed), variables, m, params, l_current=arm.wire0)
     resumed_from = None
     if resume:
@@ -138,7 +188,8 @@ def main(argv=None, arm=None) -> dict:
             f"resumed from {args.checkpoint} at step {resumed_from} ({int(state.learner.count)} buffered, "
             f"{int(state.learner.n_updates)} updates so far)"
         )
-    robot = mjc.RealTimeArm(mjc.physics_of(arm, args.seed), dt=arm.plant.dt)
+    wire = args.dan_input == "length+tension+wire"
+    robot = mjc.RealTimeArm(mjc.physics_of(arm, args.seed), dt=arm.plant.dt, wire=wire)
     n_steps = int(round(args.seconds / arm.plant.dt))
     learner = driver.AsyncLearner(params.online, config.dan) if args.schedule == "async" else None
     t0 = time.perf_counter()
@@ -170,6 +221,10 @@ def main(argv=None, arm=None) -> dict:
         "steps": n_steps,
         "wall_s": wall,
         "schedule": args.schedule,
+        "dan_input": args.dan_input,
+        "modify": args.modify,
+        "leash_mm": args.leash if args.modify and np.isfinite(args.leash) else None,
+        "p_threshold": args.p_threshold if args.modify else None,
         "prewarm_ms": args.prewarm_ms,
         "realtime_priority": args.realtime_priority,
         "resumed_from": resumed_from,

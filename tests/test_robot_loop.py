@@ -37,3 +37,19 @@ def test_two_seconds_real_time_then_resume(arm, tmp_path):
     assert second["resumed_from"] == 250 and checkpoint.steps(ck) == [250, 500]
     assert int(second["_state"].t) == 500
     assert int(second["_state"].learner.count) >= int(first["_state"].learner.count)  # the buffer carried over
+
+
+def test_wire_dan_modifies_on_the_stand_in(arm, tmp_path):
+    """--dan-input length+tension+wire --modify: the controller reads (tension, wire length) and runs."""
+    args = ["--seconds", "1", "--pretrain-epochs", "1", "--dan-input", "length+tension+wire", "--modify"]
+    res = robot_loop.main([*args, "--leash", "20", "--p-threshold", "0.02", "--out", str(tmp_path)], arm=arm)
+    assert res["_robot"].reads_wire and res["steps"] == 125 and res["leash_mm"] == 20.0
+    state = res["_state"]
+    assert np.all(np.isfinite(np.asarray(state.w_prev))) and np.all(np.isfinite(np.asarray(state.l_target)))
+
+
+def test_modification_flags_need_modify(capsys):
+    """--leash / --p-threshold without --modify are refused."""
+    with pytest.raises(SystemExit):
+        robot_loop.parse_args(["--leash", "20"])
+    assert "--modify" in capsys.readouterr().err
