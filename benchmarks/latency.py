@@ -22,6 +22,11 @@ p99.9 <= 2 ms, 0 missed in 1e5 steps on the 2-core CPU).
     python benchmarks/latency.py --steps 10000 --out runs/lat     # a check (80 s per schedule)
     python benchmarks/latency.py --steps 100000 --out runs/lat    # the run of record (~27 min, quiet machine)
 
+``--wire`` [ours] times the modification of record instead (docs/experiments/modification.md):
+a DAN on ``[l, f, travel]`` (``dan_input="length+tension+wire"``; the replayed robot's encoders
+read back the last command) and ``ModifyParams(method="approach", slew=2, n_relax=4, relax=2,
+leash=20, p_threshold=0.02)``.
+
 ``--no-pace`` runs back to back instead of every 8 ms (faster, but the worker thread
 then competes with every step instead of with one step per period).
 """
@@ -42,6 +47,7 @@ from dan_jax import (
     commands,
     controller,
     driver,
+    network,
     pretrain,
 )
 from dan_jax.controller import ControllerConfig, ControllerParams
@@ -61,8 +67,10 @@ class ReplayRobot:
     so a stall can be placed: in the step, in ``read`` (the wake-up), or before it (the driver).
     """
 
-    def __init__(self, tensions: np.ndarray, dt: float = 0.008, pace: bool = True, n: int | None = None):
+    def __init__(self, tensions: np.ndarray, dt: float = 0.008, pace: bool = True, n: int | None = None, wire=None):
         self.tensions, self.dt, self.pace = tensions, dt, pace
+        # (m,) [mm] with ``wire``: read() also returns the wire lengths, the last command written (ideal motors)
+        self.wire = None if wire is None else np.asarray(wire, np.float32)
         self.n_muscles = tensions.shape[1]
         n = len(tensions) if n is None else n
         self.i = 0  # reads so far
@@ -95,10 +103,12 @@ class ReplayRobot:
             self.t_boundary[self.i] = self.boundary - self.t0
         f = np.zeros(self.n_muscles, np.float32) if self.i == 0 else self.tensions[(k - 1) % len(self.tensions)]
         self.i += 1
-        return f
+        return f if self.wire is None else (f, self.wire)
 
     def write(self, lengths):
         now = time.perf_counter()
+        if self.wire is not None:
+            self.wire = np.asarray(lengths, np.float32)
         if self.i - 1 < len(self.t_write):
             self.t_write[self.i - 1] = now - self.t0
         if now > self.boundary + self.dt:
@@ -155,6 +165,11 @@ def build_parser():
         help="[mm] OnlineParams.c_diff: smaller keeps more data, so more updates (the sync tail; 5 mm keeps "
         "so few that 1e5 steps see only 2-4 updates)",
     )
+    p.add_argument(
+        "--wire",
+        action="store_true",
+        help="[ours] the modification of record: the wire DAN, approach + slew 2 + lengthened candidates + leash 20",
+    )
     p.add_argument("--no-pace", action="store_true", help="back to back instead of one step per 8 ms")
     cli.driver_flags(p)  # --prewarm-ms, --realtime-priority
     p.add_argument(
@@ -204,7 +219,13 @@ def main(argv=None):
     l_refs = np.asarray(l_refs)
     rng = np.random.default_rng(0)
     tensions = rng.gamma(2.0, 30.0, size=(n, geo.n_muscles)).astype(np.float32)  # [N], occasional > 200
-    params = ControllerParams(online=OnlineParams(c_diff=args.c_diff), modify=ModifyParams())
+    modify = ModifyParams()
+    dan_input = "length"
+    if args.wire:
+        v = network.with_wire(network.with_tension(v))
+        modify = ModifyParams(method="approach", slew=2.0, n_relax=4, relax=2.0, leash=20.0, p_threshold=0.02)
+        dan_input = "length+tension+wire"
+    params = ControllerParams(online=OnlineParams(c_diff=args.c_diff), modify=modify)
 
     res = dict(
         steps=args.steps,
@@ -212,6 +233,8 @@ def main(argv=None):
         c_diff=args.c_diff,
         paced=not args.no_pace,
         modify=not args.no_modify,
+        dan_input=dan_input,
+        modify_method=modify.method,
         prewarm_ms=args.prewarm_ms,
         jax_async_dispatch=args.jax_async_dispatch,
         packed=not args.no_pack,
@@ -220,9 +243,9 @@ def main(argv=None):
         **info,
     )
     for schedule in args.schedules.split(","):
-        config = ControllerConfig(modify=not args.no_modify, schedule=schedule)
+        config = ControllerConfig(modify=not args.no_modify, schedule=schedule, dan_input=dan_input)
         state = controller.init(jax.random.key(3), v, geo.n_muscles, params, l_current=l_refs[0])
-        robot = ReplayRobot(tensions, pace=not args.no_pace, n=n)
+        robot = ReplayRobot(tensions, pace=not args.no_pace, n=n, wire=l_refs[0] if args.wire else None)
         learner = driver.AsyncLearner(params.online, config.dan) if schedule == "async" else None
         exchange_s = []
         if learner is not None:  # time the exchange too: it runs in the period's slack, after the write
