@@ -222,7 +222,7 @@ def main(argv=None):
     modify = ModifyParams()
     dan_input = "length"
     if args.wire:
-        v = network.with_wire(network.with_tension(v))
+        v = network.widened(v, wire=True)
         modify = ModifyParams(method="approach", slew=2.0, n_relax=4, relax=2.0, leash=20.0, p_threshold=0.02)
         dan_input = "length+tension+wire"
     params = ControllerParams(online=OnlineParams(c_diff=args.c_diff), modify=modify)

@@ -278,7 +278,7 @@ def make_step(config: ControllerConfig = ControllerConfig()):
         w = ()
         if with_w:
             # fail-safe: a length that is not finite keeps that muscle's last; none known yet: no travel
-            w = jnp.where(jnp.isfinite(wire), wire, state.w_prev)
+            w = loop._wire(wire, state.w_prev)
             w = jnp.where(jnp.isfinite(w), w, l_ref_used)
         l_target, p_ref, p_pred, modified = loop.propose(
             lc, learner.variables, l_ref_used, state.l_target, params, tension=sensed.info.tension, wire=w

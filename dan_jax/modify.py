@@ -159,6 +159,14 @@ def approach(h: Callable, l_ref, l_start, params: ModifyParams, hs=None) -> jax.
     return pts[jnp.where(safe_prefix[0] > 0, k_last, flagged_start)]
 
 
+def _within(x, center, radius):
+    """``x`` moved onto the ball of ``radius`` (norm) around ``center`` if outside it; applied
+    only where it binds, so an infinite radius is exact."""
+    d = x - center
+    n = jnp.linalg.norm(d)
+    return jnp.where(n > radius, center + d * (radius / jnp.maximum(n, 1e-12)), x)
+
+
 def modify(h: Callable, l_ref, l_current, params: ModifyParams = ModifyParams(), fused: bool = False):
     """The command to send instead of ``l_ref`` [mm], and a :class:`ModifyInfo`.
 
@@ -199,15 +207,11 @@ def modify(h: Callable, l_ref, l_current, params: ModifyParams = ModifyParams(),
         searched = line_search(h, target, start, params, active=run)
     out = jnp.where(run, searched, target)
     out = jnp.where(jnp.all(jnp.isfinite(out)), out, start)
-    # Leash [ours]: at most params.leash from l_ref; applied only where it binds, so inf is exact.
-    e = out - target
-    ne = jnp.linalg.norm(e)
-    out = jnp.where(ne > params.leash, target + e * (params.leash / jnp.maximum(ne, 1e-12)), out)
+    # Leash [ours]: at most params.leash from l_ref.
+    out = _within(out, target, params.leash)
     # Slew limit [ours]: on every step, flagged or not, so the return to l_ref after a
-    # flag clears cannot jump either. Applied only where it binds, so inf is exact.
-    d = out - start
-    n = jnp.linalg.norm(d)
-    out = jnp.where(n > params.slew, start + d * (params.slew / jnp.maximum(n, 1e-12)), out)
+    # flag clears cannot jump either.
+    out = _within(out, start, params.slew)
     p_safe = h(out)
     dist = optax.safe_norm((target - out) / params.length_unit, 1e-12)
     info = ModifyInfo(

@@ -252,6 +252,14 @@ def with_wire(variables: Variables, w_scale: float = W_SCALE) -> Variables:
     return _widen(variables, width // 2, w_scale)
 
 
+def widened(variables: Variables, tension: bool = False, wire: bool = False) -> Variables:
+    """A length DAN widened for ``dan_input="length+tension"`` (``tension``: :func:`with_tension`)
+    or ``"length+tension+wire"`` (``wire``: then :func:`with_wire` too); unchanged otherwise."""
+    if tension or wire:
+        variables = with_tension(variables)
+    return with_wire(variables) if wire else variables
+
+
 def n_inputs(variables: Variables) -> int:
     """The DAN's input size (``m`` for a length DAN, ``2m`` after :func:`with_tension`,
     ``3m`` after :func:`with_wire`)."""

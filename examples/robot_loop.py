@@ -80,11 +80,7 @@ def references(arm, seed: int, start: int, n_steps: int, chunk: int = 1250) -> n
 
 def widen(variables, dan_input: str):
     """A length DAN widened to what ``dan_input`` needs (new inputs with zero weights)."""
-    if dan_input != "length":
-        variables = network.with_tension(variables)
-    if dan_input == "length+tension+wire":
-        variables = network.with_wire(variables)
-    return variables
+    return network.widened(variables, dan_input != "length", dan_input == "length+tension+wire")
 
 
 def initial_variables(arm, args):

@@ -296,10 +296,7 @@ def initial_dan(
         v = jax.jit(jax.vmap(lambda k: pretrain.pretrain(k, geo, pp)[0]))(
             jax.random.split(jax.random.key(seed + 1000), n_arms)
         )
-    if tension or wire:
-        v = network.with_tension(v)
-    if wire:
-        v = network.with_wire(v)
+    v = network.widened(v, tension, wire)
     jax.block_until_ready(v)
     return v, time.perf_counter() - t
 
