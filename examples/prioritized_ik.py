@@ -172,7 +172,7 @@ def posture_prior(args, arm, solver, executor, f_target, lengths_mm):
     v0 = common.broadcast(network.init(jax.random.key(other.seed), geo.n_muscles), n)  # its p is not used
     _, info = solver(v0, starts, x_ref)
     keys = jax.random.split(k_exec, n * args.targets).reshape(n, args.targets)
-    usable, danger = posture_rows(executor, models, v0, np.asarray(info.thetas), np.asarray(info.ik_status), keys)
+    usable, danger, _ = posture_rows(executor, models, v0, np.asarray(info.thetas), np.asarray(info.ik_status), keys)
     th = np.asarray(info.thetas)[usable]
     l, p = np.asarray(lengths_mm(jnp.asarray(th))), danger[usable].astype(np.float32)
     v, loss = jax.jit(lambda k: pretrain.fleet_prior(k, geo, l, p))(jax.random.key(other.seed + 1000))
@@ -214,14 +214,16 @@ def execution_keys(k_exec, A: int, T: int) -> dict:
 
 
 def posture_rows(executor, models, variables, thetas, ik_status, keys):
-    """``(usable, danger)``, each (A, T, K): every candidate ``thetas`` (A, T, K, n) [rad]
-    executed with its pair's key; usable = it reaches the target and its execution stayed
-    finite, danger = the safety mechanism relaxed during the hold."""
+    """``(usable, danger, hold_tension)``: every candidate ``thetas`` (A, T, K, n) [rad]
+    executed with its pair's key; usable (A, T, K) = it reaches the target and its
+    execution stayed finite, danger (A, T, K) = the safety mechanism relaxed during the
+    hold, hold_tension (A, T, K, m) = each muscle's peak tension during the hold [N]."""
     reached = ik_status != ik.Status.LEVEL1_INFEASIBLE
     ex = [executor(models, variables, jnp.asarray(thetas[:, :, k]), keys) for k in range(thetas.shape[2])]
     danger = np.stack([np.asarray(e["danger_hold"]) for e in ex], -1)
     finite = np.stack([np.asarray(e["finite"]) for e in ex], -1)
-    return reached & finite, danger
+    tension = np.stack([np.asarray(e["hold_tension"]) for e in ex], 2)
+    return reached & finite, danger, tension
 
 
 # --------------------------------------------------------------------------- IK and execution
@@ -526,8 +528,9 @@ def make_executor(arm, axes, f_target, safety_params, n_ramp: int, n_steps: int,
     """``jit(vmap_arms(vmap_postures(execute)))``: hold each posture on the actual arm.
 
     Returns per posture: the label and p_pred timelines (T,), danger during the
-    hold and over the whole run, peak tension [N], and the reached hand position
-    (nominal FK of the measured joint angles) [m].
+    hold and over the whole run, peak tension [N], each muscle's peak tension during
+    the hold (m,) [N], and the reached hand position (nominal FK of the measured joint
+    angles) [m].
     """
     plant, geo = arm.plant, arm.geometric
     l_rest = jnp.asarray(arm.wire0, jnp.float32)
@@ -548,19 +551,22 @@ def make_executor(arm, axes, f_target, safety_params, n_ramp: int, n_steps: int,
             rec = (
                 p,
                 network.predict(v, l_cmd).reshape(()),
-                jnp.max(sinfo.tension),
+                sinfo.tension,
                 jnp.asarray(meas.extras.finite, bool),
             )
             return (ps, ss), (rec, meas.theta)
 
-        (_, _), ((p, p_pred, ten, finite), thetas) = jax.lax.scan(body, (ps, ss), jnp.arange(n_steps))
+        (_, _), ((p, p_pred, ten_m, finite), thetas) = jax.lax.scan(body, (ps, ss), jnp.arange(n_steps))
         hold = jnp.arange(n_steps) >= n_hold_from
+        ten = jnp.max(ten_m, axis=-1)
         return dict(
             label=p,
             p_pred=p_pred,
             danger_hold=jnp.any((p > 0.5) & hold),
             danger_any=jnp.any(p > 0.5),
             peak_tension=jnp.max(ten),
+            # each muscle's peak during the hold [N]: what a robot's tension sensors saw (m,)
+            hold_tension=jnp.max(jnp.where(hold[:, None], ten_m, -jnp.inf), axis=0),
             finite=jnp.all(finite),
             hand=geo.forward_kinematics(thetas[-1]),
             theta_end=thetas[-1],
@@ -1012,10 +1018,12 @@ def main(argv=None):
             "solve_s": timing["solve_multistart_s"],
         }
         made_safe_extra = {"multistart": safe}
-        cand_safe = None
+        cand_safe = cand_tension = None
         if args.save_candidates:  # [ours] every candidate executed with the pair's key, as ranked_tries executes it
             t0 = time.perf_counter()
-            _, cand_danger = posture_rows(executor, models, variables, info_ms.thetas, info_ms.ik_status, keys["first"])
+            _, cand_danger, cand_tension = posture_rows(
+                executor, models, variables, info_ms.thetas, info_ms.ik_status, keys["first"]
+            )
             reached_ms = info_ms.ik_status != ik.Status.LEVEL1_INFEASIBLE
             cand_safe = np.moveaxis(reached_ms & ~cand_danger, -1, 0)  # (1 + K, A, T)
             timing["execute_candidates_s"] = time.perf_counter() - t0
@@ -1175,6 +1183,7 @@ def main(argv=None):
             ee_all=info_ms.ee_all,  # [m]
             dangerous_first=dang_first,  # (A, T) the first solution executed dangerous
             candidate_safe=cand_safe,  # (1 + K, A, T) reaches the target and executed safe
+            hold_tension=cand_tension.astype(np.float16),  # (A, T, 1 + K, m) each muscle's peak in the hold [N]
             **searched,  # (A, T) some reaching posture of the search (the goal's own angles included) is safe
         )
         print(f"wrote {out / 'candidates.npz'}")

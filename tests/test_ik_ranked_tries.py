@@ -139,10 +139,13 @@ def test_posture_rows_label_every_reaching_candidate():
     def executor(models, variables, theta, keys):
         seen.append(keys)
         theta = np.asarray(theta)
-        return {"danger_hold": theta[..., 0] < 0.5, "finite": theta[..., 1] != 2}  # row 2 "blew up"
+        tension = np.stack([theta[..., 0], 2 * theta[..., 0]], -1)  # (A, T, m=2) [N]
+        return {"danger_hold": theta[..., 0] < 0.5, "finite": theta[..., 1] != 2, "hold_tension": tension}
 
-    usable, danger = rows(executor, None, None, info.thetas, info.ik_status, "pair keys")
+    usable, danger, tension = rows(executor, None, None, info.thetas, info.ik_status, "pair keys")
     assert usable.shape == danger.shape == (1, 3, 4) and seen == ["pair keys"] * 4
+    assert tension.shape == (1, 3, 4, 2)  # each candidate's muscles, laid out as its thetas
+    np.testing.assert_array_equal(tension[..., 1], 2 * np.asarray(info.thetas)[..., 0])
     assert usable[0].tolist() == [[True, True, False, True], [True, False, False, True], [True, True, False, True]]
     assert danger[0, 0].tolist() == [True, False, True, False]
 

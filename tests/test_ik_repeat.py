@@ -47,3 +47,19 @@ def test_another_draws_labels_set_what_is_fixable(tool):
     safe = np.array([[[True]], [[False]]])  # only row 0, the first solution, is safe
     assert not tool.with_labels(cands, safe)["safe_any"].any()
     assert tool.with_labels(cands, safe[::-1])["safe_any"].all()
+
+
+def test_tensions_file_keeps_every_field_and_never_overwrites(tool, tmp_path):
+    """write_with_tensions copies the candidates file, adds hold_tension, and refuses an existing file."""
+    src, dst = tmp_path / "c.npz", tmp_path / "t.npz"
+    np.savez(src, thetas=np.zeros((1, 2, 3, 5)), order=np.arange(3))
+    tension = np.full((1, 2, 3, 4), 201.5)  # [N]
+    tool.write_with_tensions(src, dst, tension)
+    with np.load(dst) as z:
+        assert set(z.files) == {"thetas", "order", "hold_tension"}
+        assert z["hold_tension"].dtype == np.float16 and z["hold_tension"].shape == (1, 2, 3, 4)
+        np.testing.assert_allclose(z["hold_tension"], 201.5)
+    with pytest.raises(FileExistsError):
+        tool.write_with_tensions(src, dst, tension)
+    with pytest.raises(ValueError, match="hold_tension"):
+        tool.write_with_tensions(src, tmp_path / "u.npz", tension[:, :1])

@@ -15,6 +15,10 @@ numerics) and with ``--draws`` new keys, and reports:
   draw makes fixable (some candidate safe in it): the spread of the figure of record
   across noise draws.
 
+``--tensions NEW.npz`` also writes the candidates file again with ``hold_tension``, what
+each muscle's tension sensor read during the hold of the run's own draw, for judges that
+learn from the tensions of the postures already tried.
+
 ::
 
     python benchmarks/tools/ik_repeat.py RUN_candidates.npz --draws 4 --out DIR
@@ -74,6 +78,19 @@ def with_labels(cands: dict, safe) -> dict:
     return {**cands, "candidate_safe": safe, "safe_any": safe[1:].any(0)}
 
 
+def write_with_tensions(src, dst, tension) -> None:
+    """The candidates file ``src`` again at ``dst``, a new file (never overwritten), with
+    ``hold_tension`` (A, T, K, m): each candidate's peak tension per muscle during the hold [N]."""
+    with np.load(src) as z:
+        fields = {f: z[f] for f in z.files if f != "hold_tension"}
+    A, T, K, _ = fields["thetas"].shape
+    tension = np.asarray(tension)
+    if tension.ndim != 4 or tension.shape[:3] != (A, T, K):
+        raise ValueError(f"hold_tension must be ({A}, {T}, {K}, m), got {tension.shape}")
+    with open(dst, "xb") as f:  # "x": an existing file is an error, not lost
+        np.savez_compressed(f, **fields, hold_tension=tension.astype(np.float16))
+
+
 def build_parser() -> cli.ArgumentParser:
     p = cli.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument(
@@ -87,6 +104,13 @@ def build_parser() -> cli.ArgumentParser:
     p.add_argument("--avoid", type=cli.nonnegative(10.0), default=0.2, help="the learned judge's avoidance [rad]")
     p.add_argument("--impl", choices=IMPLS, default="auto", help="physics of the re-executions (ArmConfig.impl)")
     p.add_argument("--out", type=cli.out_dir(), default=None)
+    p.add_argument(
+        "--tensions",
+        type=cli.out_file(new=True),
+        default=None,
+        help="also write the candidates file again to this new .npz with hold_tension (A, T, K, m) [N]: each "
+        "muscle's peak during the hold in the run's own draw (for ik_rankings.py --tension-judge)",
+    )
     return p
 
 
@@ -124,12 +148,17 @@ def main(argv=None):
     reached = cands["ik_status"] != ik.Status.LEVEL1_INFEASIBLE
 
     def draw(keys):
-        usable, danger = script.posture_rows(executor, models, variables, cands["thetas"], cands["ik_status"], keys)
-        return np.moveaxis(usable & ~danger, -1, 0)  # (K, A, T)
+        usable, danger, tension = script.posture_rows(
+            executor, models, variables, cands["thetas"], cands["ik_status"], keys
+        )
+        return np.moveaxis(usable & ~danger, -1, 0), tension  # (K, A, T), (A, T, K, m) [N]
 
-    again = draw(own)
+    again, own_tension = draw(own)
+    if args.tensions is not None:  # the file again, with what the tension sensors saw in the run's own draw
+        write_with_tensions(args.candidates, args.tensions, own_tension)
+        print(f"wrote {args.tensions}")
     new = [
-        draw(jax.random.split(jax.random.fold_in(k_exec, DRAW_SALT + d), A * T).reshape(A, T))
+        draw(jax.random.split(jax.random.fold_in(k_exec, DRAW_SALT + d), A * T).reshape(A, T))[0]
         for d in range(args.draws)
     ]
     D = cands["dangerous_first"]
