@@ -10,7 +10,9 @@ as linear rows, :class:`LinearTask` and its builders, and the level-2 rows),
 :mod:`dan_jax.ik.hierarchy` (:func:`solve_hierarchy`, one prioritized linear step),
 :mod:`dan_jax.ik.gauss_newton` (:func:`solve`) and :mod:`dan_jax.ik.avoid`
 (:func:`solve_avoiding`, the DAN loop); :mod:`dan_jax.ik.multistart`
-(:func:`solve_multistart` [ours]: many starts at once, the judge picks).
+(:func:`solve_multistart` [ours]: many starts at once, the judge picks);
+:mod:`dan_jax.ik.tension` [ours] (each muscle's tension at a posture, learned from the
+postures an arm has executed: a judge for the tries among the candidates).
 
 The hierarchy
 -------------
@@ -126,6 +128,7 @@ Example (a planar 3-link arm; the DAN stand-in calls the first solution dangerou
 
 # The `name as name` imports are names dan_jax/ik.py defined before it became this
 # package, kept as attributes of dan_jax.ik so that code reaching for them still works.
+from dan_jax.ik import tension
 from dan_jax.ik.avoid import AvoidInfo, AvoidStatus, solve_avoiding
 from dan_jax.ik.avoid import _Tries as _Tries
 from dan_jax.ik.gauss_newton import IKInfo, Status, solve
@@ -158,5 +161,6 @@ __all__ = [
     "solve_hierarchy",
     "solve_multistart",
     "stack_tasks",
+    "tension",
     "try_order",
 ]
