@@ -44,7 +44,9 @@ distances (``multistart_avoiding_d<RAD>`` in the metrics), a sensitivity study o
 ``--avoid-grid-mm MM ...`` [ours] measures that distance between the postures' muscle
 lengths instead (``multistart_avoiding_l<MM>mm``); ``--relearn`` [ours] re-trains each
 arm's DAN before every try on the postures executed on that arm so far and re-ranks the
-untried candidates with it (``multistart_relearning``).
+untried candidates with it (``multistart_relearning``); ``--tension-judge`` [ours] ranks
+them by the judge's ``p`` plus each candidate's peak hold tension predicted from what the
+arm's tension sensors read on the postures executed so far (``multistart_tension``).
 
 ``--search-starts K`` [ours] puts them in perspective: for every target it
 executes the joint angles the target was made from and plain IK from ``K`` random
@@ -286,6 +288,7 @@ def ranked_tries(
     label: str = "ranked tries",
     relearn=None,
     danger_weight: float = 0.0,
+    tension=None,
 ) -> dict:
     """[ours] Try the multistart candidates in the judge's order, checking each by executing it.
 
@@ -314,8 +317,11 @@ def ranked_tries(
     solutions of all its pairs, then its tries; ``mask`` marks the executed ones) and
     returning each candidate's predicted danger (``info.thetas``' rows): the next try is
     the untried candidate of least ``p`` (with ``avoid``, among the far ones first), so
-    the judge learns from the arm's own executions between tries. Impure driver (a host
-    loop over compiled calls).
+    the judge learns from the arm's own executions between tries. ``tension`` [ours]
+    (A, T, m) [N]: each muscle's peak hold tension of the first solutions; given, relearn
+    is called with a fourth argument, ``tension (A, T, R, m)`` [N], those and the tries'
+    (the executor's ``hold_tension``): what the arm's tension sensors read
+    (:func:`make_tension_judge`). Impure driver (a host loop over compiled calls).
     """
     if rule not in ("judge", "random", "farthest"):
         raise ValueError(f"rule must be 'judge', 'random' or 'farthest', got {rule!r}")
@@ -347,6 +353,9 @@ def ranked_tries(
     near = np.linalg.norm(ranked_f - thetas_f[:, :, :1], axis=-1)
     # every posture executed on each arm so far: the first solutions of all its pairs, then its tries
     seen_th, seen_d, seen_m = [thetas[:, :, 0]], [dangerous.copy()], [np.ones(dangerous.shape, bool)]
+    seen_t = None if tension is None else [np.asarray(tension, np.float32)]
+    if seen_t is not None and seen_t[0].shape[:2] != dangerous.shape:
+        raise ValueError(f"tension must be ({dangerous.shape[0]}, {dangerous.shape[1]}, m) [N], got {seen_t[0].shape}")
     p_judge = np.asarray(info.p_all) if danger_weight else None  # the candidates' danger, unless relearn re-judges
     for r in range(min(rounds, rows.shape[-1])):
         go = pending & untried.any(-1)
@@ -355,7 +364,8 @@ def ranked_tries(
         rank = np.broadcast_to(np.arange(rows.shape[-1], dtype=np.float32), untried.shape)  # the judge's order
         p = p_judge
         if relearn is not None:  # the danger each candidate is predicted now
-            p = np.asarray(relearn(np.stack(seen_th, 2), np.stack(seen_d, 2), np.stack(seen_m, 2)))
+            seen = (np.stack(seen_th, 2), np.stack(seen_d, 2), np.stack(seen_m, 2))
+            p = np.asarray(relearn(*seen) if seen_t is None else relearn(*seen, np.stack(seen_t, 2)))
             rank = np.take_along_axis(p, rows, -1)
         score = np.where(untried, rank, np.inf)
         pick = np.argmin(score, -1)  # the best-ranked untried candidate
@@ -385,6 +395,8 @@ def ranked_tries(
         seen_th.append(th)
         seen_d.append(np.asarray(ex["danger_hold"]))
         seen_m.append(go)
+        if seen_t is not None:
+            seen_t.append(np.asarray(ex["hold_tension"], np.float32))
         print(f"{label}, try {r + 1}: {int(go.sum())} executed, {int(pending.sum())} still dangerous")
     return {"theta": theta, "ee_error": ee, "safe": safe, "tries": tries, "candidates": valid.sum(-1)}
 
@@ -427,6 +439,55 @@ def make_relearn(variables, lengths, thetas, params: OnlineParams, key):
             buf_l[a, : len(la)], buf_p[a, : len(la)] = la, pa
         v = fit_all(variables, keys, jnp.asarray(buf_l), jnp.asarray(buf_p), jnp.asarray(count))
         return np.asarray(judge_all(v, l_cand)).reshape(A, T, K)
+
+    return relearn
+
+
+#: joint angles enter the tension model's features as this many mm per rad (about a
+#: moment arm), so that one ridge penalty weighs them like the muscle lengths [mm]
+TENSION_RAD_MM = 30.0
+
+
+def make_tension_judge(p, lengths, thetas, f_thre: float, ridge: float = 100.0, weight: float = 3.0):
+    """[ours] ``relearn`` for :func:`ranked_tries` (with ``tension``): judge by the tension sensors.
+
+    Before each try, each arm's :func:`dan_jax.ik.tension.fit` (ridge ``ridge``) learns
+    every muscle's peak hold tension [N] from the postures executed on it so far (the
+    first solutions of all its targets, then its tries), at features ``[l(theta) [mm],
+    TENSION_RAD_MM * theta]``; each candidate (``thetas`` (A, T, K, n) [rad]) is
+    predicted there, corrected by the residual of its target's nearest executed posture
+    (:func:`dan_jax.ik.tension.corrected`). The rank is the judge's ``p`` (A, T, K)
+    plus ``weight`` times the predicted peak over ``f_thre`` [N]
+    (:func:`dan_jax.ik.tension.score`): the DAN says what is dangerous on arms like
+    this one, the tensions what this arm and this target did. Lower is safer; a rank,
+    not a probability. Impure (host packing between compiled calls).
+    """
+    if not (np.isfinite(weight) and weight >= 0 and np.isfinite(ridge) and ridge >= 0 and f_thre > 0):
+        raise ValueError(f"weight and ridge must be finite and >= 0, f_thre > 0; got {weight}, {ridge}, {f_thre}")
+    A, T, K, n = thetas.shape
+    p = np.asarray(p, np.float32)
+    if p.shape != (A, T, K):
+        raise ValueError(f"p must be ({A}, {T}, {K}), got {p.shape}")
+
+    def features(th):
+        return np.concatenate([np.asarray(lengths(th), np.float32), TENSION_RAD_MM * np.asarray(th, np.float32)], -1)
+
+    x_cand = jnp.asarray(features(thetas))  # (A, T, K, q)
+    fit_all = jax.jit(jax.vmap(lambda x, t, m: ik.tension.fit(x, t, m, ridge)))
+    # per arm (its model), per target (its candidates and its executed postures)
+    pair = jax.vmap(ik.tension.corrected, in_axes=(None, 0, 0, 0, 0))
+    judge_all = jax.jit(jax.vmap(pair))
+
+    def relearn(theta, danger, mask, tension):
+        x = features(theta)  # (A, T, R, q)
+        R = x.shape[2]
+        model = fit_all(
+            jnp.asarray(x.reshape(A, T * R, -1)),
+            jnp.asarray(tension.reshape(A, T * R, -1)),
+            jnp.asarray(mask.reshape(A, T * R)),
+        )
+        t_hat = judge_all(model, x_cand, jnp.asarray(x), jnp.asarray(tension), jnp.asarray(mask))
+        return p + weight * np.asarray(ik.tension.score(t_hat, f_thre))
 
     return relearn
 
@@ -752,6 +813,13 @@ def build_parser():
         "with each arm's DAN trained before every try on the postures executed on it so far (make_relearn)",
     )
     p.add_argument(
+        "--tension-judge",
+        action="store_true",
+        help="[ours] with --multistart and --exec-resolves: also run multistart_tension, multistart_avoiding "
+        "ranked by the judge's p plus the tensions each arm's tension sensors read on the postures executed on "
+        "it so far (make_tension_judge)",
+    )
+    p.add_argument(
         "--relearn-epochs",
         type=cli.count(1, 1000),
         default=OnlineParams().epochs,
@@ -792,6 +860,7 @@ def parse_args(argv=None):
         ("--avoid-grid-mm", args.avoid_grid_mm is not None),
         ("--rank-baselines", args.rank_baselines),
         ("--relearn", args.relearn),
+        ("--tension-judge", args.tension_judge),
     ):
         if given and (args.multistart == 0 or args.exec_resolves == 0):
             p.error(f"{flag} varies the ranked multistart tries: it needs --multistart K > 0 and --exec-resolves R > 0")
@@ -1070,6 +1139,17 @@ def main(argv=None):
                 jax.random.fold_in(k_exec, 5),
             )
             ranked_variants += [("multistart_relearning", args.d, None, "judge")]
+        judges = {"multistart_relearning": relearn}
+        if args.tension_judge:
+            what["multistart_tension"] = (
+                "[ours] multistart_avoiding, ranked by the judge's p plus 3 x each candidate's predicted peak hold "
+                "tension over f_thre, from a ridge model of the tensions read on every posture executed on the arm "
+                "so far, corrected by its target's nearest executed posture (make_tension_judge)"
+            )
+            judges["multistart_tension"] = make_tension_judge(
+                np.asarray(info_ms.p_all), lengths_mm, np.asarray(info_ms.thetas), args.f_thre
+            )
+            ranked_variants += [("multistart_tension", args.d, None, "judge")]
         # [ours] the sensitivity study: the same tries at other distances, each kept under its own name,
         # in joint space [rad] or between the postures' muscle lengths [mm]
         ranked_variants += [
@@ -1096,7 +1176,8 @@ def main(argv=None):
                 rule=rule,
                 seed=args.seed,
                 label=name,
-                relearn=relearn if name == "multistart_relearning" else None,
+                relearn=judges.get(name),
+                tension=np.asarray(ex_first["hold_tension"]) if name == "multistart_tension" else None,
             )
             timing[f"{name}_s"] = time.perf_counter() - t0
             ee = rt["ee_error"]

@@ -311,6 +311,8 @@ def test_ik_avoid_grid_needs_the_ranked_tries(capsys):
     assert ik.parse_args(["--multistart", "4", "--avoid-grid-mm", "2", "5"]).avoid_grid_mm == [2.0, 5.0]
     assert "--rank-baselines" in _refused(ik, ["--rank-baselines"], capsys)
     assert ik.parse_args(["--multistart", "4", "--rank-baselines"]).rank_baselines
+    assert "--tension-judge" in _refused(ik, ["--tension-judge"], capsys)
+    assert ik.parse_args(["--multistart", "4", "--tension-judge"]).tension_judge
 
 
 def test_huge_and_negative_counts_are_refused(capsys):

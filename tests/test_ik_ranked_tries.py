@@ -186,3 +186,26 @@ def test_relearn_sees_failed_tries(ranked_tries):
     assert danger[0, :2, 1].tolist() == [True, True]  # rows 2 of both pairs were dangerous
     with pytest.raises(ValueError, match="relearn"):
         ranked_tries(executor, None, None, info, None, dangerous, 3, rule="farthest", relearn=relearn)
+
+
+def test_tension_reaches_relearn_with_the_tries_readings(ranked_tries):
+    """With tension, relearn gets the first solutions' readings, then each try's hold_tension."""
+    info, _, _, dangerous = _case()
+    first = np.full((1, 3, 2), 7.0, np.float32)
+
+    def executor(models, variables, theta, keys):
+        th = np.asarray(theta)
+        return {"danger_hold": th[..., 0] < 0.5, "hold_tension": np.repeat(th[..., 1:], 2, -1)}  # its row, [N]
+
+    seen = []
+
+    def relearn(theta, danger, mask, tension):
+        seen.append(tension.copy())
+        return np.broadcast_to(np.array([0.0, 0.2, 0.1, 0.3], np.float32), (1, 3, 4))
+
+    rt = ranked_tries(executor, None, None, info, None, dangerous, 3, relearn=relearn, tension=first)
+    assert rt["tries"].tolist() == [[2, 2, 0]]
+    assert seen[0].shape == (1, 3, 1, 2) and (seen[0] == 7.0).all()
+    assert seen[1][0, :2, 1].tolist() == [[2.0, 2.0], [2.0, 2.0]]  # the first try was row 2 of both pairs
+    with pytest.raises(ValueError, match="tension"):
+        ranked_tries(executor, None, None, info, None, dangerous, 3, relearn=relearn, tension=first[:, :2])

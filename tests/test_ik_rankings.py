@@ -106,3 +106,38 @@ def test_offline_judges_never_see_the_pair_they_rank(tool, tmp_path):
         assert base[name].shape == (A, T, K) and np.all((base[name] >= 0) & (base[name] <= 1))
         np.testing.assert_array_equal(base[name][0, 0], other[name][0, 0])
         assert not np.array_equal(base[name], other[name])  # the labels are used: elsewhere they change p
+
+
+def test_tension_judge_learns_from_the_readings(tool, tmp_path):
+    """--tension-judge: readings that fall with the first angle rank the safe row of pair 0 first."""
+    from types import SimpleNamespace
+
+    import jax.numpy as jnp
+
+    path = _file(tmp_path)
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z}
+    t0 = 300.0 - 250.0 * arrays["thetas"][..., :1]  # [N], dangerous where the first angle is small
+    np.savez(path, **arrays, hold_tension=np.concatenate([t0, t0 * 0.5], -1).astype(np.float16))
+    cands = tool.load(path)
+    geo = SimpleNamespace(n_muscles=2, muscle_length=lambda th, f: jnp.stack([100.0 + 10.0 * th[0], 100.0 - th[1]]))
+    judge = tool.tension_judge(cands, geo, 20.0, 200.0)
+    first = cands["hold_tension"][:, :, 0]
+    assert tool.replay(cands, 1)["made_safe"] == 0  # the file's judge tries the dangerous row 2 first
+    assert tool.replay(cands, 1, relearn=judge, tension=first)["made_safe"] == 1
+    with pytest.raises(ValueError, match="hold_tension"):
+        tool.tension_judge({k: v for k, v in cands.items() if k != "hold_tension"}, geo, 20.0, 200.0)
+
+
+def test_lookup_executor_reads_the_files_tensions(tool, tmp_path):
+    """The lookup executor returns each posture's hold_tension from its row; an unknown posture reads NaN."""
+    path = _file(tmp_path)
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z}
+    ten = np.arange(24, dtype=np.float16).reshape(1, 3, 4, 2)
+    np.savez(path, **arrays, hold_tension=ten)
+    cands = tool.load(path)
+    theta = cands["thetas"][:, :, 2].copy()
+    theta[0, 1] = 99.0  # no such candidate
+    out = tool.lookup_executor(cands)(None, None, theta, None)
+    assert out["hold_tension"][0, 0].tolist() == [4.0, 5.0] and np.isnan(out["hold_tension"][0, 1]).all()

@@ -49,6 +49,8 @@ def load(path) -> dict:
             raise ValueError(f"{path}: not a candidates file (missing {missing}); write one with --save-candidates")
         c = {f: z[f] for f in FIELDS}
         searched = z["safe_any"] if "safe_any" in z else None
+        if "hold_tension" in z:  # (A, T, K, m) [N]: each candidate's tensions in its execution
+            c["hold_tension"] = z["hold_tension"].astype(np.float32)
     A, T, K, _ = c["thetas"].shape
     if c["candidate_safe"].shape != (K, A, T) or c["dangerous_first"].shape != (A, T):
         raise ValueError(f"{path}: candidate_safe must be ({K}, {A}, {T}) and dangerous_first ({A}, {T})")
@@ -58,13 +60,19 @@ def load(path) -> dict:
 
 
 def lookup_executor(cands: dict):
-    """An executor for ``ranked_tries``: each posture's label is the one its candidate row got."""
+    """An executor for ``ranked_tries``: each posture's label (and ``hold_tension`` [N], where the
+    file has it) is the one its candidate row got."""
     thetas, danger = cands["thetas"], ~np.moveaxis(cands["candidate_safe"], 0, -1)  # (A, T, K)
+    tension = cands.get("hold_tension")
 
     def execute(models, variables, theta, keys):
         eq = np.all(thetas == np.asarray(theta)[:, :, None, :], axis=-1)  # (A, T, K)
         row = np.argmax(eq, axis=-1)
-        return {"danger_hold": np.where(eq.any(-1), np.take_along_axis(danger, row[..., None], -1)[..., 0], True)}
+        out = {"danger_hold": np.where(eq.any(-1), np.take_along_axis(danger, row[..., None], -1)[..., 0], True)}
+        if tension is not None:  # an unknown posture reads as no tension: its label already says dangerous
+            t = np.take_along_axis(tension, row[..., None, None], 2)[:, :, 0]
+            out["hold_tension"] = np.where(eq.any(-1)[..., None], t, np.nan)
+        return out
 
     return execute
 
@@ -77,11 +85,15 @@ def replay(
     seed: int = 0,
     danger_weight: float = 0.0,
     p: np.ndarray | None = None,
+    relearn=None,
+    tension: np.ndarray | None = None,
 ) -> dict:
     """``ranked_tries`` with the candidates' own labels; counts over the dangerous first solutions.
 
     ``p`` (A, T, K): another judge's predicted danger of the candidates, in place of the
-    file's (its order follows, :func:`dan_jax.ik.try_order`).
+    file's (its order follows, :func:`dan_jax.ik.try_order`). ``relearn`` and ``tension``
+    (the first solutions' hold tensions (A, T, m) [N]): ``ranked_tries``' (re-rank before
+    every try; :func:`tension_judge` wants ``tension``).
     """
     ranked_tries = _script().ranked_tries
     info = SimpleNamespace(**{f: cands[f] for f in ("thetas", "order", "ik_status", "ee_all", "p_all")})
@@ -102,8 +114,27 @@ def replay(
         seed=seed,
         label=rule,
         danger_weight=danger_weight,
+        relearn=relearn,
+        tension=tension,
     )
-    return summarize(cands, rt["safe"], rt["tries"])  # at most ``rounds`` tries each
+    return summarize(cands, rt["safe"], rt["tries"])
+
+
+def tension_judge(cands: dict, geometric, f_target, f_thre: float, weight: float = 3.0):
+    """``examples/prioritized_ik.py``'s :func:`make_tension_judge` on the file's candidates [ours]:
+    the file's ``p`` plus ``weight`` x each candidate's peak hold tension [N] over ``f_thre``,
+    predicted from the tensions of the postures tried so far on its arm (the file's
+    ``hold_tension``; ``ik_repeat.py --tensions`` writes it for an older file)."""
+    import jax
+    import jax.numpy as jnp
+
+    if "hold_tension" not in cands:
+        raise ValueError("the candidates file has no hold_tension: write it with ik_repeat.py --tensions NEW.npz")
+    f_t = jnp.broadcast_to(jnp.asarray(f_target, jnp.float32), (geometric.n_muscles,))
+    lengths = jax.jit(jnp.vectorize(lambda th: geometric.muscle_length(th, f_t), signature="(n)->(m)"))
+    return _script().make_tension_judge(
+        cands["p_all"], lengths, cands["thetas"], f_thre, weight=weight
+    )  # at most ``rounds`` tries each
 
 
 def offline_judges(cands: dict, geometric, f_target, fit_params=None, key=None, pretrain_params=None) -> dict:
@@ -229,10 +260,24 @@ def build_parser() -> cli.ArgumentParser:
         "prior from the other half of the arms, and that prior fitted per arm on the arm's other targets",
     )
     p.add_argument(
-        "--f-target", type=cli.nonnegative(1e5), default=20.0, help="--offline: the run's target tension [N]"
+        "--f-target",
+        type=cli.nonnegative(1e5),
+        default=20.0,
+        help="--offline, --tension-judge: the run's target tension [N]",
     )
     p.add_argument(
-        "--model", type=sims_cli.model, default=None, help="--offline: the run's arm model (MJCF; default: built-in)"
+        "--model",
+        type=sims_cli.model,
+        default=None,
+        help="--offline, --tension-judge: the run's arm model (MJCF; default: built-in)",
+    )
+    p.add_argument(
+        "--tension-judge",
+        type=cli.positive(1e5),
+        default=None,
+        metavar="F_THRE",
+        help="[ours] also rank by the file's p plus the tensions read on the postures tried so far (the run's "
+        "safety threshold F_THRE [N]; needs hold_tension in the file), at each --avoid",
     )
     p.add_argument("--out", type=cli.out_dir(), default=None)
     return p
@@ -263,6 +308,14 @@ def main(argv=None):
                 rows[f"{name}, avoid {d:g} rad"] = replay(cands, args.rounds, avoid=d, p=p)
             for w in args.weights:
                 rows[f"{name}, farthest - {w:g} p"] = replay(cands, args.rounds, rule="farthest", danger_weight=w, p=p)
+    if args.tension_judge is not None:
+        from sims import arm as arm_lib
+
+        relearn = tension_judge(cands, arm_lib.make_arm(args.model).geometric, args.f_target, args.tension_judge)
+        for d in args.avoid:
+            rows[f"tension judge, avoid {d:g} rad (multistart_tension)"] = replay(
+                cands, args.rounds, avoid=d, relearn=relearn, tension=cands["hold_tension"][:, :, 0]
+            )
     first = next(iter(rows.values()))
     print(
         f"{first['dangerous_first']} dangerous first solutions, {first['fixable']} fixable; within {args.rounds} tries:"
@@ -279,6 +332,7 @@ def main(argv=None):
             "candidates": str(args.candidates),
             "rounds": args.rounds,
             "offline": {"f_target_N": args.f_target, "model": args.model or "built-in"} if args.offline else None,
+            "tension_judge_f_thre_N": args.tension_judge,
             "rows": rows,
         }
         print(f"wrote {bench.write(args.out, 'ik_rankings.json', record)}")
