@@ -117,7 +117,16 @@ def replay(
         relearn=relearn,
         tension=tension,
     )
-    return summarize(cands, rt["safe"], rt["tries"])
+    return summarize(cands, rt["safe"], rt["tries"])  # at most ``rounds`` tries each
+
+
+def muscle_lengths(geometric, f_target):
+    """``jit`` of ``(..., n) theta [rad] -> (..., m)`` the muscle lengths [mm] at target tension ``f_target`` [N]."""
+    import jax
+    import jax.numpy as jnp
+
+    f_t = jnp.broadcast_to(jnp.asarray(f_target, jnp.float32), (geometric.n_muscles,))
+    return jax.jit(jnp.vectorize(lambda th: geometric.muscle_length(th, f_t), signature="(n)->(m)"))
 
 
 def tension_judge(cands: dict, geometric, f_target, f_thre: float, weight: float = 3.0):
@@ -125,16 +134,10 @@ def tension_judge(cands: dict, geometric, f_target, f_thre: float, weight: float
     the file's ``p`` plus ``weight`` x each candidate's peak hold tension [N] over ``f_thre``,
     predicted from the tensions of the postures tried so far on its arm (the file's
     ``hold_tension``; ``ik_repeat.py --tensions`` writes it for an older file)."""
-    import jax
-    import jax.numpy as jnp
-
     if "hold_tension" not in cands:
         raise ValueError("the candidates file has no hold_tension: write it with ik_repeat.py --tensions NEW.npz")
-    f_t = jnp.broadcast_to(jnp.asarray(f_target, jnp.float32), (geometric.n_muscles,))
-    lengths = jax.jit(jnp.vectorize(lambda th: geometric.muscle_length(th, f_t), signature="(n)->(m)"))
-    return _script().make_tension_judge(
-        cands["p_all"], lengths, cands["thetas"], f_thre, weight=weight
-    )  # at most ``rounds`` tries each
+    lengths = muscle_lengths(geometric, f_target)
+    return _script().make_tension_judge(cands["p_all"], lengths, cands["thetas"], f_thre, weight=weight)
 
 
 def offline_judges(cands: dict, geometric, f_target, fit_params=None, key=None, pretrain_params=None) -> dict:
@@ -166,9 +169,7 @@ def offline_judges(cands: dict, geometric, f_target, fit_params=None, key=None, 
     key = jax.random.key(0) if key is None else key
     thetas = cands["thetas"]
     A, T, K, n = thetas.shape
-    f_t = jnp.broadcast_to(jnp.asarray(f_target, jnp.float32), (geometric.n_muscles,))
-    lengths = jax.jit(jax.vmap(lambda th: geometric.muscle_length(th, f_t)))
-    L = np.asarray(lengths(jnp.asarray(thetas.reshape(-1, n)))).reshape(A, T, K, -1)  # [mm]
+    L = np.asarray(muscle_lengths(geometric, f_target)(jnp.asarray(thetas)))  # (A, T, K, m) [mm]
     y = (~np.moveaxis(cands["candidate_safe"], 0, -1)).astype(np.float32)
     reached = cands["ik_status"] != ik.Status.LEVEL1_INFEASIBLE
     prior_fit, fit_arm, predict = _fitters(geometric, fit_params, pretrain_params)
